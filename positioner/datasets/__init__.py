@@ -1,0 +1,1 @@
+"""Message schemas and codecs, MCAP writer and fast reader, recovery, DataFrames."""
