@@ -1,0 +1,308 @@
+"""Fixed-layout codec for the sample messages, and the JSON helpers (DESIGN.md section 3).
+
+Every field of a sample message is fixed-width and always written in field-number order, so a
+message type has exactly one byte layout: tag and length bytes are constants. ``pack`` is one
+precompiled ``struct.Struct`` call (the simulation loop calls it ~8 times per ms) and
+``decode_many`` one numpy pass over a channel. Payloads that do not match the layout (e.g.
+written by a stock protobuf serializer, which omits zero scalars) fall back to the generic
+protobuf decoder, so any valid encoding of a message decodes to the same values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from positioner.datasets.proto import message_class
+from positioner.datasets.schema import PACKAGE, SPECS, Field, MessageSpec
+
+# kind -> (protobuf wire type, struct code, numpy dtype)
+_WIRE = {
+    "sfixed64": (1, "q", "<i8"),
+    "fixed64": (1, "Q", "<u8"),
+    "double": (1, "d", "<f8"),
+    "sfixed32": (5, "i", "<i4"),
+    "doubles": (2, "d", "<f8"),
+}
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b, n = n & 0x7F, n >> 7
+        out.append(b | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+@dataclass(frozen=True)
+class _Slot:
+    """Where one field's value sits in the fixed layout."""
+
+    field: Field
+    offset: int  # byte offset of the value in the payload
+    item: int  # index of the first value in the unpacked struct tuple
+
+
+class Codec:
+    """Packs and decodes one message type in its fixed layout (build with :func:`codec`)."""
+
+    def __init__(self, spec: MessageSpec) -> None:
+        self.spec = spec
+        self.name = spec.name
+        fmt, slots = ["<"], []
+        header_items: list[tuple[int, int]] = []  # (struct item index, constant tag/length byte)
+        const_pos: list[int] = []  # byte offsets of those constants
+        template: list[int | None] = []  # struct items: a constant, or None for a value
+        pos = 0  # "<" means no padding: byte offsets follow from the widths
+        for number, f in enumerate(spec.fields, start=1):
+            wire, code, np_type = _WIRE[f.kind]
+            head = _varint(number << 3 | wire)
+            if f.kind == "doubles":
+                head += _varint(8 * f.count)
+            for b in head:
+                header_items.append((len(template), b))
+                const_pos.append(pos)
+                template.append(b)
+                fmt.append("B")
+                pos += 1
+            n = f.count if f.kind == "doubles" else 1
+            slots.append(_Slot(f, pos, len(template)))
+            template.extend([None] * n)
+            fmt.append(f"{n}{code}")
+            pos += n * np.dtype(np_type).itemsize
+        self._struct = struct.Struct("".join(fmt))
+        assert self._struct.size == pos
+        self.size = pos
+        self._header_items = tuple(header_items)
+        self._slots = tuple(slots)
+        self._const_pos = np.array(const_pos, dtype=np.intp)
+        self._const_val = np.array([b for _, b in header_items], dtype=np.uint8)
+        self.dtype = np.dtype({
+            "names": [s.field.name for s in self._slots],
+            "formats": [(_WIRE[s.field.kind][2], (s.field.count,)) if s.field.kind == "doubles"
+                        else _WIRE[s.field.kind][2] for s in self._slots],
+            "offsets": [s.offset for s in self._slots],
+            "itemsize": self.size,
+        })
+        self.pack: Callable[..., bytes] = self._build_pack(template)
+
+    def _build_pack(self, template: list[int | None]) -> Callable[..., bytes]:
+        # Generated source: one struct call with the tag bytes inlined as constants is the only
+        # way to reach ~1 us per message in CPython; a generic loop costs several times that.
+        names = [s.field.name for s in self._slots]
+        args, checks, i = [], [], 0
+        for s in self._slots:
+            while template[i] is not None:
+                args.append(str(template[i]))
+                i += 1
+            f = s.field
+            if f.kind == "doubles":
+                checks.append(f"    if type({f.name}) is _ndarray: {f.name} = {f.name}.tolist()\n"
+                              f"    if len({f.name}) != {f.count}: _bad_count({f.name!r}, "
+                              f"{f.count}, len({f.name}))\n")
+                args.append(f"*{f.name}")
+                i += f.count
+            else:
+                args.append(f.name)
+                i += 1
+        src = (f"def pack({', '.join(names)}):\n" + "".join(checks)
+               + f"    try:\n        return _pack({', '.join(args)})\n"
+               + "    except struct.error as e:\n        _bad_value(e)\n")
+        spec_name = self.name
+
+        def _bad_count(field: str, want: int, got: int) -> None:
+            raise ValueError(f"{spec_name}.{field}: expected {want} values, got {got}")
+
+        def _bad_value(e: Exception) -> None:
+            raise ValueError(f"{spec_name}: cannot pack: {e}") from None
+
+        env: dict[str, Any] = {"_pack": self._struct.pack, "_ndarray": np.ndarray,
+                               "_bad_count": _bad_count, "_bad_value": _bad_value,
+                               "struct": struct}
+        exec(compile(src, f"<codec {self.name}>", "exec"), env)  # noqa: S102 - trusted source
+        pack: Callable[..., bytes] = env["pack"]
+        pack.__doc__ = (f"Pack a {self.name}: ({', '.join(names)}) -> {self.size} bytes; "
+                        "doubles fields as sequences of exactly their count.")
+        return pack
+
+    # -- decoding ----------------------------------------------------------------------------
+    def decode(self, data: bytes) -> dict[str, Any]:
+        """One payload -> {field: value}; doubles fields as lists of floats."""
+        if len(data) == self.size:
+            t = self._struct.unpack(data)
+            if all(t[i] == b for i, b in self._header_items):
+                return {s.field.name: (list(t[s.item:s.item + s.field.count])
+                                       if s.field.kind == "doubles" else t[s.item])
+                        for s in self._slots}
+        return self._decode_generic(data)
+
+    def _decode_generic(self, data: bytes) -> dict[str, Any]:
+        try:
+            msg = message_class(self.name).FromString(bytes(data))
+        except DecodeError as e:
+            raise ValueError(f"{self.name}: cannot decode {len(data)}-byte payload: {e}") from None
+        out: dict[str, Any] = {}
+        for f in self.spec.fields:
+            v = getattr(msg, f.name)
+            if f.kind == "doubles":
+                if len(v) != f.count:
+                    raise ValueError(f"{self.name}.{f.name}: expected {f.count} values, "
+                                     f"got {len(v)}")
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    def empty(self, n: int = 0) -> dict[str, np.ndarray]:
+        """Column arrays of n rows (zeros): the shape ``decode_many`` returns."""
+        rows = np.zeros(n, dtype=self.dtype)
+        return {name: np.array(rows[name]) for name in self.dtype.names or ()}
+
+    def decode_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """(N, size) uint8 array of payloads -> columns; rows off the layout go generic."""
+        if rows.ndim != 2 or rows.shape[1] != self.size:
+            raise ValueError(f"{self.name}: rows must be (N, {self.size}) bytes, got {rows.shape}")
+        rows = np.ascontiguousarray(rows, dtype=np.uint8)
+        view = rows.reshape(-1).view(self.dtype)
+        out = {name: np.array(view[name]) for name in self.dtype.names or ()}
+        bad = np.flatnonzero((rows[:, self._const_pos] != self._const_val).any(axis=1))
+        for i in bad:
+            self._fill(out, int(i), self._decode_generic(rows[i].tobytes()))
+        return out
+
+    def decode_many(self, payloads: Sequence[bytes]) -> dict[str, np.ndarray]:
+        """Payloads of one channel -> {field: array}; doubles fields as (N, count) arrays."""
+        n = len(payloads)
+        sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+        fast = sizes == self.size
+        if fast.all():
+            rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(n, self.size)
+            return self.decode_rows(rows)
+        out = self.empty(n)
+        idx = np.flatnonzero(fast)
+        if len(idx):
+            rows = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=np.uint8)
+            part = self.decode_rows(rows.reshape(len(idx), self.size))
+            for k, v in part.items():
+                out[k][idx] = v
+        for i in np.flatnonzero(~fast):
+            self._fill(out, int(i), self._decode_generic(payloads[i]))
+        return out
+
+    @staticmethod
+    def _fill(out: dict[str, np.ndarray], i: int, values: dict[str, Any]) -> None:
+        for k, v in values.items():
+            out[k][i] = v
+
+
+@cache
+def codec(name: str) -> Codec:
+    """The codec of a message type, by short (``HallSample``) or full name."""
+    short = name.removeprefix(PACKAGE + ".")
+    if short not in SPECS:
+        raise ValueError(f"unknown message type {name!r}; known: {', '.join(SPECS)}")
+    return Codec(SPECS[short])
+
+
+# -- JSON channels --------------------------------------------------------------------------
+EVENT_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": f"{PACKAGE}.Event",
+    "description": "A sparse event: experiment_start/end, fault, safe_state, ...",
+    "type": "object",
+    "required": ["stamp_ns", "node", "type", "detail"],
+    "properties": {
+        "stamp_ns": {"type": "integer", "description": "source clock, ns"},
+        "node": {"type": "string", "description": "node that raised the event"},
+        "type": {"type": "string", "description": "event type, e.g. fault"},
+        "detail": {"description": "free-form, type-dependent"},
+    },
+}
+CALIBRATION_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": f"{PACKAGE}.Calibration",
+    "description": "The current calibration record (its own format is versioned)",
+    "type": "object",
+    "required": ["version", "rig"],
+    "properties": {"version": {}, "rig": {"type": "string"}},
+}
+# "json:<name>" message names of channels.py -> (MCAP schema name, JSON schema)
+JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    "json:event": (EVENT_SCHEMA["title"], EVENT_SCHEMA),
+    "json:calibration": (CALIBRATION_SCHEMA["title"], CALIBRATION_SCHEMA),
+}
+
+_JSON_TYPES: dict[str, Callable[[Any], bool]] = {
+    "object": lambda v: isinstance(v, dict),
+    "array": lambda v: isinstance(v, list),
+    "string": lambda v: isinstance(v, str),
+    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "number": lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+    "boolean": lambda v: isinstance(v, bool),
+    "null": lambda v: v is None,
+}
+
+
+def validate(obj: Any, schema: dict[str, Any]) -> None:
+    """Check the subset of JSON Schema we use (type, required, properties' types)."""
+    what = schema.get("title", "object")
+    if not _JSON_TYPES[schema["type"]](obj):
+        raise ValueError(f"{what}: expected a JSON {schema['type']}, got {type(obj).__name__}")
+    missing = [k for k in schema.get("required", ()) if k not in obj]
+    if missing:
+        raise ValueError(f"{what}: missing required key(s) {', '.join(missing)}")
+    for key, sub in schema.get("properties", {}).items():
+        if key in obj and "type" in sub and not _JSON_TYPES[sub["type"]](obj[key]):
+            raise ValueError(f"{what}.{key}: expected {sub['type']}, "
+                             f"got {type(obj[key]).__name__} {obj[key]!r:.40}")
+
+
+def validate_event(obj: Any) -> None:
+    """Raise ValueError unless obj is an event {stamp_ns:int, node:str, type:str, detail}."""
+    validate(obj, EVENT_SCHEMA)
+
+
+def validate_calibration(obj: Any) -> None:
+    validate(obj, CALIBRATION_SCHEMA)
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)  # "nan", "inf": keeps the file valid JSON for every viewer
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def encode_json(obj: Any) -> bytes:
+    """Compact JSON with sorted keys; non-finite floats become strings (strict JSON)."""
+    try:
+        try:
+            text = json.dumps(obj, separators=(",", ":"), sort_keys=True, allow_nan=False)
+        except ValueError:  # a NaN or inf somewhere: rare (fault events), so retry sanitised
+            text = json.dumps(_finite(obj), separators=(",", ":"), sort_keys=True,
+                              allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"cannot encode as JSON: {e}") from None
+    return text.encode()
+
+
+def decode_json(data: bytes) -> dict[str, Any]:
+    """A JSON message payload -> dict; anything else is a one-line ValueError."""
+    try:
+        obj = json.loads(bytes(data))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"JSON message: cannot decode {len(data)}-byte payload: {e}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"JSON message: expected an object, got {type(obj).__name__}")
+    return obj
