@@ -1,0 +1,200 @@
+"""Experiment files: every shipped run loads and stays in range; bad files get one-line errors."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from positioner.control.trajectory import Staircase, Trapezoid
+from positioner.pipelines.experiments import (
+    Experiment,
+    ExperimentError,
+    Suite,
+    list_experiments,
+    load_experiment,
+)
+from positioner.stage.limits import AXES, MAX_ACCEL_M_S2, MAX_SPEED_M_S, TRAVEL_M, TRAVEL_RAD
+
+SHIPPED = [
+    "hold", "step-x", "step-y", "stair-x", "stair-psi",
+    "rotate-psi", "travel-x", "travel-y", "velocity-y",
+]  # fmt: skip
+
+
+def test_list_experiments_has_section_v_runs_and_paper_suite() -> None:
+    assert set(list_experiments()) == {*SHIPPED, "paper"}
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_experiment_loads_and_stays_in_range(name: str) -> None:
+    exp = load_experiment(name)
+    assert isinstance(exp, Experiment)
+    traj = exp.trajectory()
+    assert exp.duration_s >= traj.end_time, "the run must outlast its reference"
+    assert exp.figures and exp.paper_ref
+    t = np.linspace(0.0, exp.duration_s, 20001)
+    pos, vel, acc = traj.sample(t)
+    for i, axis in enumerate(AXES):
+        low, high = TRAVEL_M[axis] if axis in TRAVEL_M else TRAVEL_RAD[axis]
+        assert low - 1e-12 <= pos[:, i].min() and pos[:, i].max() <= high + 1e-12
+        if axis in TRAVEL_M:
+            assert np.abs(vel[:, i]).max() <= MAX_SPEED_M_S + 1e-12
+            assert np.abs(acc[:, i]).max() <= MAX_ACCEL_M_S2 + 1e-12
+
+
+def test_paper_suite_lists_every_experiment() -> None:
+    suite = load_experiment("paper")
+    assert isinstance(suite, Suite)
+    assert list(suite.experiments) == SHIPPED
+    assert [e.name for e in suite.load()] == SHIPPED
+
+
+def test_step_x_is_a_100_um_step_fig4a() -> None:
+    exp = load_experiment("step-x")
+    assert isinstance(exp, Experiment)
+    pos, _, _ = exp.trajectory().sample(np.array([0.0, 0.5]))
+    assert pos[1, 0] - pos[0, 0] == pytest.approx(100e-6)
+
+
+def test_travel_x_spans_220_mm_at_8_mm_s_fig6b() -> None:
+    exp = load_experiment("travel-x")
+    assert isinstance(exp, Experiment)
+    ext = exp.trajectory().extrema(exp.duration_s)
+    assert ext.pos_max[0] - ext.pos_min[0] == pytest.approx(0.220)
+    _, vel, _ = exp.trajectory().sample(np.array([16.0]))
+    assert vel[0, 0] == pytest.approx(0.008)
+
+
+def test_rotate_psi_spans_18_6_deg_fig6a() -> None:
+    exp = load_experiment("rotate-psi")
+    assert isinstance(exp, Experiment)
+    ext = exp.trajectory().extrema(exp.duration_s)
+    assert math.degrees(ext.pos_max[5] - ext.pos_min[5]) == pytest.approx(18.6, abs=0.01)
+
+
+def test_velocity_y_cruises_at_0_3_m_s_between_0_2_and_0_3_s_fig7() -> None:
+    exp = load_experiment("velocity-y")
+    assert isinstance(exp, Experiment)
+    (move,) = exp.profiles["y"]
+    assert isinstance(move, Trapezoid) and move.peak_speed == pytest.approx(0.3)
+    _, vel, acc = exp.trajectory().sample(np.array([0.15, 0.2001, 0.2999]))
+    assert vel[1:, 1] == pytest.approx([0.3, 0.3])
+    assert acc[0, 1] == pytest.approx(3.6)
+
+
+def test_stair_psi_has_0_1_and_0_01_deg_steps_fig5() -> None:
+    exp = load_experiment("stair-psi")
+    assert isinstance(exp, Experiment)
+    coarse, fine = exp.profiles["psi"]
+    assert isinstance(coarse, Staircase) and isinstance(fine, Staircase)
+    assert math.degrees(coarse.height) == pytest.approx(0.1)
+    assert math.degrees(fine.height) == pytest.approx(0.01)
+
+
+def test_duration_override() -> None:
+    exp = load_experiment("hold", duration_s=0.5)
+    assert isinstance(exp, Experiment) and exp.duration_s == 0.5
+    with pytest.raises(ExperimentError, match="duration_s"):
+        load_experiment("hold", duration_s=-1.0)
+    with pytest.raises(ExperimentError, match="suite"):
+        load_experiment("paper", duration_s=1.0)
+
+
+def test_unknown_name_lists_the_known_ones() -> None:
+    with pytest.raises(ExperimentError) as info:
+        load_experiment("step-q")
+    assert "step-q" in str(info.value) and "step-x" in str(info.value)
+    assert "velocity-y" in str(info.value)
+
+
+HEAD = 'name = "bad"\nduration_s = 1.0\n'
+BAD = {
+    "unknown top-level key": (HEAD + "colour = 3\n", "colour"),
+    "unknown start key": (HEAD + "[start]\nx_in = 1.0\n", "start.x_in"),
+    "angle in mm": (HEAD + "[start]\npsi_mm = 1.0\n", "start.psi_mm"),
+    "unknown profile key": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = 5\nwidth_um = 3\n',
+        "x[0].width_um",
+    ),
+    "unknown kind": (HEAD + '[[x]]\nkind = "sine"\n', "x[0].kind"),
+    "missing amplitude": (HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\n', "x[0].amplitude_um"),
+    "string amplitude": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = "100"\n',
+        "x[0].amplitude_um",
+    ),
+    "two units": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = 1\namplitude_mm = 1\n',
+        "amplitude_um",
+    ),
+    "negative time": (
+        HEAD + '[[y]]\nkind = "step"\nat_s = -1\namplitude_um = 5\n',
+        "y[0].at_s",
+    ),
+    "float count": (
+        HEAD + '[[x]]\nkind = "staircase"\nat_s = 0\nsize_um = 10\ncount = 2.5\ndwell_s = 0.3\n',
+        "x[0].count",
+    ),
+    "bool as number": (HEAD.replace("1.0", "true"), "duration_s"),
+    "zero duration": (HEAD.replace("1.0", "0.0"), "duration_s"),
+    "missing duration": ('name = "bad"\n', "duration_s"),
+    "profiles not an array": (HEAD + "[x]\nkind = 'step'\n", "x"),
+    "unknown figure": (HEAD + 'figures = ["bode"]\n', "figures"),
+    "wrong name": ('name = "other"\nduration_s = 1.0\n', "name"),
+    "out of travel": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 150\n',
+        "x: reference reaches x = 150 mm, outside the travel [-110, 110] mm",
+    ),
+    "start out of travel": (HEAD + "[start]\npsi_deg = 10.0\n", "psi: reference reaches psi"),
+    "offsets add beyond travel": (
+        HEAD + "[start]\ny_mm = 90.0\n"
+        '[[y]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 20\n',
+        "y = 110 mm",
+    ),
+    "too fast": (
+        HEAD + '[[y]]\nkind = "trapezoid"\nat_s = 0\ndistance_mm = 50\n'
+        "speed_m_s = 0.5\naccel_m_s2 = 3.6\n",
+        "y[0].speed_m_s",
+    ),
+    "too much acceleration": (
+        HEAD + '[[y]]\nkind = "scan"\nat_s = 0\nfrom_mm = 0\nto_mm = 50\n'
+        "speed_mm_s = 8\naccel_m_s2 = 10\n",
+        "y[0].accel_m_s2",
+    ),
+    "scan shorter than blends": (
+        HEAD + '[[y]]\nkind = "scan"\nat_s = 0\nfrom_mm = 0\nto_mm = 0.001\n'
+        "speed_mm_s = 300\naccel_m_s2 = 1\n",
+        "y[0]: scan of",
+    ),
+    "overlapping scans too fast": (
+        HEAD + '[[x]]\nkind = "scan"\nat_s = 0\nfrom_mm = 0\nto_mm = 50\n'
+        "speed_m_s = 0.2\naccel_m_s2 = 2\n"
+        '[[x]]\nkind = "scan"\nat_s = 0\nfrom_mm = 0\nto_mm = 50\n'
+        "speed_m_s = 0.2\naccel_m_s2 = 2\n",
+        "x: reference speed 0.4",
+    ),
+    "not toml": ("name = \n", "not valid TOML"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_file_gives_one_line_error_naming_the_key(case: str, tmp_path: Path) -> None:
+    text, expected = BAD[case]
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ExperimentError) as info:
+        load_experiment(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(str(path))
+    assert expected in message
+
+
+def test_suite_with_unknown_member_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "mine.toml"
+    path.write_text('name = "mine"\nsuite = ["hold", "nope"]\n')
+    (tmp_path / "hold.toml").write_text('name = "hold"\nduration_s = 1.0\n')
+    with pytest.raises(ExperimentError, match="unknown experiment 'nope'"):
+        load_experiment(path)
