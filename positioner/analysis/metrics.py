@@ -1,0 +1,270 @@
+"""Performance metrics on recorded signals (pure numpy/scipy; t in s, y in SI units).
+
+Each metric measures a claim of Section V of Yu & Kim (2010): step response (Fig. 4: rise time
+< 25 ms, overshoot about 20 %, settling < 220 ms, no steady-state error), position noise
+(6 um rms), resolution (10 um steps distinguishable), travel (220 mm x, 200 mm y, 18.6 deg
+about z), velocity profile (Fig. 7: 0.3 m/s at 3.6 m/s^2, < 5 % overshoot at the step ends),
+and, beyond the paper, loop latency.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import signal
+
+
+@dataclass(frozen=True)
+class StepMetrics:
+    """Step-response figures; times are measured from the step instant ``t_step``.
+
+    rise_time_s: from the first 10 % to the first 90 % crossing of the step size (linear
+        interpolation between samples); NaN if 90 % is never reached.
+    overshoot_pct: largest excursion beyond the target in the step's direction, in % of the
+        step size; 0 if the response never passes the target.
+    settling_time_2pct_s / settling_time_5pct_s: instant after which the response stays
+        within +-2 % (+-5 %) of the step size around the target until the end of the
+        window; NaN if it is outside the band at the last sample.
+    steady_state_error: mean(y over the tail) - target, the tail being the last 10 % of the
+        post-step window but at least 100 ms (the whole window if shorter). Same unit as y.
+    peak: y at its largest excursion in the step's direction; peak_time_s its time.
+    """
+
+    rise_time_s: float
+    overshoot_pct: float
+    settling_time_2pct_s: float
+    settling_time_5pct_s: float
+    steady_state_error: float
+    peak: float
+    peak_time_s: float
+
+
+def _first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
+    """Time of the first sample-interpolated crossing of ``r`` upward through ``level``."""
+    above = np.flatnonzero(r >= level)
+    if above.size == 0:
+        return math.nan
+    i = int(above[0])
+    if i == 0:
+        return float(t[0])
+    r0, r1 = r[i - 1], r[i]
+    return float(t[i - 1] + (level - r0) / (r1 - r0) * (t[i] - t[i - 1]))
+
+
+def _settling_time(t: np.ndarray, r: np.ndarray, band: float, t_step: float) -> float:
+    err = np.abs(r - 1.0) - band
+    outside = np.flatnonzero(err > 0)
+    if outside.size == 0:
+        return 0.0
+    i = int(outside[-1])
+    if i == r.size - 1:
+        return math.nan
+    e0, e1 = err[i], err[i + 1]  # e0 > 0 >= e1: interpolate where the error enters the band
+    return float(t[i] + e0 / (e0 - e1) * (t[i + 1] - t[i]) - t_step)
+
+
+def step_metrics(
+    t: np.ndarray, y: np.ndarray, t_step: float, y_before: float, y_target: float
+) -> StepMetrics:
+    """Rise, overshoot, settling, steady-state error and peak of a step from ``y_before`` to
+    ``y_target`` commanded at ``t_step`` (definitions on :class:`StepMetrics`)."""
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    size = y_target - y_before
+    if size == 0:
+        raise ValueError("step size y_target - y_before must be non-zero")
+    after = t >= t_step
+    if after.sum() < 2:
+        raise ValueError(f"need samples after t_step = {t_step} s")
+    ta, ya = t[after], y[after]
+    r = (ya - y_before) / size  # normalised: 0 before, 1 at target, whatever the sign
+    rise = _first_crossing(ta, r, 0.9) - _first_crossing(ta, r, 0.1)
+    k = int(np.argmax(r))
+    window = ta[-1] - ta[0]
+    tail = ta >= ta[-1] - min(max(0.1 * window, 0.1), window)
+    return StepMetrics(
+        rise_time_s=rise,
+        overshoot_pct=max(0.0, float(r[k]) - 1.0) * 100.0,
+        settling_time_2pct_s=_settling_time(ta, r, 0.02, t_step),
+        settling_time_5pct_s=_settling_time(ta, r, 0.05, t_step),
+        steady_state_error=float(np.mean(ya[tail]) - y_target),
+        peak=float(ya[k]),
+        peak_time_s=float(ta[k] - t_step),
+    )
+
+
+def noise_rms(y: np.ndarray, detrend: bool = True, t: np.ndarray | None = None) -> float:
+    """RMS of ``y`` about a least-squares line (``detrend``) or about its mean.
+
+    The line is fitted against ``t`` if given, else against the sample index (uniform
+    sampling). This is the population rms (divides by N), the paper's "6 um rms".
+    """
+    y = np.asarray(y, dtype=float)
+    if detrend:
+        x = np.arange(y.size, dtype=float) if t is None else np.asarray(t, dtype=float)
+        residual = y - np.polyval(np.polyfit(x, y, 1), x)
+    else:
+        residual = y - y.mean()
+    return float(np.sqrt(np.mean(residual * residual)))
+
+
+def noise_psd(
+    t: np.ndarray, y: np.ndarray, nperseg: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided power spectral density (unit**2/Hz) by Welch's method, linear detrend per
+    segment, Hann window. Returns (frequency in Hz, psd). Sampling rate from median dt."""
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    fs = 1.0 / float(np.median(np.diff(t)))
+    seg = min(y.size, nperseg if nperseg is not None else 1024)
+    f, p = signal.welch(y, fs=fs, nperseg=seg, detrend="linear")
+    return f, p
+
+
+def staircase_metrics(
+    t: np.ndarray, y: np.ndarray, step_times: np.ndarray, dwell_s: float, settle_s: float
+) -> dict[str, Any]:
+    """Plateau levels and whether adjacent plateaus of a staircase are distinguishable.
+
+    Plateau 0 is the level before the first step, over ``[t_0 - dwell_s + settle_s, t_0)``;
+    plateau ``k`` (after step ``k-1``) spans ``[t_k + settle_s, min(t_k + dwell_s, t_{k+1}))``.
+
+    ``distinguishable`` (the resolution claim, Section V): every measured step exceeds
+    ``2*sqrt(2)*sigma``, sigma being the pooled per-sample noise of the plateaus. The
+    difference of one sample from each of two adjacent plateaus has standard deviation
+    ``sqrt(2)*sigma``; a step of twice that keeps the levels' +-sqrt(2)*sigma bands apart, so
+    a single reading on either side tells them apart at ~2 sigma (about 98 % one-sided for
+    Gaussian noise). ``significant`` is the weaker, averaged criterion: every step exceeds 3x
+    the standard error of the difference of the two plateau means.
+
+    Returns a dict with ``levels``, ``sigmas`` (per plateau, ddof=1), ``counts``,
+    ``step_sizes`` (signed differences of adjacent levels), ``sigma`` (pooled),
+    ``threshold`` (2*sqrt(2)*sigma), ``separation`` (|step| / (sqrt(2)*sigma)),
+    ``distinguishable`` and ``significant``.
+    """
+    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
+    steps = np.asarray(step_times, dtype=float)
+    if steps.size == 0 or not 0 <= settle_s < dwell_s:
+        raise ValueError("need at least one step time and 0 <= settle_s < dwell_s")
+    starts = np.concatenate([[steps[0] - dwell_s], steps]) + settle_s
+    ends = np.concatenate([[steps[0]], np.minimum(steps + dwell_s, np.append(steps[1:], np.inf))])
+    levels, sigmas, counts = [], [], []
+    for lo, hi in zip(starts, ends):
+        sel = y[(t >= lo) & (t < hi)]
+        if sel.size < 2:
+            raise ValueError(f"plateau [{lo:.4g}, {hi:.4g}) s holds fewer than 2 samples")
+        levels.append(sel.mean())
+        sigmas.append(sel.std(ddof=1))
+        counts.append(sel.size)
+    lv, sg, n = np.array(levels), np.array(sigmas), np.array(counts)
+    sigma = float(np.sqrt(np.sum((n - 1) * sg**2) / np.sum(n - 1)))
+    sizes = np.diff(lv)
+    stderr = np.sqrt(sg[:-1] ** 2 / n[:-1] + sg[1:] ** 2 / n[1:])
+    threshold = 2.0 * math.sqrt(2.0) * sigma
+    with np.errstate(divide="ignore"):
+        separation = np.abs(sizes) / (math.sqrt(2.0) * sigma)
+    return {
+        "levels": lv,
+        "sigmas": sg,
+        "counts": n,
+        "step_sizes": sizes,
+        "sigma": sigma,
+        "threshold": threshold,
+        "separation": separation,
+        "distinguishable": bool(np.all(np.abs(sizes) > threshold)),
+        "significant": bool(np.all(np.abs(sizes) > 3.0 * stderr)),
+    }
+
+
+@dataclass(frozen=True)
+class TravelMetrics:
+    """Range covered by one axis: ``range = maximum - minimum`` (Fig. 6)."""
+
+    range: float
+    minimum: float
+    maximum: float
+
+
+def travel_metrics(y: np.ndarray) -> TravelMetrics:
+    """Travel range of a recorded position (or angle) signal."""
+    y = np.asarray(y, dtype=float)
+    lo, hi = float(np.min(y)), float(np.max(y))
+    return TravelMetrics(range=hi - lo, minimum=lo, maximum=hi)
+
+
+@dataclass(frozen=True)
+class VelocityMetrics:
+    """Velocity profile figures (Fig. 7).
+
+    max_speed / max_accel: largest |dy/dt| and |d2y/dt2| from Savitzky-Golay derivatives.
+    overshoot_pct: per move of the reference, the largest excursion of y past the move's end
+        value in the move's direction, from the end of the move to the start of the next
+        (or the end of the record), in % of the move distance; 0 if none.
+    fast_windows_s: per move, (first, last) time where the speed is >= 95 % of max_speed,
+        searched from the move's start to the next move's start; (nan, nan) if never.
+        Fig. 7 claims 0.3 m/s "between 0.2 s and 0.3 s" for its first move.
+    """
+
+    max_speed: float
+    max_accel: float
+    overshoot_pct: tuple[float, ...]
+    fast_windows_s: tuple[tuple[float, float], ...]
+
+
+def _moves(y_ref: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) sample index of each run where the reference changes."""
+    d = np.abs(np.diff(y_ref))
+    moving = d > 1e-12 * max(float(np.ptp(y_ref)), 1e-300)
+    edges = np.diff(np.concatenate([[0], moving.astype(int), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def velocity_metrics(
+    t: np.ndarray, y: np.ndarray, y_ref: np.ndarray, window_s: float = 0.021, polyorder: int = 3
+) -> VelocityMetrics:
+    """Speed, acceleration, end-of-move overshoot and fast window of ``y`` against the
+    reference ``y_ref`` (same times). ``window_s`` is the Savitzky-Golay window (odd samples,
+    at least ``polyorder + 2``): wide enough to average the noise, short against the moves."""
+    t, y, y_ref = (np.asarray(a, dtype=float) for a in (t, y, y_ref))
+    dt = float(np.median(np.diff(t)))
+    n = max(int(round(window_s / dt)) | 1, polyorder + 2 | 1)
+    vel = signal.savgol_filter(y, n, polyorder, deriv=1, delta=dt)
+    acc = signal.savgol_filter(y, n, polyorder, deriv=2, delta=dt)
+    speed = np.abs(vel)
+    fast = speed >= 0.95 * speed.max()
+    overshoot, windows = [], []
+    moves = _moves(y_ref)
+    for j, (first, last) in enumerate(moves):
+        distance = y_ref[last] - y_ref[first]
+        stop = moves[j + 1][0] if j + 1 < len(moves) else y.size - 1
+        past = (y[last : stop + 1] - y_ref[last]) * math.copysign(1.0, distance)
+        overshoot.append(max(0.0, float(past.max())) / abs(distance) * 100.0)
+        hits = first + np.flatnonzero(fast[first : stop + 1])
+        windows.append((float(t[hits[0]]), float(t[hits[-1]])) if hits.size else (math.nan,) * 2)
+    return VelocityMetrics(
+        max_speed=float(speed.max()),
+        max_accel=float(np.abs(acc).max()),
+        overshoot_pct=tuple(overshoot),
+        fast_windows_s=tuple(windows),  # type: ignore[arg-type]
+    )
+
+
+@dataclass(frozen=True)
+class LatencyPercentiles:
+    """Latency distribution in seconds (inputs are integer nanoseconds)."""
+
+    p50_s: float
+    p99_s: float
+    p999_s: float
+    max_s: float
+    count: int
+
+
+def latency_percentiles(ns: np.ndarray) -> LatencyPercentiles:
+    """p50, p99, p99.9 and max of latencies given in nanoseconds (linear interpolation)."""
+    x = np.asarray(ns, dtype=float) * 1e-9
+    if x.size == 0:
+        raise ValueError("no latency samples")
+    p50, p99, p999 = np.percentile(x, [50.0, 99.0, 99.9])
+    return LatencyPercentiles(float(p50), float(p99), float(p999), float(x.max()), int(x.size))
