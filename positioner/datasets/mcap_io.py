@@ -1,0 +1,348 @@
+"""The run writer: MCAP with chunks ended on a wall-time bound (DESIGN.md section 8).
+
+Why not ``mcap.writer.Writer`` as is: it costs ~6 us per message in Python (the logger writes
+~8 kHz) and puts schema and channel records inside chunks, where a reader of a truncated file
+must decompress to find them. This writer keeps the message path to one ``struct`` call and a
+buffer append, writes schemas, channels and metadata as top-level records the moment they are
+registered, and ends the chunk in progress at least every ``flush_interval_s`` -- so a
+``kill -9`` loses at most that window, and what is on disk is a run of complete records that
+:class:`positioner.datasets.reader.Recording` reads up to the last complete chunk. The rarer
+records (summary, indexes, footer) reuse the ``mcap`` package's record classes, and the stock
+``mcap`` reader decodes the finished file (a unit test checks this).
+
+Data goes to ``<path>.part``; ``close()`` writes the summary and renames it to ``path``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+import zlib
+from collections.abc import Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from positioner.datasets.codec import JSON_SCHEMAS
+from positioner.datasets.proto import file_descriptor_set
+from positioner.datasets.schema import PACKAGE, SPECS
+
+MAGIC = b"\x89MCAP0\r\n"
+LIBRARY = "positioner.datasets"
+_MSG = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish time
+_MSG_FIXED = 2 + 4 + 8 + 8
+_INDEX_ENTRY = struct.Struct("<QQ")
+
+
+def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
+    """(schema name, schema encoding, schema data, message encoding) of a message name."""
+    if message_name in JSON_SCHEMAS:
+        name, schema = JSON_SCHEMAS[message_name]
+        return name, "jsonschema", json.dumps(schema, sort_keys=True).encode(), "json"
+    short = message_name.removeprefix(PACKAGE + ".")
+    if short not in SPECS:
+        known = ", ".join([*SPECS, *JSON_SCHEMAS])
+        raise ValueError(f"unknown message type {message_name!r}; known: {known}")
+    return SPECS[short].full_name, "protobuf", file_descriptor_set(), "protobuf"
+
+
+class _SeqStats:
+    __slots__ = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order")
+
+    def __init__(self) -> None:
+        self.count = self.gaps = self.missing = self.out_of_order = 0
+        self.first_seq: int | None = None
+        self.last_seq: int | None = None
+
+    def as_dict(self) -> dict[str, int | None]:
+        return {k: getattr(self, k) for k in self.__slots__}
+
+
+class RunWriter:
+    """Writes one recording; a context manager (``close`` on exit, even after an error)."""
+
+    def __init__(self, path: str | os.PathLike[str], *, flush_interval_s: float = 1.0,
+                 chunk_size: int = 4 * 1024 * 1024, compression: str = "zstd",
+                 fsync: bool = True, part_path: str | os.PathLike[str] | None = None,
+                 profile: str = "") -> None:
+        if compression not in ("zstd", ""):
+            raise ValueError(f"compression must be 'zstd' or '' (none), not {compression!r}")
+        if flush_interval_s <= 0:
+            raise ValueError(f"flush_interval_s must be > 0 s, got {flush_interval_s}")
+        self.path = Path(path)
+        self.part_path = Path(part_path) if part_path else Path(f"{self.path}.part")
+        self.flush_interval_s = flush_interval_s
+        self.chunk_size = chunk_size
+        self._compression = compression
+        self._zstd = zstandard.ZstdCompressor(level=3) if compression else None
+        self._fsync = fsync
+        self._file = open(self.part_path, "wb")  # noqa: SIM115 - lives as long as the writer
+        self._closed = False
+        self._schemas: dict[str, Schema] = {}  # by schema name
+        self._channels: dict[int, Channel] = {}
+        self._by_topic: dict[str, int] = {}
+        self._seq: dict[int, _SeqStats] = {}
+        self._seq_checked: dict[int, bool] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._msg_count = 0
+        self._start_time: int | None = None
+        self._end_time = 0
+        self._new_chunk()
+        self._last_flush = time.monotonic()
+        self._write_top(lambda b: Header(profile=profile, library=LIBRARY).write(b), magic=True)
+
+    # -- registration ----------------------------------------------------------------------
+    def channel(self, topic: str, message_name: str) -> int:
+        """Channel id of a topic, registering its schema and channel on first use."""
+        name, encoding, data, message_encoding = schema_for(message_name)
+        return self.add_channel(topic, name, encoding, data, message_encoding)
+
+    def add_channel(self, topic: str, schema_name: str, schema_encoding: str,
+                    schema_data: bytes, message_encoding: str,
+                    metadata: Mapping[str, str] | None = None) -> int:
+        """Register a channel with an arbitrary schema (used by ``recover`` to copy files)."""
+        self._check_open()
+        if topic in self._by_topic:
+            cid = self._by_topic[topic]
+            old = self._schemas_by_id()[self._channels[cid].schema_id]
+            if old.name != schema_name:
+                raise ValueError(f"{self.part_path}: topic {topic!r} already has schema "
+                                 f"{old.name}, not {schema_name}")
+            return cid
+        schema = self._schemas.get(schema_name)
+        if schema is None:
+            schema = Schema(id=len(self._schemas) + 1, name=schema_name,
+                            encoding=schema_encoding, data=schema_data)
+            self._schemas[schema_name] = schema
+            self._write_top(schema.write)
+        cid = len(self._channels) + 1
+        ch = Channel(id=cid, topic=topic, message_encoding=message_encoding,
+                     schema_id=schema.id, metadata=dict(metadata or {}))
+        self._channels[cid] = ch
+        self._by_topic[topic] = cid
+        self._seq[cid] = _SeqStats()
+        self._seq_checked[cid] = message_encoding == "protobuf"  # JSON channels carry no seq
+        self._write_top(ch.write)
+        return cid
+
+    def _schemas_by_id(self) -> dict[int, Schema]:
+        return {s.id: s for s in self._schemas.values()}
+
+    # -- the message path ------------------------------------------------------------------
+    def write(self, channel_id: int, data: bytes, log_time_ns: int,
+              publish_time_ns: int | None = None, sequence: int = 0) -> None:
+        """Append one message. ``sequence`` is the sample seq (MCAP stores its low 32 bits)."""
+        st = self._seq.get(channel_id)
+        if st is None or self._closed:
+            self._check_open()
+            raise ValueError(f"{self.part_path}: unknown channel id {channel_id}")
+        buf = self._buf
+        offset = len(buf)
+        buf += _MSG.pack(5, _MSG_FIXED + len(data), channel_id, sequence & 0xFFFFFFFF,
+                         log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns)
+        buf += data
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = bytearray()
+        index += _INDEX_ENTRY.pack(log_time_ns, offset)
+        if log_time_ns < self._chunk_start:
+            self._chunk_start = log_time_ns
+        if log_time_ns > self._chunk_end:
+            self._chunk_end = log_time_ns
+        self._chunk_msgs += 1
+        if st.count and self._seq_checked[channel_id]:
+            step = sequence - st.last_seq  # type: ignore[operator]
+            if step != 1:
+                if step > 1:
+                    st.gaps += 1
+                    st.missing += step - 1
+                else:
+                    st.out_of_order += 1
+        elif not st.count:
+            st.first_seq = sequence
+        st.last_seq = sequence
+        st.count += 1
+        if len(buf) >= self.chunk_size or time.monotonic() - self._last_flush >= \
+                self.flush_interval_s:
+            self.flush()
+
+    def tick(self) -> None:
+        """Flush if the time bound has passed; call from a timer when writes may pause."""
+        if not self._closed and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """End the chunk in progress, write it and its indexes, flush (and fsync) the file."""
+        self._check_open()
+        self._end_chunk()
+        self._file.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+        self._last_flush = time.monotonic()
+
+    def metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write an MCAP metadata record (string keys and values only)."""
+        bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
+        if bad:
+            raise ValueError(f"metadata {name!r}: keys and values must be str; bad keys {bad}")
+        offset = self._tell()
+        builder = RecordBuilder()
+        Metadata(name=name, metadata=dict(data)).write(builder)
+        raw = builder.end()
+        self._file.write(raw)
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(raw), name=name))
+
+    def stats(self) -> dict[str, dict[str, Any]]:
+        """Per topic: count, gaps (seq jumps > 1), missing (skipped seqs), first/last seq."""
+        return {ch.topic: self._seq[cid].as_dict() for cid, ch in self._channels.items()}
+
+    # -- ending ----------------------------------------------------------------------------
+    def close(self) -> Path:
+        """Finalise (summary, statistics, footer), fsync and rename ``.part`` to ``path``."""
+        if self._closed:
+            return self.path
+        self._end_chunk()
+        self._write_summary()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._closed = True
+        os.replace(self.part_path, self.path)
+        return self.path
+
+    def abort(self) -> Path:
+        """Stop without finalising: flush what is buffered and leave the ``.part`` file."""
+        if not self._closed:
+            self._end_chunk()
+            self._file.close()
+            self._closed = True
+        return self.part_path
+
+    def __enter__(self) -> RunWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        try:
+            self.close()
+        except Exception:
+            self.abort()
+            if exc is None:
+                raise
+
+    # -- internals -------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError(f"{self.part_path}: writer is closed")
+
+    def _tell(self) -> int:
+        return self._file.tell()
+
+    def _write_top(self, write: Any, magic: bool = False) -> None:
+        builder = RecordBuilder()
+        write(builder)
+        if magic:
+            self._file.write(MAGIC)
+        self._file.write(builder.end())
+
+    def _new_chunk(self) -> None:
+        self._buf = bytearray()
+        self._index: dict[int, bytearray] = {}
+        self._chunk_start = 2**64 - 1
+        self._chunk_end = 0
+        self._chunk_msgs = 0
+
+    def _end_chunk(self) -> None:
+        if not self._chunk_msgs:
+            return
+        raw = bytes(self._buf)
+        data = self._zstd.compress(raw) if self._zstd else raw
+        chunk = Chunk(compression=self._compression, data=data,
+                      message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+                      uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
+        builder = RecordBuilder()
+        chunk.write(builder)
+        chunk_start = self._tell()
+        chunk_bytes = builder.end()
+        index_start = chunk_start + len(chunk_bytes)
+        offsets: dict[int, int] = {}
+        for cid, entries in self._index.items():
+            offsets[cid] = index_start + builder.count
+            builder.start_record(Opcode.MESSAGE_INDEX)
+            builder.write2(cid)
+            builder.write4(len(entries))
+            builder.write(entries)
+            builder.finish_record()
+        index_bytes = builder.end()
+        self._file.write(chunk_bytes + index_bytes)  # one write: chunk and its indexes
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            chunk_start_offset=chunk_start, chunk_length=len(chunk_bytes),
+            message_index_offsets=offsets, message_index_length=len(index_bytes),
+            compression=self._compression, compressed_size=len(data),
+            uncompressed_size=len(raw)))
+        self._msg_count += self._chunk_msgs
+        if self._start_time is None or self._chunk_start < self._start_time:
+            self._start_time = self._chunk_start
+        self._end_time = max(self._end_time, self._chunk_end)
+        self._new_chunk()
+
+    def _write_summary(self) -> None:
+        self._write_top(DataEnd(data_section_crc=0).write)
+        summary_start = self._tell()
+        b = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: list[Any]) -> None:
+            if not records:
+                return
+            start = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=b.count - start))
+
+        counts = {cid: st.count for cid, st in self._seq.items() if st.count}
+        group(Opcode.SCHEMA, list(self._schemas.values()))
+        group(Opcode.CHANNEL, list(self._channels.values()))
+        group(Opcode.STATISTICS, [Statistics(
+            message_count=self._msg_count, schema_count=len(self._schemas),
+            channel_count=len(self._channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start_time or 0, message_end_time=self._end_time,
+            channel_message_counts=counts)])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + b.count
+        for o in offsets:
+            o.write(b)
+        summary = b.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
+                                     summary_offset_start), crc)
+        self._file.write(summary)
+        self._write_top(Footer(summary_start=summary_start,
+                               summary_offset_start=summary_offset_start,
+                               summary_crc=crc).write)
+        self._file.write(MAGIC)

@@ -1,0 +1,380 @@
+"""The fast recording reader (DESIGN.md sections 3 and 8).
+
+One forward scan of the top-level records from the start of the file finds the schemas,
+channels, metadata, chunks and the message indexes that follow each chunk; the scan stops
+cleanly at the first incomplete record, so a truncated ``.part`` file of a killed logger reads
+up to its last complete chunk (``truncated`` is then True). The summary section is not needed.
+
+``read(topic)`` decompresses only the chunks whose message indexes name the channel, gathers
+that channel's message records with numpy fancy indexing into an (N, size) byte matrix and
+decodes it with one ``Codec.decode_rows`` pass -- no Python work per message. Chunks without
+a usable index (the last chunk of a truncated file, files from other writers) are walked
+record by record instead.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import zlib
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Metadata, Schema
+
+from positioner.datasets.codec import JSON_SCHEMAS, Codec, codec, decode_json
+from positioner.datasets.schema import PACKAGE, SPECS
+
+MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
+_MSG_HEAD = struct.Struct("<HIQQ")
+# A message record: opcode, length, channel, sequence, log time, publish time, then the data.
+_MSG_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"),
+                       ("log", "<u8"), ("pub", "<u8")])
+_MSG_HDR = _MSG_DTYPE.itemsize  # 31
+_MESSAGE_NAMES = {**{s.full_name: s.name for s in SPECS.values()},
+                  **{schema_name: name for name, (schema_name, _) in JSON_SCHEMAS.items()}}
+
+
+@dataclass
+class _Chunk:
+    """A complete chunk record, located but not yet decompressed."""
+
+    offset: int  # of the record
+    data_offset: int
+    data_length: int
+    compression: str
+    uncompressed_size: int
+    crc: int
+    index: dict[int, tuple[int, int]] = field(default_factory=dict)  # channel -> (pos, length)
+    indexed: bool = False  # True when its message indexes are known complete
+
+
+class Recording:
+    """A recording on disk, complete or truncated; a context manager closing its file."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._fd = os.open(self.path, os.O_RDONLY)
+        try:
+            self._size = os.fstat(self._fd).st_size
+            self.truncated = False
+            self.schemas: dict[int, Schema] = {}
+            self.channels: dict[int, Channel] = {}
+            self._metadata: dict[str, dict[str, str]] = {}
+            self._blocks: list[_Chunk | tuple[int, int]] = []  # chunks, or (pos, len) messages
+            self._scan()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- file access -----------------------------------------------------------------------
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_fd", -1) >= 0:
+            self.close()
+
+    def _pread(self, n: int, offset: int) -> bytes:
+        if self._fd < 0:
+            raise ValueError(f"{self.path}: recording is closed")
+        out = os.pread(self._fd, n, offset)
+        while len(out) < n:  # pread may return short on some file systems
+            more = os.pread(self._fd, n - len(out), offset + len(out))
+            if not more:
+                raise ValueError(f"{self.path}: file shrank while reading")
+            out += more
+        return out
+
+    def _bad(self, what: str) -> ValueError:
+        return ValueError(f"{self.path}: {what}")
+
+    # -- the scan --------------------------------------------------------------------------
+    def _scan(self) -> None:
+        if self._size < len(MAGIC) or self._pread(len(MAGIC), 0) != MAGIC:
+            raise self._bad("not an MCAP file")
+        pos, size = len(MAGIC), self._size
+        last_chunk: _Chunk | None = None
+        done = False
+        while pos + 9 <= size:
+            op, length = _HEAD.unpack(self._pread(9, pos))
+            end = pos + 9 + length
+            if op == 0 or end > size:  # zero fill or a record cut short: the end of the data
+                self.truncated = True
+                break
+            if pos == len(MAGIC) and op != Opcode.HEADER:
+                raise self._bad("not an MCAP file (no header record)")
+            if op == Opcode.CHUNK:
+                if last_chunk is not None:
+                    last_chunk.indexed = bool(last_chunk.index)
+                last_chunk = self._chunk_at(pos, length)
+                self._blocks.append(last_chunk)
+            elif op == Opcode.MESSAGE_INDEX:
+                if last_chunk is not None:
+                    (cid,) = struct.unpack("<H", self._pread(2, pos + 9))
+                    last_chunk.index[cid] = (pos + 9 + 6, length - 6)
+            else:
+                if last_chunk is not None:
+                    last_chunk.indexed = bool(last_chunk.index)
+                    last_chunk = None
+                if op == Opcode.MESSAGE:
+                    self._blocks.append((pos, length))
+                elif op == Opcode.DATA_END:
+                    done = True
+                    break
+                elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
+                    self._record(op, self._pread(length, pos + 9))
+            pos = end
+        else:
+            self.truncated = True  # ran out of bytes before the data end record
+        if done and last_chunk is not None:
+            last_chunk.indexed = bool(last_chunk.index)
+        if done:
+            self.truncated = not self._has_footer()
+        # channels inside chunks (other writers) or in an unindexed chunk: walk to find them
+        wanted = {cid for c in self._chunks() for cid in c.index} - self.channels.keys()
+        for c in self._chunks():
+            if not c.indexed or wanted - self.channels.keys():
+                self._walk(c, want=None)
+
+    def _has_footer(self) -> bool:
+        if self._size < 8 + 9 + 20 + 8:
+            return False
+        tail = self._pread(9 + 20 + 8, self._size - 37)
+        return tail[-8:] == MAGIC and tail[0] == Opcode.FOOTER
+
+    def _chunk_at(self, pos: int, length: int) -> _Chunk:
+        head = self._pread(min(length, 64), pos + 9)
+        if len(head) < _CHUNK_HEAD.size:
+            raise self._bad(f"chunk record at offset {pos} is too short")
+        _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(head)
+        c0 = _CHUNK_HEAD.size
+        if len(head) < c0 + clen + 8:
+            head = self._pread(c0 + clen + 8, pos + 9)
+        compression = head[c0:c0 + clen].decode(errors="replace")
+        (dlen,) = struct.unpack_from("<Q", head, c0 + clen)
+        data_offset = pos + 9 + c0 + clen + 8
+        if data_offset + dlen > pos + 9 + length:
+            raise self._bad(f"chunk record at offset {pos} is corrupt (bad data length)")
+        return _Chunk(pos, data_offset, dlen, compression, usize, crc)
+
+    def _record(self, op: int, body: bytes) -> None:
+        stream = ReadDataStream(io.BytesIO(body))
+        try:
+            if op == Opcode.SCHEMA:
+                s = Schema.read(stream)
+                self.schemas[s.id] = s
+            elif op == Opcode.CHANNEL:
+                c = Channel.read(stream)
+                self.channels[c.id] = c
+            elif op == Opcode.METADATA:
+                m = Metadata.read(stream)
+                self._metadata[m.name] = m.metadata
+        except Exception as e:  # noqa: BLE001 - any parse failure means a corrupt record
+            raise self._bad(f"corrupt {Opcode(op).name.lower()} record: {e}") from None
+
+    def _chunks(self) -> Iterator[_Chunk]:
+        return (b for b in self._blocks if isinstance(b, _Chunk))
+
+    def _decompress(self, c: _Chunk) -> bytes:
+        data = self._pread(c.data_length, c.data_offset)
+        try:
+            if c.compression == "zstd":
+                raw = zstandard.ZstdDecompressor().decompress(
+                    data, max_output_size=c.uncompressed_size)
+            elif c.compression == "lz4":
+                import lz4.frame  # only for files from other writers
+
+                raw = lz4.frame.decompress(data)
+            elif c.compression == "":
+                raw = data
+            else:
+                raise self._bad(f"chunk at offset {c.offset}: unsupported compression "
+                                f"{c.compression!r}")
+        except (zstandard.ZstdError, RuntimeError) as e:
+            raise self._bad(f"chunk at offset {c.offset} is corrupt: {e}") from None
+        if len(raw) != c.uncompressed_size or (c.crc and zlib.crc32(raw) != c.crc):
+            raise self._bad(f"chunk at offset {c.offset} is corrupt (size or CRC mismatch)")
+        return raw
+
+    def _walk(self, c: _Chunk, want: set[int] | None,
+              raw: bytes | None = None) -> dict[int, list[int]]:
+        """Record offsets of messages by channel in a chunk; registers schemas and channels."""
+        raw = self._decompress(c) if raw is None else raw
+        out: dict[int, list[int]] = {}
+        pos, size = 0, len(raw)
+        while pos < size:
+            if pos + 9 > size:
+                raise self._bad(f"chunk at offset {c.offset} is corrupt (record overruns)")
+            op, length = _HEAD.unpack_from(raw, pos)
+            if pos + 9 + length > size:
+                raise self._bad(f"chunk at offset {c.offset} is corrupt (record overruns)")
+            if op == Opcode.MESSAGE:
+                (cid,) = struct.unpack_from("<H", raw, pos + 9)
+                if want is None or cid in want:
+                    out.setdefault(cid, []).append(pos)
+            elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._record(op, raw[pos + 9:pos + 9 + length])
+            pos += 9 + length
+        return out
+
+    # -- queries ---------------------------------------------------------------------------
+    def topics(self) -> dict[str, str]:
+        """Topic -> message name (``HallSample``, ``json:event``, or the foreign schema name)."""
+        out = {}
+        for ch in self.channels.values():
+            schema = self.schemas.get(ch.schema_id)
+            name = schema.name if schema else ""
+            out[ch.topic] = _MESSAGE_NAMES.get(name, name)
+        return out
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        return {k: dict(v) for k, v in self._metadata.items()}
+
+    def counts(self) -> dict[str, int]:
+        """Messages per topic actually present (complete chunks only)."""
+        counts = dict.fromkeys(self.topics(), 0)
+        for block in self._blocks:
+            if isinstance(block, _Chunk):
+                per = ({cid: n // 16 for cid, (_, n) in block.index.items()} if block.indexed
+                       else {cid: len(p) for cid, p in self._walk(block, None).items()})
+            else:
+                per = {self._message_channel(block): 1}
+            for cid, n in per.items():
+                if cid in self.channels:
+                    counts[self.channels[cid].topic] += n
+        return counts
+
+    def _message_channel(self, block: tuple[int, int]) -> int:
+        return int(struct.unpack("<H", self._pread(2, block[0] + 9))[0])
+
+    def _ids(self, topic: str) -> set[int]:
+        ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
+        if not ids:
+            raise self._bad(f"no topic {topic!r}; topics: {', '.join(sorted(self.topics()))}")
+        return ids
+
+    def read(self, topic: str) -> dict[str, np.ndarray]:
+        """All messages of a sample topic as columns, plus ``log_time_ns``, in file order."""
+        ids = self._ids(topic)
+        name = self.topics()[topic]
+        if name not in SPECS:
+            raise self._bad(f"topic {topic!r} holds {name or 'unknown'} messages, not fixed-"
+                            f"layout samples; use json() or messages()")
+        cdc = codec(name)
+        parts: list[dict[str, np.ndarray]] = []
+        for block in self._blocks:
+            if isinstance(block, _Chunk):
+                if block.indexed and not ids & block.index.keys():
+                    continue
+                raw = self._decompress(block)
+                offsets = (self._indexed_offsets(block, ids) if block.indexed
+                           else np.array(sorted(p for ps in self._walk(block, ids, raw).values()
+                                                for p in ps), dtype=np.int64))
+                if len(offsets):
+                    parts.append(self._gather(np.frombuffer(raw, np.uint8), offsets, ids, cdc,
+                                              block.offset))
+            else:
+                pos, length = block
+                if self._message_channel(block) in ids:
+                    raw = self._pread(9 + length, pos)
+                    parts.append(self._gather(np.frombuffer(raw, np.uint8),
+                                              np.zeros(1, np.int64), ids, cdc, pos))
+        if not parts:
+            out = cdc.empty(0)
+            out["log_time_ns"] = np.zeros(0, np.uint64)
+            return out
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    def _indexed_offsets(self, c: _Chunk, ids: set[int]) -> np.ndarray:
+        arrays = []
+        for cid in ids & c.index.keys():
+            pos, n = c.index[cid]
+            entries = np.frombuffer(self._pread(n, pos), dtype="<u8").reshape(-1, 2)
+            arrays.append(entries[:, 1].astype(np.int64))
+        offsets = np.concatenate(arrays)
+        return offsets if len(arrays) == 1 and (np.diff(offsets) > 0).all() else np.sort(offsets)
+
+    def _gather(self, raw: np.ndarray, offsets: np.ndarray, ids: set[int], cdc: Codec,
+                where: int) -> dict[str, np.ndarray]:
+        if offsets.max() + _MSG_HDR > len(raw):
+            raise self._bad(f"chunk at offset {where}: message index points past the chunk")
+        heads = raw[offsets[:, None] + np.arange(_MSG_HDR)].reshape(-1).view(_MSG_DTYPE)
+        if (heads["op"] != Opcode.MESSAGE).any() or not np.isin(heads["channel"], list(ids)).all():
+            raise self._bad(f"chunk at offset {where}: message index does not match its records")
+        sizes = heads["len"].astype(np.int64) - (_MSG_HDR - 9)
+        if (offsets + _MSG_HDR + sizes > len(raw)).any():
+            raise self._bad(f"chunk at offset {where}: message record overruns the chunk")
+        if (sizes == cdc.size).all():
+            rows = raw[(offsets + _MSG_HDR)[:, None] + np.arange(cdc.size)]
+            out = cdc.decode_rows(rows)
+        else:
+            out = cdc.decode_many([raw[o + _MSG_HDR:o + _MSG_HDR + n].tobytes()
+                                   for o, n in zip(offsets.tolist(), sizes.tolist(),
+                                                   strict=True)])
+        out["log_time_ns"] = heads["log"].astype(np.uint64)
+        return out
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """Every message (of the given topics) as (topic, log_time_ns, payload), file order."""
+        for cid, _seq, log, _pub, data in self.records(topics):
+            yield self.channels[cid].topic, log, data
+
+    def records(self, topics: Iterable[str] | None = None
+                ) -> Iterator[tuple[int, int, int, int, bytes]]:
+        """(channel id, sequence, log time, publish time, payload) in file order."""
+        ids = None if topics is None else set().union(*(self._ids(t) for t in topics))
+        for block in self._blocks:
+            if isinstance(block, _Chunk):
+                if ids is not None and block.indexed and not ids & block.index.keys():
+                    continue
+                raw = self._decompress(block)
+                found = self._walk(block, ids, raw)
+                for pos in sorted(p for ps in found.values() for p in ps):
+                    yield self._unpack(raw, pos)
+            else:
+                raw = self._pread(9 + block[1], block[0])
+                rec = self._unpack(raw, 0)
+                if ids is None or rec[0] in ids:
+                    yield rec
+
+    @staticmethod
+    def _unpack(raw: bytes, pos: int) -> tuple[int, int, int, int, bytes]:
+        (length,) = struct.unpack_from("<Q", raw, pos + 1)
+        cid, seq, log, pub = _MSG_HEAD.unpack_from(raw, pos + 9)
+        return cid, seq, log, pub, raw[pos + _MSG_HDR:pos + 9 + length]
+
+    def json(self, topic: str) -> list[dict[str, Any]]:
+        """The decoded JSON messages of a topic (events, calibration), in file order."""
+        ids = self._ids(topic)
+        bad = [self.channels[c].message_encoding for c in ids
+               if self.channels[c].message_encoding != "json"]
+        if bad:
+            raise self._bad(f"topic {topic!r} is {bad[0]}-encoded, not json; use read()")
+        return [decode_json(data) for _, _, data in self.messages([topic])]
+
+    def __repr__(self) -> str:
+        state = "truncated" if self.truncated else "complete"
+        return f"Recording({str(self.path)!r}, {len(self.channels)} channels, {state})"
+
+
+__all__ = ["MAGIC", "PACKAGE", "Recording"]

@@ -1,0 +1,312 @@
+"""Run writer, fast reader, recovery and DataFrames (DESIGN.md section 8: a killed logger loses
+at most one flush window, and its truncated file stays readable and repairable)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+
+from positioner.datasets import channels
+from positioner.datasets.codec import codec, encode_json
+from positioner.datasets.frames import to_dataframe, to_parquet
+from positioner.datasets.mcap_io import RunWriter
+from positioner.datasets.proto import file_descriptor_set
+from positioner.datasets.reader import Recording
+from positioner.datasets.recover import recover
+
+HALL = channels.key("sim0", channels.HALL)
+EST = channels.key("sim0", channels.ESTIMATE)
+EVENTS = channels.key("sim0", channels.EVENTS)
+DATA = Path(__file__).parents[1] / "data"
+
+
+def _hall(i: int) -> bytes:
+    return codec("HallSample").pack(1_000_000 * i, i, [i + k / 10 for k in range(6)])
+
+
+def _est(i: int) -> bytes:
+    return codec("EstimatePose").pack(1_000_000 * i, i, 1e-6 * i, 2e-6, 3e-6, 0.0, 0.1, -0.1,
+                                      i % 8, 7 - i % 8, i // 8, -1, 0.25)
+
+
+def _write_run(path: Path, n: int = 500, **kw: Any) -> dict[str, Any]:
+    with RunWriter(path, fsync=False, **kw) as w:
+        h, e, ev = (w.channel(HALL, "HallSample"), w.channel(EST, "EstimatePose"),
+                    w.channel(EVENTS, "json:event"))
+        w.metadata("run", {"rig": "sim0", "experiment": "unit"})
+        w.write(ev, encode_json({"stamp_ns": 0, "node": "launcher", "type": "experiment_start",
+                                 "detail": {}}), 0)
+        for i in range(n):
+            w.write(h, _hall(i), 1_000_000 * i + 10, sequence=i)
+            w.write(e, _est(i), 1_000_000 * i + 20, sequence=i)
+            if i == n // 2:
+                w.flush()  # two chunks
+        return w.stats()
+
+
+def test_round_trip_keeps_every_value_and_finalises_atomically(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    stats = _write_run(path)
+    assert path.exists() and not Path(f"{path}.part").exists()
+    assert stats[HALL] == {"count": 500, "gaps": 0, "missing": 0, "first_seq": 0,
+                           "last_seq": 499, "out_of_order": 0}
+    with Recording(path) as rec:
+        assert not rec.truncated
+        assert rec.topics() == {HALL: "HallSample", EST: "EstimatePose", EVENTS: "json:event"}
+        assert rec.counts() == {HALL: 500, EST: 500, EVENTS: 1}
+        assert rec.metadata() == {"run": {"rig": "sim0", "experiment": "unit"}}
+        hall = rec.read(HALL)
+        np.testing.assert_array_equal(hall["seq"], np.arange(500))
+        np.testing.assert_array_equal(hall["log_time_ns"], 1_000_000 * np.arange(500) + 10)
+        assert hall["volts"][7].tolist() == [7 + k / 10 for k in range(6)]
+        est = rec.read(EST)
+        assert est["section_y"].dtype == np.int32 and est["section_y"][3] == 4
+        assert rec.json(EVENTS)[0]["type"] == "experiment_start"
+        assert [t for t, _, _ in rec.messages([EST])] == [EST] * 500
+
+
+def test_stock_mcap_reader_decodes_our_files_to_the_same_values(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=50)
+    with Recording(path) as rec:
+        ours = rec.read(EST)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 101
+        assert {c.topic for c in summary.channels.values()} == {HALL, EST, EVENTS}
+        decoded = list(reader.iter_decoded_messages(topics=[EST]))
+    assert len(decoded) == 50
+    for i, (schema, _channel, message, proto) in enumerate(decoded):
+        assert schema is not None and schema.name == "positioner.v1.EstimatePose"
+        assert message.log_time == ours["log_time_ns"][i]
+        for name in ("stamp_ns", "seq", "x", "psi", "section_x", "pitch_y", "residual"):
+            assert getattr(proto, name) == ours[name][i]
+
+
+def test_truncated_part_file_reads_up_to_the_last_flushed_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    w = RunWriter(path, fsync=False, flush_interval_s=3600)
+    h = w.channel(HALL, "HallSample")
+    for i in range(300):
+        w.write(h, _hall(i), i, sequence=i)
+    w.flush()
+    for i in range(300, 400):  # buffered, not yet on disk
+        w.write(h, _hall(i), i, sequence=i)
+    snapshot = tmp_path / "snapshot.mcap.part"
+    shutil.copy(w.part_path, snapshot)
+    w.close()
+    with Recording(snapshot) as rec:
+        assert rec.truncated
+        assert rec.counts() == {HALL: 300}
+        np.testing.assert_array_equal(rec.read(HALL)["seq"], np.arange(300))
+
+
+def test_every_prefix_of_a_file_reads_without_raising(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=200)
+    blob = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    seen = []
+    for n in sorted({*range(8, 400, 7), *range(8, len(blob), max(1, len(blob) // 150)),
+                     len(blob) - 1}):
+        cut.write_bytes(blob[:n])
+        with Recording(cut) as rec:
+            assert rec.truncated
+            counts = rec.counts()
+            if HALL in counts:
+                assert len(rec.read(HALL)["seq"]) == counts[HALL]
+            seen.append(sum(counts.values()))
+    assert seen == sorted(seen) and seen[-1] == 401  # never loses what a shorter prefix had
+
+
+def test_writes_flush_on_the_time_bound(tmp_path: Path) -> None:
+    w = RunWriter(tmp_path / "run.mcap", fsync=False, flush_interval_s=0.05)
+    h = w.channel(HALL, "HallSample")
+    w.write(h, _hall(0), 0, sequence=0)
+    time.sleep(0.06)
+    w.tick()  # no more writes: the timer flushes
+    with Recording(w.part_path) as rec:
+        assert rec.counts() == {HALL: 1}
+    w.write(h, _hall(1), 1, sequence=1)
+    time.sleep(0.06)
+    w.write(h, _hall(2), 2, sequence=2)  # a write past the bound flushes too
+    with Recording(w.part_path) as rec:
+        assert rec.counts() == {HALL: 3}
+    w.abort()
+    assert w.part_path.exists() and not w.path.exists()
+
+
+def test_a_killed_writer_loses_at_most_the_flush_window(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    window_s = 0.1
+    # log times are CLOCK_MONOTONIC, shared by both processes on Linux
+    script = textwrap.dedent(f"""
+        import time
+        from positioner.datasets.codec import codec
+        from positioner.datasets.mcap_io import RunWriter
+        w = RunWriter({str(path)!r}, flush_interval_s={window_s}, fsync=False)
+        h = w.channel({HALL!r}, "HallSample")
+        c = codec("HallSample")
+        i = 0
+        while True:
+            w.write(h, c.pack(i, i, [0.0] * 6), time.monotonic_ns(), sequence=i)
+            if i == 100:
+                print("ready", flush=True)
+            i += 1
+            time.sleep(0.0005)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        time.sleep(0.5)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        killed_ns = time.monotonic_ns()
+        proc.wait(timeout=10)
+    with Recording(f"{path}.part") as rec:
+        data = rec.read(HALL)
+    assert rec.truncated and len(data["seq"]) > 100
+    np.testing.assert_array_equal(data["seq"], np.arange(len(data["seq"])))  # a clean prefix
+    lost_s = (killed_ns - int(data["log_time_ns"][-1])) * 1e-9
+    assert lost_s < window_s + 0.05  # the window, plus scheduling slack of this 2-core box
+
+
+def test_sequence_gaps_are_counted_per_channel(tmp_path: Path) -> None:
+    with RunWriter(tmp_path / "run.mcap", fsync=False) as w:
+        h, e = w.channel(HALL, "HallSample"), w.channel(EST, "EstimatePose")
+        for s in (5, 6, 9, 10, 20, 21):
+            w.write(h, _hall(s), s, sequence=s)
+        for s in (0, 1, 2):
+            w.write(e, _est(s), s, sequence=s)
+        ev = w.channel(EVENTS, "json:event")
+        w.write(ev, b"{}", 0)
+        w.write(ev, b"{}", 1)
+        stats = w.stats()
+    assert stats[HALL] == {"count": 6, "gaps": 2, "missing": 11, "first_seq": 5,
+                           "last_seq": 21, "out_of_order": 0}
+    assert stats[EST]["gaps"] == 0 and stats[EST]["count"] == 3
+    assert stats[EVENTS]["count"] == 2 and stats[EVENTS]["gaps"] == 0
+
+
+@pytest.mark.parametrize("content", [b"", b"hello", b"PK\x03\x04" + bytes(100),
+                                     b"\x89MCAP0\r\n" + b"\x05" + bytes(20)])
+def test_garbage_files_get_a_one_line_error_naming_the_file(tmp_path: Path,
+                                                            content: bytes) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    with pytest.raises(ValueError, match=rf"^{bad}: not an MCAP file") as e:
+        Recording(bad)
+    assert "\n" not in str(e.value)
+
+
+def test_a_corrupt_chunk_is_reported_not_misread(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=100, compression="")
+    blob = bytearray(path.read_bytes())
+    i = blob.index(_hall(50))
+    blob[i + 30] ^= 0xFF
+    path.write_bytes(bytes(blob))
+    with Recording(path) as rec, pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
+        rec.read(HALL)
+
+
+def test_unknown_topic_and_wrong_reader_are_one_line_errors(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=3)
+    with Recording(path) as rec:
+        with pytest.raises(ValueError, match="no topic 'nope'; topics: "):
+            rec.read("nope")
+        with pytest.raises(ValueError, match="use json"):
+            rec.read(EVENTS)
+        with pytest.raises(ValueError, match="use read"):
+            rec.json(HALL)
+    with RunWriter(tmp_path / "x.mcap", fsync=False) as w, pytest.raises(ValueError,
+                                                                       match="unknown message"):
+        w.channel(HALL, "Hall")
+
+
+def test_recover_rewrites_a_truncated_file_into_a_finalised_one(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    w = RunWriter(path, fsync=False, flush_interval_s=3600)
+    h, ev = w.channel(HALL, "HallSample"), w.channel(EVENTS, "json:event")
+    w.metadata("run", {"rig": "sim0"})
+    w.write(ev, encode_json({"stamp_ns": 0, "node": "n", "type": "t", "detail": 1}), 0)
+    for i in (*range(100), *range(105, 150)):
+        w.write(h, _hall(i), i, sequence=i)
+    part = w.abort()
+    out = recover(part, path)
+    assert out["truncated"] and out["messages"] == 146
+    assert out["counts"] == {HALL: 145, EVENTS: 1}
+    assert out["stats"][HALL]["missing"] == 5
+    with Recording(path) as rec:
+        assert not rec.truncated and rec.metadata() == {"run": {"rig": "sim0"}}
+        assert rec.read(HALL)["seq"].tolist() == [*range(100), *range(105, 150)]
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 146
+    recover(path, path)  # in place is safe
+    with Recording(path) as rec:
+        assert rec.counts() == {HALL: 145, EVENTS: 1}
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4,
+                                         CompressionType.NONE])
+def test_reads_files_of_the_stock_writer(tmp_path: Path, compression: CompressionType) -> None:
+    path = tmp_path / "stock.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, compression=compression, chunk_size=2000)
+        w.start()
+        sid = w.register_schema("positioner.v1.HallSample", "protobuf", file_descriptor_set())
+        cid = w.register_channel(HALL, "protobuf", sid)
+        for i in range(100):
+            w.add_message(cid, i, _hall(i), i, i)
+        w.finish()
+    with Recording(path) as rec:
+        assert rec.topics() == {HALL: "HallSample"} and not rec.truncated
+        np.testing.assert_array_equal(rec.read(HALL)["seq"], np.arange(100))
+
+
+def test_dataframe_expands_named_elements_and_indexes_by_time(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=20)
+    df = to_dataframe(path, HALL)
+    assert list(df.columns) == ["stamp_ns", "seq", "A_x", "A_y", "B_x", "B_y", "C_x", "C_y",
+                                "log_time_ns"]
+    assert df.index.name == "time_s" and df.index[0] == 0.0
+    assert df.index[5] == pytest.approx(5e-3) and df["B_x"].iloc[3] == pytest.approx(3.2)
+    out = to_parquet(path, EST, tmp_path / "est.parquet")
+    back = __import__("pandas").read_parquet(out)
+    assert back["section_x"].tolist() == [i % 8 for i in range(20)]
+
+
+def test_golden_file_decodes_to_its_expected_content() -> None:
+    expected = json.loads((DATA / "golden-small.json").read_text())
+    with Recording(DATA / "golden-small.mcap") as rec:
+        assert not rec.truncated
+        assert rec.topics() == expected["topics"]
+        assert rec.counts() == expected["counts"]
+        assert rec.metadata() == expected["metadata"]
+        for topic, columns in expected["samples"].items():
+            got = rec.read(topic)
+            assert set(got) == set(columns)
+            for name, values in columns.items():
+                assert got[name].tolist() == values, (topic, name)
+        for topic, messages in expected["json"].items():
+            assert rec.json(topic) == messages
