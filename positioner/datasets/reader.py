@@ -26,12 +26,13 @@ from typing import Any
 
 import numpy as np
 import zstandard
+from numpy.lib.stride_tricks import sliding_window_view
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Metadata, Schema
 
 from positioner.datasets.codec import JSON_SCHEMAS, Codec, codec, decode_json
-from positioner.datasets.schema import PACKAGE, SPECS
+from positioner.datasets.schema import SPECS
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
@@ -152,9 +153,15 @@ class Recording:
             self.truncated = not self._has_footer()
         # channels inside chunks (other writers) or in an unindexed chunk: walk to find them
         wanted = {cid for c in self._chunks() for cid in c.index} - self.channels.keys()
-        for c in self._chunks():
+        for c in list(self._chunks()):
             if not c.indexed or wanted - self.channels.keys():
-                self._walk(c, want=None)
+                try:
+                    self._walk(c, want=None)
+                except ValueError:
+                    if not (self.truncated and c is self._blocks[-1]):
+                        raise
+                    # a torn last chunk (e.g. power loss before fsync): treat as truncation
+                    self._blocks.pop()
 
     def _has_footer(self) -> bool:
         if self._size < 8 + 9 + 20 + 8:
@@ -318,14 +325,16 @@ class Recording:
                 where: int) -> dict[str, np.ndarray]:
         if offsets.max() + _MSG_HDR > len(raw):
             raise self._bad(f"chunk at offset {where}: message index points past the chunk")
-        heads = raw[offsets[:, None] + np.arange(_MSG_HDR)].reshape(-1).view(_MSG_DTYPE)
+        # rows at arbitrary offsets: index the first axis of a sliding-window view, so numpy
+        # copies N x width bytes without building an N x width index array
+        heads = sliding_window_view(raw, _MSG_HDR)[offsets].reshape(-1).view(_MSG_DTYPE)
         if (heads["op"] != Opcode.MESSAGE).any() or not np.isin(heads["channel"], list(ids)).all():
             raise self._bad(f"chunk at offset {where}: message index does not match its records")
         sizes = heads["len"].astype(np.int64) - (_MSG_HDR - 9)
         if (offsets + _MSG_HDR + sizes > len(raw)).any():
             raise self._bad(f"chunk at offset {where}: message record overruns the chunk")
         if (sizes == cdc.size).all():
-            rows = raw[(offsets + _MSG_HDR)[:, None] + np.arange(cdc.size)]
+            rows = sliding_window_view(raw, cdc.size)[offsets + _MSG_HDR]
             out = cdc.decode_rows(rows)
         else:
             out = cdc.decode_many([raw[o + _MSG_HDR:o + _MSG_HDR + n].tobytes()
@@ -377,4 +386,4 @@ class Recording:
         return f"Recording({str(self.path)!r}, {len(self.channels)} channels, {state})"
 
 
-__all__ = ["MAGIC", "PACKAGE", "Recording"]
+__all__ = ["MAGIC", "Recording"]

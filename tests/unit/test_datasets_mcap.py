@@ -310,3 +310,21 @@ def test_golden_file_decodes_to_its_expected_content() -> None:
                 assert got[name].tolist() == values, (topic, name)
         for topic, messages in expected["json"].items():
             assert rec.json(topic) == messages
+
+
+def test_a_torn_last_chunk_of_a_part_file_is_dropped_not_fatal(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    w = RunWriter(path, fsync=False, flush_interval_s=3600, compression="")
+    h = w.channel(HALL, "HallSample")
+    for i in range(20):
+        w.write(h, _hall(i), i, sequence=i)
+        if i == 9:
+            w.flush()
+    part = w.abort()
+    blob = bytearray(part.read_bytes())
+    i = blob.index(_hall(15))
+    blob[i + 30] ^= 0xFF  # corrupt the last chunk, as a power loss before fsync might
+    torn = tmp_path / "torn.mcap.part"
+    torn.write_bytes(bytes(blob))
+    with Recording(torn) as rec:
+        assert rec.truncated and rec.counts() == {HALL: 10}
