@@ -67,15 +67,19 @@ def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
 
 
 class _SeqStats:
-    __slots__ = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order")
+    __slots__ = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order", "checked")
 
-    def __init__(self) -> None:
+    def __init__(self, checked: bool) -> None:
         self.count = self.gaps = self.missing = self.out_of_order = 0
         self.first_seq: int | None = None
-        self.last_seq: int | None = None
+        self.last_seq = 0
+        self.checked = checked  # JSON channels carry no seq
 
     def as_dict(self) -> dict[str, int | None]:
-        return {k: getattr(self, k) for k in self.__slots__}
+        out: dict[str, int | None] = {k: getattr(self, k) for k in self.__slots__[:-1]}
+        if not self.count:
+            out["last_seq"] = None
+        return out
 
 
 class RunWriter:
@@ -102,14 +106,13 @@ class RunWriter:
         self._channels: dict[int, Channel] = {}
         self._by_topic: dict[str, int] = {}
         self._seq: dict[int, _SeqStats] = {}
-        self._seq_checked: dict[int, bool] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._msg_count = 0
         self._start_time: int | None = None
         self._end_time = 0
         self._new_chunk()
-        self._last_flush = time.monotonic()
+        self._flush_due = time.monotonic() + flush_interval_s
         self._write_top(lambda b: Header(profile=profile, library=LIBRARY).write(b), magic=True)
 
     # -- registration ----------------------------------------------------------------------
@@ -141,8 +144,7 @@ class RunWriter:
                      schema_id=schema.id, metadata=dict(metadata or {}))
         self._channels[cid] = ch
         self._by_topic[topic] = cid
-        self._seq[cid] = _SeqStats()
-        self._seq_checked[cid] = message_encoding == "protobuf"  # JSON channels carry no seq
+        self._seq[cid] = _SeqStats(checked=message_encoding == "protobuf")
         self._write_top(ch.write)
         return cid
 
@@ -171,8 +173,8 @@ class RunWriter:
         if log_time_ns > self._chunk_end:
             self._chunk_end = log_time_ns
         self._chunk_msgs += 1
-        if st.count and self._seq_checked[channel_id]:
-            step = sequence - st.last_seq  # type: ignore[operator]
+        if st.count and st.checked:
+            step = sequence - st.last_seq
             if step != 1:
                 if step > 1:
                     st.gaps += 1
@@ -183,13 +185,12 @@ class RunWriter:
             st.first_seq = sequence
         st.last_seq = sequence
         st.count += 1
-        if len(buf) >= self.chunk_size or time.monotonic() - self._last_flush >= \
-                self.flush_interval_s:
+        if len(buf) >= self.chunk_size or time.monotonic() >= self._flush_due:
             self.flush()
 
     def tick(self) -> None:
         """Flush if the time bound has passed; call from a timer when writes may pause."""
-        if not self._closed and time.monotonic() - self._last_flush >= self.flush_interval_s:
+        if not self._closed and time.monotonic() >= self._flush_due:
             self.flush()
 
     def flush(self) -> None:
@@ -199,7 +200,7 @@ class RunWriter:
         self._file.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
-        self._last_flush = time.monotonic()
+        self._flush_due = time.monotonic() + self.flush_interval_s
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write an MCAP metadata record (string keys and values only)."""
