@@ -9,6 +9,8 @@ the nominal air gap is 2.3 mm (Table I), so the gap may move by +-0.5 mm at most
 
 from __future__ import annotations
 
+import math
+
 MAGNET_MATRIX_SIZE_M = 0.3048  # Table I: 304.8 x 304.8 mm
 TRAVEL_M: dict[str, tuple[float, float]] = {
     "x": (-0.110, 0.110),  # Section V: 220 mm travel in x
@@ -18,7 +20,7 @@ TRAVEL_M: dict[str, tuple[float, float]] = {
 TRAVEL_RAD: dict[str, tuple[float, float]] = {
     "theta": (-2e-3, 2e-3),  # assumed: +-2 mrad tilt keeps the gap within +-0.2 mm at the edge
     "phi": (-2e-3, 2e-3),
-    "psi": (-0.1623, 0.1623),  # Section V: 18.6 deg range of rotation about z, centred (+-9.3 deg)
+    "psi": (-math.radians(9.3), math.radians(9.3)),  # Section V: 18.6 deg range, centred
 }
 MAX_SPEED_M_S = 0.3  # Section V: maximum velocity 0.3 m/s (y)
 MAX_ACCEL_M_S2 = 3.6  # Section V: acceleration 3.6 m/s^2

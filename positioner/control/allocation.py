@@ -1,0 +1,48 @@
+"""Wrench -> phase currents: the inverse of eq. 9 with the measured gap, and the limits.
+
+The controller's wrench [Fx, Fy, Fz, Tx, Ty, Tz] (world frame, about the centre of mass) is
+split into the horizontal and vertical force of each armature by inverting the 6x6 geometry
+map, then each armature's [f_h, f_z] becomes three phase currents by the minimum-norm
+inverse of eq. 9 (DESIGN.md section 5)::
+
+    i = (2/3) T^T R(gamma1 s)^T [f_h, f_z] / (K e^(-gamma1 z_a))
+
+using the measured armature gap z_a, not z0. The geometry comes from the controller's own
+RigParams instance (its model of the rig), never from the simulator's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from positioner.stage.motor import T_CLARKE, ArmatureGeometry
+from positioner.stage.params import RigParams
+
+
+class Allocator:
+    def __init__(self, model: RigParams) -> None:
+        self.geometry = ArmatureGeometry(model)
+        self.gamma1 = model.gamma1
+        self.max_current = model.armature.max_current_a
+        a = model.armature
+        self.dac_max_current = a.dac_range_v * a.amp_a_per_v
+
+    def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
+        return np.linalg.solve(self.geometry.wrench_matrix(pose), wrench)
+
+    def currents(self, pose: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Nine phase currents for a wrench at the measured pose, and whether any clipped."""
+        f = self.armature_forces(pose, wrench)
+        s, _, gain = self.geometry.state(pose)
+        out = np.empty(9)
+        for j in range(3):
+            a = self.gamma1 * s[j]
+            c, sn = math.cos(a), math.sin(a)
+            fh, fz = f[2 * j], f[2 * j + 1]
+            # R(a)^T [fh, fz] with R = [[c, s], [-s, c]]
+            d = (c * fh - sn * fz, sn * fh + c * fz)
+            out[3 * j:3 * j + 3] = (1.5 * (T_CLARKE.T @ np.array(d))) / gain[j]
+        clipped = bool(np.any(np.abs(out) > self.max_current))
+        return np.clip(out, -self.max_current, self.max_current), clipped

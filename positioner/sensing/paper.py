@@ -1,0 +1,145 @@
+"""The paper's decoder (Section III): eight sections per pitch, sensor switching every
+quarter pitch, the alpha/beta combination of eqs. 6-7, multi-pitch tracking, psi by eq. 8.
+
+Per axis two sensors whose spacing is eq. 1's (1/4 + n/2) pitch form a pair: x from A and B
+(63.5 mm), y from A and C (88.9 mm). The normalised
+reading of the first is s = sin(phi); the second, sin(phi + Delta), gives the quadrature
+c = cos(phi) (for Delta = pi/2 it is the reading itself; for the rotated platen Delta follows
+from the geometry and the last psi). Where |s| < |c| the first sensor is in its sensitive
+interval (Fig. 3) and phi comes from arcsin(s); elsewhere from arccos(c) of the second: the
+sensor switches every quarter pitch, and the signs of s and c with the switch split a pitch
+into eight sections. In section k the angle is alpha_k * (primary) + beta_k * (secondary)
+(eqs. 6-7 summed from the section's entry, so noise does not accumulate at switches), then
+unwrapped against the last angle to count whole pitches.
+
+Rotation (eq. 8): psi = atan((y_B - y_A) / AB), with y_B from sensor B's y channel alone (A
+and B sit at the same platen y, so B has no quadrature partner): its angle is the arcsin
+branch nearest A's y angle plus the expected offset. Where B's y channel is near its peak
+that triangulation loses its sensitivity, so the same triangle is also read along x, from
+C's x channel against A's (lever AC), and the two are combined with weights by their
+sensitivity, as eqs. 6-7 combine the sensors of a pair.
+
+The decoder knows nothing of field harmonics: that is the paper's method, and the source of
+its cyclic error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .common import DecodedPose, Normaliser, check_readings, wrap
+from .params import DecoderParams
+
+# (first sensor, second sensor, axis) of the two quadrature pairs: x at A, y at A
+_PAIRS = ((0, 1, 0), (0, 2, 1))
+
+
+def _clip(v: float) -> float:
+    return -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
+
+
+def section_angle(s: float, c: float, alpha: tuple[float, ...],
+                  beta: tuple[float, ...]) -> tuple[float, int]:
+    """Electrical angle in (-pi, pi] and section 0..7 from a quadrature pair (s, c)."""
+    from_s = math.asin(_clip(s)) if c >= 0.0 else math.copysign(math.pi, s) - math.asin(_clip(s))
+    from_c = math.copysign(math.acos(_clip(c)), s if s != 0.0 else 1.0)
+    primary, secondary = (from_s, from_c) if abs(s) <= abs(c) else (from_c, from_s)
+    section = int(((primary % (2.0 * math.pi)) // (math.pi / 4.0))) % 8
+    secondary = primary + wrap(secondary - primary)
+    return wrap(alpha[section] * primary + beta[section] * secondary), section
+
+
+class PaperDecoder:
+    name = "paper"
+
+    def __init__(self, params: DecoderParams, start_pose: np.ndarray | None = None) -> None:
+        self.p = params
+        self.norm = Normaliser(params)
+        self.g = params.gamma1
+        self.ab = float(np.hypot(*(self.norm.points[1] - self.norm.points[0])))  # eq. 8's AB
+        self.ac = float(np.hypot(*(self.norm.points[2] - self.norm.points[0])))
+        self.reset(np.zeros(6) if start_pose is None else start_pose)
+
+    def reset(self, pose: np.ndarray) -> None:
+        """Start tracking from a known pose (homing): the pitch count is not observable."""
+        self.pose = np.array(pose, dtype=float)
+        self.angles = [self.g * (w - o) for w, o in zip(self._coords(self.pose),
+                                                         self._origins())]
+
+    def _origins(self) -> tuple[float, float, float, float]:
+        ox, oy = self.p.field_origin_m
+        return (ox, oy, oy, ox)
+
+    def _coords(self, pose: np.ndarray) -> tuple[float, float, float, float]:
+        """World x of A, y of A, y of B, x of C."""
+        c, s = math.cos(pose[5]), math.sin(pose[5])
+        (ax, ay), (bx, by), (cx, cy) = self.norm.points
+        return (pose[0] + c * ax - s * ay, pose[1] + s * ax + c * ay,
+                pose[1] + s * bx + c * by, pose[0] + c * cx - s * cy)
+
+    def decode(self, hall_v: np.ndarray, laser_m: np.ndarray) -> DecodedPose:
+        check_readings(hall_v, laser_m)
+        psi0 = float(self.pose[5])
+        zthph = self.norm.vertical(laser_m, psi0)
+        n, _ = self.norm.normalise(hall_v, zthph, psi0)
+        # The sensors' axes turn with the platen, so the readings are turned back by psi
+        # before decoding; psi comes out of the decoding, so refine once with the new psi
+        # rather than lag the turn by a sample.
+        pose, angles, sections = self._solve(n, zthph, psi0)
+        pose, angles, sections = self._solve(n, zthph, float(pose[5]))
+        self.pose, self.angles = pose, angles
+        two_pi = 2.0 * math.pi
+        return DecodedPose(pose, sections[0], sections[1], int(angles[0] // two_pi),
+                           int(angles[1] // two_pi))
+
+    def _solve(self, n: np.ndarray, zthph: np.ndarray, psi: float) -> tuple[
+            np.ndarray, list[float], list[int]]:
+        """Decode with the readings turned back by ``psi``: pose, tracked angles, sections."""
+        c, s = math.cos(psi), math.sin(psi)
+        world = (c * n[0::2] - s * n[1::2], s * n[0::2] + c * n[1::2])
+        pts = self.norm.points
+        sections: list[int] = []
+        angles: list[float] = []
+        for i, (first, second, axis) in enumerate(_PAIRS):
+            d = pts[second] - pts[first]
+            delta = self.g * ((c * d[0] - s * d[1]) if axis == 0 else (s * d[0] + c * d[1]))
+            s1, s2 = float(world[axis][first]), float(world[axis][second])
+            sd, cd = math.sin(delta), math.cos(delta)
+            if abs(sd) > 0.2:
+                q = (s2 - s1 * cd) / sd
+            else:  # the pair is out of quadrature: take cos from the tracked angle's sign
+                q = math.copysign(math.sqrt(max(0.0, 1.0 - s1 * s1)), math.cos(self.angles[i]))
+            a, k = section_angle(s1, q, self.p.alpha, self.p.beta)
+            angles.append(self.angles[i] + wrap(a - self.angles[i]))  # multi-pitch tracking
+            sections.append(k)
+        (ax, ay), (bx, by), (cx, cy) = pts
+        # eq. 8 along y: B's y angle, the arcsin branch nearest its expected place
+        exp_b = angles[1] + self.g * ((s * (bx - ax) + c * (by - ay)))
+        ang_b = _nearest_branch(float(world[1][1]), exp_b)
+        # the same triangle along x: C's x angle against A's
+        exp_c = angles[0] + self.g * ((c * (cx - ax) - s * (cy - ay)))
+        ang_c = _nearest_branch(float(world[0][2]), exp_c)
+        angles += [ang_b, ang_c]
+        dy_ab = (ang_b - angles[1]) / self.g - (by - ay)  # y_B - y_A beyond the fixed offset
+        psi_ab = math.atan(dy_ab / self.ab)  # eq. 8
+        dx_ac = (ang_c - angles[0]) / self.g - (cx - ax)
+        psi_ac = math.atan(-dx_ac / self.ac)
+        w_ab = (self.ab * math.cos(ang_b)) ** 2
+        w_ac = (self.ac * math.cos(ang_c)) ** 2
+        psi_new = (w_ab * psi_ab + w_ac * psi_ac) / (w_ab + w_ac + 1e-30)
+        ox, oy, _, _ = self._origins()
+        xa, ya = angles[0] / self.g + ox, angles[1] / self.g + oy
+        c, s = math.cos(psi_new), math.sin(psi_new)
+        pose = np.array([xa - (c * ax - s * ay), ya - (s * ax + c * ay), zthph[0], zthph[1],
+                         zthph[2], psi_new])
+        return pose, angles, sections
+
+
+def _nearest_branch(sin_value: float, expected: float) -> float:
+    """The angle with this sine nearest the expected angle (arcsin has two per turn)."""
+    a = math.asin(_clip(sin_value))
+    b = math.pi - a
+    da, db = wrap(a - expected), wrap(b - expected)
+    return expected + (da if abs(da) <= abs(db) else db)
