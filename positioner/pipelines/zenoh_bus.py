@@ -1,0 +1,565 @@
+"""The Zenoh backend of :class:`positioner.pipelines.bus.Bus`, and an in-process router.
+
+Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python 1.10.2):
+
+- Every config sets ``listen/endpoints`` (zenoh's defaults are ``tcp/[::]``) and turns multicast
+  and gossip scouting off, so nothing leaves loopback unless asked and clients find the router
+  only where told.
+- ``transport/unicast/lowlatency`` needs ``transport/unicast/qos/enabled=false``: with QoS left
+  on, ``zenoh.open`` fails with "'qos' and 'lowlatency' options are incompatible".
+- A client with ``connect/timeout_ms`` + ``connect/exit_on_failure`` fails ``zenoh.open`` within
+  the timeout when the router is absent (without a timeout a refused port fails at once, but a
+  black-holed address would wait for the OS); a busy listen port fails at once. Both become a
+  one-line :class:`BusError`.
+- Reception goes through a ``FifoChannel`` read in the caller's thread. Zenoh's handler has no
+  ``recv(timeout)``: ``recv(None)`` blocks in Rust with the GIL released (lowest latency),
+  a finite timeout polls ``try_recv`` (50 µs steps for the first few ms, then 1 ms).
+- Python-callback queryables start a non-daemon "pyo3-closure" thread that blocks interpreter
+  exit forever unless undeclared before exit (even ``atexit`` is too late: non-daemon threads
+  are joined first). ``serve`` therefore reads queries from a FIFO in its own daemon thread.
+- ``close()`` undeclares subscribers first (a full FIFO with a BLOCK publisher behind it makes
+  ``Session.close`` wait ~10 s) and bounds ``Session.close`` in a helper thread. Blocking reads
+  go through ``.handler``: a thread blocked in ``Subscriber.recv``/``Queryable.recv`` holds a
+  pyo3 borrow, and ``undeclare()`` from another thread then raises "Already borrowed".
+- ``ZENOH_RUNTIME`` is read when the first session opens (the runtime is lazy), so
+  :func:`tune_process` works if called before any ``ZenohBus``/``Router`` is created; with it a
+  client process runs 2 zenoh threads instead of 9.
+- Sessions do not survive ``fork``: start node processes with ``spawn`` or a fresh interpreter.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import os
+import re
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from types import TracebackType
+from typing import Any, Self
+
+import zenoh
+
+from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
+from positioner.pipelines.bus import (
+    LIVELINESS_DELETE,
+    LIVELINESS_PUT,
+    BusError,
+    Message,
+    key_expr,
+)
+
+__all__ = [
+    "BusError", "ZenohBus", "Router", "start_router", "zenoh_config", "free_port", "tune_process",
+    "RUNTIME_TUNING", "DEFAULT_ENDPOINT",
+]
+
+log = logging.getLogger(__name__)
+
+RUNTIME_TUNING = "(rx:(handover:app),tx:(handover:app),acc:(handover:app),net:(handover:app))"
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+CLOSE_TIMEOUT_S = 5.0
+_POLL_FINE_S = 50e-6  # poll step while a wait is young (a 1 kHz loop waits < 1 ms)
+_POLL_FINE_FOR_S = 5e-3
+_POLL_COARSE_S = 1e-3
+_MODES = ("client", "peer", "router")
+_LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
+_PR_SET_TIMERSLACK = 29
+
+
+def tune_process() -> None:
+    """Latency tuning for a node process; call it first thing, before any session opens.
+
+    Sets ``ZENOH_RUNTIME`` (unless the user set it) so zenoh's rx/tx/acceptor/net work runs on
+    the app runtime (fewer cross-CPU wake-ups: ping-pong 90-100 µs instead of 190-330 µs),
+    shortens the GIL switch interval so a busy Python thread cannot hold a receiver for 5 ms,
+    and on Linux lowers the timer slack so the ``recv(timeout)`` poll sleeps ~60 µs, not ~110.
+    """
+    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_TUNING)
+    sys.setswitchinterval(0.0002)
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(_PR_SET_TIMERSLACK, 1000, 0, 0, 0)
+        except (OSError, AttributeError):  # not fatal: only the poll granularity suffers
+            pass
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on ``host`` (for tests and the launcher; racy by nature)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def zenoh_config(
+    mode: str = "client",
+    connect: Iterable[str] = (),
+    listen: Iterable[str] = (),
+    *,
+    low_latency: bool = True,
+    connect_timeout: float = 2.0,
+    overrides: Mapping[str, Any] | None = None,
+) -> zenoh.Config:
+    """A zenoh config with every network-facing default made explicit and local.
+
+    Empty ``connect`` on a client means the router at :data:`DEFAULT_ENDPOINT`; empty
+    ``listen`` means that endpoint for a router, ``tcp/127.0.0.1:0`` for a peer, none for a
+    client. ``overrides`` maps config paths to JSON-able values, applied last.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"zenoh mode {mode!r} is not one of {', '.join(_MODES)}")
+    connect = list(connect) or ([DEFAULT_ENDPOINT] if mode == "client" else [])
+    listen = list(listen)
+    if not listen:
+        listen = {"router": [DEFAULT_ENDPOINT], "peer": ["tcp/127.0.0.1:0"]}.get(mode, [])
+    cfg = zenoh.Config()
+    settings: dict[str, Any] = {
+        "mode": mode,
+        "connect/endpoints": connect,
+        "listen/endpoints": listen,
+        "scouting/multicast/enabled": False,
+        "scouting/gossip/enabled": False,
+        "scouting/delay": 0,  # peers/routers otherwise wait 500 ms at open for scouting
+    }
+    if connect:
+        settings["connect/timeout_ms"] = max(1, int(connect_timeout * 1000))
+        settings["connect/exit_on_failure"] = True
+    if low_latency:
+        settings["transport/unicast/lowlatency"] = True
+        settings["transport/unicast/qos/enabled"] = False  # required with lowlatency
+    settings.update(overrides or {})
+    for path, value in settings.items():
+        try:
+            cfg.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as e:
+            raise BusError(f"zenoh config {path}={value!r}: {_clean(e)}") from None
+    return cfg
+
+
+def _clean(err: BaseException) -> str:
+    """Zenoh errors end with ``at /root/.cargo/...rs:NN.``; keep the part a user can read."""
+    text = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", str(err))
+    return " ".join(text.split()).rstrip(". ") or type(err).__name__
+
+
+def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
+    try:
+        return zenoh.open(cfg)
+    except zenoh.ZError as e:
+        raise BusError(f"cannot open {what}: {_clean(e)}") from None
+
+
+def _bounded(fn: Callable[[], object], timeout: float, what: str) -> None:
+    """Run ``fn`` in a daemon thread and stop waiting after ``timeout`` (close never hangs)."""
+    t = threading.Thread(target=_quiet(fn), name=f"close:{what}", daemon=True)
+    t.start()
+    t.join(timeout)
+    if t.is_alive():
+        log.warning("%s did not finish within %.1f s; abandoning it", what, timeout)
+
+
+def _quiet(fn: Callable[[], object]) -> Callable[[], None]:
+    def run() -> None:
+        try:
+            fn()
+        except zenoh.ZError:  # already undeclared / session already closed
+            pass
+
+    return run
+
+
+def _zenoh_encoding(channel: Channel) -> zenoh.Encoding:
+    if channel.message.startswith("json:"):
+        return zenoh.Encoding.APPLICATION_JSON
+    return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(f"positioner.v1.{channel.message}")
+
+
+class _Handle:
+    """Token or queryable: ``close()`` undeclares once; later calls do nothing."""
+
+    def __init__(self, undeclare: Callable[[], object], after: Callable[[], None] | None = None):
+        self._undeclare: Callable[[], object] | None = undeclare
+        self._after = after
+
+    def close(self) -> None:
+        undeclare, self._undeclare = self._undeclare, None
+        if undeclare is not None:
+            _quiet(undeclare)()
+            if self._after is not None:
+                self._after()
+
+
+class ZenohPublisher:
+    """Declared publisher of one channel; ``block`` picks BLOCK (lossless) or DROP."""
+
+    def __init__(self, pub: zenoh.Publisher, full_key: str):
+        self._pub = pub
+        self.key = full_key
+
+    def put(self, payload: bytes) -> None:
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError as e:
+            raise BusError(f"put on {self.key}: {_clean(e)}") from None
+
+    def close(self) -> None:
+        _quiet(self._pub.undeclare)()
+
+
+class ZenohSubscription:
+    """A zenoh subscriber with a FIFO (or ring) handler, read in the caller's thread."""
+
+    def __init__(self, sub: zenoh.Subscriber[Any], *, liveliness: bool = False):
+        self._sub: zenoh.Subscriber[Any] | None = sub
+        # Read through the handler, not the Subscriber: a thread blocked in Subscriber.recv
+        # holds a pyo3 borrow and a concurrent undeclare() fails with "Already borrowed".
+        self._handler: Any = sub.handler
+        self._liveliness = liveliness
+        self._closed = False
+
+    def _message(self, s: zenoh.Sample) -> Message:
+        if self._liveliness:
+            kind = LIVELINESS_PUT if s.kind == zenoh.SampleKind.PUT else LIVELINESS_DELETE
+            return Message(str(s.key_expr), b"", kind)
+        return Message(str(s.key_expr), s.payload.to_bytes(), str(s.encoding))
+
+    def _try(self) -> zenoh.Sample | None:
+        if self._closed or self._handler is None:
+            return None
+        try:
+            sample: zenoh.Sample | None = self._handler.try_recv()
+        except zenoh.ZError:  # undeclared meanwhile
+            return None
+        return sample
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """Next message; waits up to ``timeout`` s (None: forever, 0: poll). None if none/closed."""
+        s = self._try()
+        if s is not None:
+            return self._message(s)
+        if self._closed or (timeout is not None and timeout <= 0):
+            return None
+        if timeout is None:
+            try:
+                return self._message(self._handler.recv())
+            except zenoh.ZError:  # closed while waiting
+                return None
+        start = time.monotonic()
+        deadline = start + timeout
+        while True:
+            now = time.monotonic()
+            if now >= deadline:
+                return None
+            step = _POLL_FINE_S if now - start < _POLL_FINE_FOR_S else _POLL_COARSE_S
+            time.sleep(min(step, deadline - now))
+            s = self._try()
+            if s is not None:
+                return self._message(s)
+            if self._closed:
+                return None
+
+    def drain(self) -> list[Message]:
+        out = []
+        while (s := self._try()) is not None:
+            out.append(self._message(s))
+        return out
+
+    def close(self) -> None:
+        """Undeclare, then empty the FIFO and drop it.
+
+        A zenoh rx thread blocked pushing into a full FIFO stays blocked after ``undeclare``
+        (the receiver is still alive), and ``Session.close`` then times out after 10 s; emptying
+        the queue lets the pending push finish, dropping the receiver fails any later one.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        if self._sub is not None:
+            _quiet(self._sub.undeclare)()
+        handler, self._handler = self._handler, None
+        idle, give_up = 0, time.monotonic() + 1.0
+        while idle < 2 and time.monotonic() < give_up:  # two empty looks 1 ms apart
+            try:
+                got = handler.try_recv() if handler is not None else None
+            except zenoh.ZError:
+                got = None
+            if got is None:
+                idle += 1
+                time.sleep(0.001)
+            else:
+                idle = 0
+        del handler
+        self._sub = None
+
+
+class ZenohBus:
+    """A bus session over zenoh (client of a router by default). See the module docstring."""
+
+    def __init__(
+        self,
+        rig: str = "sim0",
+        *,
+        mode: str = "client",
+        connect: Iterable[str] = (),
+        listen: Iterable[str] = (),
+        low_latency: bool = True,
+        connect_timeout: float = 2.0,
+        config_overrides: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.rig = check_rig(rig)
+        connect, listen = list(connect), list(listen)
+        cfg = zenoh_config(
+            mode, connect, listen, low_latency=low_latency, connect_timeout=connect_timeout,
+            overrides=config_overrides,
+        )
+        where = f"connect={cfg.get_json('connect/endpoints')}"
+        if mode != "client":
+            where += f", listen={cfg.get_json('listen/endpoints')}"
+        self._session = _open(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
+        self._subs: list[ZenohSubscription] = []
+        self._handles: list[_Handle] = []
+        self._pubs: list[ZenohPublisher] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    # -- pub/sub
+    def publisher(self, channel: Channel, *, block: bool = True) -> ZenohPublisher:
+        """``block=True``: BLOCK congestion control, the lossless data path to the logger;
+        ``block=False``: DROP, for anything a slow receiver must not be able to stall."""
+        self._check_open()
+        full_key = key(self.rig, channel)
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        pub = self._session.declare_publisher(
+            full_key,
+            encoding=_zenoh_encoding(channel),
+            congestion_control=cc,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        p = ZenohPublisher(pub, full_key)
+        self._pubs.append(p)
+        return p
+
+    def put(self, channel: Channel, payload: bytes) -> None:
+        """One-off put (BLOCK, reliable); declare a publisher for anything periodic."""
+        self._check_open()
+        try:
+            self._session.put(
+                key(self.rig, channel), payload, encoding=_zenoh_encoding(channel),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+        except zenoh.ZError as e:
+            raise BusError(f"put on {key(self.rig, channel)}: {_clean(e)}") from None
+
+    def subscribe(
+        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False
+    ) -> ZenohSubscription:
+        """FIFO subscription: when full it back-pressures the network (lossless, the logger);
+        ``lossy=True`` keeps only the newest ``capacity`` samples (monitors)."""
+        self._check_open()
+        if capacity < 1:
+            raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
+        expr_s = key_expr(self.rig, expr)
+        handler: Any = (
+            zenoh.handlers.RingChannel(capacity) if lossy else zenoh.handlers.FifoChannel(capacity)
+        )
+        try:
+            sub = self._session.declare_subscriber(expr_s, handler)
+        except zenoh.ZError as e:
+            raise ValueError(f"key expression {expr_s!r}: {_clean(e)}") from None
+        s = ZenohSubscription(sub)
+        self._subs.append(s)
+        return s
+
+    # -- liveliness
+    def token(self, node: str) -> _Handle:
+        self._check_open()
+        tok = self._session.liveliness().declare_token(node_token(self.rig, node))
+        return self._remember(_Handle(tok.undeclare))
+
+    def alive_nodes(self, timeout: float = 1.0) -> set[str]:
+        """Names of nodes whose liveliness token is alive (a liveliness query).
+
+        Measured with 1.10.2: for up to ~25 ms after a remote session declares subscribers,
+        publishers or queryables next to its token, a liveliness get through the router now
+        and then comes back empty in 0.2 ms although the token is known. So this asks three
+        times over ~30 ms and merges; for join/leave that must not be missed use
+        :meth:`watch_nodes`.
+        """
+        self._check_open()
+        names: set[str] = set()
+        for attempt in range(3):
+            if attempt:
+                time.sleep(0.015)
+            for reply in self._session.liveliness().get(nodes_expr(self.rig), timeout=timeout):
+                if reply.ok is not None:
+                    names.add(split_key(str(reply.ok.key_expr))[1].rsplit("/", 1)[1])
+        return names
+
+    def watch_nodes(self) -> ZenohSubscription:
+        """Join/leave of node tokens; tokens already alive are reported first (``history``)."""
+        self._check_open()
+        sub = self._session.liveliness().declare_subscriber(
+            nodes_expr(self.rig), zenoh.handlers.FifoChannel(1024), history=True
+        )
+        s = ZenohSubscription(sub, liveliness=True)
+        self._subs.append(s)
+        return s
+
+    # -- queryable
+    def serve(self, channel: Channel, handler: Callable[[], bytes | None]) -> _Handle:
+        """Answer queries on ``channel`` with ``handler()`` (None: no answer).
+
+        Queries are read from a FIFO by a daemon thread of ours, not a zenoh callback (see
+        the module docstring); keep ``handler`` cheap, e.g. return the cached record bytes.
+        """
+        self._check_open()
+        full_key = key(self.rig, channel)
+        encoding = _zenoh_encoding(channel)
+        queryable = self._session.declare_queryable(
+            full_key, zenoh.handlers.FifoChannel(64), complete=True
+        )
+        queries = queryable.handler  # not queryable.recv: undeclare would hit "Already borrowed"
+
+        def pump() -> None:
+            while True:
+                try:
+                    query = queries.recv()
+                except zenoh.ZError:  # undeclared: stop
+                    return
+                with query:
+                    try:
+                        payload = handler()
+                    except Exception as e:  # a broken handler must not kill the server
+                        log.exception("queryable %s handler failed", full_key)
+                        _quiet(lambda: query.reply_err(f"{type(e).__name__}: {e}"))()
+                        continue
+                    if payload is not None:
+                        _quiet(lambda: query.reply(full_key, payload, encoding=encoding))()
+
+        thread = threading.Thread(target=pump, name=f"serve:{channel.suffix}", daemon=True)
+        thread.start()
+        return self._remember(_Handle(queryable.undeclare, lambda: thread.join(1.0)))
+
+    def query(self, channel: Channel, timeout: float = 1.0) -> bytes | None:
+        """The first answer of whoever serves ``channel``, or None after ``timeout`` s."""
+        self._check_open()
+        try:
+            for reply in self._session.get(key(self.rig, channel), timeout=timeout):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+        except zenoh.ZError as e:
+            raise BusError(f"query {key(self.rig, channel)}: {_clean(e)}") from None
+        return None
+
+    # -- lifetime
+    def close(self) -> None:
+        """Undeclare everything, then close the session; idempotent and bounded in time."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for s in self._subs:  # first: frees a zenoh thread blocked on a full FIFO
+            s.close()
+        for h in self._handles:
+            h.close()
+        for p in self._pubs:
+            p.close()
+        _bounded(self._session.close, CLOSE_TIMEOUT_S, f"zenoh session close (rig {self.rig})")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The underlying session, for diagnostics (tests, benchmarks); nodes use the API."""
+        return self._session
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError(f"bus for rig {self.rig!r} is closed")
+
+    def _remember(self, handle: _Handle) -> _Handle:
+        self._handles.append(handle)
+        return handle
+
+
+# --------------------------------------------------------------------------------- router
+
+
+def _is_local(endpoint: str) -> bool:
+    proto, _, addr = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    host = addr.split("?", 1)[0].split("#", 1)[0].rsplit(":", 1)[0]
+    return host.startswith("127.") or host in _LOOPBACK_HOSTS
+
+
+class Router:
+    """A zenoh router running inside this process (no separate zenohd needed).
+
+    Listening beyond loopback is refused unless ``config_overrides`` configure authentication
+    (``transport/auth/...``) or TLS (DESIGN.md section 8).
+    """
+
+    def __init__(
+        self,
+        listen: Iterable[str] = (DEFAULT_ENDPOINT,),
+        *,
+        low_latency: bool = True,
+        config_overrides: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.endpoints = list(listen) or [DEFAULT_ENDPOINT]
+        overrides = dict(config_overrides or {})
+        secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides)
+        exposed = [e for e in self.endpoints if not _is_local(e)]
+        if exposed and not secured:
+            raise BusError(
+                f"router would listen beyond loopback on {', '.join(exposed)} without "
+                "credentials; configure transport/auth (user/password) or TLS"
+            )
+        cfg = zenoh_config("router", (), self.endpoints, low_latency=low_latency,
+                           overrides=overrides)
+        self._session = _open(cfg, f"zenoh router on {', '.join(self.endpoints)}")
+        self._closed = False
+
+    @property
+    def zid(self) -> str:
+        return str(self._session.zid())
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            _bounded(self._session.close, CLOSE_TIMEOUT_S, "zenoh router close")
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def start_router(
+    listen: Iterable[str] | None = None,
+    *,
+    low_latency: bool = True,
+    config_overrides: Mapping[str, Any] | None = None,
+) -> Router:
+    """Start an in-process router on ``listen`` (default ``tcp/127.0.0.1:7447``)."""
+    return Router(listen or (DEFAULT_ENDPOINT,), low_latency=low_latency,
+                  config_overrides=config_overrides)
