@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 
+from positioner.sensing.linalg import solve3
 from positioner.stage.motor import T_CLARKE, ArmatureGeometry
 from positioner.stage.params import RigParams
 
@@ -30,7 +31,17 @@ class Allocator:
         self.dac_max_current = a.dac_range_v * a.amp_a_per_v
 
     def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
-        return np.linalg.solve(self.geometry.wrench_matrix(pose), wrench)
+        """Invert the geometry map. It is block-triangular: the horizontal forces alone make
+        Fx, Fy and Tz; the vertical forces then make Fz, Tx and Ty less what the horizontal
+        forces' lever (cm_height) already contributes. Two 3x3 solves."""
+        m = self.geometry.wrench_matrix(pose)
+        h_cols, v_cols = [0, 2, 4], [1, 3, 5]
+        fh = solve3(m[np.ix_([0, 1, 5], h_cols)], wrench[[0, 1, 5]])
+        rest = wrench[[2, 3, 4]] - m[np.ix_([2, 3, 4], h_cols)] @ fh
+        fz = solve3(m[np.ix_([2, 3, 4], v_cols)], rest)
+        out = np.empty(6)
+        out[0::2], out[1::2] = fh, fz
+        return out
 
     def currents(self, pose: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
         """Nine phase currents for a wrench at the measured pose, and whether any clipped."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 from types import TracebackType
 from typing import Protocol, Self
 
@@ -80,6 +81,7 @@ def key_expr(rig: str, expr: Channel | str) -> str:
     return expr if expr.startswith(ROOT + "/") else key(rig, expr)
 
 
+@lru_cache(maxsize=4096)
 def matches(expr: str, full_key: str) -> bool:
     """Whether a concrete key matches a key expression with ``*`` (one chunk) and ``**`` (any).
 
@@ -210,9 +212,17 @@ class MemoryHub:
         self.watchers: list[MemorySubscription] = []
         self.tokens: dict[str, int] = {}  # token key -> number of live declarations
         self.queryables: list[tuple[str, Callable[[], bytes | None]]] = []
+        self._routes: dict[str, list[MemorySubscription]] = {}
+
+    def changed(self) -> None:
+        """Forget cached routes (a subscription came or went)."""
+        self._routes.clear()
 
     def deliver(self, full_key: str, payload: bytes, encoding: str, *, block: bool) -> None:
-        targets = [s for s in self.subscriptions if matches(s.expr, full_key)]
+        targets = self._routes.get(full_key)
+        if targets is None:  # routes are cached per key until the subscriptions change
+            targets = self._routes[full_key] = [s for s in self.subscriptions
+                                                if matches(s.expr, full_key)]
         if block:
             full = [s.expr for s in targets if s.full()]
             if full:
@@ -281,6 +291,7 @@ class MemoryBus:
         sub = MemorySubscription(key_expr(self.rig, expr), capacity, lossy, _owner=self)
         matches(sub.expr, sub.expr)  # refuse unsupported syntax now, not at the first put
         self.hub.subscriptions.append(sub)
+        self.hub.changed()
         self._subs.append(sub)
         return sub
 
@@ -370,3 +381,4 @@ class MemoryBus:
         for lst in (self.hub.subscriptions, self.hub.watchers, self._subs):
             if sub in lst:
                 lst.remove(sub)
+        self.hub.changed()

@@ -54,3 +54,4 @@ def check_readings(hall_v: np.ndarray, laser_m: np.ndarray) -> None:
 
 def wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from .linalg import solve3
+
 
 def laser_matrix(points: np.ndarray, psi: float) -> np.ndarray:
     c, s = math.cos(psi), math.sin(psi)
@@ -20,7 +22,7 @@ def laser_matrix(points: np.ndarray, psi: float) -> np.ndarray:
 
 def decode_lasers(gaps: np.ndarray, points: np.ndarray, z0: float, psi: float) -> np.ndarray:
     """(z, theta, phi) from three gaps (m)."""
-    return np.linalg.solve(laser_matrix(points, psi), np.asarray(gaps) - z0)
+    return solve3(laser_matrix(points, psi), np.asarray(gaps) - z0)
 
 
 def sensor_gaps(zthph: np.ndarray, points: np.ndarray, z0: float, psi: float) -> np.ndarray:

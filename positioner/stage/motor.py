@@ -37,13 +37,24 @@ class ArmatureGeometry:
         self.points = np.asarray(a.points_m, dtype=float)
         self.axes = tuple(a.drive_axes)
         self.h = a.cm_height_m
+        self._pts = [(float(px), float(py)) for px, py in a.points_m]
 
-    def state(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per armature: drive-axis coordinate s (m), gap z_a (m), and gain factor."""
-        xw, yw, gap = body_points_world(pose, self.points, self.rig.z0_m)
-        s = np.where(np.asarray(self.axes) == 0, xw, yw)
-        gain = self.rig.armature.k_n_per_a * np.exp(-self.rig.gamma1 * gap) * math.cos(pose[5])
-        return s, gap, gain
+    def state(self, pose: np.ndarray) -> tuple[list[float], list[float], list[float]]:
+        """Per armature: drive-axis coordinate s (m), gap z_a (m), and gain factor (N/A).
+
+        Scalar code: three armatures, evaluated twice per sample in the simulation loop."""
+        x, y, z, theta, phi, psi = (float(v) for v in pose[:6])
+        c, sn = math.cos(psi), math.sin(psi)
+        k = self.rig.armature.k_n_per_a * c
+        g1, z0 = self.rig.gamma1, self.rig.z0_m
+        coords, gaps, gains = [], [], []
+        for (px, py), axis in zip(self._pts, self.axes):
+            rx, ry = c * px - sn * py, sn * px + c * py
+            gap = z0 + z + ry * theta - rx * phi
+            coords.append(x + rx if axis == 0 else y + ry)
+            gaps.append(gap)
+            gains.append(k * math.exp(-g1 * gap))
+        return coords, gaps, gains
 
     def wrench_matrix(self, pose: np.ndarray) -> np.ndarray:
         """6x6 map from [f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] to the world-frame wrench
@@ -74,10 +85,35 @@ class ArmatureGeometry:
         """Eq. 9 for each armature: [f_h1, f_z1, ..., f_z3] (N) from 9 phase currents (A)."""
         s, _, gain = self.state(pose)
         out = np.empty(6)
+        r3 = 1.0 / math.sqrt(3.0)
         for j in range(3):
-            out[2 * j:2 * j + 2] = gain[j] * (rotation(self.rig.gamma1 * s[j])
-                                              @ (T_CLARKE @ currents[3 * j:3 * j + 3]))
+            ia, ib, ic = float(currents[3 * j]), float(currents[3 * j + 1]), float(currents[3 * j + 2])
+            d = (2.0 * ia - ib - ic) / 3.0  # T [ia ib ic] (eq. 9)
+            q = (ib - ic) * r3
+            a = self.rig.gamma1 * s[j]
+            ca, sa = math.cos(a), math.sin(a)
+            out[2 * j] = gain[j] * (ca * d + sa * q)  # R(a) [d q]
+            out[2 * j + 1] = gain[j] * (-sa * d + ca * q)
         return out
 
     def wrench(self, pose: np.ndarray, currents: np.ndarray) -> np.ndarray:
-        return self.wrench_matrix(pose) @ self.armature_forces(pose, currents)
+        """World-frame wrench about the centre of mass (torque = r x f)."""
+        f = self.armature_forces(pose, currents)
+        c, sn = math.cos(float(pose[5])), math.sin(float(pose[5]))
+        h = self.h
+        fx = fy = fz = tx = ty = tz = 0.0
+        for j, ((px, py), axis) in enumerate(zip(self._pts, self.axes)):
+            rx, ry = c * px - sn * py, sn * px + c * py
+            fh, fv = float(f[2 * j]), float(f[2 * j + 1])
+            if axis == 0:  # r x (fh, 0, 0) = (0, r_z fh, -r_y fh), r_z = -h
+                fx += fh
+                ty -= h * fh
+                tz -= ry * fh
+            else:  # r x (0, fh, 0) = (-r_z fh, 0, r_x fh)
+                fy += fh
+                tx += h * fh
+                tz += rx * fh
+            fz += fv  # r x (0, 0, fv) = (r_y fv, -r_x fv, 0)
+            tx += ry * fv
+            ty -= rx * fv
+        return np.array([fx, fy, fz, tx, ty, tz])

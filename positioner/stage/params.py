@@ -75,10 +75,13 @@ class HallParams:
     # assumed: electronics noise referred to the sensor output, V rms per sample. Section V:
     # "The position noise is mainly caused by the Hall-effect sensors' electronics and the
     # unsteady airflow"; set so the paper's decoder reproduces 6 um rms at hold.
-    electronics_noise_v: float = 40e-6
-    # assumed: sensitive volume centre height above the platen's armature plane, so at the
-    # nominal gap the sensors read the field at z0 (DESIGN.md section 5: 0.19 T at 2.3 mm).
-    height_offset_m: float = 0.0
+    electronics_noise_v: float = 34e-6
+    # assumed: height of the sensitive volume above the armature plane. The sensor sits in
+    # its package on a carrier board under the platen, so it reads the field 2 mm higher
+    # than the motor gap: at 4.3 mm b1 is 0.149 T (60 mV peak, 18 uT/um) and b5/b1 = -0.034,
+    # which leaves the harmonic-blind decoder ~180 um rms of cyclic error (0.48 mm at the
+    # motor gap itself, DESIGN.md section 5).
+    height_offset_m: float = 2.0e-3
     # NI-6221 (Section V): 16-bit A/D; the +-0.2 V range (LSB 6.1 uV ~ 0.7 um) because on
     # +-10 V one LSB is ~33 um, far above the 10 um resolution of Section V (DESIGN.md 5).
     adc_range_v: float = 0.2

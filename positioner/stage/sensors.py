@@ -22,11 +22,11 @@ HALL_CHANNELS = ("A_x", "A_y", "B_x", "B_y", "C_x", "C_y")
 def body_points_world(pose: np.ndarray, points: np.ndarray, z_nominal: float) -> tuple[
         np.ndarray, np.ndarray, np.ndarray]:
     """World (x, y) and gap z of platen-frame points (N, 2) for a pose (small tilts)."""
-    x, y, z, theta, phi, psi = (float(v) for v in pose[:6])
+    x, y, z, theta, phi, psi = pose[0], pose[1], pose[2], pose[3], pose[4], pose[5]
     c, s = math.cos(psi), math.sin(psi)
     rx = c * points[:, 0] - s * points[:, 1]
     ry = s * points[:, 0] + c * points[:, 1]
-    gap = z_nominal + z + ry * theta - rx * phi
+    gap = (z_nominal + z) + ry * theta - rx * phi
     return x + rx, y + ry, gap
 
 

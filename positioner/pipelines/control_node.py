@@ -1,0 +1,94 @@
+"""Logic of the controller node: pair each sample's Hall and laser payloads, run the
+position controller, and return the estimate, setpoint, wrench and currents payloads.
+
+Bad samples (NaN or out-of-range voltages, a failed decode) are not acted on: the controller
+raises a ``fault`` event and sends no command, so the source's watchdog takes the stage to
+its safe state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from positioner.control.controller import ControllerConfig, PositionController
+from positioner.control.trajectory import Trajectory
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec
+from positioner.sensing.params import DecoderParams
+from positioner.stage.params import RigParams
+
+from . import events
+
+Out = list[tuple[ch.Channel, bytes]]
+
+
+class ControllerLogic:
+    name = "controller"
+
+    def __init__(self, model: RigParams, calibration: DecoderParams, trajectory: Trajectory,
+                 config: ControllerConfig, start_pose: np.ndarray | None = None) -> None:
+        self.controller = PositionController(model, calibration, trajectory, config, start_pose)
+        self.adc_limit = model.hall.adc_range_v
+        self._hall = codec("HallSample")
+        self._laser = codec("LaserSample")
+        self._est = codec("EstimatePose").pack
+        self._set = codec("SetpointPose").pack
+        self._wrench = codec("Wrench").pack
+        self._currents = codec("PhaseCurrents").pack
+        self._pending: dict[int, dict[str, object]] = {}
+        self.faults = 0
+        self.commands = 0
+        self.last_stamp_ns = 0
+
+    def on_hall(self, payload: bytes) -> Out:
+        return self._on("hall", self._hall, payload)
+
+    def on_laser(self, payload: bytes) -> Out:
+        return self._on("laser", self._laser, payload)
+
+    def _on(self, kind: str, c: object, payload: bytes) -> Out:
+        try:
+            msg = c.decode(payload)  # type: ignore[attr-defined]
+        except ValueError as e:
+            self.faults += 1
+            return [(ch.EVENTS, events.event(self.last_stamp_ns, self.name, events.FAULT,
+                                             {"reason": str(e)}))]
+        seq = int(msg["seq"])
+        slot = self._pending.setdefault(seq, {})
+        slot[kind] = msg
+        if len(slot) < 2:
+            if len(self._pending) > 8:  # a partner that never came: drop the oldest
+                del self._pending[min(self._pending)]
+            return []
+        del self._pending[seq]
+        for old in [s for s in self._pending if s < seq]:
+            del self._pending[old]
+        return self.step(slot["hall"], slot["laser"])  # type: ignore[arg-type]
+
+    def step(self, hall: dict[str, object], laser: dict[str, object]) -> Out:
+        stamp, seq = int(hall["stamp_ns"]), int(hall["seq"])  # type: ignore[call-overload]
+        self.last_stamp_ns = stamp
+        v = np.asarray(hall["volts"], dtype=float)
+        d = np.asarray(laser["distances"], dtype=float)
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(d))
+                and np.all(np.abs(v) <= self.adc_limit * 1.0001)):
+            self.faults += 1
+            return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
+                                             {"reason": "sensor value NaN or out of range",
+                                              "seq": seq}))]
+        try:
+            out = self.controller.step(stamp * 1e-9, v, d)
+        except (ValueError, np.linalg.LinAlgError) as e:
+            self.faults += 1
+            return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
+                                             {"reason": f"controller: {e}", "seq": seq}))]
+        e, r, dp = out.estimate, out.setpoint, out.decoded
+        self.commands += 1
+        return [
+            (ch.ESTIMATE, self._est(stamp, seq, e[0], e[1], e[2], e[3], e[4], e[5],
+                                    dp.section_x, dp.section_y, dp.pitch_x, dp.pitch_y,
+                                    dp.residual)),
+            (ch.SETPOINT, self._set(stamp, seq, r[0], r[1], r[2], r[3], r[4], r[5])),
+            (ch.WRENCH, self._wrench(stamp, seq, out.wrench)),
+            (ch.CURRENTS, self._currents(stamp, seq, out.currents)),
+        ]

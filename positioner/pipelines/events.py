@@ -1,0 +1,19 @@
+"""Event payloads (DESIGN.md section 3): JSON {stamp_ns, node, type, detail}."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from positioner.datasets.codec import encode_json
+
+EXPERIMENT_START = "experiment_start"
+EXPERIMENT_END = "experiment_end"
+SAFE_STATE = "safe_state"
+FAULT = "fault"
+SENSOR_TIMEOUT = "sensor_timeout"
+NODE_LOST = "node_lost"
+
+
+def event(stamp_ns: int, node: str, type_: str, detail: Any = None) -> bytes:
+    return encode_json({"stamp_ns": int(stamp_ns), "node": node, "type": type_,
+                        "detail": {} if detail is None else detail})

@@ -1,0 +1,68 @@
+"""Logic of the logger node: every message it receives goes into the run's MCAP file.
+
+The topic is the key; the log time is the run's epoch plus the message's own ``stamp_ns``
+(the source clock), so a lockstep run's timeline is the simulated one; the publish time is
+when the logger received it. ``seq`` goes into the MCAP sequence field and the writer counts
+gaps per channel. Chunks are flushed at least once a second (``RunWriter``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from positioner.datasets import channels as ch
+from positioner.datasets.mcap_io import RunWriter
+
+_I64 = 1 << 63
+
+
+class LoggerLogic:
+    name = "logger"
+
+    def __init__(self, path: str | Path, epoch_ns: int, metadata: dict[str, dict[str, str]],
+                 flush_interval_s: float = 1.0) -> None:
+        self.writer = RunWriter(path, flush_interval_s=flush_interval_s)
+        self.epoch_ns = int(epoch_ns)
+        for name, data in metadata.items():
+            self.writer.metadata(name, data)
+        self._ids: dict[str, tuple[int, bool]] = {}
+        self.received = 0
+        self.skipped = 0
+
+    def on_message(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
+        entry = self._ids.get(key)
+        if entry is None:
+            channel = ch.channel_of(key)
+            if channel is None:
+                self.skipped += 1
+                return
+            is_json = channel.message.startswith("json:")
+            entry = self._ids[key] = (self.writer.channel(key, channel.message), is_json)
+        cid, is_json = entry
+        if is_json:
+            try:
+                stamp = int(json.loads(payload).get("stamp_ns", 0))
+            except (ValueError, AttributeError, TypeError):
+                stamp = 0
+            seq = 0
+        else:
+            stamp = int.from_bytes(payload[1:9], "little", signed=True)
+            seq = int.from_bytes(payload[10:18], "little")
+        self.received += 1
+        recv = time.time_ns() if recv_ns is None else recv_ns
+        self.writer.write(cid, payload, self.epoch_ns + stamp, recv, seq)
+
+    def tick(self) -> None:
+        self.writer.tick()
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.metadata(name, data)
+
+    def close(self) -> dict[str, Any]:
+        stats = self.writer.stats()
+        self.writer.metadata("logger_stats", {t: json.dumps(s) for t, s in stats.items()})
+        self.writer.close()
+        return stats

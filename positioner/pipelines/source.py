@@ -1,0 +1,138 @@
+"""Logic of the source node: the simulated stage on the sample clock, with the D/A timing,
+the command watchdog and the loop-timing statistics. The node shell only moves bytes.
+
+Per sample k (t_k = k T): ``sample()`` reads the sensors and returns the payloads;
+``command()`` takes the controller's answer; ``advance()`` integrates the plant to t_k+1 with
+the command applied at its arrival (t_k + d in lockstep, the measured arrival in realtime).
+A sample with no command before t_k+1 is a deadline miss: the D/A holds the last command.
+When no command has been applied for ``watchdog_ns`` the currents drop to zero (safe state:
+the platen settles on its air bearings) and a ``safe_state`` event is raised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec
+from positioner.stage.params import RigParams
+from positioner.stage.simulator import StageSimulator
+
+from . import events
+
+Out = list[tuple[ch.Channel, bytes]]
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    seed: int = 0
+    truth: bool = True
+    watchdog_ns: int = 20_000_000  # 20 ms without a command -> safe state (issue 3)
+    status_every: int = 100  # samples between status/loop messages (10 Hz at 1 kHz)
+
+
+class LoopTiming:
+    """Sample-to-command latency and deadline misses; windowed percentiles."""
+
+    def __init__(self) -> None:
+        self.samples = 0
+        self.misses = 0
+        self.window: list[int] = []
+        self.all: list[int] = []
+
+    def record(self, latency_ns: int | None) -> None:
+        self.samples += 1
+        if latency_ns is None:
+            self.misses += 1
+        else:
+            self.window.append(latency_ns)
+            self.all.append(latency_ns)
+
+    def take_window(self) -> tuple[int, int, int]:
+        w = np.array(self.window or [0], dtype=np.int64)
+        self.window = []
+        return (int(np.percentile(w, 50)), int(np.percentile(w, 99)), int(w.max()))
+
+
+class SimSource:
+    name = "source"
+
+    def __init__(self, rig: RigParams, config: SourceConfig, start_pose: np.ndarray) -> None:
+        self.rig = rig
+        self.config = config
+        self.sim = StageSimulator(rig, config.seed, start_pose)
+        self.period_ns = int(round(rig.sample_period_s * 1e9))
+        self.delay_ns = int(round(rig.command_delay_s * 1e9))
+        self.k = -1  # seq of the last sample taken
+        self.t_k = 0
+        self.timing = LoopTiming()
+        self._answered = True
+        self._latency: int | None = None
+        self.last_command_ns: int | None = None
+        self.safe = False
+        self._hall = codec("HallSample").pack
+        self._laser = codec("LaserSample").pack
+        self._truth = codec("TruthPose").pack
+        self._loop = codec("LoopStatus").pack
+        self._currents = codec("PhaseCurrents")
+        self._status_seq = 0
+
+    def sample(self) -> Out:
+        self.k += 1
+        self.t_k = self.sim.t_ns
+        self._answered = False
+        self._latency = None
+        s = self.sim.sample()
+        out: Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
+                    (ch.LASER, self._laser(self.t_k, self.k, s.laser_m))]
+        if self.config.truth:
+            p = s.pose
+            out.append((ch.TRUTH, self._truth(self.t_k, self.k, p[0], p[1], p[2], p[3], p[4],
+                                              p[5], s.twist)))
+        return out
+
+    def command(self, payload: bytes, latency_ns: int | None = None) -> Out:
+        """A command/currents payload. ``latency_ns``: measured sample-to-command time
+        (realtime); None in lockstep, where it arrives at the modelled delay d."""
+        msg = self._currents.decode(payload)
+        if msg["seq"] != self.k or self._answered:
+            return []  # late (answers an older sample) or duplicate: the D/A ignores it
+        cur = np.asarray(msg["currents"], dtype=float)
+        if len(cur) != 9 or not np.all(np.isfinite(cur)):
+            return [(ch.EVENTS, events.event(self.t_k, self.name, events.FAULT,
+                                             {"reason": "non-finite command", "seq": self.k}))]
+        lat = self.delay_ns if latency_ns is None else int(latency_ns)
+        if lat >= self.period_ns:
+            return []  # arrived after t_k+1: counted as a miss by advance()
+        self._answered = True
+        self._latency = lat
+        self.last_command_ns = self.t_k + lat
+        out: Out = []
+        if self.safe:
+            self.safe = False
+            out.append((ch.EVENTS, events.event(self.t_k, self.name, "resumed", {"seq": self.k})))
+        self.sim.command(cur, self.t_k + lat)
+        return out
+
+    def advance(self) -> Out:
+        """Integrate to t_k+1; returns status and event payloads due at this sample."""
+        out: Out = []
+        self.timing.record(self._latency if self._answered else None)
+        t_next = self.t_k + self.period_ns
+        last = self.last_command_ns if self.last_command_ns is not None else 0
+        if not self.safe and not self._answered and t_next - last >= self.config.watchdog_ns:
+            self.sim.safe_state()
+            self.safe = True
+            out.append((ch.EVENTS, events.event(
+                t_next, self.name, events.SAFE_STATE,
+                {"reason": "no command", "last_command_ns": self.last_command_ns,
+                 "timeout_ns": self.config.watchdog_ns, "seq": self.k})))
+        self.sim.step(t_next)
+        if (self.k + 1) % self.config.status_every == 0:
+            p50, p99, pmax = self.timing.take_window()
+            out.append((ch.LOOP, self._loop(self.t_k, self._status_seq, self.timing.samples,
+                                            self.timing.misses, p50, p99, pmax)))
+            self._status_seq += 1
+        return out
