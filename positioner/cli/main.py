@@ -1,0 +1,25 @@
+"""The ``positioner`` console script (typer). Commands are thin: they parse, call library
+functions, and turn the errors a user can cause into one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import typer
+
+from . import analyze as _analyze
+from . import run as _run
+
+app = typer.Typer(
+    name="positioner",
+    help="Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
+         "record, analyse.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.command("run")(_run.run)
+app.command("experiments")(_run.experiments)
+app.command("analyze")(_analyze.analyze)
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()

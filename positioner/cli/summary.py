@@ -1,0 +1,19 @@
+"""Print the paper-vs-measured table of a recording and write it as JSON beside it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.console import Console
+
+from positioner.analysis.paper import paper_table
+from positioner.analysis.report import write_json
+
+
+def print_summary(path: Path, console: Console | None = None) -> Path:
+    console = console or Console()
+    table = paper_table(path)
+    console.print(table.render())
+    out = write_json(table, path)
+    console.print(f"paper table written to {out}")
+    return out
