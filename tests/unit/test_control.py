@@ -1,0 +1,259 @@
+"""Control: the lead-lag bank against eq. 13-16's transfer functions, loop margins of the
+x/y design (Section IV), the allocation inverse of eq. 9, the Kalman observer, and the closed
+loop with the simulated stage against Section V's 100 um step."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from positioner.control.allocation import Allocator
+from positioner.control.controller import ControllerConfig, PositionController
+from positioner.control.leadlag import PAPER_DESIGNS, XY, ControllerBank, LeadLagDesign
+from positioner.control.loops import AxisPlant, margins, plant_response
+from positioner.control.observer import AxisObserver, ObserverTuning
+from positioner.control.trajectory import Step, Trajectory
+from positioner.sensing.params import nominal_from_simulator
+from positioner.stage.dynamics import RigidBody
+from positioner.stage.motor import T_CLARKE, ArmatureGeometry, rotation
+from positioner.stage.params import GAMMA1, MOTOR_K_N_PER_A, NOMINAL, Z0_M
+from positioner.stage.simulator import StageSimulator
+
+# --- lead-lag bank, eqs. 13-16 --------------------------------------------------------------
+
+
+def _tf(d: LeadLagDesign) -> tuple[np.ndarray, np.ndarray]:
+    """gain (z - a)(z - c) / ((z - b)(z - 1)) as polynomial coefficients (eq. 13 form)."""
+    return d.gain * np.polymul([1.0, -d.lead_zero], [1.0, -d.lag_zero]), \
+        np.polymul([1.0, -d.lead_pole], [1.0, -1.0])
+
+
+def test_designs_are_the_papers_equations() -> None:
+    x, y, z, th, ph, _ = PAPER_DESIGNS
+
+    def coeffs(d: LeadLagDesign) -> tuple[float, float, float, float]:
+        return (d.gain, d.lead_zero, d.lead_pole, d.lag_zero)
+
+    assert coeffs(x) == (1.51e5, 0.9673, 0.3433, 0.9901)  # eq. 13
+    assert y == x  # eq. 13 serves x and y
+    assert coeffs(z) == (298600, 0.879, 0.379, 0.988)  # eq. 14
+    assert coeffs(th) == (854, 0.905, 0.470, 0.988)  # eq. 15
+    assert coeffs(ph) == (1020, 0.905, 0.470, 0.988)  # eq. 16
+
+
+def test_bank_equals_the_transfer_functions_on_random_errors() -> None:
+    rng = np.random.default_rng(13)
+    err = rng.normal(size=(400, 6)) * np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-4])
+    bank = ControllerBank()
+    out = np.array([bank.step(e) for e in err])
+    for axis, d in enumerate(PAPER_DESIGNS):
+        b, a = _tf(d)  # eqs. 13-16, all proper of degree 2: same arrays in z^-1
+        expected = signal.lfilter(b, a, err[:, axis])
+        np.testing.assert_allclose(out[:, axis], expected, rtol=1e-9,
+                                   atol=1e-9 * np.max(np.abs(expected)))
+
+
+def test_step_response_equals_dlti_of_eq_13() -> None:
+    b, a = _tf(XY)
+    _, (y,) = signal.dstep(signal.dlti(b, a, dt=1e-3), n=200)
+    bank = ControllerBank((XY,) * 6)
+    out = np.array([bank.step(np.ones(6))[0] for _ in range(200)])
+    np.testing.assert_allclose(out, y.ravel(), rtol=1e-9)
+
+
+def test_integrator_ramps_at_the_dc_rate_of_eq_13() -> None:
+    # eq. 13 on a unit step error: the pure integrator at z = 1 makes the output ramp; the
+    # increment per sample tends to K (1 - a)(1 - c)/(1 - b) (lead section's DC gain times c)
+    bank = ControllerBank((XY,) * 6)
+    out = np.array([bank.step(np.ones(6))[0] for _ in range(300)])
+    rate = 1.51e5 * (1 - 0.9673) * (1 - 0.9901) / (1 - 0.3433)  # eq. 13 by hand
+    np.testing.assert_allclose(np.diff(out)[-50:], rate, rtol=1e-9)
+    assert out[0] == pytest.approx(1.51e5)  # first sample: the gain alone (direct term)
+
+
+def test_saturated_axis_holds_its_integrator() -> None:
+    bank = ControllerBank()
+    for _ in range(50):  # past the lead transient: the integrator ramps the output up
+        bank.step(np.ones(6))
+    held = bank.out1.copy()
+    sat = np.array([True, False, False, False, False, False])
+    out = bank.step(np.ones(6), saturated=sat)
+    assert out[0] == held[0]  # conditional integration: no further growth while clipped
+    assert out[1] > held[1]
+    # an output moving back out of saturation is not held
+    out = bank.step(-np.ones(6), saturated=np.ones(6, dtype=bool))
+    assert out[0] < held[0]
+
+
+# --- loop margins, Section IV ---------------------------------------------------------------
+
+PLANT_XY = AxisPlant(inertia=1.52)  # eq. 10: 1/(M s^2), M = 1.52 kg (Section IV)
+
+
+def test_xy_crossover_is_near_the_papers_25_27_hz() -> None:
+    m = margins(XY, PLANT_XY, period=1e-3, delay=0.2e-3)  # DESIGN.md 4: d = 0.2 ms
+    assert m.crossover_hz == pytest.approx(25.27, rel=0.10)  # Section IV: 25.27 Hz
+    assert 40.0 < m.phase_margin_deg < 73.1  # stable, and below the paper's 73.1 deg (next test)
+
+
+def test_papers_73_deg_phase_margin_is_unreachable_on_a_double_integrator() -> None:
+    """Section IV reports 73.1 deg of phase margin for eq. 13 at 25.27 Hz. On the plant of
+    eq. 10, 1/(M s^2), that is impossible: the plant contributes -180 deg and its sampling
+    (zero-order hold) and the command delay only add lag, so PM = 180 + arg C + arg P <=
+    max arg C; and eq. 13's controller never leads by 73.1 deg anywhere in 1-200 Hz."""
+    f = np.linspace(1.0, 200.0, 4000)
+    z = np.exp(2j * np.pi * f * 1e-3)
+    phase_c = np.degrees(np.angle(XY.response(z)))
+    assert np.max(phase_c) < 73.1  # Section IV's phase margin exceeds the lead available
+    # the sampled plant (ZOH, with or without the 0.2 ms delay) lags at least 180 deg
+    for delay in (1e-9, 0.2e-3):
+        phase_p = np.degrees(np.unwrap(np.angle(plant_response(PLANT_XY, f, 1e-3, delay))))
+        phase_p -= 360.0 * np.round((phase_p[0] + 180.0) / 360.0)  # branch near -180 at 1 Hz
+        assert np.all(phase_p <= -180.0 + 1e-6)
+        # hence PM <= max arg C: margins() must agree with this bound
+        m = margins(XY, PLANT_XY, period=1e-3, delay=delay)
+        assert m.phase_margin_deg <= np.max(phase_c) + 1e-6
+        assert m.phase_margin_deg < 73.1
+
+
+# --- allocation, eq. 9 ----------------------------------------------------------------------
+
+def _random_pose(rng: np.random.Generator) -> np.ndarray:
+    # brief: x +-0.11, y +-0.1 (Section V travel), psi +-0.16 rad (18.6 deg range), z, tilts
+    return np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
+                     rng.uniform(-3e-4, 3e-4), rng.uniform(-1e-3, 1e-3),
+                     rng.uniform(-1e-3, 1e-3), rng.uniform(-0.16, 0.16)])
+
+
+def test_allocation_round_trip_recovers_the_wrench() -> None:
+    rng = np.random.default_rng(9)
+    alloc, geom = Allocator(NOMINAL), ArmatureGeometry(NOMINAL)
+    for _ in range(300):
+        pose = _random_pose(rng)
+        wrench = rng.uniform(-1, 1, 6) * np.array([2.0, 2.0, 2.0, 0.02, 0.02, 0.05])
+        currents, clipped = alloc.currents(pose, wrench)
+        assert not clipped and np.max(np.abs(currents)) < NOMINAL.armature.max_current_a
+        np.testing.assert_allclose(geom.wrench(pose, currents), wrench, rtol=1e-9, atol=1e-12)
+
+
+def test_allocation_is_the_minimum_norm_inverse_of_eq_9() -> None:
+    rng = np.random.default_rng(10)
+    alloc, geom = Allocator(NOMINAL), ArmatureGeometry(NOMINAL)
+    for _ in range(100):
+        pose = _random_pose(rng)
+        wrench = rng.uniform(-1, 1, 6) * np.array([2.0, 2.0, 2.0, 0.02, 0.02, 0.05])
+        currents, _ = alloc.currents(pose, wrench)
+        # the minimum-norm current lies in the row space of T: it sums to zero per armature
+        np.testing.assert_allclose(currents.reshape(3, 3).sum(axis=1), 0.0, atol=1e-12)
+        forces = alloc.armature_forces(pose, wrench)
+        s, _, gain = geom.state(pose)
+        for j in range(3):  # the pseudo-inverse of eq. 9's 2x3 map, by numpy
+            m = gain[j] * rotation(GAMMA1 * s[j]) @ T_CLARKE
+            np.testing.assert_allclose(currents[3 * j:3 * j + 3],
+                                       np.linalg.pinv(m) @ forces[2 * j:2 * j + 2],
+                                       rtol=1e-9, atol=1e-12)
+
+
+def test_eq_9_force_for_a_known_current_set() -> None:
+    geom = ArmatureGeometry(NOMINAL)
+    # x = -30 mm puts both x-armatures (platen x = +30 mm) at s = 0 of the field; y = 0 puts
+    # the y-armature at s = 0; nominal gap z0 = 2.3 mm (Table I)
+    pose = np.array([-0.030, 0.0, 0.0, 0.0, 0.0, 0.0])
+    i = np.array([2.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0])
+    f = geom.armature_forces(pose, i)
+    k = 0.5 * 0.71 * 3.5246e6 * 0.5 * 1.072e-5 * math.exp(-123.25 * 2.3e-3)  # eq. 9, Table I
+    # armature 1: T i = [2/3*2 + 1/3 + 1/3, 0] = [2, 0]; R(0) = I
+    np.testing.assert_allclose(f[0:2], [2.0 * k, 0.0], rtol=1e-4)
+    np.testing.assert_allclose(f[2:4], [0.0, 0.0], atol=1e-15)
+    # armature 3: T i = [0 - 1/3 + 1/3, (1 + 1)/sqrt3] = [0, 2/sqrt3]
+    np.testing.assert_allclose(f[4:6], [0.0, 2.0 / math.sqrt(3) * k], rtol=1e-4, atol=1e-12)
+    # a quarter pitch further the commutation angle is pi/2: R = [[0, 1], [-1, 0]]
+    pose_q = pose + np.array([math.pi / 2 / GAMMA1, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(geom.armature_forces(pose_q, i)[0:2], [0.0, -2.0 * k],
+                               rtol=1e-4, atol=1e-9)
+    # wrench: two equal x forces at +-58.45 mm cancel in Tz; Fx = 2 k, Ty = -h Fx
+    w = geom.wrench(pose, np.concatenate([i[:3], i[:3], np.zeros(3)]))
+    np.testing.assert_allclose(w[[0, 1, 2, 3, 5]], [4 * k, 0, 0, 0, 0], rtol=1e-4, atol=1e-9)
+    assert w[4] == pytest.approx(-NOMINAL.armature.cm_height_m * 4 * k, rel=1e-4)
+    assert MOTOR_K_N_PER_A * math.exp(-GAMMA1 * Z0_M) == pytest.approx(k, rel=1e-4)
+
+
+# --- observer -------------------------------------------------------------------------------
+
+def _observer(sigma: float = 4e-6, walk: float = 2e-3) -> AxisObserver:
+    # eq. 10 x axis, M = 1.52 (Section IV), T = 1 ms, d = 0.2 ms (DESIGN.md 4)
+    damping = NOMINAL.disturbance.damping_n_s_per_m
+    return AxisObserver(1.52, damping, 1e-3, 0.2e-3, ObserverTuning(sigma, walk))
+
+
+def test_observer_estimate_equals_noise_free_measurement_after_transients() -> None:
+    """Closed loop, no noise: the plant (stage.dynamics, a separate integrator) feels the
+    command at t_k + d plus an unknown constant force; once the force state has converged the
+    filtered position equals the measurement."""
+    rig = NOMINAL
+    body = RigidBody(rig)
+    obs = _observer()
+    q, dq = np.zeros(6), np.zeros(6)
+    u_prev, bias = 0.0, 0.05  # N, a constant bearing/cable force (Section IV) unknown to it
+    diffs = []
+    for k in range(3000):
+        y = q[0]
+        est = obs.update(y)
+        diffs.append(est - y)
+        u = -200.0 * (est - 1e-4 * math.sin(2 * math.pi * k / 500)) - 20.0 * obs.x[1]
+        obs.predict(u)
+        w = np.zeros(6)
+        w[0] = u_prev + bias
+        q, dq = body.step(q, dq, w, 0.2e-3)  # D/A holds the previous command until t_k + d
+        w[0] = u + bias
+        q, dq = body.step(q, dq, w, 0.8e-3)
+        u_prev = u
+    diffs = np.abs(np.array(diffs))
+    assert diffs[:50].max() > 1e-8  # there is a transient to converge from
+    assert diffs[-500:].max() < 1e-10
+    assert obs.x[2] == pytest.approx(bias, rel=1e-3)  # the force state found the bias
+
+
+def test_observer_lowers_white_measurement_noise() -> None:
+    rng = np.random.default_rng(21)
+    sigma = 4e-6  # controller default: ~Section V's 6 um rms noise of the paper's decoder
+    obs = _observer(sigma=sigma)
+    obs.reset(0.0)
+    noise = rng.normal(size=4000) * sigma
+    out = []
+    for y in noise:  # the platen held at 0 with no force: only the noise moves
+        out.append(obs.update(y))
+        obs.predict(0.0)
+    out = np.array(out[500:])
+    assert np.std(out) < 0.7 * np.std(noise[500:])
+
+
+# --- closed loop, Section V -----------------------------------------------------------------
+
+def test_closed_loop_100_um_x_step_matches_section_v() -> None:
+    rig = NOMINAL
+    sim = StageSimulator(rig, seed=2010)
+    traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(100e-6, t0=0.05)]})  # Fig. 4(a)
+    ctl = PositionController(rig, nominal_from_simulator(rig), traj,
+                             ControllerConfig(decoder="quadrature"))
+    t, x = [], []
+    for k in range(300):
+        s = sim.sample()
+        out = ctl.step(k * 1e-3, s.hall_v, s.laser_m)
+        sim.command(out.currents, sim.t_ns + 200_000)  # DESIGN.md 4: d = 0.2 ms
+        sim.step(sim.t_ns + 1_000_000)
+        t.append(s.t)
+        x.append(s.pose[0])
+    t, x = np.array(t), np.array(x)
+    base = np.mean(x[(t >= 0.03) & (t < 0.05)])
+    rel = (x - base) / 100e-6
+    assert np.all(np.abs(rel[(t >= 0.03) & (t < 0.05)]) < 0.1)  # held before the step
+    overshoot = rel.max() - 1.0
+    assert 0.15 <= overshoot <= 0.25  # Section V: "a maximum overshoot of about 20%"
+    t10 = t[np.argmax(rel >= 0.1)]
+    t90 = t[np.argmax(rel >= 0.9)]
+    assert t90 - t10 < 25e-3  # Section V: "a rise time of less than 25 ms"
+    assert t10 >= 0.05  # causal: nothing moves before the step

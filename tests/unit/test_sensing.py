@@ -1,0 +1,228 @@
+"""Decoders: voltages -> pose. Ideal forward models of the stage feed the decoders; the
+quadrature decoder must invert them exactly, the paper's decoder (Section III) is exact only
+on a field without harmonics, and both count pitches over a multi-pitch move."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from positioner.sensing.lasers import decode_lasers, sensor_gaps
+from positioner.sensing.paper import PaperDecoder, section_angle
+from positioner.sensing.params import DecoderParams, nominal_from_simulator
+from positioner.sensing.quadrature import QuadratureDecoder
+from positioner.stage.params import NOMINAL, PITCH_M, RigParams
+from positioner.stage.sensors import HallModel, LaserModel
+
+# eq. 1: a pair in exact quadrature sits (1/4 + n/2) pitch apart; n = 2 along x, n = 3 along y
+# (the paper's AB = 63.5 mm is 1.2457 pitch, AC = 88.9 mm is 1.744: close to these).
+_AB, _AC = 1.25 * PITCH_M, 1.75 * PITCH_M
+QUADRATURE_POINTS = ((-_AB / 2, -_AC / 2), (_AB / 2, -_AC / 2), (-_AB / 2, _AC / 2))
+
+
+def _models(rig: RigParams) -> tuple[HallModel, LaserModel]:
+    return HallModel(rig), LaserModel(rig)
+
+
+def _track(decoder, rig: RigParams, path: np.ndarray) -> np.ndarray:
+    """Decode ideal readings along a path of poses (N, 6); returns the errors (N, 6)."""
+    hall, laser = _models(rig)
+    errs = np.empty_like(path)
+    for k, pose in enumerate(path):
+        errs[k] = decoder.decode(hall.volts(pose), laser.distances(pose)).pose - pose
+    return errs
+
+
+def _x_sweep(start: np.ndarray, distance: float, n: int) -> np.ndarray:
+    path = np.tile(start, (n, 1))
+    path[:, 0] += np.linspace(0.0, distance, n)
+    return path
+
+
+def test_quadrature_decoder_tracks_random_slow_paths_exactly() -> None:
+    rig = NOMINAL
+    rng = np.random.default_rng(2010)
+    for _ in range(4):
+        # within travel (limits.py: Section V x +-110 mm, y +-100 mm, psi 18.6 deg range)
+        start = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.09, 0.09),
+                          rng.uniform(-2e-4, 2e-4), rng.uniform(-1e-3, 1e-3),
+                          rng.uniform(-1e-3, 1e-3), rng.uniform(-0.15, 0.15)])
+        # slow: ~8 um per 1 ms sample per axis, Section V's 8 mm/s scanning velocity
+        steps = rng.normal(size=(150, 6)) * np.array([8e-6, 8e-6, 1e-6, 5e-6, 5e-6, 2e-5])
+        path = start + np.cumsum(steps, axis=0)
+        dec = QuadratureDecoder(nominal_from_simulator(rig), start_pose=start)
+        err = _track(dec, rig, path)
+        assert np.max(np.abs(err[:, :2])) < 0.1e-6  # brief: < 0.1 um in x, y
+        assert np.max(np.abs(err[:, 5])) < 1e-6  # < 1 urad in psi
+        # z and tilts come from the lasers, solved with the previous sample's psi: a
+        # one-sample lag that costs ~dpsi * tilt (0.2 urad here), inside the same bounds
+        assert np.max(np.abs(err[:, 2])) < 0.1e-6
+        assert np.max(np.abs(err[:, 3:5])) < 1e-6
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "bug (working tree: quadrature.py iterations 2 -> 1): at Section V's 0.3 m/s the single "
+    "Gauss-Newton step per sample lags by ~8.6 um in x and ~137 urad in psi on noise-free "
+    "readings (2 iterations: 13 nm), comparable to the paper's 10 um resolution"))
+def test_quadrature_decoder_keeps_up_at_the_maximum_velocity() -> None:
+    rig = NOMINAL
+    start = np.array([0.01, 0.02, 0.0, 0.0, 0.0, 0.05])
+    # Section V, Fig. 7: maximum velocity 0.3 m/s, i.e. 300 um per 1 ms sample
+    path = _x_sweep(start, 0.3 * 0.2, 201)
+    err = _track(QuadratureDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    assert np.max(np.abs(err[:, 0])) < 1e-6  # well under Section V's 10 um resolution
+    assert np.max(np.abs(err[:, 5])) < 10e-6
+
+
+def test_paper_decoder_is_exact_without_harmonics_in_quadrature_geometry() -> None:
+    rig = NOMINAL.with_(harmonics=(1,), sensor_points_m=QUADRATURE_POINTS)
+    start = np.array([0.01, -0.02, 0.0, 0.0, 0.0, 0.0])
+    path = _x_sweep(start, PITCH_M, 300)
+    path[:, 1] += np.linspace(0.0, 0.5 * PITCH_M, 300)
+    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    assert np.max(np.abs(err[:, :2])) < 1e-9
+    assert np.max(np.abs(err[:, 5])) < 1e-9
+    # a slowly wandering psi (1e-5 rad per sample) only adds a tracking lag of nanometres
+    rng = np.random.default_rng(6)
+    path[:, 5] += np.cumsum(rng.normal(size=300)) * 1e-5
+    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    assert np.max(np.abs(err[:, :2])) < 0.1e-6
+    assert np.max(np.abs(err[:, 5])) < 1e-6
+
+
+@pytest.mark.parametrize("psi", [0.05, 0.1, 0.15, -0.1, -0.15])
+def test_paper_psi_has_the_small_angle_bias_of_eq_8(psi: float) -> None:
+    """Eq. 8 reads psi = atan((dA - dB)/AB), but for a rigid platen dA - dB = AB sin(psi),
+    so even on a harmonic-free field the decoded psi is atan(sin psi): 0.5 mrad short at
+    0.1 rad, 2 mrad at the 9.3 deg end of travel (Section V, 18.6 deg range). This documents
+    that the paper's formula, faithfully implemented, is only first-order exact."""
+    rig = NOMINAL.with_(harmonics=(1,))
+    hall, laser = _models(rig)
+    pose = np.array([0.01, -0.02, 0.0, 0.0, 0.0, psi])
+    dec = PaperDecoder(nominal_from_simulator(rig), start_pose=pose)
+    for _ in range(5):  # hold still: let the psi refinement settle
+        out = dec.decode(hall.volts(pose), laser.distances(pose))
+    bias = math.atan(math.sin(psi)) - psi  # eq. 8 applied to the exact rigid-body geometry
+    assert abs(bias) > 5e-5
+    assert 0.7 < (out.pose[5] - psi) / bias < 1.5
+
+
+def _pitch_rms(decoder_cls, rig: RigParams) -> np.ndarray:
+    start = np.zeros(6)
+    err = _track(decoder_cls(nominal_from_simulator(rig), start_pose=start), rig,
+                 _x_sweep(start, PITCH_M, 400))
+    return np.sqrt(np.mean(err ** 2, axis=0))
+
+
+def test_harmonics_give_the_paper_decoder_large_cyclic_error_not_the_quadrature_one() -> None:
+    """The "better decoder" claim (DESIGN.md 5 and 7): with the matrix's 5th and 9th harmonics
+    the harmonic-blind paper decoder has hundreds of um of cyclic error over a pitch; the
+    quadrature decoder, which models them, stays below 1 um."""
+    rig = NOMINAL
+    paper = _pitch_rms(PaperDecoder, rig)
+    quad = _pitch_rms(QuadratureDecoder, rig)
+    assert paper[0] > 100e-6  # DESIGN.md 5: "hundreds of um of cyclic error" (naive decoder)
+    assert quad[0] < 1e-6 and quad[1] < 1e-6  # DESIGN.md 7: go past the paper
+    # and the harmonics are the cause: the same rig without them leaves the paper's exact
+    no_h = _pitch_rms(PaperDecoder, rig.with_(harmonics=(1,)))
+    assert no_h[0] < 1e-9 and no_h[1] < 1e-9
+
+
+@pytest.mark.parametrize("decoder_cls", [
+    QuadratureDecoder,
+    pytest.param(PaperDecoder, marks=pytest.mark.xfail(strict=True, reason=(
+        "bug: PaperDecoder loses track on a noise-free slow 3-pitch x move on the default rig"
+        " (harmonics 1, 5, 9): from x = -30 mm its psi runs away to ~0.6 rad and x errs by"
+        " ~17 mm at the end, although decoding each pose afresh from the truth errs by at most"
+        " 0.8 mm / 17 mrad; the psi fed back through eq. 8 and the turn-back is unstable"))),
+])
+def test_multi_pitch_tracking_counts_three_pitches(decoder_cls) -> None:
+    rig = NOMINAL
+    start = np.array([-0.06, 0.004, 0.0, 0.0, 0.0, 0.0])
+    dec = decoder_cls(nominal_from_simulator(rig), start_pose=start)
+    hall, laser = _models(rig)
+    first = dec.decode(hall.volts(start), laser.distances(start))
+    path = _x_sweep(start, 3 * PITCH_M, 1200)  # ~130 um per sample: a slow move
+    for pose in path:
+        out = dec.decode(hall.volts(pose), laser.distances(pose))
+    assert out.pitch_x - first.pitch_x == 3  # Section III: counting over multiple pitches
+    assert out.pitch_y == first.pitch_y
+    # the decoded position is within its cyclic error of the truth (DESIGN.md 5: hundreds of
+    # um for a harmonic-blind decoder; 2 mm is generous), and psi did not run away
+    assert abs(out.pose[0] - path[-1][0]) < 2e-3
+    assert abs(out.pose[5]) < 0.05
+
+
+def test_lasers_decode_inverts_sensor_gaps() -> None:
+    rng = np.random.default_rng(8)
+    pts = np.array(NOMINAL.laser.points_m)
+    for _ in range(20):
+        zthph = rng.uniform(-1, 1, 3) * np.array([3e-4, 1e-3, 1e-3])
+        psi = rng.uniform(-0.16, 0.16)
+        gaps = sensor_gaps(zthph, pts, 2.3e-3, psi)
+        np.testing.assert_allclose(decode_lasers(gaps, pts, 2.3e-3, psi), zthph, atol=1e-15)
+        # and against the stage's own laser model (a separate implementation)
+        pose = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), *zthph, psi])
+        d = LaserModel(NOMINAL).distances(pose)
+        np.testing.assert_allclose(decode_lasers(d, pts, NOMINAL.z0_m, psi), zthph, atol=1e-15)
+
+
+def test_section_angle_recovers_the_electrical_angle() -> None:
+    # eqs. 6-7 with alpha = 1, beta = 0: the angle from the sensitive-interval sensor
+    for a in np.linspace(-math.pi + 1e-6, math.pi, 97):
+        ang, section = section_angle(math.sin(a), math.cos(a), (1.0,) * 8, (0.0,) * 8)
+        assert math.remainder(ang - a, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+        assert section == int((a % (2 * math.pi)) // (math.pi / 4))  # 8 sections per pitch
+
+
+@pytest.mark.parametrize("decoder_cls", [QuadratureDecoder, PaperDecoder])
+@pytest.mark.parametrize("hall_v, laser_m", [
+    (np.array([0.01] * 5 + [np.nan]), np.full(3, 2.3e-3)),
+    (np.full(6, 0.01), np.array([2.3e-3, np.inf, 2.3e-3])),
+    (np.full(5, 0.01), np.full(3, 2.3e-3)),
+    (np.full(6, 0.01), np.full(2, 2.3e-3)),
+])
+def test_bad_readings_raise(decoder_cls, hall_v, laser_m) -> None:
+    dec = decoder_cls(nominal_from_simulator(NOMINAL))
+    before = dec.pose.copy()
+    with pytest.raises(ValueError):
+        dec.decode(hall_v, laser_m)
+    np.testing.assert_array_equal(dec.pose, before)  # a refused reading leaves the state
+
+
+@pytest.mark.parametrize("changes", [
+    {"omega": (1.0,) * 5},
+    {"omega": (1.0,) * 5 + (0.0,)},
+    {"omega": (1.0,) * 5 + (math.nan,)},
+    {"offset_v": (0.0,) * 7},
+    {"phase_rad": (0.0,) * 3},
+    {"sensor_points_m": ((0.0, 0.0),) * 2},
+    {"laser_points_m": ()},
+    {"alpha": (1.0,) * 7},
+    {"beta": (0.0,) * 9},
+    {"harmonic_ratio": (0.1,)},
+    {"gamma1": 12.325},  # Table I value in the wrong unit (1/dm)
+    {"gamma1": math.nan},
+])
+def test_decoder_params_check_refuses_malformed_records(changes) -> None:
+    good = nominal_from_simulator(NOMINAL)
+    good.check()
+    bad = good.with_(**changes)
+    with pytest.raises(ValueError):
+        bad.check()
+    with pytest.raises(ValueError):
+        QuadratureDecoder(bad)
+
+
+def test_nominal_record_matches_the_rig() -> None:
+    p: DecoderParams = nominal_from_simulator(NOMINAL)
+    assert p.gamma1 == pytest.approx(123.25, abs=0.01)  # Table I
+    assert p.offset_v == NOMINAL.hall.offsets_v
+    # omega_j (eq. 2) scales the channel's fundamental to 1: check at a peak of A_x
+    hall = HallModel(NOMINAL.with_(harmonics=(1,)))
+    ax = NOMINAL.sensor_points_m[0][0]
+    pose = np.array([PITCH_M / 4 - ax, 0.0, 0.0, 0.0, 0.0, 0.0])  # A_x at theta = pi/2
+    v = hall.volts(pose)
+    assert p.omega[0] * (v[0] - p.offset_v[0]) == pytest.approx(1.0, rel=1e-12)
