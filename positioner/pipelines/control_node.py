@@ -18,6 +18,7 @@ from positioner.sensing.params import DecoderParams
 from positioner.stage.params import RigParams
 
 from . import events
+from .schedule import Slot
 
 Out = list[tuple[ch.Channel, bytes]]
 
@@ -39,6 +40,18 @@ class ControllerLogic:
         self.faults = 0
         self.commands = 0
         self.last_stamp_ns = 0
+
+    @classmethod
+    def for_slot(cls, model: RigParams, calibration: DecoderParams, slot: Slot,
+                 config: ControllerConfig) -> "ControllerLogic":
+        """The controller of one experiment of the schedule; its trajectory's time is the
+        source clock less the experiment's first stamp."""
+        return cls(model, calibration, _Shifted(slot.experiment.trajectory(), slot.t0_ns),
+                   config, np.asarray(slot.experiment.start))
+
+    def on_sensor(self, key: str, payload: bytes) -> Out:
+        """A message of ``sensors/*``: route by the key's last chunk."""
+        return self.on_hall(payload) if key.endswith("/hall") else self.on_laser(payload)
 
     def on_hall(self, payload: bytes) -> Out:
         return self._on("hall", self._hall, payload)
@@ -92,3 +105,14 @@ class ControllerLogic:
             (ch.WRENCH, self._wrench(stamp, seq, out.wrench)),
             (ch.CURRENTS, self._currents(stamp, seq, out.currents)),
         ]
+
+
+class _Shifted:
+    """A trajectory whose time starts at an experiment's first stamp on the source clock."""
+
+    def __init__(self, traj: Trajectory, t0_ns: int) -> None:
+        self.traj = traj
+        self.t0 = t0_ns * 1e-9
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.traj.at(t - self.t0)

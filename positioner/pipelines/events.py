@@ -12,6 +12,7 @@ SAFE_STATE = "safe_state"
 FAULT = "fault"
 SENSOR_TIMEOUT = "sensor_timeout"
 NODE_LOST = "node_lost"
+RUN_END = "run_end"
 
 
 def event(stamp_ns: int, node: str, type_: str, detail: Any = None) -> bytes:

@@ -32,11 +32,10 @@ from positioner.stage.params import NOMINAL, RigParams
 from . import events
 from .bus import MemoryBus, MemoryHub
 from .control_node import ControllerLogic
-from .experiments import Experiment, Suite, load_experiment
+from .experiments import Experiment
+from .schedule import Schedule, load_run
 from .logger import LoggerLogic
 from .source import SimSource, SourceConfig
-
-GAP_NS = 100_000_000  # source-clock pause between two experiments of a suite
 
 
 @dataclass(frozen=True)
@@ -51,26 +50,13 @@ class RunSpec:
     mode: str = "in-process"
 
     def experiments(self) -> tuple[str, list[Experiment]]:
-        loaded = load_experiment(self.target, duration_s=self.duration_s) \
-            if self.duration_s is None or not _is_suite(self.target) else None
-        if loaded is None:
-            raise ValueError(f"--duration applies to one experiment, not the suite {self.target!r}")
-        if isinstance(loaded, Suite):
-            return loaded.name, loaded.load()
-        return loaded.name, [loaded]
+        return load_run(self.target, self.duration_s)
 
     def output_path(self, name: str, runs_dir: Path = Path("runs")) -> Path:
         if self.out is not None:
             return Path(self.out)
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
         return runs_dir / f"{name}-{stamp}.mcap"
-
-
-def _is_suite(target: str) -> bool:
-    try:
-        return isinstance(load_experiment(target), Suite)
-    except ValueError:
-        return False
 
 
 @dataclass
@@ -81,7 +67,6 @@ class RunResult:
     sim_s: float
     wall_s: float
     stats: dict[str, Any] = field(default_factory=dict)
-    events: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def speed(self) -> float:
@@ -104,12 +89,6 @@ def run_metadata(spec: RunSpec, name: str, exps: list[Experiment], calibration: 
     }
 
 
-def experiment_detail(e: Experiment, index: int) -> dict[str, Any]:
-    return {"name": e.name, "index": index, "duration_s": e.duration_s,
-            "figures": list(e.figures), "paper_ref": e.paper_ref, "description": e.description,
-            "start": list(e.start)}
-
-
 def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
                    calibration: DecoderParams | None = None,
                    progress: Callable[[float, float], None] | None = None) -> RunResult:
@@ -125,7 +104,7 @@ def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
     logger = LoggerLogic(path, start_ns, meta)
     log_bus, src_bus, ctl_bus = (MemoryBus(spec.rig, hub) for _ in range(3))
     everything = log_bus.subscribe("**", capacity=1 << 16)
-    to_ctl = [ctl_bus.subscribe(ch.HALL), ctl_bus.subscribe(ch.LASER)]
+    to_ctl = ctl_bus.subscribe("sensors/*")
     to_src = src_bus.subscribe(ch.CURRENTS)
     pubs: dict[str, Any] = {}
 
@@ -141,35 +120,23 @@ def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
         for m in everything.drain():
             logger.on_message(m.key, m.payload)
 
-    total = sum(e.duration_s for e in exps)
-    done = 0.0
+    schedule = Schedule(exps, int(round(rig_params.sample_period_s * 1e9)))
+    total = schedule.simulated_s
     wall0 = time.perf_counter()
     source = SimSource(rig_params, SourceConfig(seed=spec.seed, truth=spec.truth),
                        np.asarray(exps[0].start))
     put(src_bus, [(ch.CALIBRATION, encode_json(to_record(calibration, spec.rig)
                                                 | {"stamp_ns": 0}))])
-    all_events: list[dict[str, Any]] = []
+    done = 0.0
     try:
-        for i, exp in enumerate(exps):
-            if i:
-                source.sim.t_ns += GAP_NS
-                source.sim.q = np.asarray(exp.start, dtype=float).copy()
-                source.sim.dq = np.zeros(6)
-                source.sim.safe_state()
-            t0 = source.sim.t_ns
-            traj = exp.trajectory()
-            ctl = ControllerLogic(rig_params, calibration, _shifted(traj, t0),
-                                  ControllerConfig(decoder=spec.decoder), np.asarray(exp.start))
-            detail = experiment_detail(exp, i)
-            put(src_bus, [(ch.EVENTS, events.event(t0, "launcher", events.EXPERIMENT_START,
-                                                   detail))])
-            n = int(round(exp.duration_s / rig_params.sample_period_s))
-            for k in range(n):
+        for slot in schedule.slots:
+            put(src_bus, source.begin(slot))
+            ctl = ControllerLogic.for_slot(rig_params, calibration, slot,
+                                           ControllerConfig(decoder=spec.decoder))
+            for k in range(slot.samples):
                 put(src_bus, source.sample())
-                for m in to_ctl[0].drain():
-                    put(ctl_bus, ctl.on_hall(m.payload))
-                for m in to_ctl[1].drain():
-                    put(ctl_bus, ctl.on_laser(m.payload))
+                for m in to_ctl.drain():
+                    put(ctl_bus, ctl.on_sensor(m.key, m.payload))
                 for m in to_src.drain():
                     put(src_bus, source.command(m.payload))
                 put(src_bus, source.advance())
@@ -177,25 +144,14 @@ def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
                     drain_logger()
                     if progress is not None:
                         progress(done + (k + 1) * 1e-3, total)
-            put(src_bus, [(ch.EVENTS, events.event(source.sim.t_ns, "launcher",
-                                                   events.EXPERIMENT_END, detail))])
+            put(src_bus, source.end(slot))
             drain_logger()
-            done += exp.duration_s
+            done += slot.experiment.duration_s
+        put(src_bus, source.finish())
     finally:
         drain_logger()
         stats = logger.close()
         for b in (log_bus, src_bus, ctl_bus):
             b.close()
     wall = time.perf_counter() - wall0
-    return RunResult(path, name, [e.name for e in exps], total, wall, stats, all_events)
-
-
-class _shifted:
-    """A trajectory whose time starts at the experiment's t0 on the source clock."""
-
-    def __init__(self, traj: Any, t0_ns: int) -> None:
-        self.traj = traj
-        self.t0 = t0_ns * 1e-9
-
-    def at(self, t: float) -> Any:
-        return self.traj.at(t - self.t0)
+    return RunResult(path, name, [e.name for e in exps], total, wall, stats)

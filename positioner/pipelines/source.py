@@ -21,6 +21,7 @@ from positioner.stage.params import RigParams
 from positioner.stage.simulator import StageSimulator
 
 from . import events
+from .schedule import Slot
 
 Out = list[tuple[ch.Channel, bytes]]
 
@@ -79,6 +80,34 @@ class SimSource:
         self._currents = codec("PhaseCurrents")
         self._status_seq = 0
 
+    def begin(self, slot: Slot) -> Out:
+        """Start an experiment of the schedule: re-home the simulated stage to its start
+        pose at the slot's first stamp (the rig would drive there; the simulation places
+        it) and announce it."""
+        sim = self.sim
+        if slot.index:
+            sim.safe_state()
+            sim.t_ns = slot.t0_ns
+            sim.q = np.asarray(slot.experiment.start, dtype=float).copy()
+            sim.dq = np.zeros(6)
+            self.last_command_ns = None
+        return [(ch.EVENTS, events.event(slot.t0_ns, self.name, events.EXPERIMENT_START,
+                                         experiment_detail(slot)))]
+
+    def end(self, slot: Slot) -> Out:
+        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.EXPERIMENT_END,
+                                         experiment_detail(slot)))]
+
+    def finish(self) -> Out:
+        """The last message of a run: loop timing over the whole run."""
+        lat = np.array(self.timing.all or [0], dtype=np.int64)
+        detail = {"samples": self.timing.samples, "misses": self.timing.misses,
+                  "latency_p50_ns": int(np.percentile(lat, 50)),
+                  "latency_p99_ns": int(np.percentile(lat, 99)),
+                  "latency_p999_ns": int(np.percentile(lat, 99.9)),
+                  "latency_max_ns": int(lat.max())}
+        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.RUN_END, detail))]
+
     def sample(self) -> Out:
         self.k += 1
         self.t_k = self.sim.t_ns
@@ -92,6 +121,11 @@ class SimSource:
             out.append((ch.TRUTH, self._truth(self.t_k, self.k, p[0], p[1], p[2], p[3], p[4],
                                               p[5], s.twist)))
         return out
+
+    @property
+    def answered(self) -> bool:
+        """Whether the current sample has its command."""
+        return self._answered
 
     def command(self, payload: bytes, latency_ns: int | None = None) -> Out:
         """A command/currents payload. ``latency_ns``: measured sample-to-command time
@@ -136,3 +170,10 @@ class SimSource:
                                             self.timing.misses, p50, p99, pmax)))
             self._status_seq += 1
         return out
+
+
+def experiment_detail(slot: Slot) -> dict[str, object]:
+    e = slot.experiment
+    return {"name": e.name, "index": slot.index, "duration_s": e.duration_s,
+            "figures": list(e.figures), "paper_ref": e.paper_ref, "description": e.description,
+            "start": list(e.start), "t0_ns": slot.t0_ns, "samples": slot.samples}

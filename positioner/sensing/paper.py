@@ -12,12 +12,12 @@ into eight sections. In section k the angle is alpha_k * (primary) + beta_k * (s
 (eqs. 6-7 summed from the section's entry, so noise does not accumulate at switches), then
 unwrapped against the last angle to count whole pitches.
 
-Rotation (eq. 8): psi = atan((y_B - y_A) / AB), with y_B from sensor B's y channel alone (A
-and B sit at the same platen y, so B has no quadrature partner): its angle is the arcsin
-branch nearest A's y angle plus the expected offset. Where B's y channel is near its peak
-that triangulation loses its sensitivity, so the same triangle is also read along x, from
-C's x channel against A's (lever AC), and the two are combined with weights by their
-sensitivity, as eqs. 6-7 combine the sensors of a pair.
+Rotation (eq. 8): psi = atan((y_B - y_A) / AB). A and B sit at the same platen y, so B's y
+channel has no quadrature partner; y_B - y_A is read from the arcsin of B's and of A's own
+y channels, which carry the same harmonic error at the same angle, so it cancels. Where
+those channels are near their peak the triangle loses its sensitivity, so it is also read
+along x, from C's x channel against A's (lever AC), and the two are combined with weights
+by their sensitivity, as eqs. 6-7 combine the sensors of a pair.
 
 The decoder knows nothing of field harmonics: that is the paper's method, and the source of
 its cyclic error.
@@ -34,6 +34,7 @@ from .params import DecoderParams
 
 # (first sensor, second sensor, axis) of the two quadrature pairs: x at A, y at A
 _PAIRS = ((0, 1, 0), (0, 2, 1))
+_PSI_PRIOR = 0.005  # weight of the last psi, as a fraction of a fully sensitive triangle
 
 
 def _clip(v: float) -> float:
@@ -115,20 +116,27 @@ class PaperDecoder:
             angles.append(self.angles[i] + wrap(a - self.angles[i]))  # multi-pitch tracking
             sections.append(k)
         (ax, ay), (bx, by), (cx, cy) = pts
-        # eq. 8 along y: B's y angle, the arcsin branch nearest its expected place
-        exp_b = angles[1] + self.g * ((s * (bx - ax) + c * (by - ay)))
-        ang_b = _nearest_branch(float(world[1][1]), exp_b)
-        # the same triangle along x: C's x angle against A's
-        exp_c = angles[0] + self.g * ((c * (cx - ax) - s * (cy - ay)))
-        ang_c = _nearest_branch(float(world[0][2]), exp_c)
+        # eq. 8 along y: A and B sit at the same platen y, so their y channels read the same
+        # wave a lever AB apart. Both angles come from the same arcsin (each channel on its
+        # own), so the harmonic error both carry at the same electrical angle cancels in
+        # their difference; the difference is only as good as the channels' slope there.
+        ang_ay = _nearest_branch(float(world[1][0]), angles[1])
+        ang_b = _nearest_branch(float(world[1][1]), ang_ay + self.g * (s * (bx - ax)
+                                                                      + c * (by - ay)))
+        psi_ab = math.atan(((ang_b - ang_ay) / self.g - (by - ay)) / self.ab)  # eq. 8
+        # the same triangle read along x: C's x channel against A's, lever AC
+        ang_ax = _nearest_branch(float(world[0][0]), angles[0])
+        ang_c = _nearest_branch(float(world[0][2]), ang_ax + self.g * (c * (cx - ax)
+                                                                      - s * (cy - ay)))
+        psi_ac = math.atan(-((ang_c - ang_ax) / self.g - (cx - ax)) / self.ac)
+        # weights by sensitivity (cos^2 of the angle, lever^2): the alpha/beta of eqs. 6-7
+        # for rotation; near both waves' peaks neither triangle sees psi, and the last psi
+        # (weight _PSI_PRIOR) carries it through
+        w_ab = (self.ab * math.cos(ang_ay)) ** 2
+        w_ac = (self.ac * math.cos(ang_ax)) ** 2
+        w_0 = _PSI_PRIOR * (self.ab ** 2 + self.ac ** 2)
+        psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * psi) / (w_ab + w_ac + w_0)
         angles += [ang_b, ang_c]
-        dy_ab = (ang_b - angles[1]) / self.g - (by - ay)  # y_B - y_A beyond the fixed offset
-        psi_ab = math.atan(dy_ab / self.ab)  # eq. 8
-        dx_ac = (ang_c - angles[0]) / self.g - (cx - ax)
-        psi_ac = math.atan(-dx_ac / self.ac)
-        w_ab = (self.ab * math.cos(ang_b)) ** 2
-        w_ac = (self.ac * math.cos(ang_c)) ** 2
-        psi_new = (w_ab * psi_ab + w_ac * psi_ac) / (w_ab + w_ac + 1e-30)
         ox, oy, _, _ = self._origins()
         xa, ya = angles[0] / self.g + ox, angles[1] / self.g + oy
         c, s = math.cos(psi_new), math.sin(psi_new)

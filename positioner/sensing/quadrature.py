@@ -5,9 +5,8 @@ one fits the platen's (x, y, psi) to all six normalised channels at once, throug
 field model the simulator uses (fundamental plus the 5th and 9th harmonics, each channel's
 phase error) with the ratios from the calibration record. It is an atan2 decoder in spirit:
 acquisition takes the angle of each quadrature pair by atan2, tracking unwraps it by
-starting each Gauss-Newton solve from the last pose (one step per sample suffices: at the
-0.3 m/s of Section V the platen moves 0.04 rad electrical per sample, and the step's error
-is of the order of its square), and the harmonic terms remove the cyclic error. Using every channel averages the electronics noise of three sensors per axis.
+starting each Gauss-Newton solve from the last pose moved on by the last velocity (one step
+per sample then suffices, even at the 0.3 m/s of Section V), and the harmonic terms remove the cyclic error. Using every channel averages the electronics noise of three sensors per axis.
 """
 
 from __future__ import annotations
@@ -42,6 +41,8 @@ class QuadratureDecoder:
 
     def reset(self, pose: np.ndarray) -> None:
         self.pose = np.array(pose, dtype=float)
+        self._last = np.array([self.pose[0], self.pose[1], self.pose[5]])
+        self._velocity = np.zeros(3)  # per sample, for the next solve's starting point
 
     def model(self, u: np.ndarray, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted normalised channels (6,) and their Jacobian (6, 3) w.r.t. (x, y, psi).
@@ -80,7 +81,9 @@ class QuadratureDecoder:
         check_readings(hall_v, laser_m)
         zthph = self.norm.vertical(laser_m, float(self.pose[5]))
         n, gaps = self.norm.normalise(hall_v, zthph, float(self.pose[5]))
-        u = np.array([self.pose[0], self.pose[1], self.pose[5]])
+        # start from where the platen will be if it keeps its velocity: one Gauss-Newton step
+        # from there is as good as two from the last pose, even at 0.3 m/s
+        u = self._last + self._velocity
         resid = 0.0
         for _ in range(self.iterations):
             pred, jac = self.model(u, gaps)
@@ -88,6 +91,8 @@ class QuadratureDecoder:
             resid = float(np.sqrt(np.mean(r * r)))  # before this update: a tracking diagnostic
             u = u + solve3(jac.T @ jac, jac.T @ r)
         self.pose = np.array([u[0], u[1], zthph[0], zthph[1], zthph[2], u[2]])
+        self._velocity = u - self._last
+        self._last = u
         ox, oy = self.origin
         two_pi = 2.0 * math.pi
         ang_x, ang_y = self.g * (u[0] - ox), self.g * (u[1] - oy)

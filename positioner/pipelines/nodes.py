@@ -1,0 +1,340 @@
+"""The node processes: thin shells that move bytes between the bus and the node logic.
+
+Each shell declares its liveliness token ``positioner/<rig>/nodes/<name>``, stops on SIGTERM
+or SIGINT, and exits by itself when the launcher's token disappears (the launcher went
+away) or its parent process changes. The logic it runs lives in ``source``,
+``control_node`` and ``logger`` and is tested without a bus.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from positioner.calibration.record import from_record, load_record, nominal_record_params, \
+    to_record
+from positioner.control.controller import ControllerConfig
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import decode_json, encode_json
+from positioner.stage.params import NOMINAL
+
+from . import events
+from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
+from .control_node import ControllerLogic
+from .logger import LoggerLogic
+from .schedule import Schedule, load_run
+from .source import SimSource, SourceConfig
+
+Out = list[tuple[ch.Channel, bytes]]
+MODES = ("lockstep", "realtime")
+
+
+class Stop:
+    """Set by SIGTERM/SIGINT; the loops look at it between samples."""
+
+    def __init__(self) -> None:
+        self.flag = False
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._set)
+
+    def _set(self, signum: int, frame: Any) -> None:
+        self.flag = True
+
+
+class Outbox:
+    """One publisher per channel, declared on first use."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+        self.pubs: dict[str, Any] = {}
+
+    def put(self, out: Out) -> None:
+        for channel, payload in out:
+            p = self.pubs.get(channel.suffix)
+            if p is None:
+                p = self.pubs[channel.suffix] = self.bus.publisher(channel)
+            p.put(payload)
+
+
+class Supervision:
+    """Notices that the launcher went away (its token left, or this process was orphaned)."""
+
+    def __init__(self, bus: Bus, parent: str | None) -> None:
+        self.parent = parent
+        self.ppid = os.getppid()
+        self.watch = bus.watch_nodes() if parent else None
+        self.seen_parent = False
+        self.next_check = 0.0
+
+    def lost(self) -> bool:
+        now = time.monotonic()
+        if now < self.next_check:
+            return False
+        self.next_check = now + 0.1
+        if os.getppid() != self.ppid:
+            return True
+        if self.watch is None:
+            return False
+        for m in self.watch.drain():
+            if m.key.rsplit("/", 1)[-1] == self.parent:
+                if m.encoding == LIVELINESS_PUT:
+                    self.seen_parent = True
+                elif m.encoding == LIVELINESS_DELETE:
+                    return True
+        return False
+
+
+def wait_for_nodes(bus: Bus, names: Iterable[str], timeout_s: float) -> None:
+    want = set(names)
+    if not want:
+        return
+    watch = bus.watch_nodes()
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while not want <= seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise BusError(f"nodes {', '.join(sorted(want - seen))} did not come up "
+                               f"within {timeout_s:g} s")
+            m = watch.recv(timeout=min(left, 0.1))
+            if m is not None and m.encoding == LIVELINESS_PUT:
+                seen.add(m.key.rsplit("/", 1)[-1])
+    finally:
+        watch.close()
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    target: str = "paper"
+    duration_s: float | None = None
+    seed: int = 0
+    truth: bool = True
+    mode: str = "lockstep"
+    watchdog_ms: float = 20.0
+    lockstep_timeout_ms: float = 50.0
+    wait_for: tuple[str, ...] = ()
+    parent: str | None = None
+
+
+def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
+    """The source node's loop. Returns the loop-timing summary."""
+    if opt.mode not in MODES:
+        raise ValueError(f"--mode {opt.mode!r}: choose lockstep or realtime")
+    stop = Stop()
+    _, exps = load_run(opt.target, opt.duration_s)
+    rig = NOMINAL
+    period = int(round(rig.sample_period_s * 1e9))
+    schedule = Schedule(exps, period)
+    src = SimSource(rig, SourceConfig(seed=opt.seed, truth=opt.truth,
+                                      watchdog_ns=int(opt.watchdog_ms * 1e6)),
+                    np.asarray(exps[0].start))
+    box = Outbox(bus)
+    cmds = bus.subscribe(ch.CURRENTS, capacity=256)
+    token = bus.token("source")
+    sup = Supervision(bus, opt.parent)
+    wait_for_nodes(bus, opt.wait_for, 30.0)
+    realtime = opt.mode == "realtime"
+    wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
+    wall0 = time.monotonic_ns()
+    try:
+        for slot in schedule.slots:
+            box.put(src.begin(slot))
+            for _ in range(slot.samples):
+                if stop.flag or sup.lost():
+                    raise KeyboardInterrupt
+                if realtime:
+                    _sleep_until(wall0 + src.sim.t_ns)
+                t_pub = time.monotonic_ns()
+                box.put(src.sample())
+                deadline = t_pub + wait_ns
+                while not src.answered:
+                    left = deadline - time.monotonic_ns()
+                    if left <= 0:
+                        break
+                    m = cmds.recv(timeout=left * 1e-9)
+                    if m is None:
+                        break
+                    lat = time.monotonic_ns() - t_pub if realtime else None
+                    box.put(src.command(m.payload, lat))
+                box.put(src.advance())
+            box.put(src.end(slot))
+        fin = src.finish()
+        box.put(fin)
+        return decode_json(fin[0][1])["detail"]
+    except KeyboardInterrupt:
+        box.put([(ch.EVENTS, events.event(src.sim.t_ns, "source", "stopped", {}))])
+        return {}
+    finally:
+        token.close()
+
+
+def _sleep_until(t_ns: int) -> None:
+    """Sleep to a wall-clock tick; the last ~150 us are spun for a punctual sample."""
+    while True:
+        left = t_ns - time.monotonic_ns()
+        if left <= 0:
+            return
+        if left > 300_000:
+            time.sleep((left - 150_000) * 1e-9)
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    target: str = "paper"
+    duration_s: float | None = None
+    decoder: str = "quadrature"
+    calibration: Path | None = None
+    sensor_timeout_ms: float = 200.0
+    parent: str | None = None
+
+
+def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Any, str]:
+    if path is not None:
+        return load_record(path, rig), f"file {path}"
+    got = bus.query(ch.CALIBRATION, timeout=2.0)
+    if got is not None:
+        return from_record(decode_json(got), rig, where="calibration from the bus"), "bus"
+    return nominal_record_params(NOMINAL), "nominal (no calibrator answered)"
+
+
+def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
+    stop = Stop()
+    _, exps = load_run(opt.target, opt.duration_s)
+    rig = NOMINAL
+    schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
+    calibration, where = load_calibration(bus, bus.rig, opt.calibration)
+    config = ControllerConfig(decoder=opt.decoder)
+    box = Outbox(bus)
+    sensors = bus.subscribe("sensors/*", capacity=4096)
+    evs = bus.subscribe(ch.EVENTS, capacity=1024)
+    token = bus.token("controller")
+    sup = Supervision(bus, opt.parent)
+    box.put([(ch.EVENTS, events.event(0, "controller", "calibration_loaded",
+                                      {"from": where, "source": calibration.source}))])
+    logic: ControllerLogic | None = None
+    slot = None
+    last_rx = time.monotonic()
+    timed_out = False
+    n = 0
+    try:
+        while not stop.flag:
+            m = sensors.recv(timeout=0.05)
+            now = time.monotonic()
+            if m is not None:
+                stamp = int.from_bytes(m.payload[1:9], "little", signed=True)
+                s = schedule.slot_at(stamp)
+                if s is not slot:
+                    slot = s
+                    logic = ControllerLogic.for_slot(rig, calibration, s, config)
+                assert logic is not None
+                box.put(logic.on_sensor(m.key, m.payload))
+                last_rx = now
+                timed_out = False
+                n += 1
+                if n % 64:
+                    continue
+            elif logic is not None and not timed_out and \
+                    now - last_rx > opt.sensor_timeout_ms * 1e-3:
+                timed_out = True  # stop commanding: there is nothing to answer
+                box.put([(ch.EVENTS, events.event(logic.last_stamp_ns, "controller",
+                                                  events.SENSOR_TIMEOUT,
+                                                  {"after_ms": opt.sensor_timeout_ms}))])
+            if any(_is_event(e, events.RUN_END) for e in evs.drain()) or sup.lost():
+                break
+        return {"commands": logic.commands if logic else 0,
+                "faults": logic.faults if logic else 0}
+    finally:
+        token.close()
+
+
+def _is_event(m: Any, kind: str) -> bool:
+    try:
+        return decode_json(m.payload).get("type") == kind
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class LoggerOptions:
+    out: Path
+    epoch_ns: int = 0
+    metadata: dict[str, dict[str, str]] | None = None
+    flush_interval_s: float = 1.0
+    quiet_s: float = 0.3  # after run_end: close once nothing arrived for this long
+    parent: str | None = None
+
+
+def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
+    stop = Stop()
+    sub = bus.subscribe("**", capacity=1 << 16)
+    logic = LoggerLogic(opt.out, opt.epoch_ns or time.time_ns(), opt.metadata or {},
+                        opt.flush_interval_s)
+    token = bus.token("logger")
+    sup = Supervision(bus, opt.parent)
+    ended_at: float | None = None
+    try:
+        while True:
+            m = sub.recv(timeout=0.05)
+            now = time.monotonic()
+            if m is not None:
+                logic.on_message(m.key, m.payload)
+                if m.key.endswith("/events") and _is_event(m, events.RUN_END):
+                    ended_at = now
+                continue
+            logic.tick()
+            quiet_since = ended_at if ended_at is not None else None
+            if quiet_since is not None and now - quiet_since > opt.quiet_s:
+                break
+            if stop.flag or sup.lost():
+                for m in sub.drain():  # what already arrived still goes in
+                    logic.on_message(m.key, m.payload)
+                break
+    finally:
+        token.close()
+        stats = logic.close()
+    return stats
+
+
+@dataclass(frozen=True)
+class CalibratorOptions:
+    calibration: Path | None = None
+    parent: str | None = None
+
+
+def run_calibrator(bus: Bus, opt: CalibratorOptions) -> None:
+    """Serves the current calibration record (put on start and whenever a node joins, and
+    answered as a queryable). Fitting from recordings is the calibration issue's work."""
+    stop = Stop()
+    params = load_record(opt.calibration, bus.rig) if opt.calibration else \
+        nominal_record_params(NOMINAL)
+    record = encode_json(to_record(params, bus.rig) | {"stamp_ns": 0})
+    serving = bus.serve(ch.CALIBRATION, lambda: record)
+    pub = bus.publisher(ch.CALIBRATION)
+    watch = bus.watch_nodes()
+    token = bus.token("calibrator")
+    sup = Supervision(bus, opt.parent)
+    pub.put(record)
+    try:
+        while not stop.flag and not sup.lost():
+            m = watch.recv(timeout=0.1)
+            if m is not None and m.encoding == LIVELINESS_PUT and m.key.endswith("/logger"):
+                pub.put(record)  # so that every recording holds the record in use
+    finally:
+        token.close()
+        serving.close()
+
+
+def metadata_from_file(path: Path | None) -> dict[str, dict[str, str]]:
+    if path is None:
+        return {}
+    data = json.loads(Path(path).read_text())
+    return {str(k): {str(a): str(b) for a, b in v.items()} for k, v in data.items()}
