@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -27,4 +28,4 @@ def analyze(
     if as_json:
         print(json.dumps(table.to_json(), indent=2))
     else:
-        Console().print(table.render())
+        Console(width=None if sys.stdout.isatty() else 120).print(table.render())

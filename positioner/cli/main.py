@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from . import analyze as _analyze
+from . import node as _node
 from . import run as _run
 
 app = typer.Typer(
@@ -19,7 +20,12 @@ app = typer.Typer(
 app.command("run")(_run.run)
 app.command("experiments")(_run.experiments)
 app.command("analyze")(_analyze.analyze)
+app.command("node")(_node.node)
 
 
 def main() -> None:  # pragma: no cover - console entry point
     app()
+
+
+if __name__ == "__main__":  # python -m positioner.cli.main (how the launcher starts nodes)
+    main()

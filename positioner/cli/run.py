@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -12,8 +12,6 @@ from rich.table import Table
 
 from .errors import fail, user_errors
 
-if TYPE_CHECKING:
-    from positioner.pipelines.runner import RunResult
 
 DECODERS = ("paper", "quadrature")  # positioner.control.controller.DECODERS (checked in tests)
 
@@ -32,45 +30,101 @@ def run(
     duration: Annotated[float | None, typer.Option(
         "--duration", help="override the experiment's duration, s")] = None,
     rig: Annotated[str, typer.Option("--rig", help="rig name in the key space")] = "sim0",
-    truth: Annotated[bool, typer.Option(
-        "--truth/--no-truth", help="publish the simulator's truth/pose")] = True,
+    truth: Annotated[str, typer.Option(
+        "--truth", help="on|off: publish the simulator's truth/pose")] = "on",
+    mode: Annotated[str, typer.Option(
+        "--mode", help="lockstep (deterministic, faster than real time) or realtime")] =
+        "lockstep",
+    listen: Annotated[str | None, typer.Option(
+        "--listen", help="endpoint of the router this run starts (default: a free loopback "
+                         "port)")] = None,
+    connect: Annotated[str | None, typer.Option(
+        "--connect", help="use the router at this endpoint instead of starting one")] = None,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="calibration record (TOML) for the decoder")] = None,
+    watchdog_ms: Annotated[float, typer.Option(
+        "--watchdog-ms", help="source: no command for this long -> safe state")] = 20.0,
 ) -> None:
-    """Run the pipeline on the simulated stage, record the run to MCAP, print the summary."""
+    """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
+
+    Every node runs as its own process over Zenoh unless --in-process is given."""
     from positioner.pipelines.runner import RunSpec, run_in_process
 
     console = Console(stderr=True)
     if decoder not in DECODERS:
         raise fail(f"--decoder {decoder!r}: choose one of {', '.join(DECODERS)}")
-    if not in_process:
-        raise fail("only --in-process runs exist yet; the Zenoh pipeline is issue 3")
+    if truth not in ("on", "off"):
+        raise fail(f"--truth {truth!r}: choose on or off")
+    if mode not in ("lockstep", "realtime"):
+        raise fail(f"--mode {mode!r}: choose lockstep or realtime")
+    if in_process and (listen or connect or mode != "lockstep"):
+        raise fail("--in-process runs in lockstep without a router: drop --mode/--listen/"
+                   "--connect")
+    if listen and connect:
+        raise fail("give --listen (start a router) or --connect (use one), not both")
     with user_errors():
         spec = RunSpec(experiment, seed=seed, decoder=decoder, duration_s=duration, rig=rig,
-                       out=out, truth=truth, mode="in-process")
-        spec.experiments()  # validate before anything is written
+                       out=out, truth=truth == "on",
+                       mode="in-process" if in_process else mode)
+        spec.experiments()  # validate before anything starts or is written
         if out is not None and out.suffix != ".mcap":
             raise ValueError(f"--out {out}: the recording must be a .mcap file")
+        if calibration is not None:
+            from positioner.calibration.record import load_record
+            load_record(calibration, rig)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.completed:.1f}/{task.total:.1f} s simulated"),
                   TimeRemainingColumn(), console=console, transient=True) as bar:
-        task = bar.add_task(f"{experiment} ({decoder})", total=1.0)
+        task = bar.add_task(f"{experiment} ({decoder}, {spec.mode})", total=1.0)
 
         def progress(done: float, total: float) -> None:
             bar.update(task, completed=done, total=total)
 
-        with user_errors():
-            result = run_in_process(spec, progress=progress)
-    report(result, console)
+        if in_process:
+            with user_errors():
+                from positioner.calibration.record import load_record
+                cal = load_record(calibration, rig) if calibration else None
+                result = run_in_process(spec, progress=progress, calibration=cal)
+            console.print(f"recorded {result.path} ({result.sim_s:.1f} s simulated in "
+                          f"{result.wall_s:.1f} s: {result.speed:.1f}x real time)")
+            path, stats = result.path, result.stats
+        else:
+            from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
+            with user_errors(LaunchError):
+                res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
+                                           calibration=calibration, watchdog_ms=watchdog_ms),
+                             progress=progress)
+            path, stats = res.path, {}
+            if not res.ok:
+                bar.stop()
+                for p in res.problems:
+                    console.print(f"positioner: error: {p}")
+                if path.exists():
+                    console.print(f"partial recording: {path}")
+                raise typer.Exit(1)
+            console.print(f"recorded {path} ({res.sim_s:.1f} s simulated in {res.wall_s:.1f} s:"
+                          f" {res.speed:.1f}x real time, {mode} over Zenoh)")
+            if res.loop:
+                console.print(_loop_line(res.loop))
+    report(path, stats, console)
 
 
-def report(result: "RunResult", console: Console) -> None:
+def _loop_line(loop: dict[str, int]) -> str:
+    us = {k: loop.get(k, 0) / 1e3 for k in ("latency_p50_ns", "latency_p99_ns",
+                                             "latency_p999_ns", "latency_max_ns")}
+    return (f"loop: {loop.get('samples', 0)} samples, {loop.get('misses', 0)} deadline misses; "
+            f"sample-to-command latency p50 {us['latency_p50_ns']:.0f} us, "
+            f"p99 {us['latency_p99_ns']:.0f} us, p99.9 {us['latency_p999_ns']:.0f} us, "
+            f"max {us['latency_max_ns']:.0f} us")
+
+
+def report(path: Path, stats: dict[str, dict[str, int]], console: Console) -> None:
     from .summary import print_summary
 
-    console.print(f"recorded {result.path} ({result.sim_s:.1f} s simulated in "
-                  f"{result.wall_s:.1f} s: {result.speed:.1f}x real time)")
-    gaps = {t: s["gaps"] for t, s in result.stats.items() if s.get("gaps")}
+    gaps = {t: s["gaps"] for t, s in stats.items() if s.get("gaps")}
     if gaps:
         console.print(f"[yellow]seq gaps in the recording: {gaps}[/yellow]")
-    print_summary(result.path)
+    print_summary(path)
 
 
 def experiments() -> None:

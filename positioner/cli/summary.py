@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from rich.console import Console
@@ -11,7 +12,7 @@ from positioner.analysis.report import write_json
 
 
 def print_summary(path: Path, console: Console | None = None) -> Path:
-    console = console or Console()
+    console = console or Console(width=None if sys.stdout.isatty() else 120)
     table = paper_table(path)
     console.print(table.render())
     out = write_json(table, path)

@@ -1,0 +1,78 @@
+"""``positioner node NAME``: one node as its own process."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .errors import fail, user_errors
+
+NODES = ("source", "controller", "calibrator", "logger")
+
+
+def node(
+    name: Annotated[str, typer.Argument(help="source, controller, calibrator or logger")],
+    rig: Annotated[str, typer.Option("--rig", help="rig name in the key space")] = "sim0",
+    connect: Annotated[str, typer.Option(
+        "--connect", help="router endpoint, e.g. tcp/127.0.0.1:7447")] = "tcp/127.0.0.1:7447",
+    experiment: Annotated[str, typer.Option(
+        "--experiment", help="experiment or suite (source, controller)")] = "paper",
+    duration: Annotated[float | None, typer.Option("--duration", help="override, s")] = None,
+    seed: Annotated[int, typer.Option("--seed", help="noise seed (source)")] = 0,
+    truth: Annotated[str, typer.Option(
+        "--truth", help="on|off: publish truth/pose (source; a real rig cannot)")] = "on",
+    mode: Annotated[str, typer.Option(
+        "--mode", help="lockstep or realtime (source)")] = "lockstep",
+    watchdog_ms: Annotated[float, typer.Option(
+        "--watchdog-ms", help="no command for this long -> safe state (source)")] = 20.0,
+    wait_for: Annotated[str, typer.Option(
+        "--wait-for", help="comma-separated nodes the source waits for before sample 0")] = "",
+    decoder: Annotated[str, typer.Option(
+        "--decoder", help="paper or quadrature (controller)")] = "quadrature",
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", help="calibration record TOML (controller, calibrator)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="MCAP file (logger)")] = None,
+    epoch_ns: Annotated[int, typer.Option(
+        "--epoch-ns", help="wall time of the run's stamp 0 (logger)")] = 0,
+    metadata: Annotated[Path | None, typer.Option(
+        "--metadata", help="JSON file of run metadata records (logger)")] = None,
+    parent: Annotated[str | None, typer.Option(
+        "--parent", help="exit when this node's liveliness token goes away")] = None,
+) -> None:
+    """Run one node of the pipeline in this process."""
+    from positioner.pipelines import nodes as n
+    from positioner.pipelines.zenoh_bus import BusError, ZenohBus, tune_process
+
+    if name not in NODES:
+        raise fail(f"unknown node {name!r}; choose one of {', '.join(NODES)}")
+    if truth not in ("on", "off"):
+        raise fail(f"--truth {truth!r}: choose on or off")
+    tune_process()
+    with user_errors(BusError):
+        bus = ZenohBus(rig, connect=[connect])
+    try:
+        with user_errors(BusError):
+            if name == "source":
+                result = n.run_source(bus, n.SourceOptions(
+                    experiment, duration, seed, truth == "on", mode, watchdog_ms,
+                    wait_for=tuple(w for w in wait_for.split(",") if w), parent=parent))
+                print(json.dumps({"loop": result}), flush=True)
+            elif name == "controller":
+                result = n.run_controller(bus, n.ControllerOptions(
+                    experiment, duration, decoder, calibration, parent=parent))
+                print(json.dumps({"controller": result}), flush=True)
+            elif name == "logger":
+                if out is None:
+                    raise ValueError("the logger needs --out FILE.mcap")
+                stats = n.run_logger(bus, n.LoggerOptions(
+                    out, epoch_ns, n.metadata_from_file(metadata), parent=parent))
+                print(json.dumps({"logger": stats}), flush=True)
+            else:
+                n.run_calibrator(bus, n.CalibratorOptions(calibration, parent=parent))
+    finally:
+        bus.close()
+    sys.exit(0)

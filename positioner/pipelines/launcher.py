@@ -1,0 +1,273 @@
+"""The launcher: a Zenoh router in this process, every node its own OS process, one run.
+
+It starts the router (loopback unless ``--listen`` says otherwise) or connects to an
+existing one (``--connect``), spawns calibrator, logger, controller and source as fresh
+interpreters, waits until each has declared its liveliness token, lets the run go, and
+watches the processes. On success it waits for the logger to finalise the MCAP. On a node
+crash or Ctrl-C it stops every process it started (SIGTERM, then SIGKILL after a grace
+period) and reports what happened; the logger gets its SIGTERM last so it closes the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from positioner.calibration.record import load_record, nominal_record_params
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import decode_json
+from positioner.stage.params import NOMINAL
+
+from .bus import LIVELINESS_DELETE, LIVELINESS_PUT
+from .runner import RunSpec, run_metadata
+from .schedule import Schedule
+
+START_TIMEOUT_S = 30.0
+GRACE_S = 5.0
+
+
+class LaunchError(RuntimeError):
+    """A run could not be started or did not finish; the message is one line."""
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+    def last_line(self) -> str:
+        try:
+            lines = [ln for ln in self.log.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+
+@dataclass
+class LaunchResult:
+    path: Path
+    ok: bool
+    sim_s: float
+    wall_s: float
+    problems: list[str] = field(default_factory=list)
+    loop: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def speed(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    spec: RunSpec
+    mode: str = "lockstep"
+    listen: str | None = None
+    connect: str | None = None
+    calibration: Path | None = None
+    watchdog_ms: float = 20.0
+    pin: bool = True  # realtime: source, controller and router share CPU 0, logger CPU 1
+    log_dir: Path | None = None
+
+
+def _node_cmd(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
+    return [sys.executable, "-m", "positioner.cli.main", "node", name, "--connect", endpoint,
+            "--rig", rig, "--parent", "launcher", *extra]
+
+
+def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None = None,
+           on_event: Callable[[dict[str, Any]], None] | None = None) -> LaunchResult:
+    from .zenoh_bus import BusError, ZenohBus, free_port, start_router, tune_process
+
+    tune_process()
+    spec = opt.spec
+    name, exps = spec.experiments()
+    schedule = Schedule(exps, int(round(NOMINAL.sample_period_s * 1e9)))
+    calibration = load_record(opt.calibration, spec.rig) if opt.calibration else \
+        nominal_record_params(NOMINAL)
+    path = spec.output_path(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    router = None
+    if opt.connect:
+        endpoint = opt.connect
+    else:
+        endpoint = opt.listen or f"tcp/127.0.0.1:{free_port()}"
+        try:
+            router = start_router([endpoint])
+        except BusError as e:
+            raise LaunchError(str(e)) from None
+    if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {0})
+    procs: dict[str, NodeProcess] = {}
+    workdir = Path(tempfile.mkdtemp(prefix="positioner-run-"))
+    log_dir = opt.log_dir or workdir
+    start_ns = time.time_ns()
+    nodes = ["calibrator", "logger", "controller", "source"]
+    meta = run_metadata(spec, name, exps, calibration, nodes, start_ns)
+    meta["config"]["mode"] = opt.mode
+    meta_file = workdir / "metadata.json"
+    meta_file.write_text(json.dumps(meta))
+    common = ["--experiment", spec.target] + (
+        ["--duration", str(spec.duration_s)] if spec.duration_s is not None else [])
+    cal = ["--calibration", str(opt.calibration)] if opt.calibration else []
+    argv = {
+        "calibrator": cal,
+        "logger": ["--out", str(path), "--epoch-ns", str(start_ns), "--metadata", str(meta_file)],
+        "controller": common + ["--decoder", spec.decoder] + cal,
+        "source": common + ["--seed", str(spec.seed), "--truth", "on" if spec.truth else "off",
+                            "--mode", opt.mode, "--watchdog-ms", str(opt.watchdog_ms),
+                            "--wait-for", "calibrator,logger,controller"],
+    }
+    wall0 = time.monotonic()
+    problems: list[str] = []
+    loop: dict[str, Any] = {}
+    bus = None
+    try:
+        try:
+            bus = ZenohBus(spec.rig, connect=[endpoint])
+        except BusError as e:
+            raise LaunchError(str(e)) from None
+        watch = bus.watch_nodes()
+        evs = bus.subscribe(ch.EVENTS, capacity=4096, lossy=True)
+        token = bus.token("launcher")
+        for node in nodes:
+            log = log_dir / f"{node}.log"
+            fh = open(log, "wb")  # noqa: SIM115 - handed to the child
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            p = subprocess.Popen(_node_cmd(node, endpoint, spec.rig, argv[node]),
+                                 stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                 env=env, start_new_session=True)
+            fh.close()
+            procs[node] = NodeProcess(node, p, log)
+            if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
+                try:
+                    os.sched_setaffinity(p.pid, {1} if node in ("logger", "calibrator") else {0})
+                except OSError:
+                    pass
+        _wait_started(procs, watch)
+        done = False
+        sim_done = 0.0
+        while not done:
+            for node, np_ in procs.items():
+                rc = np_.proc.poll()
+                if rc is None:
+                    continue
+                if node == "source" and rc == 0:
+                    done = True
+                elif rc != 0 or node != "source":
+                    if node in ("calibrator",) and rc == 0:
+                        continue
+                    raise LaunchError(f"node {node} {_exit_text(rc)}: {np_.last_line()}")
+            for m in evs.drain():
+                try:
+                    e = decode_json(m.payload)
+                except ValueError:
+                    continue
+                if on_event is not None:
+                    on_event(e)
+                if e.get("type") == "experiment_end":
+                    sim_done += float(e.get("detail", {}).get("duration_s", 0.0))
+                if e.get("type") == "run_end":
+                    loop = dict(e.get("detail", {}))
+            if progress is not None:
+                progress(sim_done, schedule.simulated_s)
+            time.sleep(0.05)
+        # the run is over: the controller and the logger finish by themselves on run_end
+        for node in ("controller", "logger"):
+            rc = _wait(procs[node].proc, 30.0 if node == "logger" else GRACE_S)
+            if rc is None:
+                problems.append(f"node {node} did not finish after the run; stopped it")
+            elif rc != 0:
+                problems.append(f"node {node} {_exit_text(rc)}: {procs[node].last_line()}")
+        for m in evs.drain():
+            try:
+                e = decode_json(m.payload)
+            except ValueError:
+                continue
+            if e.get("type") == "run_end":
+                loop = dict(e.get("detail", {}))
+        token.close()
+    except KeyboardInterrupt:
+        problems.append("interrupted (Ctrl-C): stopped every node")
+    except LaunchError as e:
+        problems.append(str(e))
+    finally:
+        _stop_all(procs)
+        if bus is not None:
+            bus.close()
+        if router is not None:
+            router.close()
+    wall = time.monotonic() - wall0
+    final = path if path.exists() else Path(f"{path}.part")
+    return LaunchResult(final, not problems and path.exists(), schedule.simulated_s, wall,
+                        problems, loop)
+
+
+def _wait_started(procs: dict[str, NodeProcess], watch: Any) -> None:
+    want = set(procs)
+    seen: set[str] = set()
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not want <= seen:
+        for node, np_ in procs.items():
+            rc = np_.proc.poll()
+            if rc is not None and node not in seen:
+                raise LaunchError(f"node {node} failed to start ({_exit_text(rc)}): "
+                                  f"{np_.last_line()}")
+        if time.monotonic() > deadline:
+            raise LaunchError(f"nodes {', '.join(sorted(want - seen))} did not start within "
+                              f"{START_TIMEOUT_S:g} s")
+        m = watch.recv(timeout=0.1)
+        if m is not None:
+            node = m.key.rsplit("/", 1)[-1]
+            if m.encoding == LIVELINESS_PUT:
+                seen.add(node)
+            elif m.encoding == LIVELINESS_DELETE:
+                seen.discard(node)
+
+
+def _exit_text(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"was killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"was killed by signal {-rc}"
+    return f"exited with code {rc}"
+
+
+def _wait(p: subprocess.Popen[bytes], timeout: float) -> int | None:
+    try:
+        return p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _stop_all(procs: dict[str, NodeProcess]) -> None:
+    """SIGTERM everything still running (logger last, so it closes the file after the rest),
+    then SIGKILL what did not exit within the grace period."""
+    order = [n for n in ("source", "controller", "calibrator", "logger") if n in procs]
+    for n in order:
+        p = procs[n].proc
+        if p.poll() is None:
+            try:
+                p.terminate()
+            except ProcessLookupError:
+                pass
+            if n != "logger":
+                _wait(p, 2.0)
+    deadline = time.monotonic() + GRACE_S
+    for n in order:
+        p = procs[n].proc
+        left = max(0.1, deadline - time.monotonic())
+        if _wait(p, left) is None:
+            p.kill()
+            _wait(p, 2.0)
