@@ -38,6 +38,7 @@ class ControllerLogic:
         self._currents = codec("PhaseCurrents").pack
         self._pending: dict[int, dict[str, object]] = {}
         self.faults = 0
+        self.halted = False
         self.commands = 0
         self.last_stamp_ns = 0
 
@@ -89,12 +90,24 @@ class ControllerLogic:
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": "sensor value NaN or out of range",
                                               "seq": seq}))]
+        if self.halted:
+            return []
         try:
             out = self.controller.step(stamp * 1e-9, v, d)
         except (ValueError, np.linalg.LinAlgError) as e:
             self.faults += 1
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": f"controller: {e}", "seq": seq}))]
+        bad = out_of_range(out.estimate)
+        if bad:
+            # a decoder that lost track would drive the platen into the frame: stop
+            # commanding for the rest of the experiment, and the source's watchdog takes the
+            # stage to its safe state
+            self.halted = True
+            self.faults += 1
+            return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
+                                             {"reason": f"estimate out of range: {bad}",
+                                              "seq": seq, "action": "stopped commanding"}))]
         e, r, dp = out.estimate, out.setpoint, out.decoded
         self.commands += 1
         return [
@@ -116,3 +129,16 @@ class _Shifted:
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.traj.at(t - self.t0)
+
+
+# Beyond these the estimate cannot be the platen: the travel of Section V plus 10 mm, and
+# a gap or tilt the stage's bearings do not allow.
+_ESTIMATE_LIMITS = (("x", 0, 0.120), ("y", 1, 0.110), ("z", 2, 1.0e-3), ("theta", 3, 5e-3),
+                    ("phi", 4, 5e-3), ("psi", 5, 0.20))
+
+
+def out_of_range(pose: np.ndarray) -> str:
+    for name, i, limit in _ESTIMATE_LIMITS:
+        if not abs(float(pose[i])) <= limit:
+            return f"{name} = {float(pose[i]):.6g} beyond +-{limit:g}"
+    return ""

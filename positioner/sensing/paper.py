@@ -129,11 +129,12 @@ class PaperDecoder:
         ang_c = _nearest_branch(float(world[0][2]), ang_ax + self.g * (c * (cx - ax)
                                                                       - s * (cy - ay)))
         psi_ac = math.atan(-((ang_c - ang_ax) / self.g - (cx - ax)) / self.ac)
-        # weights by sensitivity (cos^2 of the angle, lever^2): the alpha/beta of eqs. 6-7
+        # weights by sensitivity (inverse variance of the difference of two arcsin angles,
+        # each as noisy as 1/cos of its angle, times lever^2): the alpha/beta of eqs. 6-7
         # for rotation; near both waves' peaks neither triangle sees psi, and the last psi
         # (weight _PSI_PRIOR) carries it through
-        w_ab = (self.ab * math.cos(ang_ay)) ** 2
-        w_ac = (self.ac * math.cos(ang_ax)) ** 2
+        w_ab = self.ab ** 2 * _pair_weight(ang_ay, ang_b)
+        w_ac = self.ac ** 2 * _pair_weight(ang_ax, ang_c)
         w_0 = _PSI_PRIOR * (self.ab ** 2 + self.ac ** 2)
         psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * psi) / (w_ab + w_ac + w_0)
         angles += [ang_b, ang_c]
@@ -143,6 +144,12 @@ class PaperDecoder:
         pose = np.array([xa - (c * ax - s * ay), ya - (s * ax + c * ay), zthph[0], zthph[1],
                          zthph[2], psi_new])
         return pose, angles, sections
+
+
+def _pair_weight(a: float, b: float) -> float:
+    """1 / (1/cos^2 a + 1/cos^2 b): the inverse noise variance of an arcsin difference."""
+    ca, cb = math.cos(a) ** 2, math.cos(b) ** 2
+    return ca * cb / (ca + cb + 1e-30)
 
 
 def _nearest_branch(sin_value: float, expected: float) -> float:

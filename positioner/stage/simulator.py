@@ -43,6 +43,7 @@ class StageSimulator:
         self.dq = np.zeros(6)
         self.t_ns = 0  # integer ns, so step lengths repeat exactly (cached discretisations)
         self.max_substep = int(max_substep_ns)
+        self._z_min = 0.2e-3 - rig.z0_m  # z is the gap's deviation from z0
         self.currents = np.zeros(9)  # what the D/A + amplifiers drive now
         self._pending: tuple[float, np.ndarray] | None = None
         d = rig.disturbance
@@ -86,6 +87,17 @@ class StageSimulator:
         """Total wrench on the platen now: motors + bias + airflow disturbance."""
         return self.armatures.wrench(self.q, self.currents) + self._bias + self._dist
 
+    def _hard_stops(self) -> None:
+        """The platen cannot go through the magnet matrix or tilt past its bearing pads:
+        assumed stops at 0.2 mm of air gap and 5 mrad of tilt keep a runaway bounded."""
+        z_min = self._z_min
+        if self.q[2] < z_min:
+            self.q[2], self.dq[2] = z_min, max(0.0, self.dq[2])
+        for i in (3, 4):
+            if abs(self.q[i]) > 5e-3:
+                self.q[i] = math.copysign(5e-3, self.q[i])
+                self.dq[i] = 0.0
+
     # -- time ---------------------------------------------------------------------------
     def step(self, t_end_ns: int) -> None:
         """Integrate to t_end_ns, applying a pending command at its arrival time."""
@@ -100,6 +112,7 @@ class StageSimulator:
             t_next = min(t_next, self.t_ns + self.max_substep)
             self.q, self.dq = self.body.step(self.q, self.dq, self.wrench(),
                                              (t_next - self.t_ns) * 1e-9)
+            self._hard_stops()
             self.t_ns = t_next
         # airflow noise: first-order band-limited, one new value per sample period
         self._dist = self._ar * self._dist + self._dist_drive * self.noise.normal("airflow", 6)
