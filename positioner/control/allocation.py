@@ -22,6 +22,10 @@ from positioner.stage.motor import T_CLARKE, ArmatureGeometry
 from positioner.stage.params import RigParams
 
 
+_H_ROWS, _V_ROWS = [0, 1, 5], [2, 3, 4]  # Fx Fy Tz / Fz Tx Ty
+_H_COLS, _V_COLS = [0, 2, 4], [1, 3, 5]  # horizontal / vertical armature forces
+
+
 class Allocator:
     def __init__(self, model: RigParams) -> None:
         self.geometry = ArmatureGeometry(model)
@@ -35,10 +39,9 @@ class Allocator:
         Fx, Fy and Tz; the vertical forces then make Fz, Tx and Ty less what the horizontal
         forces' lever (cm_height) already contributes. Two 3x3 solves."""
         m = self.geometry.wrench_matrix(pose)
-        h_cols, v_cols = [0, 2, 4], [1, 3, 5]
-        fh = solve3(m[np.ix_([0, 1, 5], h_cols)], wrench[[0, 1, 5]])
-        rest = wrench[[2, 3, 4]] - m[np.ix_([2, 3, 4], h_cols)] @ fh
-        fz = solve3(m[np.ix_([2, 3, 4], v_cols)], rest)
+        fh = solve3(m[_H_ROWS][:, _H_COLS], wrench[_H_ROWS])
+        rest = wrench[_V_ROWS] - m[_V_ROWS][:, _H_COLS] @ fh
+        fz = solve3(m[_V_ROWS][:, _V_COLS], rest)
         out = np.empty(6)
         out[0::2], out[1::2] = fh, fz
         return out

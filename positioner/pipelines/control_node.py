@@ -8,6 +8,8 @@ its safe state.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from positioner.control.controller import ControllerConfig, PositionController
@@ -84,8 +86,8 @@ class ControllerLogic:
         self.last_stamp_ns = stamp
         v = np.asarray(hall["volts"], dtype=float)
         d = np.asarray(laser["distances"], dtype=float)
-        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(d))
-                and np.all(np.abs(v) <= self.adc_limit * 1.0001)):
+        if not (math.isfinite(float(v.sum()) + float(d.sum()))
+                and float(np.abs(v).max()) <= self.adc_limit * 1.0001):
             self.faults += 1
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": "sensor value NaN or out of range",

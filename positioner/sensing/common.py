@@ -48,7 +48,7 @@ class Normaliser:
 def check_readings(hall_v: np.ndarray, laser_m: np.ndarray) -> None:
     if len(hall_v) != 6 or len(laser_m) != 3:
         raise ValueError("decoder: expected 6 Hall voltages and 3 laser distances")
-    if not (np.all(np.isfinite(hall_v)) and np.all(np.isfinite(laser_m))):
+    if not math.isfinite(float(np.sum(hall_v)) + float(np.sum(laser_m))):
         raise ValueError("decoder: NaN or infinite sensor reading")
 
 

@@ -15,9 +15,11 @@ from .linalg import solve3
 
 def laser_matrix(points: np.ndarray, psi: float) -> np.ndarray:
     c, s = math.cos(psi), math.sin(psi)
-    rx = c * points[:, 0] - s * points[:, 1]
-    ry = s * points[:, 0] + c * points[:, 1]
-    return np.column_stack([np.ones(len(points)), ry, -rx])
+    m = np.empty((len(points), 3))
+    m[:, 0] = 1.0
+    m[:, 1] = s * points[:, 0] + c * points[:, 1]  # r_y
+    m[:, 2] = s * points[:, 1] - c * points[:, 0]  # -r_x
+    return m
 
 
 def decode_lasers(gaps: np.ndarray, points: np.ndarray, z0: float, psi: float) -> np.ndarray:
