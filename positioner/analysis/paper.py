@@ -290,15 +290,20 @@ def step_figures(e: Ensemble) -> StepFigures:
                 tv, peak = float(tt[np.argmax(vals)]), float(vals.max())
             overshoot = max(0.0, peak - 1.0) * 100.0
             t_peak = float(t[k] + tv)
-    # settling: the last exit from a band of max(2 % of the step, 3 sigma of the averaged
-    # pre-step plateau) around the target. The band is the noise of the averaged response, but
-    # the exit is taken on its 3-sample average (as the rise time): a 3-sigma band is crossed
-    # by noise alone about once in 370 samples, so on the raw mean of a 0.4 s window one stray
-    # sample would set the settling time; the 3-sample average (1 ms lag) keeps the real exits.
-    pre = e.r[e.t < 0]
-    sigma = float(np.std(pre, ddof=1)) if pre.size > 1 else 0.0
+    # settling: the last exit from a band of max(2 % of the step, 3 sigma) around the target,
+    # taken on a 9-sample (9 ms) centred average of the mean response. Sigma is the noise of
+    # that same average, from the pre-step plateau and from the tail of the window (the
+    # larger: the platen's slow wander shows only over the longer tail). Without the
+    # smoothing, a 3-sigma band is crossed by noise alone about once in 370 samples and one
+    # stray sample would set the settling time; 9 ms is short against a 220 ms criterion.
+    smooth9 = _moving_average(e.r, 9)
+    pre = smooth9[e.t < 0][4:]  # drop the average's edge
+    n_tail = max(1, int(round(TAIL_FRACTION * r.size)))
+    tail = smooth9[post][-n_tail:-4] if n_tail > 8 else smooth9[post][-n_tail:]
+    sigma = max(float(np.std(pre, ddof=1)) if pre.size > 1 else 0.0,
+                float(np.std(tail, ddof=1)) if tail.size > 1 else 0.0)
     band = max(0.02, 3.0 * sigma)
-    settle = _settling(t, smooth, band)
+    settle = _settling(t[:-4], smooth9[post][:-4], band)
     settle_raw = _settling(t, r, band)
     n_tail = max(1, int(round(TAIL_FRACTION * r.size)))
     sse = (float(np.mean(r[-n_tail:])) - 1.0) * e.size

@@ -124,7 +124,7 @@ class DisturbanceParams:
     bearings and the umbilical cables"; Section V: "unsteady airflow") but gives no numbers."""
 
     bias_wrench: tuple[float, ...] = (0.030, -0.020, 0.05, 2e-4, -3e-4, 1e-4)  # N, N m
-    force_noise_n: float = 0.010  # rms of band-limited airflow force noise, x/y/z (N)
+    force_noise_n: float = 0.005  # rms of band-limited airflow force noise, x/y/z (N)
     torque_noise_nm: float = 1e-4  # rms, about x/y/z (N m)
     noise_corner_hz: float = 30.0  # first-order corner of the airflow noise
     damping_n_s_per_m: float = 2.0  # viscous drag of the air film in x/y (N s/m)
