@@ -75,7 +75,7 @@ class HallParams:
     # assumed: electronics noise referred to the sensor output, V rms per sample. Section V:
     # "The position noise is mainly caused by the Hall-effect sensors' electronics and the
     # unsteady airflow"; set so the paper's decoder reproduces 6 um rms at hold.
-    electronics_noise_v: float = 34e-6
+    electronics_noise_v: float = 30e-6
     # assumed: height of the sensitive volume above the armature plane. The sensor sits in
     # its package on a carrier board under the platen, so it reads the field 2 mm higher
     # than the motor gap: at 4.3 mm b1 is 0.149 T (60 mV peak, 18 uT/um) and b5/b1 = -0.034,
