@@ -145,6 +145,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     realtime = opt.mode == "realtime"
     wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
     wall0 = time.monotonic_ns()
+    t_pub = wall0
     try:
         for slot in schedule.slots:
             box.put(src.begin(slot))
@@ -153,7 +154,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     raise KeyboardInterrupt
                 if realtime:
                     _sleep_until(wall0 + src.sim.t_ns)
-                t_pub = time.monotonic_ns()
+                t_prev, t_pub = t_pub, time.monotonic_ns()
                 box.put(src.sample())
                 deadline = t_pub + wait_ns
                 while not src.answered:
@@ -163,7 +164,10 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     m = cmds.recv(timeout=left * 1e-9)
                     if m is None:
                         break
-                    lat = time.monotonic_ns() - t_pub if realtime else None
+                    lat = None
+                    if realtime:  # measured from the sample the command answers
+                        answered = int.from_bytes(m.payload[10:18], "little")
+                        lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
                     box.put(src.command(m.payload, lat))
                 box.put(src.advance())
             box.put(src.end(slot))
@@ -224,19 +228,28 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     slot = None
     last_rx = time.monotonic()
     timed_out = False
-    n = 0
+    n = skipped = 0
     try:
         while not stop.flag:
             m = sensors.recv(timeout=0.05)
             now = time.monotonic()
             if m is not None:
-                stamp = int.from_bytes(m.payload[1:9], "little", signed=True)
-                s = schedule.slot_at(stamp)
-                if s is not slot:
-                    slot = s
-                    logic = ControllerLogic.for_slot(rig, calibration, s, config)
-                assert logic is not None
-                box.put(logic.on_sensor(m.key, m.payload))
+                # Act on the newest sample only: when this loop falls behind (realtime, a
+                # busy machine), answering stale samples would make every answer late.
+                batch = [m, *sensors.drain()]
+                latest = max(_seq(x.payload) for x in batch)
+                stale = {_seq(x.payload) for x in batch} - {latest}
+                skipped += len(stale)
+                for x in batch:
+                    if _seq(x.payload) != latest:
+                        continue
+                    stamp = int.from_bytes(x.payload[1:9], "little", signed=True)
+                    s = schedule.slot_at(stamp)
+                    if s is not slot:
+                        slot = s
+                        logic = ControllerLogic.for_slot(rig, calibration, s, config)
+                    assert logic is not None
+                    box.put(logic.on_sensor(x.key, x.payload))
                 last_rx = now
                 timed_out = False
                 n += 1
@@ -251,9 +264,14 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
             if any(_is_event(e, events.RUN_END) for e in evs.drain()) or sup.lost():
                 break
         return {"commands": logic.commands if logic else 0,
-                "faults": logic.faults if logic else 0}
+                "faults": logic.faults if logic else 0, "stale_samples_skipped": skipped}
     finally:
         token.close()
+
+
+def _seq(payload: bytes) -> int:
+    """seq of a fixed-layout sample payload (field 2, fixed64, after the stamp)."""
+    return int.from_bytes(payload[10:18], "little")
 
 
 def _is_event(m: Any, kind: str) -> bool:

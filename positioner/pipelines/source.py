@@ -70,6 +70,8 @@ class SimSource:
         self.t_k = 0
         self.timing = LoopTiming()
         self._answered = True
+        self._late_applied = False
+        self.late = 0  # realtime commands applied after their deadline
         self._latency: int | None = None
         self.last_command_ns: int | None = None
         self.safe = False
@@ -102,6 +104,7 @@ class SimSource:
         """The last message of a run: loop timing over the whole run."""
         lat = np.array(self.timing.all or [0], dtype=np.int64)
         detail = {"samples": self.timing.samples, "misses": self.timing.misses,
+                  "late_applied": self.late,
                   "latency_p50_ns": int(np.percentile(lat, 50)),
                   "latency_p99_ns": int(np.percentile(lat, 99)),
                   "latency_p999_ns": int(np.percentile(lat, 99.9)),
@@ -112,6 +115,7 @@ class SimSource:
         self.k += 1
         self.t_k = self.sim.t_ns
         self._answered = False
+        self._late_applied = False
         self._latency = None
         s = self.sim.sample()
         out: Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
@@ -128,25 +132,41 @@ class SimSource:
         return self._answered
 
     def command(self, payload: bytes, latency_ns: int | None = None) -> Out:
-        """A command/currents payload. ``latency_ns``: measured sample-to-command time
-        (realtime); None in lockstep, where it arrives at the modelled delay d."""
+        """A command/currents payload. ``latency_ns``: measured time from the answered
+        sample to the command's arrival (realtime); None in lockstep, where it arrives at the
+        modelled delay d.
+
+        The D/A outputs whatever was written last: a realtime command that answers the
+        previous sample and arrives during this one (a deadline miss) is applied when it
+        arrives, unless this sample's own command came first."""
         msg = self._currents.decode(payload)
-        if msg["seq"] != self.k or self._answered:
-            return []  # late (answers an older sample) or duplicate: the D/A ignores it
+        seq = int(msg["seq"])
+        late = latency_ns is not None and seq == self.k - 1 and not self._answered \
+            and not self._late_applied
+        if (seq != self.k or self._answered) and not late:
+            return []  # older still, or a duplicate: superseded
         cur = np.asarray(msg["currents"], dtype=float)
         if len(cur) != 9 or not np.all(np.isfinite(cur)):
             return [(ch.EVENTS, events.event(self.t_k, self.name, events.FAULT,
-                                             {"reason": "non-finite command", "seq": self.k}))]
-        lat = self.delay_ns if latency_ns is None else int(latency_ns)
-        if lat >= self.period_ns:
-            return []  # arrived after t_k+1: counted as a miss by advance()
-        self._answered = True
-        self._latency = lat
-        self.last_command_ns = self.t_k + lat
+                                             {"reason": "non-finite command", "seq": seq}))]
         out: Out = []
         if self.safe:
             self.safe = False
-            out.append((ch.EVENTS, events.event(self.t_k, self.name, "resumed", {"seq": self.k})))
+            out.append((ch.EVENTS, events.event(self.t_k, self.name, "resumed", {"seq": seq})))
+        if late:
+            assert latency_ns is not None
+            at = self.t_k + max(0, int(latency_ns) - self.period_ns)
+            self._late_applied = True
+            self.late += 1
+            self.last_command_ns = at
+            self.sim.command(cur, at)
+            return out
+        lat = self.delay_ns if latency_ns is None else int(latency_ns)
+        if lat >= self.period_ns:
+            return out  # arrived after t_k+1: a miss (applied by the late path next sample)
+        self._answered = True
+        self._latency = lat
+        self.last_command_ns = self.t_k + lat
         self.sim.command(cur, self.t_k + lat)
         return out
 
