@@ -1,0 +1,126 @@
+"""Shared fixtures of the system tests: real processes over loopback Zenoh.
+
+Every test runs with a unique ``POSITIONER_SYSTEST_TAG`` in its environment. Child processes
+(the CLI, the launcher's node processes, nodes a test starts itself) inherit it, so after the
+test every process still carrying the tag is a leftover, even one that was orphaned when its
+parent was killed -- and processes of other people's runs on this shared machine are never
+touched. The autouse ``no_leftovers`` fixture waits up to 5 s for tagged processes to go,
+kills what is left (by pid) and fails the test.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from positioner.pipelines.zenoh_bus import free_port
+
+TAG_VAR = "POSITIONER_SYSTEST_TAG"
+REPO = Path(__file__).resolve().parents[2]
+VENV_BIN = Path(sys.executable).parent
+POSITIONER = str(VENV_BIN / "positioner")
+LEFTOVER_WAIT_S = 5.0
+
+
+def tagged_processes(tag: str) -> dict[int, str]:
+    """pid -> command line of every live process whose environment carries ``tag``."""
+    me = os.getpid()
+    want = f"{TAG_VAR}={tag}".encode()
+    out: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        pid = int(entry)
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                env = f.read().split(b"\0")
+            if want not in env:
+                continue
+            with open(f"/proc/{pid}/stat", "rb") as f:
+                state = f.read().rsplit(b")", 1)[1].split()[0]
+            if state in (b"Z", b"X"):  # exited, not yet reaped: not running
+                continue
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:  # gone meanwhile, or not ours
+            continue
+        out[pid] = cmd
+    return out
+
+
+def find_node(tag: str, node: str, timeout: float = 20.0) -> int:
+    """The pid of the tagged ``positioner ... node <node>`` process, waiting for it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for pid, cmd in tagged_processes(tag).items():
+            if f" node {node} " in f" {cmd} " and "positioner" in cmd:
+                return pid
+        time.sleep(0.05)
+    raise AssertionError(f"no {node} node process appeared within {timeout:g} s")
+
+
+@pytest.fixture(autouse=True)
+def no_leftovers(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    tag = uuid.uuid4().hex
+    monkeypatch.setenv(TAG_VAR, tag)
+    yield tag
+    deadline = time.monotonic() + LEFTOVER_WAIT_S
+    left = tagged_processes(tag)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = tagged_processes(tag)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if left:
+        pytest.fail("processes left behind {:g} s after the test (killed now): {}".format(
+            LEFTOVER_WAIT_S, "; ".join(f"{pid}: {cmd}" for pid, cmd in left.items())))
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A loopback endpoint on a port free right now (never 7447)."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@dataclass
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+    wall_s: float
+
+    def error_lines(self) -> list[str]:
+        return [ln for ln in self.stderr.splitlines() if ln.strip()]
+
+
+def run_cli(args: list[str], timeout: float = 40.0, cwd: Path | None = None,
+            env: dict[str, str] | None = None) -> CliResult:
+    """``positioner ARGS`` through the real console script (environment inherited, so the
+    processes it starts carry the test's tag)."""
+    t0 = time.monotonic()
+    p = subprocess.run([POSITIONER, *args], capture_output=True, text=True, timeout=timeout,
+                       cwd=cwd, env=env, stdin=subprocess.DEVNULL)
+    return CliResult(p.returncode, p.stdout, p.stderr, time.monotonic() - t0)
+
+
+def assert_one_line_error(res: CliResult, *needles: str) -> str:
+    """stderr is exactly one non-empty line ``positioner: error: ...`` naming ``needles``."""
+    assert res.returncode != 0, f"exit code 0; stderr: {res.stderr!r}"
+    lines = res.error_lines()
+    assert len(lines) == 1, f"expected one error line, got {len(lines)}: {res.stderr!r}"
+    assert lines[0].startswith("positioner: error: "), lines[0]
+    for n in needles:
+        assert n in lines[0], f"{n!r} not in {lines[0]!r}"
+    return lines[0]

@@ -1,0 +1,511 @@
+"""The whole pipeline as real processes over loopback Zenoh (issue #3).
+
+Runs go through :func:`positioner.pipelines.launcher.launch` (the router in this process, every
+node its own interpreter) or through the real ``positioner`` console script; a few tests start
+``positioner node`` processes themselves around a router of their own. Every endpoint is a
+free loopback port; ``conftest.no_leftovers`` fails a test that leaves a process behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec, decode_json
+from positioner.datasets.reader import Recording
+from positioner.pipelines import launcher as launcher_mod
+from positioner.pipelines import events
+from positioner.pipelines.bus import LIVELINESS_PUT
+from positioner.pipelines.launcher import LaunchOptions, LaunchResult, launch
+from positioner.pipelines.runner import RunSpec, run_in_process
+from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
+
+from conftest import (POSITIONER, CliResult, assert_one_line_error, find_node, run_cli,
+                      tagged_processes)
+
+pytestmark = pytest.mark.slow
+
+RIG = "sim0"
+KHZ = (ch.HALL, ch.LASER, ch.TRUTH, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.CURRENTS)
+LOOP_FIELDS = ("stamp_ns", "seq", "samples", "misses", "latency_p50_ns", "latency_p99_ns",
+               "latency_max_ns")
+# launcher.py's watch loop raises "node controller|logger exited with code 0" when the
+# controller or logger finishes on run_end a moment before the source process has exited
+# (see test_launcher_accepts_nodes_finishing_before_the_source). Runs hit by that race are
+# complete; tests about something else tolerate exactly that message and nothing more.
+_FINISH_RACE = re.compile(r"^node (controller|logger) exited with code 0: ")
+
+
+def topic(channel: ch.Channel) -> str:
+    return ch.key(RIG, channel)
+
+
+def lockstep(tmp: Path, target: str, duration: float, seed: int = 0, name: str = "run",
+             **kw: object) -> LaunchResult:
+    """A lockstep launch over Zenoh on a free loopback port; asserts the MCAP was finalised."""
+    spec = RunSpec(target, seed=seed, duration_s=duration, out=tmp / f"{name}.mcap",
+                   mode="lockstep")
+    res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}", log_dir=tmp,
+                               **kw))  # type: ignore[arg-type]
+    real = [p for p in res.problems if not _FINISH_RACE.match(p)]
+    assert not real, f"launch problems: {res.problems}"
+    assert res.path == tmp / f"{name}.mcap" and res.path.exists(), res.path
+    assert not Path(f"{res.path}.part").exists()
+    return res
+
+
+def require_no_misses(*runs: LaunchResult) -> None:
+    """Lockstep is deterministic only while no sample times out (50 ms lockstep timeout in
+    nodes.SourceOptions); on this shared 2-core machine a stalled controller now and then
+    costs a miss. Such a run cannot be compared: xfail it, pointing at the strict xfail
+    test_lockstep_is_deterministic_with_a_stalled_controller that pins the bug down."""
+    missed = [r.loop.get("misses") for r in runs]
+    if any(m != 0 for m in missed):
+        pytest.xfail(f"lockstep deadline misses {missed}: the run is not deterministic "
+                     "(see test_lockstep_is_deterministic_with_a_stalled_controller)")
+
+
+def payloads(path: Path, channel: ch.Channel) -> list[bytes]:
+    with Recording(path) as r:
+        return [data for _, _, data in r.messages([topic(channel)])]
+
+
+def event_list(r: Recording) -> list[dict]:
+    return r.json(topic(ch.EVENTS))
+
+
+# --------------------------------------------------------------------------- a full run
+
+
+def test_full_lockstep_run(tmp_path: Path) -> None:
+    res = lockstep(tmp_path, "hold", 1.0)
+    with Recording(res.path) as r:
+        assert not r.truncated
+        counts = r.counts()
+        for c in KHZ:
+            assert counts.get(topic(c)) == 1000, (c.suffix, counts.get(topic(c)))
+            seq = r.read(topic(c))["seq"].astype(np.int64)
+            assert (np.diff(seq) == 1).all() and seq[0] == 0, f"{c.suffix}: seq gap"
+        md = r.metadata()
+        run = md["run"]
+        for k in ("experiment", "package_version", "host", "start_time", "nodes"):
+            assert run.get(k), f"run metadata lacks {k}: {run}"
+        assert run["experiment"] == "hold"
+        assert set(json.loads(run["nodes"])) == {"calibrator", "logger", "controller", "source"}
+        assert md["config"]["seed"] == "0" and md["config"]["mode"] == "lockstep"
+        assert json.loads(md["calibration"]["record"])
+        stats = {t: json.loads(s) for t, s in md["logger_stats"].items()}
+        for c in KHZ:
+            assert stats[topic(c)]["count"] == 1000
+            assert stats[topic(c)]["gaps"] == 0 and stats[topic(c)]["missing"] == 0
+        loop = r.read(topic(ch.LOOP))
+        assert 9 <= len(loop["seq"]) <= 11, len(loop["seq"])
+        for f in LOOP_FIELDS:
+            assert f in loop, f
+        assert (np.diff(loop["stamp_ns"]) == 100_000_000).all()  # 10 Hz on the source clock
+        assert loop["samples"][-1] == 1000
+        types = [e["type"] for e in event_list(r)]
+        for t in (events.EXPERIMENT_START, events.EXPERIMENT_END, events.RUN_END):
+            assert t in types, types
+        assert types.index(events.EXPERIMENT_START) < types.index(events.EXPERIMENT_END) \
+            < types.index(events.RUN_END)
+    assert res.loop.get("samples") == 1000
+
+
+# The controller stalls 80 ms on its first sample, as a cold or descheduled process does on a
+# loaded machine (seen in about one run in four here: one miss in the first 100 ms).
+_STALL_CONTROLLER = textwrap.dedent("""
+    import sys
+    argv = getattr(sys, "orig_argv", [])
+    if "node" in argv and "controller" in argv:
+        import time
+        from positioner.pipelines import control_node
+        real = control_node.ControllerLogic.on_sensor
+        state = {"stalled": False}
+        def on_sensor(self, *a, **k):
+            if not state["stalled"]:
+                state["stalled"] = True
+                time.sleep(0.08)
+            return real(self, *a, **k)
+        control_node.ControllerLogic.on_sensor = on_sensor
+""")
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "lockstep is not deterministic when the controller is slow once: nodes.run_source waits "
+    "only lockstep_timeout_ms=50 for a command (SourceOptions; the launcher cannot change it), "
+    "then counts a miss and integrates without it, so the trajectory depends on timing "
+    "(DESIGN.md section 4 / issue 3: same seed -> byte-identical payloads)"))
+def test_lockstep_is_deterministic_with_a_stalled_controller(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_STALL_CONTROLLER)
+    monkeypatch.setenv("PYTHONPATH", str(site))  # inherited by the launcher's node processes
+    z = lockstep(tmp_path, "hold", 0.3, name="stalled")
+    ip = run_in_process(RunSpec("hold", duration_s=0.3, out=tmp_path / "inproc.mcap"))
+    assert z.loop.get("misses") == 0, f"lockstep run had misses: {z.loop}"
+    assert payloads(z.path, ch.HALL) == payloads(ip.path, ch.HALL)
+
+
+# ----------------------------------------------------------------------- determinism
+
+
+def test_lockstep_is_deterministic(tmp_path: Path) -> None:
+    a = lockstep(tmp_path, "hold", 0.5, seed=0, name="a")
+    b = lockstep(tmp_path, "hold", 0.5, seed=0, name="b")
+    c = lockstep(tmp_path, "hold", 0.5, seed=1, name="c")
+    require_no_misses(a, b, c)
+    for channel in (ch.HALL, ch.CURRENTS):
+        pa, pb, pc = (payloads(x.path, channel) for x in (a, b, c))
+        assert len(pa) == 500
+        assert pa == pb, f"{channel.suffix}: same seed, different payloads"
+        assert pa != pc, f"{channel.suffix}: different seeds, same payloads"
+
+
+def test_zenoh_lockstep_matches_in_process(tmp_path: Path) -> None:
+    from positioner.analysis.paper import paper_table
+
+    z = lockstep(tmp_path, "step-x", 1.7, name="zenoh")
+    spec = RunSpec("step-x", duration_s=1.7, out=tmp_path / "inproc.mcap")
+    ip = run_in_process(spec)
+    require_no_misses(z)
+    for channel in (ch.HALL, ch.ESTIMATE, ch.CURRENTS):
+        pz, pi = payloads(z.path, channel), payloads(ip.path, channel)
+        assert len(pz) == len(pi) == 1700, (channel.suffix, len(pz), len(pi))
+        assert pz == pi, f"{channel.suffix}: Zenoh lockstep and in-process differ"
+
+    def steps(path: Path) -> list[tuple]:
+        return [(r.figure, r.quantity, r.measured) for r in paper_table(path).rows
+                if r.figure.startswith("step")]
+
+    sz, si = steps(z.path), steps(ip.path)
+    assert sz, "no step rows in the paper table"
+    assert sz == si
+
+
+# ------------------------------------------------------------------------- kill -9
+
+
+def _cli_run(tmp: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], Path]:
+    out = tmp / f"{name}.mcap"
+    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "20", "--out", str(out),
+                          "--listen", f"tcp/127.0.0.1:{free_port()}", *extra],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    return p, out
+
+
+def _wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
+    """Until the logger has written its first chunk, then ``seconds`` more."""
+    part = Path(f"{out}.part")
+    deadline = time.monotonic() + 25
+    while not (part.exists() and part.stat().st_size > 50_000):
+        assert p.poll() is None, f"the run ended early: {p.communicate()}"
+        assert time.monotonic() < deadline, "no data recorded within 25 s"
+        time.sleep(0.05)
+    time.sleep(seconds)
+
+
+def _error_lines(stderr: str) -> list[str]:
+    return [ln for ln in stderr.splitlines() if ln.startswith("positioner: error:")]
+
+
+def _kill_controller_run(tmp: Path, tag: str) -> tuple[int, str, Path]:
+    p, out = _cli_run(tmp, "killctl")
+    try:
+        pid = find_node(tag, "controller")
+        _wait_for_data(out, p, 1.0)
+        os.kill(pid, signal.SIGKILL)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, err, out
+
+
+def test_kill_controller_launcher_reports(tmp_path: Path, no_leftovers: str) -> None:
+    rc, err, out = _kill_controller_run(tmp_path, no_leftovers)
+    assert rc != 0
+    errs = _error_lines(err)
+    assert len(errs) == 1, err
+    assert "controller" in errs[0] and "SIGKILL" in errs[0], err
+    path = out if out.exists() else Path(f"{out}.part")
+    with Recording(path) as r:
+        assert r.counts()[topic(ch.CURRENTS)] > 0
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "launcher stops the source (SIGTERM, within its 50 ms poll) before the source's command "
+    "watchdog fires: in lockstep a missing command costs 50 ms of wall time per sample, so the "
+    "20 ms (20-sample) watchdog needs ~1 s of wall time; the source logs 'stopped', never "
+    "'safe_state' (launcher.py watch loop / nodes.py run_source KeyboardInterrupt path)"))
+def test_kill_controller_safe_state_recorded_by_launched_run(tmp_path: Path,
+                                                             no_leftovers: str) -> None:
+    rc, err, out = _kill_controller_run(tmp_path, no_leftovers)
+    path = out if out.exists() else Path(f"{out}.part")
+    with Recording(path) as r:
+        evs = event_list(r)
+        last_cmd = int(r.read(topic(ch.CURRENTS))["stamp_ns"][-1])
+    safe = [e for e in evs if e["type"] == events.SAFE_STATE and e["stamp_ns"] > 0]
+    assert safe, f"no safe_state event; events: {[e['type'] for e in evs]}"
+    assert 0 < safe[-1]["stamp_ns"] - last_cmd <= 50_000_000
+
+
+def _node(name: str, endpoint: str, *args: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-m", "positioner.cli.main", "node", name,
+                             "--connect", endpoint, "--rig", RIG, *args],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT)
+
+
+def _wait_tokens(bus: ZenohBus, names: set[str], procs: dict[str, subprocess.Popen[bytes]],
+                 timeout: float = 25.0) -> None:
+    watch = bus.watch_nodes()
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout
+    while not names <= seen:
+        for n, p in procs.items():
+            assert p.poll() is None, f"node {n} exited: {p.communicate()[0]!r}"
+        assert time.monotonic() < deadline, f"nodes {names - seen} did not come up"
+        m = watch.recv(timeout=0.1)
+        if m is not None and m.encoding == LIVELINESS_PUT:
+            seen.add(m.key.rsplit("/", 1)[-1])
+    watch.close()
+
+
+def _stop(procs: dict[str, subprocess.Popen[bytes]], order: list[str]) -> None:
+    for n in order:
+        p = procs.get(n)
+        if p is not None and p.poll() is None:
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
+    """Nodes started by the test, no launcher: kill -9 the controller mid-run and the source's
+    watchdog puts the stage in safe state within 50 ms of source time of the last command."""
+    out = tmp_path / "watchdog.mcap"
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    with start_router([endpoint]), ZenohBus(RIG, connect=[endpoint]) as bus:
+        evs = bus.subscribe(ch.EVENTS, capacity=1024)
+        hall = bus.subscribe(ch.HALL, capacity=8, lossy=True)
+        try:
+            procs["logger"] = _node("logger", endpoint, "--out", str(out))
+            procs["calibrator"] = _node("calibrator", endpoint)
+            procs["controller"] = _node("controller", endpoint, "--experiment", "hold",
+                                        "--duration", "20")
+            _wait_tokens(bus, {"logger", "calibrator", "controller"}, procs)
+            procs["source"] = _node("source", endpoint, "--experiment", "hold", "--duration",
+                                    "20", "--wait-for", "logger,calibrator,controller")
+            deadline = time.monotonic() + 25
+            seq = -1
+            while seq < 300:  # mid-run: 0.3 s of source time
+                assert time.monotonic() < deadline, "the source did not get going"
+                m = hall.recv(timeout=0.2)
+                if m is not None:
+                    seq = int.from_bytes(m.payload[10:18], "little")
+            procs["controller"].kill()
+            procs["controller"].wait(5)
+            safe = None
+            deadline = time.monotonic() + 15
+            while safe is None and time.monotonic() < deadline:
+                m = evs.recv(timeout=0.2)
+                if m is not None and decode_json(m.payload).get("type") == events.SAFE_STATE:
+                    safe = decode_json(m.payload)
+            assert safe is not None, "the source never entered safe state"
+        finally:
+            _stop(procs, ["source", "controller", "calibrator", "logger"])
+    with Recording(out) as r:
+        last_cmd = int(r.read(topic(ch.CURRENTS))["stamp_ns"][-1])
+        rec = [e for e in event_list(r) if e["type"] == events.SAFE_STATE]
+    assert rec, "safe_state event not in the MCAP"
+    assert 0 < rec[-1]["stamp_ns"] - last_cmd <= 50_000_000, (rec[-1], last_cmd)
+
+
+def test_kill_logger(tmp_path: Path, no_leftovers: str) -> None:
+    p, out = _cli_run(tmp_path, "killlog")
+    try:
+        pid = find_node(no_leftovers, "logger")
+        _wait_for_data(out, p, 2.5)
+        os.kill(pid, signal.SIGKILL)
+        killed_ns = time.time_ns()
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode != 0
+    errs = _error_lines(err)
+    assert len(errs) == 1 and "logger" in errs[0] and "SIGKILL" in errs[0], err
+    part = Path(f"{out}.part")
+    assert part.exists() and not out.exists()
+    with Recording(part) as r:
+        assert r.truncated
+        hall = r.read(topic(ch.HALL))
+        assert len(hall["seq"]) > 0 and (np.diff(hall["seq"].astype(np.int64)) == 1).all()
+        last_rx = max(pub for _, _, _, pub, _ in r.records([topic(ch.HALL)]))
+    lost_s = (killed_ns - last_rx) * 1e-9
+    assert lost_s <= 1.5, f"the partial file ends {lost_s:.2f} s before the kill"
+
+
+# ------------------------------------------------------------------ logger gap counting
+
+
+def test_logger_counts_gaps(tmp_path: Path, endpoint: str) -> None:
+    out = tmp_path / "gaps.mcap"
+    skipped = {10, 11, 50, 97}
+    pack = codec("HallSample").pack
+    with start_router([endpoint]), ZenohBus(RIG, connect=[endpoint]) as bus:
+        logger = _node("logger", endpoint, "--out", str(out))
+        try:
+            _wait_tokens(bus, {"logger"}, {"logger": logger})
+            time.sleep(0.3)  # the logger's subscriber is declared before its token
+            pub = bus.publisher(ch.HALL)
+            for k in range(100):
+                if k not in skipped:
+                    pub.put(pack(k * 1_000_000, k, [0.1] * 6))
+            bus.put(ch.EVENTS, events.event(100_000_000, "test", events.RUN_END, {}))
+            stdout, _ = logger.communicate(timeout=20)
+        finally:
+            if logger.poll() is None:
+                logger.kill()
+                logger.wait()
+    assert logger.returncode == 0, stdout
+    with Recording(out) as r:
+        stats = json.loads(r.metadata()["logger_stats"][topic(ch.HALL)])
+        seq = r.read(topic(ch.HALL))["seq"]
+    assert stats["count"] == 100 - len(skipped)
+    assert stats["gaps"] == 3 and stats["missing"] == 4, stats
+    assert set(range(100)) - set(seq.tolist()) == skipped
+    printed = json.loads(stdout.decode().strip().splitlines()[-1])["logger"]
+    assert printed[topic(ch.HALL)]["gaps"] == 3
+
+
+# ---------------------------------------------------------------------- CLI errors
+
+# A node that fails to start: a sitecustomize on PYTHONPATH (inherited by the launcher's node
+# processes) makes the controller node exit at interpreter start, before it joins the bus.
+_BREAK_CONTROLLER = textwrap.dedent("""
+    import os, sys
+    argv = getattr(sys, "orig_argv", [])
+    if "node" in argv and "controller" in argv:
+        print("injected start failure", flush=True)
+        os._exit(3)
+""")
+
+_WRAPPED = pytest.mark.xfail(strict=True, reason=(
+    "cli/run.py prints launch problems (LaunchResult.problems) with rich Console.print, which "
+    "wraps at the console width (80 columns when stderr is not a terminal): the error comes "
+    "out on two or three lines"))
+
+
+def _cli_error(kind: str, tmp: Path) -> CliResult:
+    """``positioner run hold`` made to fail: ``connect`` to a port nobody listens on,
+    ``listen`` on a port this test holds, or ``node``: the controller fails to start."""
+    args = ["run", "hold", "--duration", "1", "--out", str(tmp / "x.mcap")]
+    env = None
+    if kind == "connect":
+        return run_cli([*args, "--connect", f"tcp/127.0.0.1:{free_port()}"], timeout=30)
+    if kind == "listen":
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            s.listen()
+            port = s.getsockname()[1]
+            return run_cli([*args, "--listen", f"tcp/127.0.0.1:{port}"], timeout=30)
+    site = tmp / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_BREAK_CONTROLLER)
+    env = dict(os.environ, PYTHONPATH=str(site))
+    return run_cli([*args, "--listen", f"tcp/127.0.0.1:{free_port()}"], timeout=40, env=env)
+
+
+_NEEDLES = {"connect": ("cannot open zenoh client session", "Unable to connect"),
+            "listen": ("cannot open zenoh router",),
+            "node": ("node controller failed to start", "code 3", "injected start failure")}
+
+
+@pytest.mark.parametrize("kind", ["connect", "listen", "node"])
+def test_cli_run_errors(kind: str, tmp_path: Path) -> None:
+    """Exit non-zero, quickly, with an error naming the cause; nothing written, nothing left
+    running (conftest.no_leftovers). The one-line form is checked separately below."""
+    res = _cli_error(kind, tmp_path)
+    assert res.returncode != 0
+    text = " ".join(" ".join(ln.split()) for ln in res.error_lines())
+    assert text.startswith("positioner: error: "), res.stderr
+    for n in _NEEDLES[kind]:
+        assert n in text, f"{n!r} not in {text!r}"
+    assert res.wall_s < (10 if kind != "node" else 30), res.wall_s
+    assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize("kind", [pytest.param("connect", marks=_WRAPPED), "listen",
+                                  pytest.param("node", marks=_WRAPPED)])
+def test_cli_run_errors_are_one_line(kind: str, tmp_path: Path) -> None:
+    res = _cli_error(kind, tmp_path)
+    assert_one_line_error(res, *_NEEDLES[kind])
+
+
+# ------------------------------------------------------------- launcher finishing race
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "launcher.py watch loop: any node other than the source (and calibrator) that exits, even "
+    "with code 0, raises 'node <name> exited with code 0' -- also after run_end, when the "
+    "controller and logger are meant to finish by themselves"))
+def test_launcher_accepts_nodes_finishing_before_the_source(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch
+                                                           ) -> None:
+    """The controller and the logger end by themselves on run_end; the source process may
+    take a moment longer to exit (closing its session is bounded at 5 s). A run whose nodes
+    all exit 0 must be a success whatever the order of their exits.
+
+    Found as an intermittent failure of ``positioner run step-x --duration 1`` (about one run
+    in six): "node controller exited with code 0: {"controller": {"commands": 1000, ...}}".
+    Made deterministic here by letting the source's process linger 1 s after its node exits.
+    """
+    real = launcher_mod._node_cmd
+
+    def slow_source(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
+        cmd = real(name, endpoint, rig, extra)
+        if name != "source":
+            return cmd
+        return ["/bin/sh", "-c", '"$@"; rc=$?; sleep 1; exit $rc', "sh", *cmd]
+
+    monkeypatch.setattr(launcher_mod, "_node_cmd", slow_source)
+    spec = RunSpec("hold", duration_s=0.3, out=tmp_path / "race.mcap", mode="lockstep")
+    res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}", log_dir=tmp_path))
+    assert res.ok, res.problems
+
+
+# ------------------------------------------------------------------ the leftover check
+
+
+def test_leftover_detection_sees_tagged_children(no_leftovers: str) -> None:
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        deadline = time.monotonic() + 5
+        while p.pid not in tagged_processes(no_leftovers):
+            assert time.monotonic() < deadline, "a tagged child is not seen"
+            time.sleep(0.05)
+    finally:
+        p.kill()
+        p.wait()
+    assert p.pid not in tagged_processes(no_leftovers)
