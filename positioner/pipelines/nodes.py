@@ -220,12 +220,15 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     box = Outbox(bus)
     sensors = bus.subscribe("sensors/*", capacity=4096)
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
+    # Ready before the token says so: the first experiment's logic is built and the code
+    # path warmed on a throwaway instance, so sample 0 is answered in time (realtime).
+    slot = schedule.slots[0]
+    logic: ControllerLogic | None = ControllerLogic.for_slot(rig, calibration, slot, config)
+    _warm_up(rig, calibration, slot, config)
     token = bus.token("controller")
     sup = Supervision(bus, opt.parent)
     box.put([(ch.EVENTS, events.event(0, "controller", "calibration_loaded",
                                       {"from": where, "source": calibration.source}))])
-    logic: ControllerLogic | None = None
-    slot = None
     last_rx = time.monotonic()
     timed_out = False
     n = skipped = 0
@@ -267,6 +270,18 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                 "faults": logic.faults if logic else 0, "stale_samples_skipped": skipped}
     finally:
         token.close()
+
+
+def _warm_up(rig: Any, calibration: Any, slot: Any, config: ControllerConfig) -> None:
+    """Run a throwaway controller on a few simulated samples (first-call costs, caches)."""
+    src = SimSource(rig, SourceConfig(seed=1), np.asarray(slot.experiment.start))
+    logic = ControllerLogic.for_slot(rig, calibration, slot, config)
+    for _ in range(20):
+        out = src.sample()
+        for c, payload in logic.on_hall(out[0][1]) + logic.on_laser(out[1][1]):
+            if c is ch.CURRENTS:
+                src.command(payload)
+        src.advance()
 
 
 def _seq(payload: bytes) -> int:
