@@ -201,6 +201,8 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         problems.append("interrupted (Ctrl-C): stopped every node")
     except LaunchError as e:
         problems.append(str(e))
+        # let the source's watchdog act and the logger record it before stopping them
+        time.sleep(0.5)
     finally:
         _stop_all(procs)
         if bus is not None:

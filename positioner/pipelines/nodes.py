@@ -65,31 +65,47 @@ class Outbox:
 
 
 class Supervision:
-    """Notices that the launcher went away (its token left, or this process was orphaned)."""
+    """Follows the other nodes' liveliness tokens, and notices that the launcher went away
+    (its token left, or this process was orphaned)."""
 
     def __init__(self, bus: Bus, parent: str | None) -> None:
         self.parent = parent
         self.ppid = os.getppid()
-        self.watch = bus.watch_nodes() if parent else None
-        self.seen_parent = False
+        self.watch = bus.watch_nodes()
+        self.alive: set[str] = set()
+        self.left: set[str] = set()
         self.next_check = 0.0
+        self._lost = False
+
+    def poll(self) -> None:
+        for m in self.watch.drain():
+            node = m.key.rsplit("/", 1)[-1]
+            if m.encoding == LIVELINESS_PUT:
+                self.alive.add(node)
+                self.left.discard(node)
+            elif m.encoding == LIVELINESS_DELETE:
+                self.alive.discard(node)
+                self.left.add(node)
+                if node == self.parent:
+                    self._lost = True
+
+    def gone(self, node: str) -> bool:
+        """Whether a node that was seen has left (checked at most every 10 ms)."""
+        self._tick(0.01)
+        return node in self.left
 
     def lost(self) -> bool:
+        self._tick(0.1)
+        return self._lost
+
+    def _tick(self, every: float) -> None:
         now = time.monotonic()
         if now < self.next_check:
-            return False
-        self.next_check = now + 0.1
+            return
+        self.next_check = now + every
         if os.getppid() != self.ppid:
-            return True
-        if self.watch is None:
-            return False
-        for m in self.watch.drain():
-            if m.key.rsplit("/", 1)[-1] == self.parent:
-                if m.encoding == LIVELINESS_PUT:
-                    self.seen_parent = True
-                elif m.encoding == LIVELINESS_DELETE:
-                    return True
-        return False
+            self._lost = True
+        self.poll()
 
 
 def wait_for_nodes(bus: Bus, names: Iterable[str], timeout_s: float) -> None:
@@ -120,7 +136,9 @@ class SourceOptions:
     truth: bool = True
     mode: str = "lockstep"
     watchdog_ms: float = 20.0
-    lockstep_timeout_ms: float = 50.0
+    # lockstep waits this long for a command before counting a miss; it does not wait at
+    # all once the controller's liveliness token has gone
+    lockstep_timeout_ms: float = 500.0
     wait_for: tuple[str, ...] = ()
     parent: str | None = None
 
@@ -156,7 +174,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     _sleep_until(wall0 + src.sim.t_ns)
                 t_prev, t_pub = t_pub, time.monotonic_ns()
                 box.put(src.sample())
-                deadline = t_pub + wait_ns
+                deadline = t_pub + (0 if sup.gone("controller") else wait_ns)
                 while not src.answered:
                     left = deadline - time.monotonic_ns()
                     if left <= 0:
