@@ -67,10 +67,10 @@ def lockstep(tmp: Path, target: str, duration: float, seed: int = 0, name: str =
 
 
 def require_no_misses(*runs: LaunchResult) -> None:
-    """Lockstep is deterministic only while no sample times out (50 ms lockstep timeout in
-    nodes.SourceOptions); on this shared 2-core machine a stalled controller now and then
-    costs a miss. Such a run cannot be compared: xfail it, pointing at the strict xfail
-    test_lockstep_is_deterministic_with_a_stalled_controller that pins the bug down."""
+    """Lockstep is deterministic only while no sample times out (lockstep timeout in
+    nodes.SourceOptions: 50 ms until 765788e, 500 ms since); with 50 ms a stalled controller
+    on this shared 2-core machine cost a miss about one run in four. Should one still happen,
+    the run cannot be compared: xfail it rather than report a false difference."""
     missed = [r.loop.get("misses") for r in runs]
     if any(m != 0 for m in missed):
         pytest.xfail(f"lockstep deadline misses {missed}: the run is not deterministic "
@@ -143,13 +143,11 @@ _STALL_CONTROLLER = textwrap.dedent("""
 """)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "lockstep is not deterministic when the controller is slow once: nodes.run_source waits "
-    "only lockstep_timeout_ms=50 for a command (SourceOptions; the launcher cannot change it), "
-    "then counts a miss and integrates without it, so the trajectory depends on timing "
-    "(DESIGN.md section 4 / issue 3: same seed -> byte-identical payloads)"))
 def test_lockstep_is_deterministic_with_a_stalled_controller(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A controller that stalls once (80 ms) must not cost a lockstep miss: the source waits
+    for the command (was a strict xfail while the lockstep timeout was 50 ms; fixed in
+    765788e, timeout 500 ms)."""
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_STALL_CONTROLLER)
@@ -248,13 +246,11 @@ def test_kill_controller_launcher_reports(tmp_path: Path, no_leftovers: str) -> 
         assert r.counts()[topic(ch.CURRENTS)] > 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "launcher stops the source (SIGTERM, within its 50 ms poll) before the source's command "
-    "watchdog fires: in lockstep a missing command costs 50 ms of wall time per sample, so the "
-    "20 ms (20-sample) watchdog needs ~1 s of wall time; the source logs 'stopped', never "
-    "'safe_state' (launcher.py watch loop / nodes.py run_source KeyboardInterrupt path)"))
 def test_kill_controller_safe_state_recorded_by_launched_run(tmp_path: Path,
                                                              no_leftovers: str) -> None:
+    """The launched run keeps the source going long enough for its watchdog: the safe_state
+    event is in the MCAP within 50 ms (source clock) of the last command (was a strict xfail:
+    the launcher stopped the source first; fixed in 765788e)."""
     rc, err, out = _kill_controller_run(tmp_path, no_leftovers)
     path = out if out.exists() else Path(f"{out}.part")
     with Recording(path) as r:
