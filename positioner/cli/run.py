@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -97,10 +98,14 @@ def run(
             path, stats = res.path, {}
             if not res.ok:
                 bar.stop()
-                for p in res.problems:
-                    console.print(f"positioner: error: {p}")
+                # one line (plain print: rich would wrap it at the console width), naming the
+                # recording that is left, complete up to the stop or a readable .part
+                problems = res.problems or ["the run did not produce a recording"]
+                where = ""
                 if path.exists():
-                    console.print(f"partial recording: {path}")
+                    where = (f" (recording up to the stop: {path})" if path.suffix == ".mcap"
+                             else f" (truncated recording, readable: {path})")
+                print(f"positioner: error: {'; '.join(problems)}{where}", file=sys.stderr)
                 raise typer.Exit(1)
             console.print(f"recorded {path} ({res.sim_s:.1f} s simulated in {res.wall_s:.1f} s:"
                           f" {res.speed:.1f}x real time, {mode} over Zenoh)")

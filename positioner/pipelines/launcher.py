@@ -132,6 +132,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     problems: list[str] = []
     loop: dict[str, Any] = {}
     bus = None
+    started = False
     try:
         try:
             bus = ZenohBus(spec.rig, connect=[endpoint])
@@ -155,6 +156,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
                 except OSError:
                     pass
         _wait_started(procs, watch)
+        started = True
         done = False
         sim_done = 0.0
         while not done:
@@ -162,12 +164,12 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
                 rc = np_.proc.poll()
                 if rc is None:
                     continue
-                if node == "source" and rc == 0:
-                    done = True
-                elif rc != 0 or node != "source":
-                    if node in ("calibrator",) and rc == 0:
-                        continue
+                if rc != 0:
                     raise LaunchError(f"node {node} {_exit_text(rc)}: {np_.last_line()}")
+                # a clean exit: the controller and the logger end by themselves on run_end,
+                # possibly before the source process has finished exiting
+                if node == "source":
+                    done = True
             for m in evs.drain():
                 try:
                     e = decode_json(m.payload)
@@ -210,6 +212,9 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         if router is not None:
             router.close()
     wall = time.monotonic() - wall0
+    if not started:  # nothing ran: leave nothing behind
+        for p in (path, Path(f"{path}.part")):
+            p.unlink(missing_ok=True)
     final = path if path.exists() else Path(f"{path}.part")
     return LaunchResult(final, not problems and path.exists(), schedule.simulated_s, wall,
                         problems, loop)

@@ -407,12 +407,6 @@ _BREAK_CONTROLLER = textwrap.dedent("""
         os._exit(3)
 """)
 
-_WRAPPED = pytest.mark.xfail(strict=True, reason=(
-    "cli/run.py prints launch problems (LaunchResult.problems) with rich Console.print, which "
-    "wraps at the console width (80 columns when stderr is not a terminal): the error comes "
-    "out on two or three lines"))
-
-
 def _cli_error(kind: str, tmp: Path) -> CliResult:
     """``positioner run hold`` made to fail: ``connect`` to a port nobody listens on,
     ``listen`` on a port this test holds, or ``node``: the controller fails to start."""
@@ -452,8 +446,7 @@ def test_cli_run_errors(kind: str, tmp_path: Path) -> None:
     assert not (tmp_path / "x.mcap").exists()
 
 
-@pytest.mark.parametrize("kind", [pytest.param("connect", marks=_WRAPPED), "listen",
-                                  pytest.param("node", marks=_WRAPPED)])
+@pytest.mark.parametrize("kind", ["connect", "listen", "node"])
 def test_cli_run_errors_are_one_line(kind: str, tmp_path: Path) -> None:
     res = _cli_error(kind, tmp_path)
     assert_one_line_error(res, *_NEEDLES[kind])
@@ -462,10 +455,6 @@ def test_cli_run_errors_are_one_line(kind: str, tmp_path: Path) -> None:
 # ------------------------------------------------------------- launcher finishing race
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "launcher.py watch loop: any node other than the source (and calibrator) that exits, even "
-    "with code 0, raises 'node <name> exited with code 0' -- also after run_end, when the "
-    "controller and logger are meant to finish by themselves"))
 def test_launcher_accepts_nodes_finishing_before_the_source(tmp_path: Path,
                                                            monkeypatch: pytest.MonkeyPatch
                                                            ) -> None:
