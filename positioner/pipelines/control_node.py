@@ -112,13 +112,13 @@ class ControllerLogic:
                                               "seq": seq, "action": "stopped commanding"}))]
         e, r, dp = out.estimate, out.setpoint, out.decoded
         self.commands += 1
-        return [
+        return [  # the command first: the source waits for it, the rest is for the log
+            (ch.CURRENTS, self._currents(stamp, seq, out.currents)),
             (ch.ESTIMATE, self._est(stamp, seq, e[0], e[1], e[2], e[3], e[4], e[5],
                                     dp.section_x, dp.section_y, dp.pitch_x, dp.pitch_y,
                                     dp.residual)),
             (ch.SETPOINT, self._set(stamp, seq, r[0], r[1], r[2], r[3], r[4], r[5])),
             (ch.WRENCH, self._wrench(stamp, seq, out.wrench)),
-            (ch.CURRENTS, self._currents(stamp, seq, out.currents)),
         ]
 
 
