@@ -42,7 +42,7 @@ class StepMetrics:
     peak_time_s: float
 
 
-def _first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
+def first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
     """Time of the first sample-interpolated crossing of ``r`` upward through ``level``."""
     above = np.flatnonzero(r >= level)
     if above.size == 0:
@@ -80,7 +80,7 @@ def step_metrics(
         raise ValueError(f"need samples after t_step = {t_step} s")
     ta, ya = t[after], y[after]
     r = (ya - y_before) / size  # normalised: 0 before, 1 at target, whatever the sign
-    rise = _first_crossing(ta, r, 0.9) - _first_crossing(ta, r, 0.1)
+    rise = first_crossing(ta, r, 0.9) - first_crossing(ta, r, 0.1)
     k = int(np.argmax(r))
     window = ta[-1] - ta[0]
     tail = ta >= ta[-1] - min(max(0.1 * window, 0.1), window)

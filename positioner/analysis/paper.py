@@ -25,7 +25,7 @@ from positioner.control.loops import AxisPlant, margins
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 
-from .metrics import noise_rms, staircase_metrics, travel_metrics, velocity_metrics
+from .metrics import first_crossing, noise_rms, staircase_metrics, travel_metrics, velocity_metrics
 from .segments import Segment, find_rig, segments, slice_channel
 
 AXES = ("x", "y", "z", "theta", "phi", "psi")
@@ -169,17 +169,6 @@ def _moving_average(r: np.ndarray, n: int = 3) -> np.ndarray:
     return np.convolve(r, k, "same") / np.convolve(np.ones_like(r), k, "same")
 
 
-def _first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
-    above = np.flatnonzero(r >= level)
-    if above.size == 0:
-        return math.nan
-    i = int(above[0])
-    if i == 0:
-        return float(t[0])
-    r0, r1 = r[i - 1], r[i]
-    return float(t[i - 1] + (level - r0) / (r1 - r0) * (t[i] - t[i - 1]))
-
-
 def _jumps(ref: np.ndarray) -> np.ndarray:
     """Indices k where the reference jumps between samples k-1 and k (isolated changes)."""
     d = np.diff(ref)
@@ -267,7 +256,7 @@ def step_figures(e: Ensemble) -> StepFigures:
     dt = float(e.t[1] - e.t[0])
     # rise time (10-90 %) from a 3-sample centred moving average of the mean response
     smooth = _moving_average(e.r, 3)[post]
-    t10, t90 = _first_crossing(t, smooth, 0.1), _first_crossing(t, smooth, 0.9)
+    t10, t90 = first_crossing(t, smooth, 0.1), first_crossing(t, smooth, 0.9)
     rise = t90 - t10
     # overshoot: the peak is located on a wider (9-sample) average, searched within 100 ms
     # after the 90 % crossing, then a least-squares parabola over +-6 ms of the mean response

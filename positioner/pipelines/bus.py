@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 from types import TracebackType
-from typing import Protocol, Self
+from typing import Any, Protocol, Self, TypeVar
 
 from positioner.datasets.channels import (
     ROOT,
@@ -36,6 +36,9 @@ LIVELINESS_DELETE = "liveliness/delete"
 JSON_ENCODING = "application/json"
 PROTOBUF_ENCODING = "application/protobuf"
 PROTO_PACKAGE = "positioner.v1"
+
+
+H = TypeVar("H")
 
 
 class BusError(RuntimeError):
@@ -264,7 +267,34 @@ class _MemoryHandle:
             self.on_close()
 
 
-class MemoryBus:
+class SessionBase:
+    """What both backends' sessions share: context manager, open check, handle bookkeeping."""
+
+    rig: str
+    _closed: bool
+    _handles: list[Any]
+
+    def close(self) -> None:  # overridden
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusError(f"bus for rig {self.rig!r} is closed")
+
+    def _remember(self, handle: H) -> H:
+        self._handles.append(handle)
+        return handle
+
+
+class MemoryBus(SessionBase):
     """In-memory bus session; sessions built on one :class:`MemoryHub` see each other."""
 
     def __init__(self, rig: str = "sim0", hub: MemoryHub | None = None) -> None:
@@ -361,21 +391,6 @@ class MemoryBus:
     def closed(self) -> bool:
         return self._closed
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusError(f"bus for rig {self.rig!r} is closed")
-
-    def _remember(self, handle: _MemoryHandle) -> _MemoryHandle:
-        self._handles.append(handle)
-        return handle
 
     def _forget_subscription(self, sub: MemorySubscription) -> None:
         for lst in (self.hub.subscriptions, self.hub.watchers, self._subs):

@@ -29,7 +29,6 @@ from positioner.datasets.codec import encode_json
 from positioner.sensing.params import DecoderParams
 from positioner.stage.params import NOMINAL, RigParams
 
-from . import events
 from .bus import MemoryBus, MemoryHub
 from .control_node import ControllerLogic
 from .experiments import Experiment

@@ -50,6 +50,7 @@ from positioner.pipelines.bus import (
     LIVELINESS_PUT,
     BusError,
     Message,
+    SessionBase,
     key_expr,
 )
 
@@ -297,7 +298,7 @@ class ZenohSubscription:
         self._sub = None
 
 
-class ZenohBus:
+class ZenohBus(SessionBase):
     """A bus session over zenoh (client of a router by default). See the module docstring."""
 
     def __init__(
@@ -436,7 +437,8 @@ class ZenohBus:
                         payload = handler()
                     except Exception as e:  # a broken handler must not kill the server
                         log.exception("queryable %s handler failed", full_key)
-                        _quiet(lambda: query.reply_err(f"{type(e).__name__}: {e}"))()
+                        text = f"{type(e).__name__}: {e}"  # e is unbound after the block
+                        _quiet(lambda: query.reply_err(text))()
                         continue
                     if payload is not None:
                         _quiet(lambda: query.reply(full_key, payload, encoding=encoding))()
@@ -480,21 +482,6 @@ class ZenohBus:
         """The underlying session, for diagnostics (tests, benchmarks); nodes use the API."""
         return self._session
 
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusError(f"bus for rig {self.rig!r} is closed")
-
-    def _remember(self, handle: _Handle) -> _Handle:
-        self._handles.append(handle)
-        return handle
 
 
 # --------------------------------------------------------------------------------- router

@@ -18,7 +18,6 @@ import math
 import numpy as np
 
 from .params import RigParams
-from .sensors import body_points_world
 
 T_CLARKE = np.array([[2.0 / 3.0, -1.0 / 3.0, -1.0 / 3.0],
                      [0.0, 1.0 / math.sqrt(3.0), -1.0 / math.sqrt(3.0)]])
