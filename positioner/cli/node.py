@@ -33,6 +33,8 @@ def node(
         "--wait-for", help="comma-separated nodes the source waits for before sample 0")] = "",
     decoder: Annotated[str, typer.Option(
         "--decoder", help="paper or quadrature (controller)")] = "quadrature",
+    tilt_gain: Annotated[float, typer.Option(
+        "--tilt-gain", help="scale of the tilt loops' gains, eqs. 15-16 (controller)")] = 1.0,
     calibration: Annotated[Path | None, typer.Option(
         "--calibration", help="calibration record TOML (controller, calibrator)")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="MCAP file (logger)")] = None,
@@ -63,7 +65,8 @@ def node(
                 print(json.dumps({"loop": result}), flush=True)
             elif name == "controller":
                 result = n.run_controller(bus, n.ControllerOptions(
-                    experiment, duration, decoder, calibration, parent=parent))
+                    experiment, duration, decoder, calibration, parent=parent,
+                    tilt_gain=tilt_gain))
                 print(json.dumps({"controller": result}), flush=True)
             elif name == "logger":
                 if out is None:

@@ -45,6 +45,9 @@ def run(
         "--calibration", help="calibration record (TOML) for the decoder")] = None,
     watchdog_ms: Annotated[float, typer.Option(
         "--watchdog-ms", help="source: no command for this long -> safe state")] = 20.0,
+    tilt_gain: Annotated[float | None, typer.Option(
+        "--tilt-gain", help="scale of the tilt loops (eqs. 15-16); default 1, or 0.3 in "
+                            "realtime, where the loop latency leaves eq. 16 unstable")] = None,
 ) -> None:
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
@@ -61,6 +64,10 @@ def run(
     if in_process and (listen or connect or mode != "lockstep"):
         raise fail("--in-process runs in lockstep without a router: drop --mode/--listen/"
                    "--connect")
+    if in_process and tilt_gain is not None:
+        raise fail("--tilt-gain applies to the Zenoh pipeline (in-process runs use the paper's)")
+    if tilt_gain is not None and not 0.05 <= tilt_gain <= 2.0:
+        raise fail(f"--tilt-gain {tilt_gain:g}: allowed 0.05 to 2")
     if listen and connect:
         raise fail("give --listen (start a router) or --connect (use one), not both")
     with user_errors():
@@ -93,7 +100,8 @@ def run(
             from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
             with user_errors(LaunchError):
                 res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
-                                           calibration=calibration, watchdog_ms=watchdog_ms),
+                                           calibration=calibration, watchdog_ms=watchdog_ms,
+                                           tilt_gain=tilt_gain),
                              progress=progress)
             path, stats = res.path, {}
             if not res.ok:

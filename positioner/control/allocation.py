@@ -1,14 +1,20 @@
 """Wrench -> phase currents: the inverse of eq. 9 with the measured gap, and the limits.
 
 The controller's wrench [Fx, Fy, Fz, Tx, Ty, Tz] (world frame, about the centre of mass) is
-split into the horizontal and vertical force of each armature by inverting the 6x6 geometry
-map, then each armature's [f_h, f_z] becomes three phase currents by the minimum-norm
-inverse of eq. 9 (DESIGN.md section 5)::
+split into the horizontal and vertical force of each armature by inverting the geometry map
+(``stage.motor.ArmatureGeometry.wrench_matrix``), then each armature's [f_h, f_z] becomes
+three phase currents by the minimum-norm inverse of eq. 9::
 
-    i = (2/3) T^T R(gamma1 s)^T [f_h, f_z] / (K e^(-gamma1 z_a))
+    i = (3/2) T^T R(gamma1 s)^T [f_h, f_z] / (K e^(-gamma1 z_a))
 
-using the measured armature gap z_a, not z0. The geometry comes from the controller's own
-RigParams instance (its model of the rig), never from the simulator's.
+(T T^T = (2/3) I, so the pseudo-inverse of T is (3/2) T^T), using the measured armature gap
+z_a, not z0. The geometry comes from the controller's own RigParams instance (its model of
+the rig), never from the simulator's.
+
+The map is block-triangular: the horizontal forces alone make Fx, Fy and Tz; the vertical
+forces then make Fz, Tx and Ty less what the horizontal forces' lever (the armature plane
+lies cm_height below the centre of mass) already contributes. Two 3x3 solves, in scalar code
+because this runs every sample.
 """
 
 from __future__ import annotations
@@ -18,12 +24,10 @@ import math
 import numpy as np
 
 from positioner.sensing.linalg import solve3
-from positioner.stage.motor import T_CLARKE, ArmatureGeometry
+from positioner.stage.motor import ArmatureGeometry
 from positioner.stage.params import RigParams
 
-
-_H_ROWS, _V_ROWS = [0, 1, 5], [2, 3, 4]  # Fx Fy Tz / Fz Tx Ty
-_H_COLS, _V_COLS = [0, 2, 4], [1, 3, 5]  # horizontal / vertical armature forces
+_R3 = 1.0 / math.sqrt(3.0)
 
 
 class Allocator:
@@ -31,17 +35,30 @@ class Allocator:
         self.geometry = ArmatureGeometry(model)
         self.gamma1 = model.gamma1
         self.max_current = model.armature.max_current_a
-        a = model.armature
-        self.dac_max_current = a.dac_range_v * a.amp_a_per_v
+        self._pts = [(float(px), float(py)) for px, py in model.armature.points_m]
+        self._axes = tuple(model.armature.drive_axes)
+        self._h = model.armature.cm_height_m
 
     def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
-        """Invert the geometry map. It is block-triangular: the horizontal forces alone make
-        Fx, Fy and Tz; the vertical forces then make Fz, Tx and Ty less what the horizontal
-        forces' lever (cm_height) already contributes. Two 3x3 solves."""
-        m = self.geometry.wrench_matrix(pose)
-        fh = solve3(m[_H_ROWS][:, _H_COLS], wrench[_H_ROWS])
-        rest = wrench[_V_ROWS] - m[_V_ROWS][:, _H_COLS] @ fh
-        fz = solve3(m[_V_ROWS][:, _V_COLS], rest)
+        """[f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] that make ``wrench`` at ``pose``."""
+        c, s = math.cos(float(pose[5])), math.sin(float(pose[5]))
+        r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
+        h = self._h
+        # horizontal block: rows Fx, Fy, Tz; columns f_h1..3 (see wrench_matrix)
+        hb = np.zeros((3, 3))
+        for j, ((rx, ry), axis) in enumerate(zip(r, self._axes)):
+            if axis == 0:
+                hb[0, j], hb[2, j] = 1.0, -ry
+            else:
+                hb[1, j], hb[2, j] = 1.0, rx
+        w = [float(v) for v in wrench]
+        fh = solve3(hb, np.array([w[0], w[1], w[5]]))
+        # what the horizontal forces add to Tx, Ty through the lever h
+        tx = sum(h * float(fh[j]) for j in range(3) if self._axes[j] == 1)
+        ty = sum(-h * float(fh[j]) for j in range(3) if self._axes[j] == 0)
+        vb = np.array([[1.0, 1.0, 1.0], [r[0][1], r[1][1], r[2][1]],
+                       [-r[0][0], -r[1][0], -r[2][0]]])
+        fz = solve3(vb, np.array([w[2], w[3] - tx, w[4] - ty]))
         out = np.empty(6)
         out[0::2], out[1::2] = fh, fz
         return out
@@ -51,12 +68,19 @@ class Allocator:
         f = self.armature_forces(pose, wrench)
         s, _, gain = self.geometry.state(pose)
         out = np.empty(9)
+        lim = self.max_current
+        clipped = False
         for j in range(3):
             a = self.gamma1 * s[j]
             c, sn = math.cos(a), math.sin(a)
-            fh, fz = f[2 * j], f[2 * j + 1]
-            # R(a)^T [fh, fz] with R = [[c, s], [-s, c]]
-            d = (c * fh - sn * fz, sn * fh + c * fz)
-            out[3 * j:3 * j + 3] = (1.5 * (T_CLARKE.T @ np.array(d))) / gain[j]
-        clipped = bool(np.any(np.abs(out) > self.max_current))
-        return np.clip(out, -self.max_current, self.max_current), clipped
+            fh, fz = float(f[2 * j]), float(f[2 * j + 1])
+            # R(a)^T [fh, fz] with R = [[c, s], [-s, c]], then (3/2) T^T, over the gain
+            d = (c * fh - sn * fz) * 1.5 / gain[j]
+            q = (sn * fh + c * fz) * 1.5 / gain[j]
+            ia, ib, ic = 2.0 / 3.0 * d, -d / 3.0 + _R3 * q, -d / 3.0 - _R3 * q
+            for k, i in enumerate((ia, ib, ic)):
+                if i > lim or i < -lim:
+                    clipped = True
+                    i = lim if i > 0 else -lim
+                out[3 * j + k] = i
+        return out, clipped

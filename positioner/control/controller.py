@@ -8,7 +8,7 @@ truth (DESIGN.md section 5), and from its own model of the rig.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,6 +35,11 @@ class ControllerConfig:
     estimator: str = "auto"
     feedforward: bool = False  # M * a_ref on x, y (not in the paper)
     designs: tuple[LeadLagDesign, ...] = PAPER_DESIGNS
+    # scale of the tilt loops' gains (eqs. 15-16). 1 is the paper. On the stated inertias
+    # eq. 16 has 9 deg of phase margin at the modelled 0.2 ms delay and none beyond ~0.45 ms:
+    # a loop with more sample-to-command latency (realtime over Zenoh, ~0.8 ms here) needs
+    # ~0.3 (phi: 24 deg at 0.9 ms, theta 40 deg).
+    tilt_gain: float = 1.0
     # observer tuning (m, m, rad noise; N, N, N m force walk per sample)
     meas_sigma: tuple[float, float, float] = (4e-6, 4e-6, 8e-5)
     force_walk: tuple[float, float, float] = (2e-3, 2e-3, 2e-5)
@@ -44,6 +49,8 @@ class ControllerConfig:
             raise ValueError(f"decoder {self.decoder!r}: choose one of {', '.join(DECODERS)}")
         if self.estimator not in (*ESTIMATORS, "auto"):
             raise ValueError(f"estimator {self.estimator!r}: choose one of none, kalman, auto")
+        if not 0.05 <= self.tilt_gain <= 2.0:
+            raise ValueError(f"tilt gain {self.tilt_gain:g}: allowed 0.05 to 2")
 
     @property
     def uses_observer(self) -> bool:
@@ -72,7 +79,9 @@ class PositionController:
         start = trajectory.at(0.0)[0] if start_pose is None else np.asarray(start_pose, float)
         dec = PaperDecoder if config.decoder == "paper" else QuadratureDecoder
         self.decoder = dec(calibration, start_pose=start)
-        self.bank = ControllerBank(config.designs)
+        designs = tuple(replace(d, gain=d.gain * config.tilt_gain) if i in (3, 4) else d
+                        for i, d in enumerate(config.designs))
+        self.bank = ControllerBank(designs)
         self.allocator = Allocator(model)
         inertia, _, damping = axis_coefficients(model)
         self.inertia = inertia

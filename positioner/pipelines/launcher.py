@@ -32,6 +32,7 @@ from .runner import RunSpec, run_metadata
 from .schedule import Schedule
 
 START_TIMEOUT_S = 30.0
+REALTIME_TILT_GAIN = 0.3
 GRACE_S = 5.0
 
 
@@ -77,6 +78,9 @@ class LaunchOptions:
     calibration: Path | None = None
     watchdog_ms: float = 20.0
     pin: bool = True  # realtime: source, controller and router share CPU 0, logger CPU 1
+    # None: 1 (the paper's eqs. 15-16) in lockstep, REALTIME_TILT_GAIN in realtime, where the
+    # sample-to-command latency is several times the modelled 0.2 ms (see ControllerConfig)
+    tilt_gain: float | None = None
     log_dir: Path | None = None
 
 
@@ -91,6 +95,8 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
 
     tune_process()
     spec = opt.spec
+    tilt_gain = opt.tilt_gain if opt.tilt_gain is not None else (
+        REALTIME_TILT_GAIN if opt.mode == "realtime" else 1.0)
     name, exps = spec.experiments()
     schedule = Schedule(exps, int(round(NOMINAL.sample_period_s * 1e9)))
     calibration = load_record(opt.calibration, spec.rig) if opt.calibration else \
@@ -123,7 +129,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     argv = {
         "calibrator": cal,
         "logger": ["--out", str(path), "--epoch-ns", str(start_ns), "--metadata", str(meta_file)],
-        "controller": common + ["--decoder", spec.decoder] + cal,
+        "controller": common + ["--decoder", spec.decoder, "--tilt-gain", str(tilt_gain)] + cal,
         "source": common + ["--seed", str(spec.seed), "--truth", "on" if spec.truth else "off",
                             "--mode", opt.mode, "--watchdog-ms", str(opt.watchdog_ms),
                             "--wait-for", "calibrator,logger,controller"],

@@ -50,11 +50,12 @@ class Stop:
 
 
 class Outbox:
-    """One publisher per channel, declared on first use."""
+    """One publisher per channel, declared up front (a declaration costs a round trip to the
+    router, which the first samples of a realtime run cannot afford) or on first use."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: Bus, channels: Iterable[ch.Channel] = ()) -> None:
         self.bus = bus
-        self.pubs: dict[str, Any] = {}
+        self.pubs: dict[str, Any] = {c.suffix: bus.publisher(c) for c in channels}
 
     def put(self, out: Out) -> None:
         for channel, payload in out:
@@ -155,7 +156,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     src = SimSource(rig, SourceConfig(seed=opt.seed, truth=opt.truth,
                                       watchdog_ns=int(opt.watchdog_ms * 1e6)),
                     np.asarray(exps[0].start))
-    box = Outbox(bus)
+    box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
     cmds = bus.subscribe(ch.CURRENTS, capacity=256)
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
@@ -164,17 +165,21 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
     wall0 = time.monotonic_ns()
     t_pub = wall0
+    first = True
     try:
         for slot in schedule.slots:
             box.put(src.begin(slot))
             for _ in range(slot.samples):
                 if stop.flag or sup.lost():
                     raise KeyboardInterrupt
-                if realtime:
+                if realtime and not first:
                     _sleep_until(wall0 + src.sim.t_ns)
                 t_prev, t_pub = t_pub, time.monotonic_ns()
                 box.put(src.sample())
-                deadline = t_pub + (0 if sup.gone("controller") else wait_ns)
+                wait = wait_ns
+                if first:  # the first exchange sets up the routes: wait for it, then pace
+                    wait, first = int(opt.lockstep_timeout_ms * 1e6), False
+                deadline = t_pub + (0 if sup.gone("controller") else wait)
                 while not src.answered:
                     left = deadline - time.monotonic_ns()
                     if left <= 0:
@@ -187,6 +192,8 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                         answered = int.from_bytes(m.payload[10:18], "little")
                         lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
                     box.put(src.command(m.payload, lat))
+                if src.k == 0:
+                    wall0 = time.monotonic_ns() - src.sim.t_ns  # the clock starts now
                 box.put(src.advance())
             box.put(src.end(slot))
         fin = src.finish()
@@ -217,6 +224,7 @@ class ControllerOptions:
     calibration: Path | None = None
     sensor_timeout_ms: float = 200.0
     parent: str | None = None
+    tilt_gain: float = 1.0
 
 
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Any, str]:
@@ -234,8 +242,8 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     rig = NOMINAL
     schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
     calibration, where = load_calibration(bus, bus.rig, opt.calibration)
-    config = ControllerConfig(decoder=opt.decoder)
-    box = Outbox(bus)
+    config = ControllerConfig(decoder=opt.decoder, tilt_gain=opt.tilt_gain)
+    box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
     sensors = bus.subscribe("sensors/*", capacity=4096)
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
     # Ready before the token says so: the first experiment's logic is built and the code
@@ -249,21 +257,16 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                                       {"from": where, "source": calibration.source}))])
     last_rx = time.monotonic()
     timed_out = False
-    n = skipped = 0
+    n = 0
     try:
         while not stop.flag:
             m = sensors.recv(timeout=0.05)
             now = time.monotonic()
             if m is not None:
-                # Act on the newest sample only: when this loop falls behind (realtime, a
-                # busy machine), answering stale samples would make every answer late.
-                batch = [m, *sensors.drain()]
-                latest = max(_seq(x.payload) for x in batch)
-                stale = {_seq(x.payload) for x in batch} - {latest}
-                skipped += len(stale)
-                for x in batch:
-                    if _seq(x.payload) != latest:
-                        continue
+                # Every sample, in order: the loops are discrete filters at 1 kHz, and a skipped
+                # sample would change their dynamics. Answers that come too late are ignored
+                # by the source (the D/A keeps the last one that arrived in time).
+                for x in (m, *sensors.drain()):
                     stamp = int.from_bytes(x.payload[1:9], "little", signed=True)
                     s = schedule.slot_at(stamp)
                     if s is not slot:
@@ -285,7 +288,7 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
             if any(_is_event(e, events.RUN_END) for e in evs.drain()) or sup.lost():
                 break
         return {"commands": logic.commands if logic else 0,
-                "faults": logic.faults if logic else 0, "stale_samples_skipped": skipped}
+                "faults": logic.faults if logic else 0}
     finally:
         token.close()
 

@@ -18,7 +18,7 @@ import numpy as np
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.stage.params import RigParams
-from positioner.stage.simulator import StageSimulator
+from positioner.stage.simulator import Sample, StageSimulator
 
 from . import events
 from .schedule import Slot
@@ -81,6 +81,7 @@ class SimSource:
         self._loop = codec("LoopStatus").pack
         self._currents = codec("PhaseCurrents")
         self._status_seq = 0
+        self._next: Sample | None = None  # readings at the next t_k, taken after advance()
 
     def begin(self, slot: Slot) -> Out:
         """Start an experiment of the schedule: re-home the simulated stage to its start
@@ -93,6 +94,7 @@ class SimSource:
             sim.q = np.asarray(slot.experiment.start, dtype=float).copy()
             sim.dq = np.zeros(6)
             self.last_command_ns = None
+            self._next = None
         return [(ch.EVENTS, events.event(slot.t0_ns, self.name, events.EXPERIMENT_START,
                                          experiment_detail(slot)))]
 
@@ -112,12 +114,16 @@ class SimSource:
         return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.RUN_END, detail))]
 
     def sample(self) -> Out:
+        """Take sample k: the sensor readings at t_k, as payloads. They were read already
+        at the end of the last ``advance`` (the state at t_k is final then), so in realtime
+        the sample goes out at its tick without the simulator's compute time."""
         self.k += 1
         self.t_k = self.sim.t_ns
         self._answered = False
         self._late_applied = False
         self._latency = None
-        s = self.sim.sample()
+        s = self._next if self._next is not None else self.sim.sample()
+        self._next = None
         out: Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
                     (ch.LASER, self._laser(self.t_k, self.k, s.laser_m))]
         if self.config.truth:
@@ -184,6 +190,7 @@ class SimSource:
                 {"reason": "no command", "last_command_ns": self.last_command_ns,
                  "timeout_ns": self.config.watchdog_ns, "seq": self.k})))
         self.sim.step(t_next)
+        self._next = self.sim.sample()
         if (self.k + 1) % self.config.status_every == 0:
             p50, p99, pmax = self.timing.take_window()
             out.append((ch.LOOP, self._loop(self.t_k, self._status_seq, self.timing.samples,
