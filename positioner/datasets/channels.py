@@ -36,6 +36,11 @@ LOOP = Channel("status/loop", "LoopStatus", 10.0)
 CALIBRATION = Channel("calibration", "json:calibration", 0.0)
 EVENTS = Channel("events", "json:event", 0.0)
 
+# internal: a node wakes its own blocking receive with these (not logged, not channels of
+# the table below, so channel_of() does not know them)
+WAKE = Channel("sensors/wake", "json:wake", 0.0)
+COMMAND_WAKE = Channel("command/wake", "json:wake", 0.0)
+
 CHANNELS: tuple[Channel, ...] = (
     HALL, LASER, TRUTH, ESTIMATE, SETPOINT, WRENCH, CURRENTS, LOOP, CALIBRATION, EVENTS,
 )

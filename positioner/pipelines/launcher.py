@@ -113,7 +113,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         except BusError as e:
             raise LaunchError(str(e)) from None
     if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {0})
+        os.sched_setaffinity(0, {0})  # this thread; the router's threads stay free to move
     procs: dict[str, NodeProcess] = {}
     workdir = Path(tempfile.mkdtemp(prefix="positioner-run-"))
     log_dir = opt.log_dir or workdir

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -157,11 +158,14 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                                       watchdog_ns=int(opt.watchdog_ms * 1e6)),
                     np.asarray(exps[0].start))
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
-    cmds = bus.subscribe(ch.CURRENTS, capacity=256)
+    realtime = opt.mode == "realtime"
+    # realtime waits block (no polling that would take the CPU from the controller) and a
+    # timer wakes them at the deadline; lockstep polls with its generous timeout
+    cmds = bus.subscribe("command/*" if realtime else ch.CURRENTS, capacity=1024)
+    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE)) if realtime else None
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
     wait_for_nodes(bus, opt.wait_for, 30.0)
-    realtime = opt.mode == "realtime"
     wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
     wall0 = time.monotonic_ns()
     t_pub = wall0
@@ -180,13 +184,24 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                 if first:  # the first exchange sets up the routes: wait for it, then pace
                     wait, first = int(opt.lockstep_timeout_ms * 1e6), False
                 deadline = t_pub + (0 if sup.gone("controller") else wait)
+                if alarm is not None:
+                    alarm.set(deadline, src.k)
                 while not src.answered:
                     left = deadline - time.monotonic_ns()
                     if left <= 0:
                         break
-                    m = cmds.recv(timeout=left * 1e-9)
-                    if m is None:
-                        break
+                    if alarm is not None:
+                        m = cmds.recv(None)
+                        if m is None or m.key.endswith("/wake"):
+                            if alarm.rang(src.k):
+                                break
+                            continue
+                        if not m.key.endswith("/currents"):
+                            continue
+                    else:
+                        m = cmds.recv(timeout=left * 1e-9)
+                        if m is None:
+                            break
                     lat = None
                     if realtime:  # measured from the sample the command answers
                         answered = int.from_bytes(m.payload[10:18], "little")
@@ -203,7 +218,53 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
         box.put([(ch.EVENTS, events.event(src.sim.t_ns, "source", "stopped", {}))])
         return {}
     finally:
+        if alarm is not None:
+            alarm.close()
         token.close()
+
+
+class _Alarm(threading.Thread):
+    """Wakes the source's blocking receive at a sample's deadline (realtime)."""
+
+    def __init__(self, pub: Any) -> None:
+        super().__init__(daemon=True, name="source-alarm")
+        self.pub = pub
+        self.cv = threading.Condition()
+        self.deadline_ns = 0
+        self.k = -1
+        self.rung = -1
+        self.closed = False
+        self.start()
+
+    def set(self, deadline_ns: int, k: int) -> None:
+        with self.cv:
+            self.deadline_ns, self.k = deadline_ns, k
+            self.cv.notify()
+
+    def rang(self, k: int) -> bool:
+        return self.rung >= k
+
+    def close(self) -> None:
+        with self.cv:
+            self.closed = True
+            self.cv.notify()
+
+    def run(self) -> None:
+        while True:
+            with self.cv:
+                while not self.closed and self.rung >= self.k:
+                    self.cv.wait(0.1)
+                if self.closed:
+                    return
+                deadline, k = self.deadline_ns, self.k
+            left = deadline - time.monotonic_ns()
+            if left > 0:
+                time.sleep(left * 1e-9)
+            with self.cv:
+                if self.k != k:  # a newer sample set a new deadline meanwhile
+                    continue
+                self.rung = k
+            self.pub.put(b"{}")
 
 
 def _sleep_until(t_ns: int) -> None:
@@ -255,42 +316,74 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     sup = Supervision(bus, opt.parent)
     box.put([(ch.EVENTS, events.event(0, "controller", "calibration_loaded",
                                       {"from": where, "source": calibration.source}))])
-    last_rx = time.monotonic()
-    timed_out = False
-    n = 0
+    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3)
+    watch.start()
     try:
-        while not stop.flag:
-            m = sensors.recv(timeout=0.05)
-            now = time.monotonic()
-            if m is not None:
-                # Every sample, in order: the loops are discrete filters at 1 kHz, and a skipped
-                # sample would change their dynamics. Answers that come too late are ignored
-                # by the source (the D/A keeps the last one that arrived in time).
-                for x in (m, *sensors.drain()):
-                    stamp = int.from_bytes(x.payload[1:9], "little", signed=True)
-                    s = schedule.slot_at(stamp)
-                    if s is not slot:
-                        slot = s
-                        logic = ControllerLogic.for_slot(rig, calibration, s, config)
-                    assert logic is not None
-                    box.put(logic.on_sensor(x.key, x.payload))
-                last_rx = now
-                timed_out = False
-                n += 1
-                if n % 64:
+        while not watch.done:
+            # blocking receive: zenoh wakes this thread the moment a sample lands (a timed
+            # receive polls, which costs tens of microseconds a hop); the watch thread wakes
+            # it with a WAKE message when the run ends or the node must stop
+            m = sensors.recv(None)
+            if m is None or m.key.endswith("/wake"):
+                continue
+            # Every sample, in order: the loops are discrete filters at 1 kHz, and a skipped
+            # sample would change their dynamics. Answers that come too late are ignored by
+            # the source (the D/A keeps the last one that arrived in time).
+            for x in (m, *sensors.drain()):
+                if x.key.endswith("/wake"):
                     continue
-            elif logic is not None and not timed_out and \
-                    now - last_rx > opt.sensor_timeout_ms * 1e-3:
-                timed_out = True  # stop commanding: there is nothing to answer
-                box.put([(ch.EVENTS, events.event(logic.last_stamp_ns, "controller",
-                                                  events.SENSOR_TIMEOUT,
-                                                  {"after_ms": opt.sensor_timeout_ms}))])
-            if any(_is_event(e, events.RUN_END) for e in evs.drain()) or sup.lost():
-                break
+                stamp = int.from_bytes(x.payload[1:9], "little", signed=True)
+                s = schedule.slot_at(stamp)
+                if s is not slot:
+                    slot = s
+                    logic = ControllerLogic.for_slot(rig, calibration, s, config)
+                assert logic is not None
+                box.put(logic.on_sensor(x.key, x.payload))
+            watch.fed(logic.last_stamp_ns if logic else 0)
         return {"commands": logic.commands if logic else 0,
                 "faults": logic.faults if logic else 0}
     finally:
+        watch.done = True
         token.close()
+
+
+class _ControllerWatch(threading.Thread):
+    """Beside the controller's blocking receive: ends the loop on run_end, on SIGTERM or when
+    the launcher goes away, and raises ``sensor_timeout`` once when samples stop (the
+    controller then has nothing to answer, so it stops commanding)."""
+
+    def __init__(self, bus: Bus, evs: Any, sup: Supervision, stop: Stop,
+                 timeout_s: float) -> None:
+        super().__init__(daemon=True, name="controller-watch")
+        self.bus, self.evs, self.sup, self.stop_ = bus, evs, sup, stop
+        self.timeout_s = timeout_s
+        self.done = False
+        self.last_rx = time.monotonic()
+        self.last_stamp = 0
+        self.wake = bus.publisher(ch.WAKE)
+        self.events = bus.publisher(ch.EVENTS)
+
+    def fed(self, stamp_ns: int) -> None:
+        self.last_rx = time.monotonic()
+        self.last_stamp = stamp_ns
+
+    def run(self) -> None:
+        timed_out = False
+        while not self.done:
+            time.sleep(0.02)
+            if self.stop_.flag or self.sup.lost() or \
+                    any(_is_event(e, events.RUN_END) for e in self.evs.drain()):
+                self.done = True
+                self.wake.put(b"{}")
+                return
+            quiet = time.monotonic() - self.last_rx > self.timeout_s
+            if quiet and not timed_out and self.last_stamp:
+                timed_out = True
+                self.events.put(events.event(self.last_stamp, "controller",
+                                             events.SENSOR_TIMEOUT,
+                                             {"after_ms": self.timeout_s * 1e3}))
+            elif not quiet:
+                timed_out = False
 
 
 def _warm_up(rig: Any, calibration: Any, slot: Any, config: ControllerConfig) -> None:
