@@ -42,7 +42,8 @@ class ArmatureGeometry:
         """Per armature: drive-axis coordinate s (m), gap z_a (m), and gain factor (N/A).
 
         Scalar code: three armatures, evaluated twice per sample in the simulation loop."""
-        x, y, z, theta, phi, psi = (float(v) for v in pose[:6])
+        x, y, z, theta, phi, psi = pose.tolist()[:6] if isinstance(pose, np.ndarray) \
+            else [float(v) for v in pose[:6]]
         c, sn = math.cos(psi), math.sin(psi)
         k = self.rig.armature.k_n_per_a * c
         g1, z0 = self.rig.gamma1, self.rig.z0_m

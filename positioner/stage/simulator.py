@@ -32,7 +32,7 @@ class StageSimulator:
     """Simulated rig. ``step`` integrates the plant with a fine internal step."""
 
     def __init__(self, rig: RigParams, seed: int, start_pose: np.ndarray | None = None,
-                 max_substep_ns: int = 500_000) -> None:
+                 max_substep_ns: int = 1_000_000) -> None:
         self.rig = rig
         self.noise = NoiseSource(seed)
         self.body = RigidBody(rig)
@@ -83,9 +83,10 @@ class StageSimulator:
         return Sample(self.t, self.hall.read(self.q), self.laser.read(self.q), self.q.copy(),
                       self.dq.copy())
 
-    def wrench(self) -> np.ndarray:
-        """Total wrench on the platen now: motors + bias + airflow disturbance."""
-        return self.armatures.wrench(self.q, self.currents) + self._bias + self._dist
+    def wrench(self, pose: np.ndarray | None = None) -> np.ndarray:
+        """Total wrench on the platen (now, or at ``pose``): motors + bias + airflow."""
+        q = self.q if pose is None else pose
+        return self.armatures.wrench(q, self.currents) + self._bias + self._dist
 
     def _hard_stops(self) -> None:
         """The platen cannot go through the magnet matrix or tilt past its bearing pads:
@@ -110,8 +111,11 @@ class StageSimulator:
             if self._pending is not None and self._pending[0] < t_next:
                 t_next = self._pending[0]
             t_next = min(t_next, self.t_ns + self.max_substep)
-            self.q, self.dq = self.body.step(self.q, self.dq, self.wrench(),
-                                             (t_next - self.t_ns) * 1e-9)
+            dt = (t_next - self.t_ns) * 1e-9
+            # the wrench is held over the step, evaluated at the step's predicted midpoint
+            # (commutation and gap move with the platen: second order in the step length)
+            self.q, self.dq = self.body.step(self.q, self.dq, self.wrench(self.q + 0.5 * dt
+                                                                          * self.dq), dt)
             self._hard_stops()
             self.t_ns = t_next
         # airflow noise: first-order band-limited, one new value per sample period
