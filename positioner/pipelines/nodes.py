@@ -433,9 +433,10 @@ def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
             m = sub.recv(timeout=0.05)
             now = time.monotonic()
             if m is not None:
-                logic.on_message(m.key, m.payload)
-                if m.key.endswith("/events") and _is_event(m, events.RUN_END):
-                    ended_at = now
+                for x in (m, *sub.drain()):  # take what is queued in one go
+                    logic.on_message(x.key, x.payload)
+                    if x.key.endswith("/events") and _is_event(x, events.RUN_END):
+                        ended_at = now
                 continue
             logic.tick()
             quiet_since = ended_at if ended_at is not None else None
