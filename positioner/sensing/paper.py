@@ -35,10 +35,26 @@ from .params import DecoderParams
 # (first sensor, second sensor, axis) of the two quadrature pairs: x at A, y at A
 _PAIRS = ((0, 1, 0), (0, 2, 1))
 _PSI_PRIOR = 0.005  # weight of the last psi, as a fraction of a fully sensitive triangle
+_SWITCH_HYSTERESIS = 0.1  # |s| vs |c| margin before the sensitive sensor of a pair changes
+_OFFSET_DECAY = math.exp(-1e-3 / 0.2)  # a switching offset fades with a 0.2 s time constant
 
 
 def _clip(v: float) -> float:
     return -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
+
+
+def section_angles(s: float, c: float, alpha: tuple[float, ...],
+                   beta: tuple[float, ...]) -> tuple[float, float, int]:
+    """The pair's angle from each sensor (arcsin of s, arccos of c) combined by the section's
+    alpha/beta with the other, and the section 0..7 (by the plain |s| <= |c| rule)."""
+    from_s = math.asin(_clip(s)) if c >= 0.0 else math.copysign(math.pi, s) - math.asin(_clip(s))
+    from_c = math.copysign(math.acos(_clip(c)), s if s != 0.0 else 1.0)
+    primary = from_s if abs(s) <= abs(c) else from_c
+    section = int(((primary % (2.0 * math.pi)) // (math.pi / 4.0))) % 8
+    a, b = alpha[section], beta[section]
+    one = from_s + wrap(from_c - from_s)
+    two = from_c + wrap(from_s - from_c)
+    return wrap(a * from_s + b * one), wrap(a * from_c + b * two), section
 
 
 def section_angle(s: float, c: float, alpha: tuple[float, ...],
@@ -68,6 +84,9 @@ class PaperDecoder:
         self.pose = np.array(pose, dtype=float)
         self.angles = [self.g * (w - o) for w, o in zip(self._coords(self.pose),
                                                          self._origins())]
+        # per quadrature pair: which sensor is primary, and the carried switching offset
+        self.primary = [-1, -1]
+        self.offsets = [0.0, 0.0]
 
     def _origins(self) -> tuple[float, float, float, float]:
         ox, oy = self.p.field_origin_m
@@ -88,9 +107,10 @@ class PaperDecoder:
         # The sensors' axes turn with the platen, so the readings are turned back by psi
         # before decoding; psi comes out of the decoding, so refine once with the new psi
         # rather than lag the turn by a sample.
-        pose, angles, sections = self._solve(n, zthph, psi0)
-        pose, angles, sections = self._solve(n, zthph, float(pose[5]))
+        pose, angles, sections, state = self._solve(n, zthph, psi0)
+        pose, angles, sections, state = self._solve(n, zthph, float(pose[5]))
         self.pose, self.angles = pose, angles
+        self.primary, self.offsets = state
         two_pi = 2.0 * math.pi
         return DecodedPose(pose, sections[0], sections[1], int(angles[0] // two_pi),
                            int(angles[1] // two_pi))
@@ -103,6 +123,8 @@ class PaperDecoder:
         pts = self.norm.points
         sections: list[int] = []
         angles: list[float] = []
+        primaries: list[int] = []
+        offsets: list[float] = []
         for i, (first, second, axis) in enumerate(_PAIRS):
             d = pts[second] - pts[first]
             delta = self.g * ((c * d[0] - s * d[1]) if axis == 0 else (s * d[0] + c * d[1]))
@@ -112,9 +134,26 @@ class PaperDecoder:
                 q = (s2 - s1 * cd) / sd
             else:  # the pair is out of quadrature: take cos from the tracked angle's sign
                 q = math.copysign(math.sqrt(max(0.0, 1.0 - s1 * s1)), math.cos(self.angles[i]))
-            a, k = section_angle(s1, q, self.p.alpha, self.p.beta)
-            angles.append(self.angles[i] + wrap(a - self.angles[i]))  # multi-pitch tracking
+            prev = self.angles[i] - self.offsets[i]
+            a_s, a_c, k = section_angles(s1, q, self.p.alpha, self.p.beta)
+            # the sensor in its sensitive interval (Fig. 3): the one nearer its zero crossing,
+            # switched with a little hysteresis so noise at a switching point cannot flip it
+            p = self.primary[i]
+            if p < 0 or (p == 0 and abs(s1) > abs(q) + _SWITCH_HYSTERESIS) or \
+                    (p == 1 and abs(q) > abs(s1) + _SWITCH_HYSTERESIS):
+                p = 0 if abs(s1) <= abs(q) else 1
+            a_p, a_o = (a_s, a_c) if p == 0 else (a_c, a_s)
+            a_p = prev + wrap(a_p - prev)  # multi-pitch tracking
+            a_o = a_p + wrap(a_o - a_p)
+            off = self.offsets[i] * _OFFSET_DECAY
+            if 0 <= self.primary[i] != p:
+                # where the two sensors' harmonic errors disagree, a switch would jump the
+                # estimate by hundreds of micrometres: carry the difference and let it fade
+                off += a_o - a_p
+            angles.append(a_p + off)
             sections.append(k)
+            primaries.append(p)
+            offsets.append(off)
         (ax, ay), (bx, by), (cx, cy) = pts
         # eq. 8 along y: A and B sit at the same platen y, so their y channels read the same
         # wave a lever AB apart. Both angles come from the same arcsin (each channel on its
@@ -143,7 +182,7 @@ class PaperDecoder:
         c, s = math.cos(psi_new), math.sin(psi_new)
         pose = np.array([xa - (c * ax - s * ay), ya - (s * ax + c * ay), zthph[0], zthph[1],
                          zthph[2], psi_new])
-        return pose, angles, sections
+        return pose, angles, sections, (primaries, offsets)
 
 
 def _pair_weight(a: float, b: float) -> float:
