@@ -16,6 +16,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # plain click errors: a bad option is one "Error:" line, no box
 )
 app.command("run")(_run.run)
 app.command("experiments")(_run.experiments)
