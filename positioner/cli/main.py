@@ -7,6 +7,7 @@ import typer
 
 from . import analyze as _analyze
 from . import node as _node
+from . import router as _router
 from . import run as _run
 
 app = typer.Typer(
@@ -22,6 +23,7 @@ app.command("run")(_run.run)
 app.command("experiments")(_run.experiments)
 app.command("analyze")(_analyze.analyze)
 app.command("node")(_node.node)
+app.command("router")(_router.router)
 
 
 def main() -> None:  # pragma: no cover - console entry point
