@@ -159,10 +159,10 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     np.asarray(exps[0].start))
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
     realtime = opt.mode == "realtime"
-    # realtime waits block (no polling that would take the CPU from the controller) and a
-    # timer wakes them at the deadline; lockstep polls with its generous timeout
-    cmds = bus.subscribe("command/*" if realtime else ch.CURRENTS, capacity=1024)
-    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE)) if realtime else None
+    # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
+    # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
+    cmds = bus.subscribe("command/*", capacity=1024)
+    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE))
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
     wait_for_nodes(bus, opt.wait_for, 30.0)
