@@ -225,3 +225,22 @@ def test_nominal_record_matches_the_rig() -> None:
     pose = np.array([PITCH_M / 4 - ax, 0.0, 0.0, 0.0, 0.0, 0.0])  # A_x at theta = pi/2
     v = hall.volts(pose)
     assert p.omega[0] * (v[0] - p.offset_v[0]) == pytest.approx(1.0, rel=1e-12)
+
+
+def test_paper_decoder_switching_sensors_does_not_jump() -> None:
+    """Section III: "a sensor switching is required at every quarter pitch". With the field's
+    harmonics the two sensors of a pair disagree at the switching point; the decoder must not
+    pass that disagreement on as a jump (it would kick the loop): on a slow, smooth move across
+    several switching points the decoded increments stay close to the true ones."""
+    rig = NOMINAL  # harmonics 1, 5, 9 (DESIGN.md section 5)
+    start = np.array([-0.02, 0.003, 0.0, 0.0, 0.0, 0.0])
+    dec = PaperDecoder(nominal_from_simulator(rig), start_pose=start)
+    hall, laser = _models(rig)
+    path = _x_sweep(start, PITCH_M, 2000)  # one pitch: four switching points, ~25 um a sample
+    out = np.array([dec.decode(hall.volts(p), laser.distances(p)).pose[0] for p in path])
+    steps = np.diff(out)
+    true_step = PITCH_M / 1999
+    # the harmonic-blind decoder's slope varies (cyclic error), but nowhere by a jump: no
+    # increment beyond twice the true one (a switch without the carried offset jumps by
+    # hundreds of micrometres)
+    assert np.all(np.abs(steps) < 2.0 * true_step), np.abs(steps).max() / true_step
