@@ -54,7 +54,9 @@ def first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
     return float(t[i - 1] + (level - r0) / (r1 - r0) * (t[i] - t[i - 1]))
 
 
-def _settling_time(t: np.ndarray, r: np.ndarray, band: float, t_step: float) -> float:
+def settling_time(t: np.ndarray, r: np.ndarray, band: float, t_step: float = 0.0) -> float:
+    """When the normalised response r (target 1) enters ``band`` for the last time, from
+    ``t_step``: 0 if it never leaves, NaN if it is outside at the last sample."""
     err = np.abs(r - 1.0) - band
     outside = np.flatnonzero(err > 0)
     if outside.size == 0:
@@ -87,8 +89,8 @@ def step_metrics(
     return StepMetrics(
         rise_time_s=rise,
         overshoot_pct=max(0.0, float(r[k]) - 1.0) * 100.0,
-        settling_time_2pct_s=_settling_time(ta, r, 0.02, t_step),
-        settling_time_5pct_s=_settling_time(ta, r, 0.05, t_step),
+        settling_time_2pct_s=settling_time(ta, r, 0.02, t_step),
+        settling_time_5pct_s=settling_time(ta, r, 0.05, t_step),
         steady_state_error=float(np.mean(ya[tail]) - y_target),
         peak=float(ya[k]),
         peak_time_s=float(ta[k] - t_step),

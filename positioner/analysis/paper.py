@@ -25,7 +25,8 @@ from positioner.control.loops import AxisPlant, margins
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 
-from .metrics import first_crossing, noise_rms, staircase_metrics, travel_metrics, velocity_metrics
+from .metrics import (first_crossing, noise_rms, settling_time, staircase_metrics,
+                      travel_metrics, velocity_metrics)
 from .segments import Segment, find_rig, segments, slice_channel
 
 AXES = ("x", "y", "z", "theta", "phi", "psi")
@@ -237,18 +238,6 @@ class StepFigures:
     settling_time_raw_s: float = math.nan  # the same band on the unsmoothed mean response
 
 
-def _settling(t: np.ndarray, r: np.ndarray, band: float) -> float:
-    """Time after which |r - 1| stays within ``band``: 0 if always, NaN if not at the end."""
-    err = np.abs(r - 1.0) - band
-    outside = np.flatnonzero(err > 0)
-    if outside.size == 0:
-        return 0.0
-    i = int(outside[-1])
-    if i == r.size - 1:
-        return math.nan
-    return float(t[i] + err[i] / (err[i] - err[i + 1]) * (t[i + 1] - t[i]))
-
-
 def step_figures(e: Ensemble) -> StepFigures:
     """Rise, overshoot, settling and steady-state error of an averaged step response."""
     post = e.t >= 0
@@ -292,8 +281,8 @@ def step_figures(e: Ensemble) -> StepFigures:
     sigma = max(float(np.std(pre, ddof=1)) if pre.size > 1 else 0.0,
                 float(np.std(tail, ddof=1)) if tail.size > 1 else 0.0)
     band = max(0.02, 3.0 * sigma)
-    settle = _settling(t[:-4], smooth9[post][:-4], band)
-    settle_raw = _settling(t, r, band)
+    settle = settling_time(t[:-4], smooth9[post][:-4], band)
+    settle_raw = settling_time(t, r, band)
     n_tail = max(1, int(round(TAIL_FRACTION * r.size)))
     sse = (float(np.mean(r[-n_tail:])) - 1.0) * e.size
     return StepFigures(rise, overshoot, t_peak, settle, band, sigma, sse, e.n_steps, settle_raw)

@@ -267,12 +267,8 @@ class _MemoryHandle:
             self.on_close()
 
 
-class SessionBase:
-    """What both backends' sessions share: context manager, open check, handle bookkeeping."""
-
-    rig: str
-    _closed: bool
-    _handles: list[Any]
+class Closing:
+    """A context manager that calls ``close`` on exit."""
 
     def close(self) -> None:  # overridden
         raise NotImplementedError
@@ -284,6 +280,14 @@ class SessionBase:
         self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class SessionBase(Closing):
+    """What both backends' sessions share: context manager, open check, handle bookkeeping."""
+
+    rig: str
+    _closed: bool
+    _handles: list[Any]
 
     def _check_open(self) -> None:
         if self._closed:

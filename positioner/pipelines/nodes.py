@@ -162,7 +162,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
     # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
     cmds = bus.subscribe("command/*", capacity=1024)
-    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE))
+    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE))  # wakes the blocking wait at its deadline
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
     wait_for_nodes(bus, opt.wait_for, 30.0)
@@ -184,24 +184,21 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                 if first:  # the first exchange sets up the routes: wait for it, then pace
                     wait, first = int(opt.lockstep_timeout_ms * 1e6), False
                 deadline = t_pub + (0 if sup.gone("controller") else wait)
-                if alarm is not None:
-                    alarm.set(deadline, src.k)
+                ticket = alarm.set(min(deadline, t_pub + _CHECK_NS))
                 while not src.answered:
-                    left = deadline - time.monotonic_ns()
-                    if left <= 0:
+                    if time.monotonic_ns() >= deadline:
                         break
-                    if alarm is not None:
-                        m = cmds.recv(None)
-                        if m is None or m.key.endswith("/wake"):
-                            if alarm.rang(src.k):
-                                break
-                            continue
-                        if not m.key.endswith("/currents"):
-                            continue
-                    else:
-                        m = cmds.recv(timeout=left * 1e-9)
-                        if m is None:
-                            break
+                    m = cmds.recv(None)
+                    if m is None or m.key.endswith("/wake"):
+                        if not alarm.rang(ticket):
+                            continue  # a wake-up left over from an earlier wait
+                        now = time.monotonic_ns()
+                        if now >= deadline or sup.gone("controller"):
+                            break  # a miss; with the controller gone, no waiting at all
+                        ticket = alarm.set(min(deadline, now + _CHECK_NS))
+                        continue
+                    if not m.key.endswith("/currents"):
+                        continue
                     lat = None
                     if realtime:  # measured from the sample the command answers
                         answered = int.from_bytes(m.payload[10:18], "little")
@@ -218,31 +215,36 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
         box.put([(ch.EVENTS, events.event(src.sim.t_ns, "source", "stopped", {}))])
         return {}
     finally:
-        if alarm is not None:
-            alarm.close()
+        alarm.close()
         token.close()
 
 
+_CHECK_NS = 20_000_000  # a long (lockstep) wait looks at the controller's token this often
+
+
 class _Alarm(threading.Thread):
-    """Wakes the source's blocking receive at a sample's deadline (realtime)."""
+    """Wakes the source's blocking receive at a deadline: ``set`` arms it and returns a ticket,
+    ``rang(ticket)`` tells whether that arming has fired."""
 
     def __init__(self, pub: Any) -> None:
         super().__init__(daemon=True, name="source-alarm")
         self.pub = pub
         self.cv = threading.Condition()
         self.deadline_ns = 0
-        self.k = -1
-        self.rung = -1
+        self.ticket = 0
+        self.rung = 0
         self.closed = False
         self.start()
 
-    def set(self, deadline_ns: int, k: int) -> None:
+    def set(self, deadline_ns: int) -> int:
         with self.cv:
-            self.deadline_ns, self.k = deadline_ns, k
+            self.ticket += 1
+            self.deadline_ns = deadline_ns
             self.cv.notify()
+            return self.ticket
 
-    def rang(self, k: int) -> bool:
-        return self.rung >= k
+    def rang(self, ticket: int) -> bool:
+        return self.rung >= ticket
 
     def close(self) -> None:
         with self.cv:
@@ -252,18 +254,18 @@ class _Alarm(threading.Thread):
     def run(self) -> None:
         while True:
             with self.cv:
-                while not self.closed and self.rung >= self.k:
+                while not self.closed and self.rung >= self.ticket:
                     self.cv.wait(0.1)
                 if self.closed:
                     return
-                deadline, k = self.deadline_ns, self.k
+                deadline, ticket = self.deadline_ns, self.ticket
             left = deadline - time.monotonic_ns()
             if left > 0:
                 time.sleep(left * 1e-9)
             with self.cv:
-                if self.k != k:  # a newer sample set a new deadline meanwhile
+                if self.ticket != ticket:  # re-armed meanwhile
                     continue
-                self.rung = k
+                self.rung = ticket
             self.pub.put(b"{}")
 
 

@@ -39,8 +39,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from types import TracebackType
-from typing import Any, Self
+from typing import Any
 
 import zenoh
 
@@ -49,6 +48,7 @@ from positioner.pipelines.bus import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     BusError,
+    Closing,
     Message,
     SessionBase,
     key_expr,
@@ -495,7 +495,7 @@ def _is_local(endpoint: str) -> bool:
     return host.startswith("127.") or host in _LOOPBACK_HOSTS
 
 
-class Router:
+class Router(Closing):
     """A zenoh router running inside this process (no separate zenohd needed).
 
     Listening beyond loopback is refused unless ``config_overrides`` configure authentication
@@ -531,14 +531,6 @@ class Router:
         if not self._closed:
             self._closed = True
             _bounded(self._session.close, CLOSE_TIMEOUT_S, "zenoh router close")
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self, t: type[BaseException] | None, e: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def start_router(

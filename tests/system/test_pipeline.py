@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -41,11 +40,6 @@ RIG = "sim0"
 KHZ = (ch.HALL, ch.LASER, ch.TRUTH, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.CURRENTS)
 LOOP_FIELDS = ("stamp_ns", "seq", "samples", "misses", "latency_p50_ns", "latency_p99_ns",
                "latency_max_ns")
-# launcher.py's watch loop raises "node controller|logger exited with code 0" when the
-# controller or logger finishes on run_end a moment before the source process has exited
-# (see test_launcher_accepts_nodes_finishing_before_the_source). Runs hit by that race are
-# complete; tests about something else tolerate exactly that message and nothing more.
-_FINISH_RACE = re.compile(r"^node (controller|logger) exited with code 0: ")
 
 
 def topic(channel: ch.Channel) -> str:
@@ -59,8 +53,7 @@ def lockstep(tmp: Path, target: str, duration: float, seed: int = 0, name: str =
                    mode="lockstep")
     res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}", log_dir=tmp,
                                **kw))  # type: ignore[arg-type]
-    real = [p for p in res.problems if not _FINISH_RACE.match(p)]
-    assert not real, f"launch problems: {res.problems}"
+    assert not res.problems, f"launch problems: {res.problems}"
     assert res.path == tmp / f"{name}.mcap" and res.path.exists(), res.path
     assert not Path(f"{res.path}.part").exists()
     return res
