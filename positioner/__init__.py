@@ -1,4 +1,5 @@
-"""positioner: software around the Hall-effect-sensing 6-DOF maglev positioner of Yu & Kim (2010)."""
+"""positioner: software around the Hall-effect-sensing 6-DOF maglev positioner of Yu & Kim
+(2010): simulation, decoding, control, a Zenoh pipeline and MCAP recordings."""
 
 from importlib.metadata import PackageNotFoundError, version
 

@@ -59,13 +59,10 @@ def section_angles(s: float, c: float, alpha: tuple[float, ...],
 
 def section_angle(s: float, c: float, alpha: tuple[float, ...],
                   beta: tuple[float, ...]) -> tuple[float, int]:
-    """Electrical angle in (-pi, pi] and section 0..7 from a quadrature pair (s, c)."""
-    from_s = math.asin(_clip(s)) if c >= 0.0 else math.copysign(math.pi, s) - math.asin(_clip(s))
-    from_c = math.copysign(math.acos(_clip(c)), s if s != 0.0 else 1.0)
-    primary, secondary = (from_s, from_c) if abs(s) <= abs(c) else (from_c, from_s)
-    section = int(((primary % (2.0 * math.pi)) // (math.pi / 4.0))) % 8
-    secondary = primary + wrap(secondary - primary)
-    return wrap(alpha[section] * primary + beta[section] * secondary), section
+    """Electrical angle in (-pi, pi] and section 0..7 of a quadrature pair (s, c), from the
+    sensor in its sensitive interval by the plain |s| <= |c| rule (no hysteresis)."""
+    a_s, a_c, section = section_angles(s, c, alpha, beta)
+    return (a_s if abs(s) <= abs(c) else a_c), section
 
 
 class PaperDecoder:

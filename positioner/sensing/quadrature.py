@@ -3,10 +3,12 @@
 Where the paper's decoder reads one sensor per axis and ignores the field's harmonics, this
 one fits the platen's (x, y, psi) to all six normalised channels at once, through the same
 field model the simulator uses (fundamental plus the 5th and 9th harmonics, each channel's
-phase error) with the ratios from the calibration record. It is an atan2 decoder in spirit:
-acquisition takes the angle of each quadrature pair by atan2, tracking unwraps it by
-starting each Gauss-Newton solve from the last pose moved on by the last velocity (one step
-per sample then suffices, even at the 0.3 m/s of Section V), and the harmonic terms remove the cyclic error. Using every channel averages the electronics noise of three sensors per axis.
+phase error) with the ratios from the calibration record. It is an atan2 decoder in spirit
+(the least-squares angle of the quadrature pairs), started from the homed pose (the pitch
+count is not observable), unwrapped by starting each Gauss-Newton solve from the last pose
+moved on by the last velocity (one step per sample then suffices, even at the 0.3 m/s of
+Section V); the harmonic terms remove the cyclic error, and using every channel averages the
+electronics noise of three sensors per axis.
 """
 
 from __future__ import annotations
@@ -99,8 +101,3 @@ class QuadratureDecoder:
         return DecodedPose(self.pose.copy(), int((ang_x % two_pi) // (math.pi / 4)),
                            int((ang_y % two_pi) // (math.pi / 4)), int(ang_x // two_pi),
                            int(ang_y // two_pi), resid)
-
-    @staticmethod
-    def acquire_angle(s: float, c: float) -> float:
-        """Angle of a quadrature pair (acquisition, before any tracking)."""
-        return math.atan2(s, c)

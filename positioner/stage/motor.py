@@ -86,8 +86,9 @@ class ArmatureGeometry:
         s, _, gain = self.state(pose)
         out = np.empty(6)
         r3 = 1.0 / math.sqrt(3.0)
+        cur = [float(v) for v in currents]
         for j in range(3):
-            ia, ib, ic = float(currents[3 * j]), float(currents[3 * j + 1]), float(currents[3 * j + 2])
+            ia, ib, ic = cur[3 * j], cur[3 * j + 1], cur[3 * j + 2]
             d = (2.0 * ia - ib - ic) / 3.0  # T [ia ib ic] (eq. 9)
             q = (ib - ic) * r3
             a = self.rig.gamma1 * s[j]
