@@ -144,6 +144,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             bus = ZenohBus(spec.rig, connect=[endpoint])
         except BusError as e:
             raise LaunchError(str(e)) from None
+        _own_signals()
         watch = bus.watch_nodes()
         evs = bus.subscribe(ch.EVENTS, capacity=4096, lossy=True)
         token = bus.token("launcher")
@@ -224,6 +225,17 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     final = path if path.exists() else Path(f"{path}.part")
     return LaunchResult(final, not problems and path.exists(), schedule.simulated_s, wall,
                         problems, loop)
+
+
+def _own_signals() -> None:
+    """Zenoh's runtime installs its own SIGINT handler at the OS level, which swallows
+    Ctrl-C; take SIGINT back for Python, and treat SIGTERM the same way, so that either stops
+    the run cleanly (every node stopped, the logger last)."""
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 def _wait_started(procs: dict[str, NodeProcess], watch: Any) -> None:

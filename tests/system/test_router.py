@@ -3,6 +3,7 @@ path): real processes over loopback Zenoh."""
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -43,3 +44,40 @@ def test_router_refuses_to_listen_beyond_loopback_without_credentials() -> None:
     res = run_cli(["router", "--listen", f"tcp/0.0.0.0:{free_port()}"], timeout=30)
     assert_one_line_error(res, "beyond loopback")
     assert time.monotonic() - t0 < 20
+
+
+def test_ctrl_c_stops_every_node(tmp_path: Path, no_leftovers: str) -> None:
+    """Issue 3: the launcher stops every process it started, also on Ctrl-C (zenoh's runtime
+    takes SIGINT at the OS level; the launcher takes it back)."""
+    from positioner.datasets import channels as ch
+
+    from conftest import find_node, tagged_processes
+
+    out = tmp_path / "c.mcap"
+    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "30", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         stdin=subprocess.DEVNULL)
+    try:
+        find_node(no_leftovers, "source")
+        part = Path(f"{out}.part")
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (part.exists()
+                                                   and part.stat().st_size > 200_000):
+            time.sleep(0.1)  # until samples are being recorded: the run has started
+        assert part.exists(), "the run did not start"
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode != 0
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("positioner: error: interrupted"), err
+    deadline = time.monotonic() + 10
+    while tagged_processes(no_leftovers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not tagged_processes(no_leftovers)
+    with Recording(out) as rec:  # the logger was stopped last and closed the file
+        assert not rec.truncated
+        assert rec.counts()[ch.key("sim0", ch.HALL)] > 100
