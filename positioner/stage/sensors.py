@@ -42,17 +42,31 @@ class HallModel:
         h = rig.hall
         self.scale = h.sensitivity_v_per_t * np.asarray(h.gains)
         self.offsets = np.asarray(h.offsets_v)
+        self._pts = [(float(px), float(py)) for px, py in self.points]
+        self._terms = [(float(n), float(b)) for n, b in zip(self.harmonics, self.bn)]
 
     def field(self, pose: np.ndarray) -> np.ndarray:
-        """Flux density (T) along each sensor's own axes, order A_x, A_y, B_x, B_y, C_x, C_y."""
-        xs, ys, zs = body_points_world(pose, self.points, self.z_sensor)
-        bx, by = in_plane_field(xs, ys, zs, self.bn, self.harmonics, self.rig.gamma1,
-                                self.rig.field_origin_m)
-        psi = float(pose[5])
+        """Flux density (T) along each sensor's own axes, order A_x, A_y, B_x, B_y, C_x, C_y.
+
+        The model of ``field.in_plane_field`` at three points, in scalar code (it runs every
+        sample; on arrays this small plain floats are several times faster than numpy)."""
+        x, y, z, theta, phi, psi = pose.tolist()[:6] if isinstance(pose, np.ndarray) \
+            else [float(v) for v in pose[:6]]
         c, s = math.cos(psi), math.sin(psi)
+        g = self.rig.gamma1
+        ox, oy = self.rig.field_origin_m
         out = np.empty(6)
-        out[0::2] = c * bx + s * by  # sensor x axis is rotated with the platen
-        out[1::2] = -s * bx + c * by
+        for k, (px, py) in enumerate(self._pts):
+            rx, ry = c * px - s * py, s * px + c * py
+            gap = self.z_sensor + z + ry * theta - rx * phi
+            ax, ay = g * (x + rx - ox), g * (y + ry - oy)
+            bx = by = 0.0
+            for n, b in self._terms:
+                amp = b * math.exp(-n * g * gap)
+                bx += amp * math.sin(n * ax)
+                by += amp * math.sin(n * ay)
+            out[2 * k] = c * bx + s * by  # sensor x axis is rotated with the platen
+            out[2 * k + 1] = -s * bx + c * by
         return out
 
     def volts(self, pose: np.ndarray) -> np.ndarray:

@@ -364,3 +364,24 @@ def test_same_seed_same_samples_different_seed_differs() -> None:
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
     assert any(not np.array_equal(u, v) for u, v in zip(a, c))
+
+
+def test_hall_model_scalar_field_equals_the_array_model() -> None:
+    """HallModel.field is a scalar rewrite of field.in_plane_field at the three sensor points
+    (DESIGN.md section 5's model); both must agree to rounding for any pose in travel."""
+    from positioner.stage.field import in_plane_field
+    from positioner.stage.sensors import HallModel, body_points_world
+
+    rig = NOMINAL
+    h = HallModel(rig)
+    rng = np.random.default_rng(11)
+    for _ in range(100):
+        pose = np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
+                         rng.uniform(-3e-4, 3e-4), rng.uniform(-1e-3, 1e-3),
+                         rng.uniform(-1e-3, 1e-3), rng.uniform(-0.16, 0.16)])
+        xs, ys, zs = body_points_world(pose, h.points, h.z_sensor)
+        bx, by = in_plane_field(xs, ys, zs, h.bn, h.harmonics, rig.gamma1, rig.field_origin_m)
+        c, s = np.cos(pose[5]), np.sin(pose[5])
+        ref = np.empty(6)
+        ref[0::2], ref[1::2] = c * bx + s * by, -s * bx + c * by
+        assert np.allclose(h.field(pose), ref, rtol=0.0, atol=1e-15)
