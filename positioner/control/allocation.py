@@ -2,7 +2,7 @@
 
 The controller's wrench [Fx, Fy, Fz, Tx, Ty, Tz] (world frame, about the centre of mass) is
 split into the horizontal and vertical force of each armature by inverting the geometry map
-(``stage.motor.ArmatureGeometry.wrench_matrix``), then each armature's [f_h, f_z] becomes
+of ``stage.motor.ArmatureGeometry.wrench`` (torque = r x f about the centre of mass), then each armature's [f_h, f_z] becomes
 three phase currents by the minimum-norm inverse of eq. 9::
 
     i = (3/2) T^T R(gamma1 s)^T [f_h, f_z] / (K e^(-gamma1 z_a))
@@ -44,7 +44,7 @@ class Allocator:
         c, s = math.cos(float(pose[5])), math.sin(float(pose[5]))
         r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
         h = self._h
-        # horizontal block: rows Fx, Fy, Tz; columns f_h1..3 (see wrench_matrix)
+        # horizontal block: rows Fx, Fy, Tz; columns f_h1..3 (see ArmatureGeometry.wrench)
         hb = np.zeros((3, 3))
         for j, ((rx, ry), axis) in enumerate(zip(r, self._axes)):
             if axis == 0:

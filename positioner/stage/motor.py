@@ -56,31 +56,6 @@ class ArmatureGeometry:
             gains.append(k * math.exp(-g1 * gap))
         return coords, gaps, gains
 
-    def wrench_matrix(self, pose: np.ndarray) -> np.ndarray:
-        """6x6 map from [f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] to the world-frame wrench
-        [Fx, Fy, Fz, Tx, Ty, Tz] about the centre of mass (torque = r x f, r from the
-        centre of mass to the armature, which lies cm_height below it)."""
-        psi = float(pose[5])
-        c, s = math.cos(psi), math.sin(psi)
-        h = self.h
-        m = np.zeros((6, 6))
-        for j in range(3):
-            px, py = self.points[j]
-            rx, ry = c * px - s * py, s * px + c * py
-            col = 2 * j
-            if self.axes[j] == 0:  # f along x: r x ex = (0, r_z, -r_y)
-                m[0, col] = 1.0
-                m[4, col] = -h
-                m[5, col] = -ry
-            else:  # f along y: r x ey = (-r_z, 0, r_x)
-                m[1, col] = 1.0
-                m[3, col] = h
-                m[5, col] = rx
-            m[2, col + 1] = 1.0  # f along z: r x ez = (r_y, -r_x, 0)
-            m[3, col + 1] = ry
-            m[4, col + 1] = -rx
-        return m
-
     def armature_forces(self, pose: np.ndarray, currents: np.ndarray) -> np.ndarray:
         """Eq. 9 for each armature: [f_h1, f_z1, ..., f_z3] (N) from 9 phase currents (A)."""
         s, _, gain = self.state(pose)

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .field import harmonic_amplitudes, in_plane_field
+from .field import harmonic_amplitudes
 from .noise import NoiseSource, quantize
 from .params import RigParams
 

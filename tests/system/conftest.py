@@ -124,3 +124,24 @@ def assert_one_line_error(res: CliResult, *needles: str) -> str:
     for n in needles:
         assert n in lines[0], f"{n!r} not in {lines[0]!r}"
     return lines[0]
+
+
+def start_run(tmp: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], Path]:
+    """``positioner run hold --duration 20`` in the background, on a free loopback port."""
+    out = tmp / f"{name}.mcap"
+    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "20", "--out", str(out),
+                          "--listen", f"tcp/127.0.0.1:{free_port()}", *extra],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    return p, out
+
+
+def wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
+    """Until the logger has written its first chunk, then ``seconds`` more."""
+    part = Path(f"{out}.part")
+    deadline = time.monotonic() + 25
+    while not (part.exists() and part.stat().st_size > 50_000):
+        assert p.poll() is None, f"the run ended early: {p.communicate()}"
+        assert time.monotonic() < deadline, "no data recorded within 25 s"
+        time.sleep(0.05)
+    time.sleep(seconds)

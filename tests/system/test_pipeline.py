@@ -31,8 +31,8 @@ from positioner.pipelines.launcher import LaunchOptions, LaunchResult, launch
 from positioner.pipelines.runner import RunSpec, run_in_process
 from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
 
-from conftest import (POSITIONER, CliResult, assert_one_line_error, find_node, run_cli,
-                      tagged_processes)
+from conftest import (CliResult, assert_one_line_error, find_node, run_cli,
+                      start_run, tagged_processes, wait_for_data)
 
 pytestmark = pytest.mark.slow
 
@@ -190,35 +190,15 @@ def test_zenoh_lockstep_matches_in_process(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------- kill -9
 
 
-def _cli_run(tmp: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], Path]:
-    out = tmp / f"{name}.mcap"
-    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "20", "--out", str(out),
-                          "--listen", f"tcp/127.0.0.1:{free_port()}", *extra],
-                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    return p, out
-
-
-def _wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
-    """Until the logger has written its first chunk, then ``seconds`` more."""
-    part = Path(f"{out}.part")
-    deadline = time.monotonic() + 25
-    while not (part.exists() and part.stat().st_size > 50_000):
-        assert p.poll() is None, f"the run ended early: {p.communicate()}"
-        assert time.monotonic() < deadline, "no data recorded within 25 s"
-        time.sleep(0.05)
-    time.sleep(seconds)
-
-
 def _error_lines(stderr: str) -> list[str]:
     return [ln for ln in stderr.splitlines() if ln.startswith("positioner: error:")]
 
 
 def _kill_controller_run(tmp: Path, tag: str) -> tuple[int, str, Path]:
-    p, out = _cli_run(tmp, "killctl")
+    p, out = start_run(tmp, "killctl")
     try:
         pid = find_node(tag, "controller")
-        _wait_for_data(out, p, 1.0)
+        wait_for_data(out, p, 1.0)
         os.kill(pid, signal.SIGKILL)
         _, err = p.communicate(timeout=30)
     finally:
@@ -330,10 +310,10 @@ def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
 
 
 def test_kill_logger(tmp_path: Path, no_leftovers: str) -> None:
-    p, out = _cli_run(tmp_path, "killlog")
+    p, out = start_run(tmp_path, "killlog")
     try:
         pid = find_node(no_leftovers, "logger")
-        _wait_for_data(out, p, 2.5)
+        wait_for_data(out, p, 2.5)
         os.kill(pid, signal.SIGKILL)
         killed_ns = time.time_ns()
         _, err = p.communicate(timeout=30)

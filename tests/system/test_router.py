@@ -51,20 +51,12 @@ def test_ctrl_c_stops_every_node(tmp_path: Path, no_leftovers: str) -> None:
     takes SIGINT at the OS level; the launcher takes it back)."""
     from positioner.datasets import channels as ch
 
-    from conftest import find_node, tagged_processes
+    from conftest import find_node, start_run, tagged_processes, wait_for_data
 
-    out = tmp_path / "c.mcap"
-    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "30", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         stdin=subprocess.DEVNULL)
+    p, out = start_run(tmp_path, "c")
     try:
         find_node(no_leftovers, "source")
-        part = Path(f"{out}.part")
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (part.exists()
-                                                   and part.stat().st_size > 200_000):
-            time.sleep(0.1)  # until samples are being recorded: the run has started
-        assert part.exists(), "the run did not start"
+        wait_for_data(out, p, 0.5)  # samples are being recorded: the run has started
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
     finally:
