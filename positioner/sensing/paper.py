@@ -35,6 +35,8 @@ from .params import DecoderParams
 # (first sensor, second sensor, axis) of the two quadrature pairs: x at A, y at A
 _PAIRS = ((0, 1, 0), (0, 2, 1))
 _PSI_PRIOR = 0.005  # weight of the last psi, as a fraction of a fully sensitive triangle
+_PEAK_ZONE = 0.32  # rad: the reach of a 5th harmonic of a few % around a wave's peak
+_PEAK_SIN2 = math.sin(_PEAK_ZONE) ** 2
 _SWITCH_HYSTERESIS = 0.1  # |s| vs |c| margin before the sensitive sensor of a pair changes
 _OFFSET_DECAY = math.exp(-1e-3 / 0.2)  # a switching offset fades with a 0.2 s time constant
 
@@ -104,17 +106,18 @@ class PaperDecoder:
         # The sensors' axes turn with the platen, so the readings are turned back by psi
         # before decoding; psi comes out of the decoding, so refine once with the new psi
         # rather than lag the turn by a sample.
-        pose, angles, sections, state = self._solve(n, zthph, psi0)
-        pose, angles, sections, state = self._solve(n, zthph, float(pose[5]))
+        pose, angles, sections, state = self._solve(n, zthph, psi0, psi0)
+        pose, angles, sections, state = self._solve(n, zthph, float(pose[5]), psi0)
         self.pose, self.angles = pose, angles
         self.primary, self.offsets = state
         two_pi = 2.0 * math.pi
         return DecodedPose(pose, sections[0], sections[1], int(angles[0] // two_pi),
                            int(angles[1] // two_pi))
 
-    def _solve(self, n: np.ndarray, zthph: np.ndarray, psi: float) -> tuple[
+    def _solve(self, n: np.ndarray, zthph: np.ndarray, psi: float, prior: float) -> tuple[
             np.ndarray, list[float], list[int]]:
-        """Decode with the readings turned back by ``psi``: pose, tracked angles, sections."""
+        """Decode with the readings turned back by ``psi``: pose, tracked angles, sections;
+        ``prior`` is the last sample's psi."""
         c, s = math.cos(psi), math.sin(psi)
         world = (c * n[0::2] - s * n[1::2], s * n[0::2] + c * n[1::2])
         pts = self.norm.points
@@ -153,26 +156,30 @@ class PaperDecoder:
             offsets.append(off)
         (ax, ay), (bx, by), (cx, cy) = pts
         # eq. 8 along y: A and B sit at the same platen y, so their y channels read the same
-        # wave a lever AB apart. Both angles come from the same arcsin (each channel on its
-        # own), so the harmonic error both carry at the same electrical angle cancels in
-        # their difference; the difference is only as good as the channels' slope there.
-        ang_ay = _nearest_branch(float(world[1][0]), angles[1])
-        ang_b = _nearest_branch(float(world[1][1]), ang_ay + self.g * (s * (bx - ax)
-                                                                      + c * (by - ay)))
+        # wave a lever AB apart. Where A's own channel is sensitive its arcsin is used, so the
+        # harmonic error both carry at the same electrical angle cancels in the difference;
+        # towards its peak that arcsin is useless (the distorted wave never reaches 1), and A's
+        # end of the triangle moves over to the tracked pair angle (always in a sensitive
+        # interval). The difference is then as good as B's channel slope.
+        ang_ay, sens_ay = _anchor(float(world[1][0]), angles[1])
+        exp_b = ang_ay + self.g * (s * (bx - ax) + c * (by - ay))
+        ang_b = _nearest_branch(float(world[1][1]), exp_b)
         psi_ab = math.atan(((ang_b - ang_ay) / self.g - (by - ay)) / self.ab)  # eq. 8
         # the same triangle read along x: C's x channel against A's, lever AC
-        ang_ax = _nearest_branch(float(world[0][0]), angles[0])
-        ang_c = _nearest_branch(float(world[0][2]), ang_ax + self.g * (c * (cx - ax)
-                                                                      - s * (cy - ay)))
+        ang_ax, sens_ax = _anchor(float(world[0][0]), angles[0])
+        exp_c = ang_ax + self.g * (c * (cx - ax) - s * (cy - ay))
+        ang_c = _nearest_branch(float(world[0][2]), exp_c)
         psi_ac = math.atan(-((ang_c - ang_ax) / self.g - (cx - ax)) / self.ac)
-        # weights by sensitivity (inverse variance of the difference of two arcsin angles,
-        # each as noisy as 1/cos of its angle, times lever^2): the alpha/beta of eqs. 6-7
-        # for rotation; near both waves' peaks neither triangle sees psi, and the last psi
-        # (weight _PSI_PRIOR) carries it through
-        w_ab = self.ab ** 2 * _pair_weight(ang_ay, ang_b)
-        w_ac = self.ac ** 2 * _pair_weight(ang_ax, ang_c)
+        # weights by sensitivity (inverse variance of the difference of two angles, each as
+        # noisy as 1/sensitivity, times lever^2): the alpha/beta of eqs. 6-7 for rotation;
+        # where B (or C) is near its wave's peak that triangle does not see psi, and the other
+        # one, or the last psi (weight _PSI_PRIOR), carries it through. B's and C's
+        # sensitivity is judged at the angle the last psi predicts: their own arcsin cannot
+        # tell a peak (a wave with harmonics peaks below 1, so its arcsin never reaches 90 deg)
+        w_ab = self.ab ** 2 * _pair_weight(sens_ay, math.cos(exp_b) ** 2)
+        w_ac = self.ac ** 2 * _pair_weight(sens_ax, math.cos(exp_c) ** 2)
         w_0 = _PSI_PRIOR * (self.ab ** 2 + self.ac ** 2)
-        psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * psi) / (w_ab + w_ac + w_0)
+        psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * prior) / (w_ab + w_ac + w_0)
         angles += [ang_b, ang_c]
         ox, oy, _, _ = self._origins()
         xa, ya = angles[0] / self.g + ox, angles[1] / self.g + oy
@@ -182,10 +189,21 @@ class PaperDecoder:
         return pose, angles, sections, (primaries, offsets)
 
 
-def _pair_weight(a: float, b: float) -> float:
-    """1 / (1/cos^2 a + 1/cos^2 b): the inverse noise variance of an arcsin difference."""
-    ca, cb = math.cos(a) ** 2, math.cos(b) ** 2
-    return ca * cb / (ca + cb + 1e-30)
+def _pair_weight(sa: float, sb: float) -> float:
+    """1 / (1/sa + 1/sb): the inverse noise variance of the difference of two angles whose
+    sensitivities (squared slopes, cos^2 of an arcsin angle) are sa and sb."""
+    return sa * sb / (sa + sb + 1e-30)
+
+
+def _anchor(sin_value: float, tracked: float) -> tuple[float, float]:
+    """A's end of a psi triangle: its own channel's angle where that is sensitive, the
+    tracked pair angle (sensitivity 1/2 at worst, the switching point) towards the peak, a
+    smooth blend between; and the sensitivity of the result. Within _PEAK_ZONE of the peak
+    only the tracked angle counts: there the two arcsin branches meet (a wave with harmonics
+    peaks below 1, so its arcsin saturates short of pi/2) and the branch flips."""
+    own = _nearest_branch(sin_value, tracked)
+    w = max(0.0, math.cos(own) ** 2 - _PEAK_SIN2) / (1.0 - _PEAK_SIN2)
+    return own + (1.0 - w) * wrap(tracked - own), max(w, 0.5)
 
 
 def _nearest_branch(sin_value: float, expected: float) -> float:

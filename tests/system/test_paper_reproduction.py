@@ -3,17 +3,20 @@ stage reproduces the paper").
 
 The paper's decoder must give the paper's figures; the better decoder must at least halve the
 hold noise at the same sensor noise (DESIGN.md section 7: "position noise at most half the
-paper's through better decoding and estimation"). The long experiments (travel, rotation) are
-left to ``positioner run paper``; their figures are in the README.
+paper's through better decoding and estimation"). The long travel experiments are left to
+``positioner run paper``; their figures are in the README.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from positioner.analysis.paper import PaperTable, paper_table
+from positioner.datasets.reader import Recording
 from positioner.pipelines.runner import RunSpec, run_in_process
 
 from conftest import assert_one_line_error, run_cli
@@ -64,6 +67,22 @@ def test_paper_decoder_resolves_10_um_steps(paper_decoder: dict[str, PaperTable]
     rows = [r for r in paper_decoder["stair-x"].rows if r.figure == "resolution"
             and r.ok is not None]
     assert rows and all(r.ok for r in rows), [(r.quantity, r.measured) for r in rows]
+
+
+def test_paper_decoder_turns_18_6_deg(tmp_path: Path) -> None:
+    # Section V: "a rotation angle of 18.6 deg about the z-axis were achieved" (Fig. 6(a)),
+    # with the loop closed on the paper's decoder, no fault on the way
+    res = run_in_process(RunSpec("rotate-psi", decoder="paper", seed=3,
+                                 out=tmp_path / "rotate-psi.mcap"))
+    rows = _rows(paper_table(res.path), "rotate-psi")
+    assert rows["psi range"].ok, rows["psi range"]
+    assert rows["psi range"].measured >= 18.6 * 0.99  # type: ignore[attr-defined]
+    with Recording(res.path) as rec:
+        kinds = [e["type"] for e in rec.json("positioner/sim0/events")]
+        truth = rec.read("positioner/sim0/truth/pose")["psi"]
+    assert "fault" not in kinds and "safe_state" not in kinds, kinds
+    # the platen itself turned as far, within the decoder's psi error (unit test: < 0.5 deg)
+    assert abs(math.degrees(np.ptp(truth)) - 18.6) < 1.0
 
 
 def test_better_decoder_halves_the_hold_noise(tmp_path: Path,

@@ -244,3 +244,53 @@ def test_paper_decoder_switching_sensors_does_not_jump() -> None:
     # increment beyond twice the true one (a switch without the carried offset jumps by
     # hundreds of micrometres)
     assert np.all(np.abs(steps) < 2.0 * true_step), np.abs(steps).max() / true_step
+
+
+def _rotate_psi_path(step: int = 2) -> np.ndarray:
+    """The reference poses of the shipped rotate-psi experiment (Fig. 6(a)), every ``step`` ms."""
+    from positioner.pipelines.experiments import load_experiment
+
+    exp = load_experiment("rotate-psi")
+    t = np.arange(0.0, exp.duration_s, step * 1e-3)
+    return exp.trajectory().sample(t)[0]
+
+
+def _wave_angles(rig: RigParams, pose: np.ndarray) -> np.ndarray:
+    """Electrical angles of the channels A_y, B_y, C_x at a pose (field origin at 0)."""
+    pts = np.asarray(rig.sensor_points_m)
+    c, s = math.cos(pose[5]), math.sin(pose[5])
+    wx = pose[0] + c * pts[:, 0] - s * pts[:, 1]
+    wy = pose[1] + s * pts[:, 0] + c * pts[:, 1]
+    return rig.gamma1 * np.array([wy[0], wy[1], wx[2]])
+
+
+def _from_zero_crossing(a: np.ndarray) -> np.ndarray:
+    return np.abs((a + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def test_rotate_psi_turns_where_eq_8_keeps_its_sensitivity() -> None:
+    """Why rotate-psi turns at y = -6.53 mm: eq. 8 reads psi from A's and B's y channels. At
+    home, B's channel and C's x channel both reach a wave peak (no slope) near +9 deg, where
+    neither triangle sees psi; at the experiment's centre A and B stay near a
+    zero crossing (0.75 rad) over the whole 18.6 deg (Section V)."""
+    rig = NOMINAL
+    home = _wave_angles(rig, np.array([0, 0, 0, 0, 0, math.radians(9.0)]))
+    assert np.all(_from_zero_crossing(home[1:]) > math.pi / 2 - 0.15)
+    path = _rotate_psi_path()
+    assert math.degrees(np.ptp(path[:, 5])) == pytest.approx(18.6, abs=0.01)  # Fig. 6(a)
+    turning = path[np.abs(path[:, 5]) > math.radians(0.5)]
+    worst = max(_from_zero_crossing(_wave_angles(rig, p)[:2]).max() for p in turning)
+    assert worst < 0.75  # cos^2 > 0.5: at least the slope at a sensor switching point
+
+
+def test_paper_decoder_follows_the_18_6_deg_sweep() -> None:
+    """Section V: "a rotation angle of 18.6 deg about the z-axis" (Fig. 6(a)). Along the
+    shipped experiment's path the harmonic-blind decoder's psi error stays under 0.5 deg and
+    moves smoothly (no jump a loop would kick at). Closed, the loop then turns the decoded psi
+    through the commanded 18.6 deg (tests/system/test_paper_reproduction.py)."""
+    rig = NOMINAL
+    path = _rotate_psi_path()
+    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=path[0]), rig, path)
+    psi_err = np.degrees(err[:, 5])
+    assert np.max(np.abs(psi_err)) < 0.5
+    assert np.max(np.abs(np.diff(psi_err))) < 0.01  # per 2 ms; the sweep turns 0.004 deg
