@@ -55,6 +55,11 @@ NOISE_BETTER_UM = NOISE_PAPER_UM / 2
 # Section IV: "The crossover frequencies in the horizontal modes are 25.27 and 22.4 Hz with the
 # phase margins of 73.1 deg and 66.3 deg, respectively."
 PAPER_LOOP = {"x": (25.27, 73.1), "y": (22.4, 66.3)}
+# The design model of Section IV ("designed with the dynamic models"): eq. 10's M q'' = f,
+# M = 1.52 kg, sampled with a zero-order hold at 1 kHz; the compute delay is not part of it.
+DESIGN_PLANT = AxisPlant(inertia=1.52)
+# The loop as the simulated rig runs it: air-bearing damping (stage/params.py, assumed) and the
+# command delay d = 0.2 ms of DESIGN.md section 4.
 LOOP_PLANT = AxisPlant(inertia=1.52, damping=2.0)
 LOOP_PERIOD_S = 1e-3
 LOOP_DELAY_S = 0.2e-3
@@ -617,20 +622,31 @@ def _velocity_rows(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.nd
 
 
 def loop_design_rows() -> list[Row]:
-    """Crossover and phase margin of eq. 13 on the platen (M = 1.52 kg), 1 kHz, 0.2 ms delay."""
-    m = margins(leadlag.XY, LOOP_PLANT, period=LOOP_PERIOD_S, delay=LOOP_DELAY_S)
+    """Crossover and phase margin of eq. 13 on the design model (judged against Section IV),
+    and on the loop as the rig runs it (damping, 0.2 ms delay; informational)."""
+    design = margins(leadlag.XY, DESIGN_PLANT, period=LOOP_PERIOD_S, delay=1e-9)
+    run = margins(leadlag.XY, LOOP_PLANT, period=LOOP_PERIOD_S, delay=LOOP_DELAY_S)
+    det = {"plant": {"inertia": DESIGN_PLANT.inertia, "damping": 0.0},
+           "period_s": LOOP_PERIOD_S, "delay_s": 0.0, "hold": "zero-order"}
+    det_run = {"plant": {"inertia": LOOP_PLANT.inertia, "damping": LOOP_PLANT.damping},
+               "period_s": LOOP_PERIOD_S, "delay_s": LOOP_DELAY_S}
     rows = []
     for axis, (fc, pm) in PAPER_LOOP.items():
-        det = {"plant": {"inertia": LOOP_PLANT.inertia, "damping": LOOP_PLANT.damping},
-               "period_s": LOOP_PERIOD_S, "delay_s": LOOP_DELAY_S}
         rows += [
-            Row("loop_design", f"{axis} crossover", f"{fc:g} Hz", m.crossover_hz, "Hz",
-                bool(abs(m.crossover_hz - fc) <= LOOP_TOL * fc), f"{fc:g} Hz +- 10 %",
+            Row("loop_design", f"{axis} crossover", f"{fc:g} Hz", design.crossover_hz, "Hz",
+                bool(abs(design.crossover_hz - fc) <= LOOP_TOL * fc), f"{fc:g} Hz +- 10 %",
                 "model", "", detail=det),
-            Row("loop_design", f"{axis} phase margin", f"{pm:g} deg", m.phase_margin_deg, "deg",
-                bool(abs(m.phase_margin_deg - pm) <= LOOP_TOL * pm), f"{pm:g} deg +- 10 %",
-                "model", "", detail=det),
+            Row("loop_design", f"{axis} phase margin", f"{pm:g} deg",
+                design.phase_margin_deg, "deg",
+                bool(abs(design.phase_margin_deg - pm) <= LOOP_TOL * pm),
+                f"{pm:g} deg +- 10 %", "model", "", detail=det),
         ]
+    rows += [
+        Row("loop_design", "x/y crossover as run", "", run.crossover_hz, "Hz", None,
+            "informational (damping, 0.2 ms delay)", "model", "", detail=det_run),
+        Row("loop_design", "x/y phase margin as run", "", run.phase_margin_deg, "deg", None,
+            "informational (damping, 0.2 ms delay)", "model", "", detail=det_run),
+    ]
     return rows
 
 

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 
 from positioner.analysis.paper import PaperTable, paper_table
 from positioner.datasets.reader import Recording
 from positioner.pipelines.runner import RunSpec, run_in_process
-
-from conftest import assert_one_line_error, run_cli
 
 pytestmark = pytest.mark.slow
 

@@ -153,8 +153,14 @@ def test_loop_design_rows_always_present(suite: Path) -> None:
     table = paper_table(suite)
     loop = [r for r in table.rows if r.figure == "loop_design"]
     assert {r.quantity for r in loop} == {"x crossover", "x phase margin", "y crossover",
-                                          "y phase margin"}
+                                          "y phase margin", "x/y crossover as run",
+                                          "x/y phase margin as run"}
     assert all(r.source == "model" for r in loop)
+    judged = {r.quantity: r for r in loop if r.ok is not None}
+    # Section IV: 25.27 / 22.4 Hz crossover, 73.1 / 66.3 deg phase margin (+- 10 %). The x
+    # margin is out of reach of eq. 13 on eq. 10's plant (tests/unit/test_control.py)
+    assert judged["x crossover"].ok and judged["y crossover"].ok
+    assert judged["y phase margin"].ok and not judged["x phase margin"].ok
 
 
 def test_without_step_experiment_no_step_rows(tmp_path: Path) -> None:

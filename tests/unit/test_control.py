@@ -119,6 +119,22 @@ def test_papers_73_deg_phase_margin_is_unreachable_on_a_double_integrator() -> N
         assert m.phase_margin_deg < 73.1
 
 
+def test_no_gain_puts_eq_13_within_10_percent_of_the_x_margin() -> None:
+    """The issue asks for the x loop within 10 % of Section IV's 25.27 Hz and 73.1 deg. The
+    controller's gain only moves the crossover along the loop's phase curve, so the best any
+    gain can do is the loop's largest 180 + arg L over 22.7-27.8 Hz: on the sampled design
+    model (eq. 10, ZOH, no delay) that is about 61 deg, short of the 65.8 deg the band needs.
+    The y figure (66.3 deg +- 10 %: >= 59.7) is within reach: eq. 13 as given makes 60.7."""
+    f = np.linspace(25.27 * 0.9, 25.27 * 1.1, 400)
+    z = np.exp(2j * np.pi * f * 1e-3)
+    loop = XY.response(z) * plant_response(PLANT_XY, f, 1e-3, 1e-9)
+    best = 180.0 + np.max(np.degrees(np.angle(loop)))
+    assert best < 73.1 * 0.9
+    m = margins(XY, PLANT_XY, period=1e-3, delay=1e-9)
+    assert m.phase_margin_deg == pytest.approx(66.3, rel=0.10)
+    assert m.crossover_hz == pytest.approx(22.4, rel=0.10)
+
+
 # --- allocation, eq. 9 ----------------------------------------------------------------------
 
 def _random_pose(rng: np.random.Generator) -> np.ndarray:
