@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-from .common import DecodedPose, Normaliser, check_readings, wrap
+from .common import DecodedPose, Normaliser, readings, wrap
 from .params import DecoderParams
 
 # (first sensor, second sensor, axis) of the two quadrature pairs: x at A, y at A
@@ -73,9 +73,13 @@ class PaperDecoder:
     def __init__(self, params: DecoderParams, start_pose: np.ndarray | None = None) -> None:
         self.p = params
         self.norm = Normaliser(params)
-        self.g = params.gamma1
-        self.ab = float(np.hypot(*(self.norm.points[1] - self.norm.points[0])))  # eq. 8's AB
-        self.ac = float(np.hypot(*(self.norm.points[2] - self.norm.points[0])))
+        self.g = float(params.gamma1)
+        self._pts = [(float(x), float(y)) for x, y in self.norm.points]
+        (ax, ay), (bx, by), (cx, cy) = self._pts
+        self.ab = math.hypot(bx - ax, by - ay)  # eq. 8's AB
+        self.ac = math.hypot(cx - ax, cy - ay)
+        self._alpha = tuple(float(v) for v in params.alpha)
+        self._beta = tuple(float(v) for v in params.beta)
         self.reset(np.zeros(6) if start_pose is None else start_pose)
 
     def reset(self, pose: np.ndarray) -> None:
@@ -88,54 +92,61 @@ class PaperDecoder:
         self.offsets = [0.0, 0.0]
 
     def _origins(self) -> tuple[float, float, float, float]:
-        ox, oy = self.p.field_origin_m
+        ox, oy = (float(v) for v in self.p.field_origin_m)
         return (ox, oy, oy, ox)
 
     def _coords(self, pose: np.ndarray) -> tuple[float, float, float, float]:
         """World x of A, y of A, y of B, x of C."""
-        c, s = math.cos(pose[5]), math.sin(pose[5])
-        (ax, ay), (bx, by), (cx, cy) = self.norm.points
-        return (pose[0] + c * ax - s * ay, pose[1] + s * ax + c * ay,
-                pose[1] + s * bx + c * by, pose[0] + c * cx - s * cy)
+        x, y, psi = float(pose[0]), float(pose[1]), float(pose[5])
+        c, s = math.cos(psi), math.sin(psi)
+        (ax, ay), (bx, by), (cx, cy) = self._pts
+        return (x + c * ax - s * ay, y + s * ax + c * ay, y + s * bx + c * by,
+                x + c * cx - s * cy)
 
     def decode(self, hall_v: np.ndarray, laser_m: np.ndarray) -> DecodedPose:
-        check_readings(hall_v, laser_m)
+        hall, laser = readings(hall_v, laser_m)
         psi0 = float(self.pose[5])
-        zthph = self.norm.vertical(laser_m, psi0)
-        n, _ = self.norm.normalise(hall_v, zthph, psi0)
+        zthph = self.norm.vertical_f(laser, psi0)
+        n, _ = self.norm.normalise_f(hall, zthph, psi0)
         # The sensors' axes turn with the platen, so the readings are turned back by psi
         # before decoding; psi comes out of the decoding, so refine once with the new psi
         # rather than lag the turn by a sample.
-        pose, angles, sections, state = self._solve(n, zthph, psi0, psi0)
-        pose, angles, sections, state = self._solve(n, zthph, float(pose[5]), psi0)
+        psi1 = self._solve(n, psi0, psi0)[0]
+        psi, x, y, angles, sections, state = self._solve(n, psi1, psi0)
+        pose = np.array([x, y, zthph[0], zthph[1], zthph[2], psi])
         self.pose, self.angles = pose, angles
         self.primary, self.offsets = state
         two_pi = 2.0 * math.pi
         return DecodedPose(pose, sections[0], sections[1], int(angles[0] // two_pi),
                            int(angles[1] // two_pi))
 
-    def _solve(self, n: np.ndarray, zthph: np.ndarray, psi: float, prior: float) -> tuple[
-            np.ndarray, list[float], list[int]]:
-        """Decode with the readings turned back by ``psi``: pose, tracked angles, sections;
-        ``prior`` is the last sample's psi."""
+    def _solve(self, n: list[float], psi: float, prior: float) -> tuple[
+            float, float, float, list[float], list[int], tuple[list[int], list[float]]]:
+        """Decode the normalised channels turned back by ``psi``: psi, x, y, the tracked
+        angles, the sections and the switching state; ``prior`` is the last sample's psi."""
         c, s = math.cos(psi), math.sin(psi)
-        world = (c * n[0::2] - s * n[1::2], s * n[0::2] + c * n[1::2])
-        pts = self.norm.points
+        # each sensor's reading in the matrix axes: wx[k], wy[k]
+        wx = [c * n[0] - s * n[1], c * n[2] - s * n[3], c * n[4] - s * n[5]]
+        wy = [s * n[0] + c * n[1], s * n[2] + c * n[3], s * n[4] + c * n[5]]
+        world = (wx, wy)
+        pts = self._pts
+        g = self.g
         sections: list[int] = []
         angles: list[float] = []
         primaries: list[int] = []
         offsets: list[float] = []
         for i, (first, second, axis) in enumerate(_PAIRS):
-            d = pts[second] - pts[first]
-            delta = self.g * ((c * d[0] - s * d[1]) if axis == 0 else (s * d[0] + c * d[1]))
-            s1, s2 = float(world[axis][first]), float(world[axis][second])
+            dx = pts[second][0] - pts[first][0]
+            dy = pts[second][1] - pts[first][1]
+            delta = g * ((c * dx - s * dy) if axis == 0 else (s * dx + c * dy))
+            s1, s2 = world[axis][first], world[axis][second]
             sd, cd = math.sin(delta), math.cos(delta)
             if abs(sd) > 0.2:
                 q = (s2 - s1 * cd) / sd
             else:  # the pair is out of quadrature: take cos from the tracked angle's sign
                 q = math.copysign(math.sqrt(max(0.0, 1.0 - s1 * s1)), math.cos(self.angles[i]))
             prev = self.angles[i] - self.offsets[i]
-            a_s, a_c, k = section_angles(s1, q, self.p.alpha, self.p.beta)
+            a_s, a_c, k = section_angles(s1, q, self._alpha, self._beta)
             # the sensor in its sensitive interval (Fig. 3): the one nearer its zero crossing,
             # switched with a little hysteresis so noise at a switching point cannot flip it
             p = self.primary[i]
@@ -161,15 +172,15 @@ class PaperDecoder:
         # towards its peak that arcsin is useless (the distorted wave never reaches 1), and A's
         # end of the triangle moves over to the tracked pair angle (always in a sensitive
         # interval). The difference is then as good as B's channel slope.
-        ang_ay, sens_ay = _anchor(float(world[1][0]), angles[1])
-        exp_b = ang_ay + self.g * (s * (bx - ax) + c * (by - ay))
-        ang_b = _nearest_branch(float(world[1][1]), exp_b)
-        psi_ab = math.atan(((ang_b - ang_ay) / self.g - (by - ay)) / self.ab)  # eq. 8
+        ang_ay, sens_ay = _anchor(wy[0], angles[1])
+        exp_b = ang_ay + g * (s * (bx - ax) + c * (by - ay))
+        ang_b = _nearest_branch(wy[1], exp_b)
+        psi_ab = math.atan(((ang_b - ang_ay) / g - (by - ay)) / self.ab)  # eq. 8
         # the same triangle read along x: C's x channel against A's, lever AC
-        ang_ax, sens_ax = _anchor(float(world[0][0]), angles[0])
-        exp_c = ang_ax + self.g * (c * (cx - ax) - s * (cy - ay))
-        ang_c = _nearest_branch(float(world[0][2]), exp_c)
-        psi_ac = math.atan(-((ang_c - ang_ax) / self.g - (cx - ax)) / self.ac)
+        ang_ax, sens_ax = _anchor(wx[0], angles[0])
+        exp_c = ang_ax + g * (c * (cx - ax) - s * (cy - ay))
+        ang_c = _nearest_branch(wx[2], exp_c)
+        psi_ac = math.atan(-((ang_c - ang_ax) / g - (cx - ax)) / self.ac)
         # weights by sensitivity (inverse variance of the difference of two angles, each as
         # noisy as 1/sensitivity, times lever^2): the alpha/beta of eqs. 6-7 for rotation;
         # where B (or C) is near its wave's peak that triangle does not see psi, and the other
@@ -182,11 +193,10 @@ class PaperDecoder:
         psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * prior) / (w_ab + w_ac + w_0)
         angles += [ang_b, ang_c]
         ox, oy, _, _ = self._origins()
-        xa, ya = angles[0] / self.g + ox, angles[1] / self.g + oy
+        xa, ya = angles[0] / g + ox, angles[1] / g + oy
         c, s = math.cos(psi_new), math.sin(psi_new)
-        pose = np.array([xa - (c * ax - s * ay), ya - (s * ax + c * ay), zthph[0], zthph[1],
-                         zthph[2], psi_new])
-        return pose, angles, sections, (primaries, offsets)
+        return (psi_new, xa - (c * ax - s * ay), ya - (s * ax + c * ay), angles, sections,
+                (primaries, offsets))
 
 
 def _pair_weight(sa: float, sb: float) -> float:

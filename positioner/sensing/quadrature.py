@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 
-from .common import DecodedPose, Normaliser, check_readings
-from .linalg import solve3
+from .common import DecodedPose, Normaliser, readings
+from .linalg import cramer3
 from .params import DecoderParams
 
 
@@ -29,7 +29,7 @@ class QuadratureDecoder:
                  iterations: int = 1) -> None:
         self.p = params
         self.norm = Normaliser(params)
-        self.g = params.gamma1
+        self.g = float(params.gamma1)
         self.iterations = iterations
         self.n = np.array([1.0, *params.harmonics])
         self.ratio = np.array([1.0, *params.harmonic_ratio])
@@ -43,24 +43,29 @@ class QuadratureDecoder:
 
     def reset(self, pose: np.ndarray) -> None:
         self.pose = np.array(pose, dtype=float)
-        self._last = np.array([self.pose[0], self.pose[1], self.pose[5]])
-        self._velocity = np.zeros(3)  # per sample, for the next solve's starting point
+        self._last = (float(self.pose[0]), float(self.pose[1]), float(self.pose[5]))
+        self._velocity = (0.0, 0.0, 0.0)  # per sample, for the next solve's starting point
 
     def model(self, u: np.ndarray, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted normalised channels (6,) and their Jacobian (6, 3) w.r.t. (x, y, psi).
+        """Predicted normalised channels (6,) and their Jacobian (6, 3) w.r.t. (x, y, psi)."""
+        pred, jac = self._model_f(float(u[0]), float(u[1]), float(u[2]),
+                                  [float(v) for v in gaps])
+        return np.array(pred), np.array(jac)
 
-        Scalar loops over three sensors and a few harmonics: on arrays this small, plain
-        floats are several times faster than numpy, and this runs every sample."""
-        x, y, psi = float(u[0]), float(u[1]), float(u[2])
+    def _model_f(self, x: float, y: float, psi: float, gaps: list[float]) -> tuple[
+            list[float], list[tuple[float, float, float]]]:
+        """``model`` on plain floats: scalar loops over three sensors and a few harmonics (on
+        arrays this small, plain floats are several times faster than numpy, and this runs
+        every sample)."""
         c, s = math.cos(psi), math.sin(psi)
         g, ox, oy = self.g, self._ox, self._oy
-        pred = np.empty(6)
-        jac = np.empty((6, 3))
+        pred: list[float] = []
+        jac: list[tuple[float, float, float]] = []
         for k in range(3):
             px, py = self._pts[k]
             rx, ry = c * px - s * py, s * px + c * py
             wx, wy = x + rx - ox, y + ry - oy
-            gap = float(gaps[k])
+            gap = gaps[k]
             fx = fy = dfx = dfy = 0.0
             for n, ratio in self._terms:
                 decay = ratio if n == 1.0 else ratio * math.exp(-(n - 1.0) * g * gap)
@@ -71,33 +76,47 @@ class QuadratureDecoder:
                 dfx += decay * n * g * math.cos(ax)
                 dfy += decay * n * g * math.cos(ay)
             uu, vv = c * fx + s * fy, -s * fx + c * fy  # sensor's own axes
-            pred[2 * k], pred[2 * k + 1] = uu, vv
+            pred += (uu, vv)
             # d world x / d psi = -ry, d world y / d psi = rx; the axes turn too
-            jac[2 * k, 0], jac[2 * k, 1] = c * dfx, s * dfy
-            jac[2 * k, 2] = -c * dfx * ry + s * dfy * rx + vv
-            jac[2 * k + 1, 0], jac[2 * k + 1, 1] = -s * dfx, c * dfy
-            jac[2 * k + 1, 2] = s * dfx * ry + c * dfy * rx - uu
+            jac.append((c * dfx, s * dfy, -c * dfx * ry + s * dfy * rx + vv))
+            jac.append((-s * dfx, c * dfy, s * dfx * ry + c * dfy * rx - uu))
         return pred, jac
 
     def decode(self, hall_v: np.ndarray, laser_m: np.ndarray) -> DecodedPose:
-        check_readings(hall_v, laser_m)
-        zthph = self.norm.vertical(laser_m, float(self.pose[5]))
-        n, gaps = self.norm.normalise(hall_v, zthph, float(self.pose[5]))
+        hall, laser = readings(hall_v, laser_m)
+        psi0 = float(self.pose[5])
+        zthph = self.norm.vertical_f(laser, psi0)
+        n, gaps = self.norm.normalise_f(hall, zthph, psi0)
         # start from where the platen will be if it keeps its velocity: one Gauss-Newton step
         # from there is as good as two from the last pose, even at 0.3 m/s
-        u = self._last + self._velocity
+        (lx, ly, lp), (vx, vy, vp) = self._last, self._velocity
+        x, y, psi = lx + vx, ly + vy, lp + vp
         resid = 0.0
         for _ in range(self.iterations):
-            pred, jac = self.model(u, gaps)
-            r = n - pred
-            resid = float(np.sqrt(np.mean(r * r)))  # before this update: a tracking diagnostic
-            u = u + solve3(jac.T @ jac, jac.T @ r)
-        self.pose = np.array([u[0], u[1], zthph[0], zthph[1], zthph[2], u[2]])
-        self._velocity = u - self._last
-        self._last = u
-        ox, oy = self.origin
+            pred, jac = self._model_f(x, y, psi, gaps)
+            # normal equations J^T J du = J^T r, accumulated channel by channel
+            h00 = h01 = h02 = h11 = h12 = h22 = b0 = b1 = b2 = rr = 0.0
+            for nj, pj, (j0, j1, j2) in zip(n, pred, jac):
+                r = nj - pj
+                rr += r * r
+                h00 += j0 * j0
+                h01 += j0 * j1
+                h02 += j0 * j2
+                h11 += j1 * j1
+                h12 += j1 * j2
+                h22 += j2 * j2
+                b0 += j0 * r
+                b1 += j1 * r
+                b2 += j2 * r
+            resid = math.sqrt(rr / 6.0)  # before this update: a tracking diagnostic
+            dx, dy, dp = cramer3(h00, h01, h02, h01, h11, h12, h02, h12, h22, b0, b1, b2)
+            x, y, psi = x + dx, y + dy, psi + dp
+        self.pose = np.array([x, y, zthph[0], zthph[1], zthph[2], psi])
+        self._velocity = (x - lx, y - ly, psi - lp)
+        self._last = (x, y, psi)
+        ox, oy = self._ox, self._oy
         two_pi = 2.0 * math.pi
-        ang_x, ang_y = self.g * (u[0] - ox), self.g * (u[1] - oy)
+        ang_x, ang_y = self.g * (x - ox), self.g * (y - oy)
         return DecodedPose(self.pose.copy(), int((ang_x % two_pi) // (math.pi / 4)),
                            int((ang_y % two_pi) // (math.pi / 4)), int(ang_x // two_pi),
                            int(ang_y // two_pi), resid)
