@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -17,8 +17,9 @@ from .lasers import LaserGeometry, gaps_at
 from .params import DecoderParams
 
 
-@dataclass(frozen=True)
-class DecodedPose:
+class DecodedPose(NamedTuple):
+    """One decoded sample (a named tuple: built every sample, so it is kept cheap)."""
+
     pose: np.ndarray  # (6,) x, y, z, theta, phi, psi
     section_x: int = -1
     section_y: int = -1
@@ -88,5 +89,9 @@ def check_readings(hall_v: np.ndarray, laser_m: np.ndarray) -> None:
     readings(hall_v, laser_m)
 
 
+_PI, _TWO_PI = math.pi, 2.0 * math.pi
+
+
 def wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+    """The angle in [-pi, pi)."""
+    return (a + _PI) % _TWO_PI - _PI
