@@ -58,6 +58,9 @@ class RigidBody:
     def __init__(self, rig: RigParams) -> None:
         inertia, stiffness, damping = axis_coefficients(rig)
         self._key = (tuple(inertia), tuple(stiffness), tuple(damping))
+        # per step length (ns), per axis: the ZOH coefficients (phi00, phi01, gam0, phi10,
+        # phi11, gam1) as floats, for step_values
+        self._lists: dict[int, list[tuple[float, ...]]] = {}
 
     def step(self, q: np.ndarray, dq: np.ndarray, wrench: np.ndarray, dt: float) -> tuple[
             np.ndarray, np.ndarray]:
@@ -66,6 +69,25 @@ class RigidBody:
         phi, gam = _discretise(*self._key, int(round(dt * 1e9)))  # cached per step length
         q_new = phi[:, 0, 0] * q + phi[:, 0, 1] * dq + gam[:, 0] * wrench
         dq_new = phi[:, 1, 0] * q + phi[:, 1, 1] * dq + gam[:, 1] * wrench
+        return q_new, dq_new
+
+    def step_values(self, q: list[float], dq: list[float], wrench: list[float],
+                    dt: float) -> tuple[list[float], list[float]]:
+        """``step`` on lists of six floats (the simulator's per-sample path): the same
+        arithmetic, term by term, without numpy calls on six-element arrays."""
+        if dt <= 0.0:
+            return q, dq
+        dt_ns = int(round(dt * 1e9))  # noqa: RUF046 (an int even for numpy scalars on numpy 1.x)
+        axes = self._lists.get(dt_ns)
+        if axes is None:
+            phi, gam = _discretise(*self._key, dt_ns)
+            axes = self._lists[dt_ns] = list(zip(
+                phi[:, 0, 0].tolist(), phi[:, 0, 1].tolist(), gam[:, 0].tolist(),
+                phi[:, 1, 0].tolist(), phi[:, 1, 1].tolist(), gam[:, 1].tolist()))
+        q_new, dq_new = [], []
+        for (p00, p01, g0, p10, p11, g1), x, v, f in zip(axes, q, dq, wrench):
+            q_new.append(p00 * x + p01 * v + g0 * f)
+            dq_new.append(p10 * x + p11 * v + g1 * f)
         return q_new, dq_new
 
     def derivative(self, q: np.ndarray, dq: np.ndarray, wrench: np.ndarray) -> np.ndarray:

@@ -2,21 +2,39 @@
 
 Streams are derived from (seed, name) so adding a new noise source does not change the
 numbers any other source draws: runs stay reproducible across versions where possible.
+
+The simulator draws a handful of normals per source per sample. A numpy call that small costs
+several microseconds, so each stream is drawn ahead in blocks and handed out as floats. A
+Generator's standard normals do not depend on how the draws are split into calls (numpy's
+ziggurat fills an array one value at a time, keeping no state between calls beyond the bit
+generator's), so the blocks give exactly the numbers, in the order, that per-call draws would
+(tests/unit/test_stage.py checks this).
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 
 import numpy as np
+
+# Normals drawn ahead per stream: big enough to amortise the numpy call (~0.03 us per value),
+# small enough that a short-lived simulator does not pay for draws it never uses.
+BLOCK = 1024
 
 
 class NoiseSource:
     def __init__(self, seed: int) -> None:
         self.seed = int(seed)
         self._streams: dict[str, np.random.Generator] = {}
+        # per stream: [standard normals already drawn from its generator, how many of them
+        # were handed out]
+        self._ahead: dict[str, list] = {}
 
     def stream(self, name: str) -> np.random.Generator:
+        """The raw generator of a stream. ``normal``/``normals`` draw from it ahead in blocks:
+        draw a stream's numbers through those two only, or the order is no longer the
+        per-call one."""
         gen = self._streams.get(name)
         if gen is None:
             digest = hashlib.sha256(f"{self.seed}:{name}".encode()).digest()
@@ -24,8 +42,25 @@ class NoiseSource:
             self._streams[name] = gen
         return gen
 
+    def normals(self, name: str, size: int) -> list[float]:
+        """The next ``size`` standard normals of stream ``name`` as Python floats: the same
+        numbers as ``stream(name).standard_normal(size)``, without a numpy call per draw."""
+        slot = self._ahead.get(name)
+        if slot is None:
+            slot = self._ahead[name] = [[], 0]
+        ahead, used = slot
+        end = used + size
+        if end > len(ahead):  # draw the next block, keeping what is left of this one
+            rest = ahead[used:]
+            fresh = self.stream(name).standard_normal(max(BLOCK, size - len(rest)))
+            ahead = slot[0] = rest + fresh.tolist()
+            used, end = 0, size
+        slot[1] = end
+        return ahead[used:end]
+
     def normal(self, name: str, size: int, sigma: float = 1.0) -> np.ndarray:
-        return self.stream(name).standard_normal(size) * sigma
+        """``size`` normals of rms ``sigma`` from stream ``name`` (an array)."""
+        return np.array(self.normals(name, size)) * sigma
 
 
 def quantize(v: np.ndarray, full_scale: float, bits: int) -> np.ndarray:
@@ -33,3 +68,42 @@ def quantize(v: np.ndarray, full_scale: float, bits: int) -> np.ndarray:
     lsb = 2.0 * full_scale / (1 << bits)
     codes = np.clip(np.round(np.asarray(v) / lsb), -(1 << (bits - 1)), (1 << (bits - 1)) - 1)
     return codes * lsb
+
+
+# x + R - R rounds a float x with |x| < 2**51 to an integer, ties to even (IEEE
+# round-to-nearest: x + R lands where the spacing of doubles is exactly 1); two additions
+# instead of a call to round
+_ROUNDER = 1.5 * 2.0 ** 52
+_ROUNDER_RANGE = 2.0 ** 51
+
+
+def rint(x: float) -> float:
+    """``np.round`` of one float: to the nearest integer, ties to even, the sign of zero,
+    infinities and NaN kept (``round`` alone turns -0.3 into +0 and refuses inf and NaN)."""
+    if -_ROUNDER_RANGE < x < _ROUNDER_RANGE:
+        r = (x + _ROUNDER) - _ROUNDER
+        return r if r else 0.0 * x  # a zero keeps the sign of x, as np.round(-0.3) = -0.0
+    if not math.isfinite(x):
+        return x
+    return float(round(x))
+
+
+def quantize_values(values: list[float], full_scale: float, bits: int) -> list[float]:
+    """``quantize`` on a few floats, in scalar code (the A/D and D/A path of every sample).
+
+    Clipping before rounding gives the same codes as rounding first (the limits are integers
+    and rounding is monotonic); the codes then lie well inside ``rint``'s fast range."""
+    lsb = 2.0 * full_scale / (1 << bits)
+    lo, hi = float(-(1 << (bits - 1))), float((1 << (bits - 1)) - 1)
+    out = []
+    for v in values:
+        c = v / lsb
+        if c < lo:
+            c = lo
+        elif c > hi:
+            c = hi
+        else:  # rint, inlined; NaN passes through as NaN (bool(NaN) is True)
+            r = (c + _ROUNDER) - _ROUNDER
+            c = r if r else 0.0 * c
+        out.append(c * lsb)
+    return out

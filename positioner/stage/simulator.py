@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics import RigidBody
-from .motor import ArmatureGeometry
-from .noise import NoiseSource, quantize
+from .motor import ArmatureGeometry, floats
+from .noise import NoiseSource, quantize_values
 from .params import RigParams
 from .sensors import HallSensors, LaserSensors
 
@@ -29,7 +29,11 @@ class Sample:
 
 
 class StageSimulator:
-    """Simulated rig. ``step`` integrates the plant with a fine internal step."""
+    """Simulated rig. ``step`` integrates the plant with a fine internal step.
+
+    The state (``q``, ``dq``) and the driven ``currents`` are numpy arrays for the callers; the
+    per-sample path works on lists of floats (numpy calls on six or nine elements cost
+    several microseconds each) and converts once at each end."""
 
     def __init__(self, rig: RigParams, seed: int, start_pose: np.ndarray | None = None,
                  max_substep_ns: int = 1_000_000) -> None:
@@ -45,23 +49,33 @@ class StageSimulator:
         self.max_substep = int(max_substep_ns)
         self._z_min = 0.2e-3 - rig.z0_m  # z is the gap's deviation from z0
         self.currents = np.zeros(9)  # what the D/A + amplifiers drive now
-        self._pending: tuple[float, np.ndarray] | None = None
+        self._pending: tuple[int, np.ndarray] | None = None
         d = rig.disturbance
-        self._bias = np.array(d.bias_wrench)
-        self._dist = np.zeros(6)
+        self._bias = list(map(float, d.bias_wrench))
         a = math.exp(-2.0 * math.pi * d.noise_corner_hz * rig.sample_period_s)
         self._ar = a
-        sig = np.array([d.force_noise_n] * 3 + [d.torque_noise_nm] * 3)
-        self._dist_drive = sig * math.sqrt(1.0 - a * a)
-        self._dist = self.noise.normal("airflow", 6) * sig
+        sig = [float(d.force_noise_n)] * 3 + [float(d.torque_noise_nm)] * 3
+        self._dist_drive = [v * math.sqrt(1.0 - a * a) for v in sig]
+        self._dist = [n * s for n, s in zip(self.noise.normals("airflow", 6), sig)]
+        arm = rig.armature
+        self._amp, self._i_max = arm.amp_a_per_v, arm.max_current_a
+        self._dac_range, self._dac_bits = arm.dac_range_v, arm.dac_bits
 
     # -- D/A path -----------------------------------------------------------------------
+    def _dac_values(self, currents: list[float]) -> list[float]:
+        """``dac`` on floats: volts = current / transconductance, quantised, back to amps,
+        clipped at the amplifier limit (NaN passes through, as with ``np.clip``)."""
+        amp, lim = self._amp, self._i_max
+        volts = quantize_values([c / amp for c in currents], self._dac_range, self._dac_bits)
+        out = []
+        for v in volts:
+            i = v * amp
+            out.append(-lim if i < -lim else min(i, lim))  # NaN passes, as in np.clip
+        return out
+
     def dac(self, currents: np.ndarray) -> np.ndarray:
         """Currents the amplifiers actually drive for a commanded set: D/A code, +-10 V clip."""
-        a = self.rig.armature
-        volts = quantize(np.asarray(currents, dtype=float) / a.amp_a_per_v, a.dac_range_v,
-                         a.dac_bits)
-        return np.clip(volts * a.amp_a_per_v, -a.max_current_a, a.max_current_a)
+        return np.array(self._dac_values(floats(currents)))
 
     @property
     def t(self) -> float:
@@ -69,9 +83,12 @@ class StageSimulator:
 
     def command(self, currents: np.ndarray, apply_at_ns: int) -> None:
         """Schedule a command to reach the armatures at ``apply_at_ns`` (>= now)."""
-        if len(currents) != 9 or not np.all(np.isfinite(currents)):
+        if len(currents) != 9:
             raise ValueError("command: expected 9 finite phase currents")
-        self._pending = (max(int(apply_at_ns), self.t_ns), self.dac(currents))
+        cur = floats(currents)
+        if not all(map(math.isfinite, cur)):
+            raise ValueError("command: expected 9 finite phase currents")
+        self._pending = (max(int(apply_at_ns), self.t_ns), np.array(self._dac_values(cur)))
 
     def safe_state(self) -> None:
         """Drop the currents to zero now: the platen settles on its air bearings."""
@@ -80,43 +97,58 @@ class StageSimulator:
 
     # -- sensing ------------------------------------------------------------------------
     def sample(self) -> Sample:
-        return Sample(self.t, self.hall.read(self.q), self.laser.read(self.q), self.q.copy(),
-                      self.dq.copy())
+        q = floats(self.q, 6)
+        return Sample(self.t, np.array(self.hall.read_values(q)),
+                      np.array(self.laser.read_values(q)), self.q.copy(), self.dq.copy())
+
+    def _wrench_values(self, pose: list[float], currents: list[float]) -> list[float]:
+        """``wrench`` on floats."""
+        return [w + b + d for w, b, d in zip(self.armatures.wrench_values(pose, currents),
+                                             self._bias, self._dist)]
 
     def wrench(self, pose: np.ndarray | None = None) -> np.ndarray:
         """Total wrench on the platen (now, or at ``pose``): motors + bias + airflow."""
         q = self.q if pose is None else pose
-        return self.armatures.wrench(q, self.currents) + self._bias + self._dist
+        return np.array(self._wrench_values(floats(q, 6), floats(self.currents)))
 
-    def _hard_stops(self) -> None:
+    def _hard_stops(self, q: list[float], dq: list[float]) -> None:
         """The platen cannot go through the magnet matrix or tilt past its bearing pads:
-        assumed stops at 0.2 mm of air gap and 5 mrad of tilt keep a runaway bounded."""
+        assumed stops at 0.2 mm of air gap and 5 mrad of tilt keep a runaway bounded.
+        Acts on the state lists in place."""
         z_min = self._z_min
-        if self.q[2] < z_min:
-            self.q[2], self.dq[2] = z_min, max(0.0, self.dq[2])
+        if q[2] < z_min:
+            q[2], dq[2] = z_min, max(0.0, dq[2])
         for i in (3, 4):
-            if abs(self.q[i]) > 5e-3:
-                self.q[i] = math.copysign(5e-3, self.q[i])
-                self.dq[i] = 0.0
+            if abs(q[i]) > 5e-3:
+                q[i] = math.copysign(5e-3, q[i])
+                dq[i] = 0.0
 
     # -- time ---------------------------------------------------------------------------
     def step(self, t_end_ns: int) -> None:
         """Integrate to t_end_ns, applying a pending command at its arrival time."""
         t_end_ns = int(t_end_ns)
-        while self.t_ns < t_end_ns:
-            if self._pending is not None and self._pending[0] <= self.t_ns:
-                self.currents = self._pending[1]
-                self._pending = None
-            t_next = t_end_ns
-            if self._pending is not None and self._pending[0] < t_next:
-                t_next = self._pending[0]
-            t_next = min(t_next, self.t_ns + self.max_substep)
-            dt = (t_next - self.t_ns) * 1e-9
-            # the wrench is held over the step, evaluated at the step's predicted midpoint
-            # (commutation and gap move with the platen: second order in the step length)
-            self.q, self.dq = self.body.step(self.q, self.dq, self.wrench(self.q + 0.5 * dt
-                                                                          * self.dq), dt)
-            self._hard_stops()
-            self.t_ns = t_next
+        if self.t_ns < t_end_ns:
+            q, dq = floats(self.q), floats(self.dq)
+            cur = floats(self.currents)
+            while self.t_ns < t_end_ns:
+                if self._pending is not None and self._pending[0] <= self.t_ns:
+                    self.currents = self._pending[1]
+                    cur = floats(self.currents)
+                    self._pending = None
+                t_next = t_end_ns
+                if self._pending is not None and self._pending[0] < t_next:
+                    t_next = self._pending[0]
+                t_next = min(t_next, self.t_ns + self.max_substep)
+                dt = (t_next - self.t_ns) * 1e-9
+                # the wrench is held over the step, evaluated at the step's predicted midpoint
+                # (commutation and gap move with the platen: second order in the step length)
+                half = 0.5 * dt
+                mid = [x + half * v for x, v in zip(q, dq)]
+                q, dq = self.body.step_values(q, dq, self._wrench_values(mid, cur), dt)
+                self._hard_stops(q, dq)
+                self.t_ns = t_next
+            self.q, self.dq = np.array(q), np.array(dq)
         # airflow noise: first-order band-limited, one new value per sample period
-        self._dist = self._ar * self._dist + self._dist_drive * self.noise.normal("airflow", 6)
+        ar = self._ar
+        self._dist = [ar * d + s * n for d, s, n in
+                      zip(self._dist, self._dist_drive, self.noise.normals("airflow", 6))]

@@ -115,7 +115,7 @@ def test_hall_volts_are_400_mv_per_tesla_plus_offset() -> None:
         np.testing.assert_allclose(model.volts(pose), 0.400 * b + np.array(rig.hall.offsets_v),
                                    atol=1e-15)
         # psi = 0: sensor A reads the matrix field at its own world point, by hand
-        (ax, ay) = rig.sensor_points_m[0]
+        ax, _ = rig.sensor_points_m[0]
         zs = rig.z0_m + rig.hall.height_offset_m
         b1 = harmonic_amplitudes(rig.mu0_ms_t, (1, 5, 9))
         bx = sum(bn * math.exp(-n * rig.gamma1 * zs) * math.sin(n * rig.gamma1 * (pose[0] + ax))
@@ -385,3 +385,164 @@ def test_hall_model_scalar_field_equals_the_array_model() -> None:
         ref = np.empty(6)
         ref[0::2], ref[1::2] = c * bx + s * by, -s * bx + c * by
         assert np.allclose(h.field(pose), ref, rtol=0.0, atol=1e-15)
+
+
+# --- scalar per-sample path (the simulator's float code equals the array forms) -------------
+
+def test_block_draws_equal_per_call_draws() -> None:
+    """NoiseSource draws each stream ahead in blocks; the numbers, in order, must be the ones
+    per-call draws of the same generator give, for any split of the calls (and across the
+    block boundary, and for one call larger than a block)."""
+    from positioner.stage.noise import BLOCK
+
+    rng = np.random.default_rng(2)
+    for seed in (0, 1, 2010):
+        buffered, raw = NoiseSource(seed), NoiseSource(seed)
+        for name in ("hall.field", "hall.electronics", "laser", "airflow"):
+            sizes = list(rng.integers(1, 13, 700)) + [BLOCK + 5, 3, 6]
+            for k, size in enumerate(sizes):
+                expect = raw.stream(name).standard_normal(int(size))  # one numpy call per draw
+                if k % 3 == 0:
+                    got = buffered.normal(name, int(size), sigma=2.5)
+                    np.testing.assert_array_equal(got, expect * 2.5)
+                else:
+                    got = buffered.normals(name, int(size))
+                    assert isinstance(got, list) and all(type(v) is float for v in got)
+                    np.testing.assert_array_equal(np.array(got), expect)
+
+
+def test_scalar_rounding_is_np_round() -> None:
+    from positioner.stage.noise import quantize_values, rint
+
+    specials = [0.5, -0.5, 1.5, -1.5, 2.5, -2.5, -0.3, 0.3, 0.0, -0.0, 1.4999999999999998,
+                2.0 ** 51 - 0.5, 2.0 ** 51 + 0.5, -(2.0 ** 51) - 1.5, 2.0 ** 52 + 1, 1e300,
+                math.inf, -math.inf, math.nan, 5e-324, -5e-324]
+    rng = np.random.default_rng(8)
+    x = np.concatenate([specials, rng.uniform(-1e5, 1e5, 5000),
+                        np.round(rng.uniform(-1e5, 1e5, 1000)) + 0.5])
+    got = np.array([rint(v) for v in x.tolist()])
+    ref = np.round(x)
+    np.testing.assert_array_equal(got, ref)  # NaN == NaN here
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))  # -0.0 stays -0.0
+    # the converter: ties, both clips, the sign of a zero code, NaN and infinities
+    lsb = 2 * 0.2 / 65536
+    v = np.concatenate([[0.25, -0.25, 0.2, -0.2, -1e-9, 1e-9, -0.0, math.inf, -math.inf,
+                         math.nan], rng.uniform(-0.21, 0.21, 5000),
+                        (np.round(rng.uniform(-0.2, 0.2, 1000) / lsb) + 0.5) * lsb])
+    got = np.array(quantize_values(v.tolist(), 0.2, 16))
+    ref = quantize(v, 0.2, 16)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
+
+
+def test_rigid_body_step_values_equal_step() -> None:
+    body = RigidBody(NOMINAL)
+    rng = np.random.default_rng(4)
+    for dt in (1e-3, 2e-4, 8e-4, 3.7e-5):
+        q, dq, w = rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-2, rng.normal(size=6)
+        qa, dqa = body.step(q, dq, w, dt)
+        qs, dqs = body.step_values(q.tolist(), dq.tolist(), w.tolist(), dt)
+        assert qa.tolist() == qs and dqa.tolist() == dqs  # the same arithmetic, bit for bit
+
+
+def test_sensor_reads_equal_the_array_forms() -> None:
+    """HallSensors/LaserSensors.read (scalar code) against their array formulation: the
+    series model, per-call noise draws, ``quantize`` and ``body_points_world``."""
+    from positioner.stage.sensors import LaserSensors, body_points_world
+
+    rig = NOMINAL
+    hall, laser = HallSensors(rig, NoiseSource(3)), LaserSensors(rig, NoiseSource(3))
+    raw = NoiseSource(3)
+    h, lp = rig.hall, np.asarray(rig.laser.points_m)
+    rng = np.random.default_rng(12)
+    for _ in range(300):
+        pose = np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
+                         rng.uniform(-3e-4, 3e-4), rng.uniform(-1e-3, 1e-3),
+                         rng.uniform(-1e-3, 1e-3), rng.uniform(-0.16, 0.16)])
+        b = hall.model.field(pose) + raw.stream("hall.field").standard_normal(6) * h.resolution_t
+        v = hall.model.scale * b + hall.model.offsets
+        v = v + raw.stream("hall.electronics").standard_normal(6) * h.electronics_noise_v
+        assert hall.read(pose).tobytes() == quantize(v, h.adc_range_v, h.adc_bits).tobytes()
+        d = body_points_world(pose, lp, rig.z0_m)[2]
+        np.testing.assert_array_equal(laser.model.distances(pose), d)
+        d = d + raw.stream("laser").standard_normal(3) * rig.laser.noise_m
+        res = rig.laser.resolution_m
+        assert laser.read(pose).tobytes() == (np.round(d / res) * res).tobytes()
+
+
+def _array_simulator(rig: RigParams, seed: int, pose: np.ndarray, cmds: list[np.ndarray],
+                     substep_ns: int) -> list[np.ndarray]:
+    """The simulator's sample/command/step cycle written with numpy arrays and one noise call
+    per draw: the reference the scalar per-sample path must reproduce bit for bit."""
+    from positioner.stage.motor import ArmatureGeometry
+    from positioner.stage.sensors import body_points_world
+
+    raw = NoiseSource(seed)
+
+    def normal(name: str, size: int) -> np.ndarray:
+        return raw.stream(name).standard_normal(size)
+
+    body, geom, hall = RigidBody(rig), ArmatureGeometry(rig), HallModel(rig)
+    h, a, d = rig.hall, rig.armature, rig.disturbance
+    bias = np.array(d.bias_wrench)
+    ar = math.exp(-2.0 * math.pi * d.noise_corner_hz * rig.sample_period_s)
+    sig = np.array([d.force_noise_n] * 3 + [d.torque_noise_nm] * 3)
+    dist = normal("airflow", 6) * sig
+    q, dq, cur, t = pose.astype(float), np.zeros(6), np.zeros(9), 0
+    out = []
+    for cmd in cmds:
+        b = hall.field(q) + normal("hall.field", 6) * h.resolution_t
+        v = hall.scale * b + hall.offsets + normal("hall.electronics", 6) * h.electronics_noise_v
+        lz = body_points_world(q, np.asarray(rig.laser.points_m), rig.z0_m)[2]
+        lz = lz + normal("laser", 3) * rig.laser.noise_m
+        out += [quantize(v, h.adc_range_v, h.adc_bits), np.round(lz / rig.laser.resolution_m)
+                * rig.laser.resolution_m, q.copy(), dq.copy()]
+        volts = quantize(cmd / a.amp_a_per_v, a.dac_range_v, a.dac_bits)
+        pending = (t + 200_000, np.clip(volts * a.amp_a_per_v, -a.max_current_a, a.max_current_a))
+        t_end = t + NS
+        while t < t_end:
+            if pending is not None and pending[0] <= t:
+                cur, pending = pending[1], None
+            t_next = min(pending[0] if pending is not None else t_end, t_end, t + substep_ns)
+            dt = (t_next - t) * 1e-9
+            w = geom.wrench(q + 0.5 * dt * dq, cur) + bias + dist
+            q, dq = body.step(q, dq, w, dt)
+            if q[2] < 0.2e-3 - rig.z0_m:  # the hard stops
+                q[2], dq[2] = 0.2e-3 - rig.z0_m, max(0.0, dq[2])
+            for i in (3, 4):
+                if abs(q[i]) > 5e-3:
+                    q[i], dq[i] = math.copysign(5e-3, q[i]), 0.0
+            t = t_next
+        dist = ar * dist + sig * math.sqrt(1.0 - ar * ar) * normal("airflow", 6)
+    return out
+
+
+@pytest.mark.parametrize("stops", [False, True])
+def test_simulator_equals_the_array_reference(stops: bool) -> None:
+    """Bit for bit over 300 samples: gentle sinusoidal currents on 1 ms steps; and currents
+    past the amplifier limit, reversed every 0.1 s, on 0.25 ms substeps, which drive the
+    platen into its z and tilt stops."""
+    if stops:
+        sign = np.where((np.arange(300) // 100) % 2 == 0, 1.0, -1.0)[:, None]
+        cmds = list(sign * np.array([0.0, 3.5, -3.5, 0.0, -3.5, 3.5, 2.0, -1.0, -1.0]))
+        substep_ns = 250_000
+    else:
+        k, j = np.arange(300)[:, None], np.arange(9)[None, :]
+        cmds = list(0.4 * np.sin(0.05 * k * (j + 1) + 0.7 * j))
+        substep_ns = NS
+    start = np.array([0.01, -0.02, 0.0, 0.0, 0.0, 0.05])
+    ref = _array_simulator(NOMINAL, 5, start, cmds, substep_ns)
+    sim = StageSimulator(NOMINAL, seed=5, start_pose=start, max_substep_ns=substep_ns)
+    got = []
+    for cmd in cmds:
+        s = sim.sample()
+        got += [s.hall_v, s.laser_m, s.pose, s.twist]
+        sim.command(cmd, sim.t_ns + 200_000)
+        sim.step(sim.t_ns + NS)
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref):
+        assert g.tobytes() == r.tobytes()
+    if stops:  # the stops were reached
+        poses = np.array(got[2::4])
+        assert poses[:, 2].min() == 0.2e-3 - NOMINAL.z0_m
+        assert np.abs(poses[:, 3:5]).max() == 5e-3
