@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from positioner.sensing.linalg import solve3
+from positioner.sensing.linalg import cramer3
 from positioner.stage.motor import ArmatureGeometry
 from positioner.stage.params import RigParams
 
@@ -38,49 +38,67 @@ class Allocator:
         self._pts = [(float(px), float(py)) for px, py in model.armature.points_m]
         self._axes = tuple(model.armature.drive_axes)
         self._h = model.armature.cm_height_m
+        # the gain of eq. 9 as ArmatureGeometry.state computes it (K cos(psi) e^(-gamma1 z_a))
+        self._k = model.armature.k_n_per_a
+        self._z0 = model.z0_m
 
     def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """[f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] that make ``wrench`` at ``pose``."""
-        c, s = math.cos(float(pose[5])), math.sin(float(pose[5]))
+        psi = float(pose[5])
+        c, s = math.cos(psi), math.sin(psi)
         r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
-        h = self._h
+        fh, fz = self._forces(r, [float(v) for v in wrench])
+        return np.array([fh[0], fz[0], fh[1], fz[1], fh[2], fz[2]])
+
+    def _forces(self, r: list[tuple[float, float]], w: list[float]) -> tuple[
+            tuple[float, float, float], tuple[float, float, float]]:
+        """Horizontal and vertical force of each armature, with r the armatures' levers
+        (world frame) from the centre of mass."""
+        h, axes = self._h, self._axes
         # horizontal block: rows Fx, Fy, Tz; columns f_h1..3 (see ArmatureGeometry.wrench)
-        hb = np.zeros((3, 3))
-        for j, ((rx, ry), axis) in enumerate(zip(r, self._axes)):
-            if axis == 0:
-                hb[0, j], hb[2, j] = 1.0, -ry
+        cols = [(1.0, 0.0, -ry) if axis == 0 else (0.0, 1.0, rx)
+                for (rx, ry), axis in zip(r, axes)]
+        (a00, a10, a20), (a01, a11, a21), (a02, a12, a22) = cols
+        fh = cramer3(a00, a01, a02, a10, a11, a12, a20, a21, a22, w[0], w[1], w[5])
+        # what the horizontal forces add to Tx, Ty through the lever h (summed from the int 0
+        # as sum() did: 0 + -0.0 is +0.0, so a zero force keeps the sign it always had)
+        tx = ty = 0
+        for f, axis in zip(fh, axes):
+            if axis == 1:
+                tx = tx + h * f
             else:
-                hb[1, j], hb[2, j] = 1.0, rx
-        w = [float(v) for v in wrench]
-        fh = solve3(hb, np.array([w[0], w[1], w[5]]))
-        # what the horizontal forces add to Tx, Ty through the lever h
-        tx = sum(h * float(fh[j]) for j in range(3) if self._axes[j] == 1)
-        ty = sum(-h * float(fh[j]) for j in range(3) if self._axes[j] == 0)
-        vb = np.array([[1.0, 1.0, 1.0], [r[0][1], r[1][1], r[2][1]],
-                       [-r[0][0], -r[1][0], -r[2][0]]])
-        fz = solve3(vb, np.array([w[2], w[3] - tx, w[4] - ty]))
-        out = np.empty(6)
-        out[0::2], out[1::2] = fh, fz
-        return out
+                ty = ty + -h * f
+        (rx0, ry0), (rx1, ry1), (rx2, ry2) = r
+        fz = cramer3(1.0, 1.0, 1.0, ry0, ry1, ry2, -rx0, -rx1, -rx2,
+                     w[2], w[3] - tx, w[4] - ty)
+        return fh, fz
 
     def currents(self, pose: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, bool]:
         """Nine phase currents for a wrench at the measured pose, and whether any clipped."""
-        f = self.armature_forces(pose, wrench)
-        s, _, gain = self.geometry.state(pose)
-        out = np.empty(9)
-        lim = self.max_current
-        clipped = False
-        for j in range(3):
-            a = self.gamma1 * s[j]
-            c, sn = math.cos(a), math.sin(a)
-            fh, fz = float(f[2 * j]), float(f[2 * j + 1])
+        cur, clipped = self.currents_f([float(v) for v in pose[:6]], [float(v) for v in wrench])
+        return np.array(cur), clipped
+
+    def currents_f(self, pose: list[float], wrench: list[float]) -> tuple[list[float], bool]:
+        """``currents`` on plain floats: a pose of six and a wrench of six floats in, nine
+        currents (a new list) and the clip flag out. Scalar code: it runs every sample."""
+        x, y, z, theta, phi, psi = pose
+        c, s = math.cos(psi), math.sin(psi)
+        r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
+        fh, fz = self._forces(r, wrench)
+        k, g1, z0 = self._k * c, self.gamma1, self._z0
+        out: list[float] = []
+        for (rx, ry), axis, f_h, f_z in zip(r, self._axes, fh, fz):
+            # drive-axis coordinate, gap and gain of the armature (ArmatureGeometry.state)
+            gap = z0 + z + ry * theta - rx * phi
+            gain = k * math.exp(-g1 * gap)
+            a = g1 * (x + rx if axis == 0 else y + ry)
+            ca, sa = math.cos(a), math.sin(a)
             # R(a)^T [fh, fz] with R = [[c, s], [-s, c]], then (3/2) T^T, over the gain
-            d = (c * fh - sn * fz) * 1.5 / gain[j]
-            q = (sn * fh + c * fz) * 1.5 / gain[j]
-            ia, ib, ic = 2.0 / 3.0 * d, -d / 3.0 + _R3 * q, -d / 3.0 - _R3 * q
-            for k, i in enumerate((ia, ib, ic)):
-                if i > lim or i < -lim:
-                    clipped = True
-                    i = lim if i > 0 else -lim
-                out[3 * j + k] = i
-        return out, clipped
+            d = (ca * f_h - sa * f_z) * 1.5 / gain
+            q = (sa * f_h + ca * f_z) * 1.5 / gain
+            out += (2.0 / 3.0 * d, -d / 3.0 + _R3 * q, -d / 3.0 - _R3 * q)
+        lim = self.max_current
+        for i in out:
+            if i > lim or i < -lim:  # clip to +-lim (a NaN compares false: it passes)
+                return [min(max(i, -lim), lim) for i in out], True
+        return out, False

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -69,6 +70,20 @@ class ControlOutput:
     saturated: bool
 
 
+class ControlValues(NamedTuple):
+    """``ControlOutput`` on plain floats: what ``PositionController.step_f`` returns."""
+
+    decoded: DecodedPose
+    estimate: list[float]  # 6
+    setpoint: list[float]  # 6
+    wrench: list[float]  # 6
+    currents: list[float]  # 9
+    saturated: bool
+
+
+_TWO_PI = 2.0 * math.pi
+
+
 class PositionController:
     def __init__(self, model: RigParams, calibration: DecoderParams, trajectory: Trajectory,
                  config: ControllerConfig = ControllerConfig(),
@@ -94,35 +109,60 @@ class PositionController:
                                            model.sample_period_s, model.command_delay_s,
                                            tunings)  # type: ignore[arg-type]
             self.observer.reset(start)
-        self._saturated = np.zeros(6, dtype=bool)
-        self.capture_offset: np.ndarray | None = None
+        self._saturated = [False] * 6
+        self._offset: list[float] | None = None
+        # the per-sample path works on plain floats (numpy costs more than the arithmetic on
+        # six values); a trajectory without ``at_f`` is sampled through ``at``
+        self._at = getattr(trajectory, "at_f", None) or self._at_arrays
+        self._ff = tuple(float(inertia[i]) for i in (0, 1, 5)) if config.feedforward else None
+
+    def _at_arrays(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        p, v, a = self.trajectory.at(t)
+        return (np.asarray(p, dtype=float).tolist(), np.asarray(v, dtype=float).tolist(),
+                np.asarray(a, dtype=float).tolist())
+
+    @property
+    def capture_offset(self) -> np.ndarray | None:
+        """Estimate less reference at the first sample (None before it)."""
+        return None if self._offset is None else np.array(self._offset)
 
     def step(self, t_s: float, hall_v: np.ndarray, laser_m: np.ndarray) -> ControlOutput:
+        o = self.step_f(t_s, hall_v, laser_m)
+        return ControlOutput(o.decoded, np.array(o.estimate), np.array(o.setpoint),
+                             np.array(o.wrench), np.array(o.currents), o.saturated)
+
+    def step_f(self, t_s: float, hall_v: np.ndarray | list[float],
+               laser_m: np.ndarray | list[float]) -> ControlValues:
+        """``step`` with the results as lists of floats (readings as arrays or sequences)."""
         decoded = self.decoder.decode(hall_v, laser_m)
-        est = decoded.pose if self.observer is None else self.observer.update(decoded.pose)
-        ref, _, acc = self.trajectory.at(t_s)
-        if self.capture_offset is None:
+        pose = decoded.pose
+        est = pose.tolist() if type(pose) is np.ndarray else [float(v) for v in pose]
+        if self.observer is not None:
+            est = self.observer.update_f(est)
+        ref, _, acc = self._at(t_s)
+        if self._offset is None:
             # bumpless capture: the loops take over the platen where the decoder finds it
             # and run the experiment relative to that; with a decoder's cyclic error the
             # found pose differs from the true start by that error, and a jump of the
             # reference by it would saturate the armatures on the first sample.
-            self.capture_offset = est - ref
-        ref = ref + self.capture_offset
-        err = ref - est
-        err[5] = math.remainder(err[5], 2.0 * math.pi)
-        wrench = self.bank.step(err, self._saturated)
-        if self.config.feedforward:
-            wrench = wrench.copy()
-            wrench[0] += self.inertia[0] * acc[0]
-            wrench[1] += self.inertia[1] * acc[1]
-            wrench[5] += self.inertia[5] * acc[5]
-        currents, clipped = self.allocator.currents(est, wrench)
+            self._offset = [e - r for e, r in zip(est, ref)]
+        ref = [r + o for r, o in zip(ref, self._offset)]
+        err = [r - e for r, e in zip(ref, est)]
+        err[5] = math.remainder(err[5], _TWO_PI)
+        wrench = self.bank.step_f(err, self._saturated)
+        if self._ff is not None:
+            mx, my, mpsi = self._ff
+            wrench[0] += mx * acc[0]
+            wrench[1] += my * acc[1]
+            wrench[5] += mpsi * acc[5]
+        currents, clipped = self.allocator.currents_f(est, wrench)
         if clipped:
-            achieved = self.allocator.geometry.wrench(est, currents)
-            self._saturated = np.abs(achieved - wrench) > 1e-9 * (1.0 + np.abs(wrench))
+            achieved = self.allocator.geometry.wrench(np.array(est), np.array(currents)).tolist()
+            self._saturated = [abs(a - w) > 1e-9 * (1.0 + abs(w))
+                               for a, w in zip(achieved, wrench)]
         else:
             achieved = wrench
-            self._saturated[:] = False
+            self._saturated = [False] * 6
         if self.observer is not None:
-            self.observer.predict(achieved)
-        return ControlOutput(decoded, est, ref, wrench, currents, clipped)
+            self.observer.predict_f(achieved)
+        return ControlValues(decoded, est, ref, wrench, currents, clipped)

@@ -9,6 +9,7 @@ the paper does not say what its integrators do in saturation).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,30 +46,65 @@ PAPER_DESIGNS: tuple[LeadLagDesign, ...] = (XY, XY, Z, THETA, PHI, PSI)  # x y z
 
 
 class ControllerBank:
-    """Six lead-lag loops stepped together on arrays (x, y, z, theta, phi, psi order)."""
+    """Six lead-lag loops stepped together (x, y, z, theta, phi, psi order).
+
+    The state is kept in plain floats and ``step_f`` works on lists: on six values numpy's
+    per-call overhead costs more than the arithmetic, and this runs every sample. ``step``
+    is the same computation for callers that hold arrays."""
 
     def __init__(self, designs: tuple[LeadLagDesign, ...] = PAPER_DESIGNS) -> None:
         self.k = np.array([d.gain for d in designs])
         self.a = np.array([d.lead_zero for d in designs])
         self.b = np.array([d.lead_pole for d in designs])
         self.c = np.array([d.lag_zero for d in designs])
+        self._coef = tuple((float(d.gain), float(d.lead_zero), float(d.lead_pole),
+                            float(d.lag_zero)) for d in designs)
         self.reset()
 
     def reset(self) -> None:
-        self.e1 = np.zeros(6)  # previous error
-        self.lead1 = np.zeros(6)  # previous lead-section output
-        self.out1 = np.zeros(6)  # previous controller output
+        n = len(self._coef)
+        self._e1 = [0.0] * n  # previous error
+        self._lead1 = [0.0] * n  # previous lead-section output
+        self._out1 = [0.0] * n  # previous controller output
+
+    # the state as arrays (copies), for inspection
+    @property
+    def e1(self) -> np.ndarray:
+        return np.array(self._e1)
+
+    @property
+    def lead1(self) -> np.ndarray:
+        return np.array(self._lead1)
+
+    @property
+    def out1(self) -> np.ndarray:
+        return np.array(self._out1)
 
     def step(self, error: np.ndarray, saturated: np.ndarray | None = None) -> np.ndarray:
         """One sample: error (6,) -> output (6,). ``saturated`` marks axes whose actuators
         clipped the previous output in the direction of the new output; their integrator
         holds."""
-        lead = self.k * (error - self.a * self.e1) + self.b * self.lead1
-        out = self.out1 + lead - self.c * self.lead1  # PI: u_k = u_k-1 + l_k - c l_k-1
-        if saturated is not None and np.any(saturated):
-            grow = saturated & (np.sign(out - self.out1) == np.sign(self.out1))
-            out = np.where(grow, self.out1, out)
-        self.e1 = error
-        self.lead1 = lead
-        self.out1 = out
-        return out
+        sat = None if saturated is None else np.asarray(saturated, dtype=bool).tolist()
+        return np.array(self.step_f(np.asarray(error, dtype=float).tolist(), sat))
+
+    def step_f(self, error: list[float], saturated: list[bool] | None = None) -> list[float]:
+        """``step`` on a list of floats (and of bools); returns a new list of floats."""
+        # lead: l_k = K (e_k - a e_k-1) + b l_k-1; PI: u_k = u_k-1 + l_k - c l_k-1
+        lead = [k * (e - a * e1) + b * l1 for (k, a, b, _), e, e1, l1
+                in zip(self._coef, error, self._e1, self._lead1)]
+        out = [u1 + ln - c * l1 for (_, _, _, c), u1, ln, l1
+               in zip(self._coef, self._out1, lead, self._lead1)]
+        if saturated is not None and any(saturated):
+            # hold where the new output would grow the saturated output further
+            # (sign(u_k - u_k-1) == sign(u_k-1), numpy's sign: NaN matches nothing)
+            out = [u1 if s and _sign(u - u1) == _sign(u1) else u
+                   for s, u, u1 in zip(saturated, out, self._out1)]
+        self._e1 = list(error)
+        self._lead1 = lead
+        self._out1 = out
+        return list(out)
+
+
+def _sign(v: float) -> float:
+    """numpy.sign of a float: -1, 0 or 1, NaN for NaN."""
+    return math.nan if math.isnan(v) else float((v > 0.0) - (v < 0.0))

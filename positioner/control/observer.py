@@ -48,12 +48,27 @@ class AxisObserver:
         r = np.array([[tuning.meas_sigma ** 2]])
         p = solve_discrete_are(self.A.T, c.T, q, r)
         self.gain = (p @ c.T / (c @ p @ c.T + r)).ravel()  # current-estimator (a posteriori)
-        self.x = np.zeros(3)
+        # the same matrices as plain floats for the per-sample update and prediction
+        self._a = tuple(tuple(row) for row in self.A.tolist())
+        self._g0 = tuple(self.g0.tolist())
+        self._g1 = tuple(self.g1.tolist())
+        self._k = tuple(self.gain.tolist())
+        self._x = (0.0, 0.0, 0.0)  # [q, v, w]
         self.u1 = 0.0
         self.primed = False
 
+    @property
+    def x(self) -> np.ndarray:
+        """The state [q, v, w] (a copy)."""
+        return np.array(self._x)
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        q, v, w = (float(e) for e in value)
+        self._x = (q, v, w)
+
     def reset(self, q: float) -> None:
-        self.x = np.array([q, 0.0, 0.0])
+        self._x = (float(q), 0.0, 0.0)
         self.u1 = 0.0
         self.primed = True
 
@@ -61,12 +76,24 @@ class AxisObserver:
         """Correct with the measurement of this sample; returns the filtered position."""
         if not self.primed:
             self.reset(y)
-        self.x = self.x + self.gain * (y - self.x[0])
-        return float(self.x[0])
+        q, v, w = self._x
+        k0, k1, k2 = self._k
+        r = float(y) - q
+        q = q + k0 * r
+        self._x = (q, v + k1 * r, w + k2 * r)
+        return q
 
     def predict(self, u: float) -> None:
-        """Propagate to the next sample with the force commanded from this sample."""
-        self.x = self.A @ self.x + self.g0 * u + self.g1 * self.u1
+        """Propagate to the next sample with the force commanded from this sample:
+        x = A x + g0 u + g1 u_k-1, written out on floats (3x3: numpy costs more than the
+        arithmetic). numpy's matrix product may fuse multiply-adds, so this can differ from
+        ``A @ x`` in the last bit."""
+        q, v, w = self._x
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._a
+        (b0, b1, b2), (c0, c1, c2), u1 = self._g0, self._g1, self.u1
+        self._x = (a00 * q + a01 * v + a02 * w + b0 * u + c0 * u1,
+                   a10 * q + a11 * v + a12 * w + b1 * u + c1 * u1,
+                   a20 * q + a21 * v + a22 * w + b2 * u + c2 * u1)
         self.u1 = u
 
 
@@ -86,11 +113,20 @@ class PlanarObserver:
             obs.reset(float(pose[ax]))
 
     def update(self, pose: np.ndarray) -> np.ndarray:
-        out = np.array(pose, dtype=float)
-        for ax, obs in zip(self.AXES, self.axes):
-            out[ax] = obs.update(float(pose[ax]))
-        return out
+        return np.array(self.update_f(np.asarray(pose, dtype=float).tolist()))
+
+    def update_f(self, pose: list[float]) -> list[float]:
+        """``update`` on a list of six floats; returns a new list."""
+        ox, oy, opsi = self.axes
+        x, y, z, theta, phi, psi = pose
+        return [ox.update(x), oy.update(y), z, theta, phi, opsi.update(psi)]
 
     def predict(self, wrench: np.ndarray) -> None:
-        for obs, u in zip(self.axes, (wrench[0], wrench[1], wrench[5])):
-            obs.predict(float(u))
+        self.predict_f([float(u) for u in wrench[:6]])
+
+    def predict_f(self, wrench: list[float]) -> None:
+        """``predict`` with the wrench as a list of six floats."""
+        ox, oy, opsi = self.axes
+        ox.predict(wrench[0])
+        oy.predict(wrench[1])
+        opsi.predict(wrench[5])

@@ -252,7 +252,8 @@ class Trajectory:
     """Six-axis reference: ``start`` pose (6, SI; order x, y, z, theta, phi, psi) plus the
     sum of each axis's profiles."""
 
-    __slots__ = ("start", "profiles", "end_time", "_knots", "_knot_list", "_p", "_v", "_a")
+    __slots__ = ("start", "profiles", "end_time", "_knots", "_knot_list", "_p", "_v", "_a",
+                 "_rows")
 
     def __init__(self, start: np.ndarray, profiles: Mapping[str, Sequence[Profile]]) -> None:
         self.start = np.asarray(start, dtype=float).reshape(6).copy()
@@ -280,6 +281,9 @@ class Trajectory:
         v[0], a[0] = 0.0, 0.0
         self._knots, self._knot_list = knots, knots.tolist()
         self._p, self._v, self._a = p, v, a
+        # per segment: (p, v, a) of each axis as floats, and the accelerations, for ``at_f``
+        self._rows = [(tuple(zip(pk, vk, ak)), tuple(ak))
+                      for pk, vk, ak in zip(p.tolist(), v.tolist(), a.tolist())]
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pos, vel, acc), each of shape ``(N, 6)`` for ``N`` times ``t``."""
@@ -297,6 +301,18 @@ class Trajectory:
         tau = t - self._knot_list[k]
         v, a = self._v[k], self._a[k]
         return self._p[k] + v * tau + (0.5 * tau * tau) * a, v + a * tau, a.copy()
+
+    def at_f(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        """``at`` on plain floats: (pos, vel, acc) as new lists of six floats. The 1 kHz loop
+        calls this: on six values numpy costs more than the arithmetic."""
+        k = bisect.bisect_right(self._knot_list, t) - 1
+        if k <= 0:
+            return [p for p, _, _ in self._rows[0][0]], [0.0] * 6, [0.0] * 6
+        tau = t - self._knot_list[k]
+        h = 0.5 * tau * tau
+        axes, acc = self._rows[k]
+        return ([p + v * tau + h * a for p, v, a in axes], [v + a * tau for _, v, a in axes],
+                list(acc))
 
     def extrema(self, t_end: float, t_start: float = 0.0) -> Extrema:
         """Exact bounds of position, |velocity| and |acceleration| over [t_start, t_end].

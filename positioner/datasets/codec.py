@@ -2,7 +2,8 @@
 
 Every field of a sample message is fixed-width and always written in field-number order, so a
 message type has exactly one byte layout: tag and length bytes are constants. ``pack`` is one
-precompiled ``struct.Struct`` call (the simulation loop calls it ~8 times per ms) and
+precompiled ``struct.Struct`` call (the simulation loop calls it ~8 times per ms), ``values``
+(and ``decode``, its dict form) one unpack checked against the constant bytes, and
 ``decode_many`` one numpy pass over a channel. Payloads that do not match the layout (e.g.
 written by a stock protobuf serializer, which omits zero scalars) fall back to the generic
 protobuf decoder, so any valid encoding of a message decodes to the same values.
@@ -93,7 +94,9 @@ class Codec:
             "offsets": [s.offset for s in self._slots],
             "itemsize": self.size,
         })
+        self._names = tuple(s.field.name for s in self._slots)
         self.pack: Callable[..., bytes] = self._build_pack(template)
+        self.values: Callable[[bytes], tuple[Any, ...]] = self._build_values()
 
     def _build_pack(self, template: list[int | None]) -> Callable[..., bytes]:
         # Generated source: one struct call with the tag bytes inlined as constants is the only
@@ -134,16 +137,37 @@ class Codec:
                         "doubles fields as sequences of exactly their count.")
         return pack
 
+    def _build_values(self) -> Callable[[bytes], tuple[Any, ...]]:
+        # Generated like ``pack``: one struct call, the tag and length bytes compared as
+        # inlined constants, the fields picked by constant indices: ~3x faster per message
+        # than a loop over the slots building a dict (HallSample: 1.0 us against 3.3 us).
+        check = " and ".join(f"t[{i}] == {b}" for i, b in self._header_items) or "True"
+        fields = ", ".join(f"list(t[{s.item}:{s.item + s.field.count}])"
+                           if s.field.kind == "doubles" else f"t[{s.item}]"
+                           for s in self._slots)
+        src = (f"def values(data):\n"
+               f"    if len(data) == {self.size}:\n"
+               f"        t = _unpack(data)\n"
+               f"        if {check}:\n"
+               f"            return ({fields},)\n"
+               f"    return _generic(data)\n")
+        names = self._names
+
+        def _generic(data: bytes) -> tuple[Any, ...]:
+            d = self._decode_generic(data)
+            return tuple(d[name] for name in names)
+
+        env: dict[str, Any] = {"_unpack": self._struct.unpack, "_generic": _generic}
+        exec(compile(src, f"<codec {self.name} values>", "exec"), env)  # noqa: S102 - trusted
+        values: Callable[[bytes], tuple[Any, ...]] = env["values"]
+        values.__doc__ = (f"Decode a {self.name} payload to its field values in field order "
+                          f"({', '.join(names)}); doubles fields as lists of floats.")
+        return values
+
     # -- decoding ----------------------------------------------------------------------------
     def decode(self, data: bytes) -> dict[str, Any]:
         """One payload -> {field: value}; doubles fields as lists of floats."""
-        if len(data) == self.size:
-            t = self._struct.unpack(data)
-            if all(t[i] == b for i, b in self._header_items):
-                return {s.field.name: (list(t[s.item:s.item + s.field.count])
-                                       if s.field.kind == "doubles" else t[s.item])
-                        for s in self._slots}
-        return self._decode_generic(data)
+        return dict(zip(self._names, self.values(data)))
 
     def _decode_generic(self, data: bytes) -> dict[str, Any]:
         try:

@@ -9,6 +9,8 @@ its safe state.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -32,13 +34,16 @@ class ControllerLogic:
                  config: ControllerConfig, start_pose: np.ndarray | None = None) -> None:
         self.controller = PositionController(model, calibration, trajectory, config, start_pose)
         self.adc_limit = model.hall.adc_range_v
-        self._hall = codec("HallSample")
-        self._laser = codec("LaserSample")
+        self._vmax = self.adc_limit * 1.0001
+        # field values in field order (HallSample, LaserSample: stamp_ns, seq, readings)
+        self._hall = codec("HallSample").values
+        self._laser = codec("LaserSample").values
         self._est = codec("EstimatePose").pack
         self._set = codec("SetpointPose").pack
         self._wrench = codec("Wrench").pack
         self._currents = codec("PhaseCurrents").pack
-        self._pending: dict[int, dict[str, object]] = {}
+        # seq -> [hall values, laser values], each None until it arrives
+        self._pending: dict[int, list[tuple[Any, ...] | None]] = {}
         self.faults = 0
         self.halted = False
         self.commands = 0
@@ -54,40 +59,54 @@ class ControllerLogic:
 
     def on_sensor(self, key: str, payload: bytes) -> Out:
         """A message of ``sensors/*``: route by the key's last chunk."""
-        return self.on_hall(payload) if key.endswith("/hall") else self.on_laser(payload)
+        if key.endswith("/hall"):
+            return self._on(0, self._hall, payload)
+        return self._on(1, self._laser, payload)
 
     def on_hall(self, payload: bytes) -> Out:
-        return self._on("hall", self._hall, payload)
+        return self._on(0, self._hall, payload)
 
     def on_laser(self, payload: bytes) -> Out:
-        return self._on("laser", self._laser, payload)
+        return self._on(1, self._laser, payload)
 
-    def _on(self, kind: str, c: object, payload: bytes) -> Out:
+    def _on(self, kind: int, values: Callable[[bytes], tuple[Any, ...]], payload: bytes) -> Out:
+        """Pair the sample's Hall (kind 0) and laser (kind 1) messages by seq; step on the
+        second to arrive."""
         try:
-            msg = c.decode(payload)  # type: ignore[attr-defined]
+            msg = values(payload)
         except ValueError as e:
             self.faults += 1
             return [(ch.EVENTS, events.event(self.last_stamp_ns, self.name, events.FAULT,
                                              {"reason": str(e)}))]
-        seq = int(msg["seq"])
-        slot = self._pending.setdefault(seq, {})
+        seq = int(msg[1])
+        pending = self._pending
+        slot = pending.get(seq)
+        if slot is None:
+            slot = pending[seq] = [None, None]
         slot[kind] = msg
-        if len(slot) < 2:
-            if len(self._pending) > 8:  # a partner that never came: drop the oldest
-                del self._pending[min(self._pending)]
+        hall, laser = slot
+        if hall is None or laser is None:
+            if len(pending) > 8:  # a partner that never came: drop the oldest
+                del pending[min(pending)]
             return []
-        del self._pending[seq]
-        for old in [s for s in self._pending if s < seq]:
-            del self._pending[old]
-        return self.step(slot["hall"], slot["laser"])  # type: ignore[arg-type]
+        del pending[seq]
+        if pending:
+            for old in [s for s in pending if s < seq]:
+                del pending[old]
+        return self._step(hall, laser)
 
     def step(self, hall: dict[str, object], laser: dict[str, object]) -> Out:
-        stamp, seq = int(hall["stamp_ns"]), int(hall["seq"])  # type: ignore[call-overload]
+        """One sample from its decoded Hall and laser messages ({field: value})."""
+        return self._step((hall["stamp_ns"], hall["seq"], hall["volts"]),
+                          (laser["stamp_ns"], laser["seq"], laser["distances"]))
+
+    def _step(self, hall: tuple[Any, ...], laser: tuple[Any, ...]) -> Out:
+        """One sample from the field values of its HallSample and LaserSample."""
+        stamp, seq = int(hall[0]), int(hall[1])
         self.last_stamp_ns = stamp
-        v = np.asarray(hall["volts"], dtype=float)
-        d = np.asarray(laser["distances"], dtype=float)
-        if not (math.isfinite(float(v.sum()) + float(d.sum()))
-                and float(np.abs(v).max()) <= self.adc_limit * 1.0001):
+        v, d = hall[2], laser[2]  # lists of floats from the codec
+        # (sums as numpy's of six and three values: left to right from zero)
+        if not (math.isfinite(sum(v) + sum(d)) and max(map(abs, v)) <= self._vmax):
             self.faults += 1
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": "sensor value NaN or out of range",
@@ -95,12 +114,13 @@ class ControllerLogic:
         if self.halted:
             return []
         try:
-            out = self.controller.step(stamp * 1e-9, v, d)
+            out = self.controller.step_f(stamp * 1e-9, v, d)
         except (ValueError, np.linalg.LinAlgError) as e:
             self.faults += 1
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": f"controller: {e}", "seq": seq}))]
-        bad = out_of_range(out.estimate)
+        e = out.estimate
+        bad = out_of_range(e)
         if bad:
             # a decoder that lost track would drive the platen into the frame: stop
             # commanding for the rest of the experiment, and the source's watchdog takes the
@@ -110,7 +130,7 @@ class ControllerLogic:
             return [(ch.EVENTS, events.event(stamp, self.name, events.FAULT,
                                              {"reason": f"estimate out of range: {bad}",
                                               "seq": seq, "action": "stopped commanding"}))]
-        e, r, dp = out.estimate, out.setpoint, out.decoded
+        r, dp = out.setpoint, out.decoded
         self.commands += 1
         return [  # the command first: the source waits for it, the rest is for the log
             (ch.CURRENTS, self._currents(stamp, seq, out.currents)),
@@ -132,6 +152,9 @@ class _Shifted:
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.traj.at(t - self.t0)
 
+    def at_f(self, t: float) -> tuple[list[float], list[float], list[float]]:
+        return self.traj.at_f(t - self.t0)
+
 
 # Beyond these the estimate cannot be the platen: the travel of Section V plus 10 mm, and
 # a gap or tilt the stage's bearings do not allow.
@@ -139,7 +162,7 @@ _ESTIMATE_LIMITS = (("x", 0, 0.120), ("y", 1, 0.110), ("z", 2, 1.0e-3), ("theta"
                     ("phi", 4, 5e-3), ("psi", 5, 0.20))
 
 
-def out_of_range(pose: np.ndarray) -> str:
+def out_of_range(pose: np.ndarray | list[float]) -> str:
     for name, i, limit in _ESTIMATE_LIMITS:
         if not abs(float(pose[i])) <= limit:
             return f"{name} = {float(pose[i]):.6g} beyond +-{limit:g}"

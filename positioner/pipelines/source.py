@@ -11,6 +11,7 @@ the platen settles on its air bearings) and a ``safe_state`` event is raised.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,7 +80,7 @@ class SimSource:
         self._laser = codec("LaserSample").pack
         self._truth = codec("TruthPose").pack
         self._loop = codec("LoopStatus").pack
-        self._currents = codec("PhaseCurrents")
+        self._currents = codec("PhaseCurrents").values  # (stamp_ns, seq, currents)
         self._status_seq = 0
         self._next: Sample | None = None  # readings at the next t_k, taken after advance()
 
@@ -127,7 +128,7 @@ class SimSource:
         out: Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
                     (ch.LASER, self._laser(self.t_k, self.k, s.laser_m))]
         if self.config.truth:
-            p = s.pose
+            p = s.pose.tolist() if type(s.pose) is np.ndarray else s.pose
             out.append((ch.TRUTH, self._truth(self.t_k, self.k, p[0], p[1], p[2], p[3], p[4],
                                               p[5], s.twist)))
         return out
@@ -145,16 +146,17 @@ class SimSource:
         The D/A outputs whatever was written last: a realtime command that answers the
         previous sample and arrives during this one (a deadline miss) is applied when it
         arrives, unless this sample's own command came first."""
-        msg = self._currents.decode(payload)
-        seq = int(msg["seq"])
+        msg = self._currents(payload)
+        seq = int(msg[1])
         late = latency_ns is not None and seq == self.k - 1 and not self._answered \
             and not self._late_applied
         if (seq != self.k or self._answered) and not late:
             return []  # older still, or a duplicate: superseded
-        cur = np.asarray(msg["currents"], dtype=float)
-        if len(cur) != 9 or not np.all(np.isfinite(cur)):
+        values = msg[2]  # floats, checked without numpy (per sample: numpy costs more here)
+        if len(values) != 9 or not all(map(math.isfinite, values)):
             return [(ch.EVENTS, events.event(self.t_k, self.name, events.FAULT,
                                              {"reason": "non-finite command", "seq": seq}))]
+        cur = np.array(values, dtype=float)
         out: Out = []
         if self.safe:
             self.safe = False

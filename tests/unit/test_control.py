@@ -273,3 +273,204 @@ def test_closed_loop_100_um_x_step_matches_section_v() -> None:
     t90 = t[np.argmax(rel >= 0.9)]
     assert t90 - t10 < 25e-3  # Section V: "a rise time of less than 25 ms"
     assert t10 >= 0.05  # causal: nothing moves before the step
+
+
+# --- the per-sample float paths against the array formulas -----------------------------------
+# The 1 kHz path runs on plain floats (numpy's per-call overhead on six values costs more than
+# the arithmetic). These tests pin it to the array formulas it replaced: bit for bit where the
+# operations are the same, and to rounding where numpy's 3x3 matrix product fuses
+# multiply-adds.
+
+def _bank_reference(designs: tuple[LeadLagDesign, ...], errors: np.ndarray,
+                    saturated: np.ndarray) -> np.ndarray:
+    """The bank as array code (elementwise numpy, conditional integration by np.sign)."""
+    k, a, b, c = (np.array([getattr(d, f) for d in designs])
+                  for f in ("gain", "lead_zero", "lead_pole", "lag_zero"))
+    e1, lead1, out1 = np.zeros(6), np.zeros(6), np.zeros(6)
+    rows = []
+    for err, sat in zip(errors, saturated):
+        lead = k * (err - a * e1) + b * lead1
+        out = out1 + lead - c * lead1
+        if np.any(sat):
+            grow = sat & (np.sign(out - out1) == np.sign(out1))
+            out = np.where(grow, out1, out)
+        e1, lead1, out1 = err, lead, out
+        rows.append(out)
+    return np.array(rows)
+
+
+def test_bank_float_path_equals_the_array_formula_bit_for_bit() -> None:
+    rng = np.random.default_rng(31)
+    err = rng.normal(size=(500, 6)) * np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-4])
+    err[100:140] = 1e-3  # a long one-sided error: the integrators ramp, saturation holds them
+    err[200] = 0.0
+    sat = rng.random((500, 6)) < 0.3
+    sat[:50] = False
+    expected = _bank_reference(PAPER_DESIGNS, err, sat)
+    bank_f, bank_a = ControllerBank(), ControllerBank()
+    got_f = np.array([bank_f.step_f(e.tolist(), s.tolist()) for e, s in zip(err, sat)])
+    got_a = np.array([bank_a.step(e, s) for e, s in zip(err, sat)])
+    np.testing.assert_array_equal(got_f, expected)
+    np.testing.assert_array_equal(got_a, expected)
+    np.testing.assert_array_equal(bank_f.out1, expected[-1])
+    np.testing.assert_array_equal(bank_f.e1, err[-1])
+
+
+def test_bank_saturation_hold_treats_zero_and_nan_as_np_sign_does() -> None:
+    out1 = np.array([0.0, 0.0, 1.0, -1.0, math.nan, 1.0, 2.0])
+    e1 = np.array([0.0, -1e-9, -1e-9, -1e-9, -1e-9, 0.0, 1e-9])
+    err = np.array([0.0, 0.0, 0.0, 0.0, 0.0, math.nan, 0.0])
+    designs = (XY,) * 7
+    bank = ControllerBank(designs)
+    bank._out1, bank._e1, bank._lead1 = out1.tolist(), e1.tolist(), [0.0] * 7
+    # the array formula from the same state, every axis saturated
+    lead = XY.gain * (err - XY.lead_zero * e1)
+    out = out1 + lead
+    grow = np.sign(out - out1) == np.sign(out1)
+    with np.errstate(invalid="ignore"):
+        want = np.where(grow, out1, out)
+    got = bank.step_f(err.tolist(), [True] * 7)
+    np.testing.assert_array_equal(got, want)
+    # zero move at zero output holds; NaN holds nothing; a move back out of saturation passes
+    assert grow.tolist() == [True, False, True, False, False, False, False]
+
+
+def test_observer_float_path_equals_the_matrix_formula() -> None:
+    rng = np.random.default_rng(32)
+    obs = _observer()
+    obs.reset(0.01)
+    x = obs.x
+    u1 = 0.0
+    for _ in range(300):
+        y = float(x[0] + rng.normal() * 4e-6)
+        x = x + obs.gain * (y - x[0])  # a posteriori correction, as array code
+        assert obs.update(y) == x[0]  # elementwise: the same operations, bit for bit
+        np.testing.assert_array_equal(obs.x, x)
+        u = float(rng.normal())
+        x = obs.A @ x + obs.g0 * u + obs.g1 * u1
+        u1 = u
+        obs.predict(u)
+        # the 3x3 product: numpy (BLAS) may fuse multiply-adds; equal to rounding
+        np.testing.assert_allclose(obs.x, x, rtol=1e-14, atol=1e-14 * np.abs(x).max())
+        x = obs.x  # continue from the float path's state
+
+
+def test_allocation_float_path_equals_the_array_api() -> None:
+    rng = np.random.default_rng(33)
+    alloc = Allocator(NOMINAL)
+    lim = NOMINAL.armature.max_current_a
+    clipped_seen = 0
+    for n in range(300):
+        pose = _random_pose(rng)
+        wrench = rng.uniform(-1, 1, 6) * np.array([2.0, 2.0, 2.0, 0.02, 0.02, 0.05])
+        if n % 3 == 0:
+            wrench *= 200.0  # beyond the amplifiers: clipped
+        cur_a, clip_a = alloc.currents(pose, wrench)
+        cur_f, clip_f = alloc.currents_f(pose.tolist(), wrench.tolist())
+        assert clip_a == clip_f
+        np.testing.assert_array_equal(cur_a, cur_f)
+        assert max(abs(i) for i in cur_f) <= lim
+        clipped_seen += clip_f
+        if clip_f:
+            assert max(abs(i) for i in cur_f) == lim
+        else:
+            forces = alloc.armature_forces(pose, wrench)
+            np.testing.assert_allclose(ArmatureGeometry(NOMINAL).armature_forces(pose, cur_a),
+                                       forces, rtol=1e-9, atol=1e-12)
+    assert clipped_seen >= 90
+
+
+def test_trajectory_float_path_equals_at_bit_for_bit() -> None:
+    from positioner.control.trajectory import Scan, Trapezoid
+    traj = Trajectory(np.array([0.01, -0.02, 1e-5, 0.0, 0.0, 0.05]),
+                      {"x": [Trapezoid(0.05, 0.3, 3.6, t0=0.1, return_dwell=0.1)],
+                       "y": [Scan(0.0, 0.01, 0.008, 0.1, t0=0.2)],
+                       "psi": [Step(0.01, t0=0.15)]})
+    for t in [-1.0, 0.0, 0.1, 0.15, 0.2] + np.linspace(-0.01, 2.0, 777).tolist():
+        p, v, a = traj.at(t)
+        pf, vf, af = traj.at_f(t)
+        assert all(type(x) is float for x in (*pf, *vf, *af))
+        np.testing.assert_array_equal(pf, p)
+        np.testing.assert_array_equal(vf, v)
+        np.testing.assert_array_equal(af, a)
+
+
+def test_controller_step_and_step_f_agree() -> None:
+    rig = NOMINAL
+    traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(2e-3, t0=0.02)]})
+    for config in (ControllerConfig(decoder="quadrature"), ControllerConfig(decoder="paper"),
+                   ControllerConfig(decoder="quadrature", feedforward=True, tilt_gain=0.3)):
+        sim = StageSimulator(rig, seed=5)
+        a = PositionController(rig, nominal_from_simulator(rig), traj, config)
+        f = PositionController(rig, nominal_from_simulator(rig), traj, config)
+        clipped = 0
+        for k in range(80):
+            s = sim.sample()
+            out = a.step(k * 1e-3, s.hall_v, s.laser_m)
+            vals = f.step_f(k * 1e-3, s.hall_v.tolist(), s.laser_m.tolist())
+            for name in ("estimate", "setpoint", "wrench", "currents"):
+                np.testing.assert_array_equal(getattr(out, name), getattr(vals, name))
+            assert out.saturated == vals.saturated
+            clipped += out.saturated
+            sim.command(out.currents, sim.t_ns + 200_000)
+            sim.step(sim.t_ns + 1_000_000)
+        assert clipped > 0  # the 2 mm step saturates the armatures: the held-integrator path
+        np.testing.assert_array_equal(a.capture_offset, f.capture_offset)
+
+
+def test_controller_logic_pairs_by_seq_and_emits_the_controllers_values() -> None:
+    """The controller node's logic: Hall and laser payloads paired by seq in either order, a
+    partner that never comes dropped, bad payloads answered by a fault event; the payloads it
+    sends are the controller's values, packed."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.codec import codec, decode_json
+    from positioner.pipelines.control_node import ControllerLogic
+
+    rig = NOMINAL
+    cal = nominal_from_simulator(rig)
+    traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(1e-4, t0=0.01)]})
+    logic = ControllerLogic(rig, cal, traj, ControllerConfig(), np.zeros(6))
+    twin = PositionController(rig, cal, traj, ControllerConfig(), np.zeros(6))
+    hall, laser = codec("HallSample"), codec("LaserSample")
+    sim = StageSimulator(rig, seed=8)
+    samples = []
+    for _ in range(40):
+        s = sim.sample()
+        samples.append((s.hall_v, s.laser_m))
+        sim.step(sim.t_ns + 1_000_000)
+    stamp = 1_000_000
+    for k, (v, d) in enumerate(samples):
+        h, l_ = hall.pack(stamp * k, k, v), laser.pack(stamp * k, k, d)
+        if k == 5:  # its laser never comes
+            assert logic.on_hall(h) == []
+            continue
+        hall_msg, laser_msg = ("positioner/sim0/sensors/hall", h), \
+            ("positioner/sim0/sensors/laser", l_)
+        first, second = (laser_msg, hall_msg) if k % 2 else (hall_msg, laser_msg)
+        assert logic.on_sensor(*first) == []
+        out = logic.on_sensor(*second)
+        want = twin.step(stamp * k * 1e-9, v, d)
+        assert [c for c, _ in out] == [ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH]
+        payloads = dict(out)
+        assert payloads[ch.CURRENTS] == codec("PhaseCurrents").pack(stamp * k, k, want.currents)
+        assert payloads[ch.WRENCH] == codec("Wrench").pack(stamp * k, k, want.wrench)
+        assert payloads[ch.SETPOINT] == codec("SetpointPose").pack(stamp * k, k, *want.setpoint)
+        dp = want.decoded
+        assert payloads[ch.ESTIMATE] == codec("EstimatePose").pack(
+            stamp * k, k, *want.estimate, dp.section_x, dp.section_y, dp.pitch_x, dp.pitch_y,
+            dp.residual)
+    assert logic.commands == 39 and logic.faults == 0
+    assert logic._pending == {}  # the unpaired seq 5 went when seq 6 paired
+    # bad payloads: a fault event each, no command
+    (c, e), = logic.on_hall(b"\x01\x02junk")
+    assert c == ch.EVENTS and decode_json(e)["type"] == "fault"
+    v, d = samples[-1]
+    nan = hall.pack(stamp * 40, 40, [math.nan, *v[1:]])
+    assert logic.on_laser(laser.pack(stamp * 40, 40, d)) == []
+    (c, e), = logic.on_hall(nan)
+    assert decode_json(e)["detail"] == {"reason": "sensor value NaN or out of range", "seq": 40}
+    assert logic.faults == 2 and logic.commands == 39
+    # partners that never come: at most 8 kept, the oldest dropped
+    for k in range(41, 60):
+        logic.on_hall(hall.pack(stamp * k, k, v))
+    assert sorted(logic._pending) == list(range(52, 60))

@@ -172,3 +172,66 @@ def test_decode_json_rejects_garbage() -> None:
         decode_json(b"\xff{")
     with pytest.raises(ValueError, match="expected an object"):
         decode_json(b"[1]")
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(_message)
+def test_values_are_the_decoded_fields_in_field_order(msg: tuple[MessageSpec, list[Any]]) -> None:
+    """``values`` (the per-sample decode of the 1 kHz nodes) gives decode's values as a
+    tuple in field order, on the fixed layout and through the generic fallback alike."""
+    spec, values = msg
+    c = codec(spec.name)
+    for data in (c.pack(*values),
+                 message_class(spec.name)(**_as_dict(spec, values)).SerializeToString()):
+        got = c.values(data)
+        assert type(got) is tuple and list(got) == values
+        assert all(type(v) is list for v, f in zip(got, spec.fields) if f.kind == "doubles")
+        assert c.decode(data) == _as_dict(spec, values)
+        assert c.values(memoryview(data)) == got
+
+
+def test_values_check_every_constant_byte_of_the_layout() -> None:
+    """A payload of the fixed length whose tag or length byte differs is not read as the fixed
+    layout: it decodes as protobuf reads it, or is refused."""
+    c = codec("HallSample")
+    good = c.pack(7, 3, [0.5, -0.5, 1.0, -1.0, 2.0, -2.0])
+    assert [b for _, b in c._header_items] == [good[0], good[9], good[18], good[19]]
+    swapped = good[9:18] + good[:9] + good[18:]  # seq before stamp_ns: same length, valid
+    assert c.values(swapped) == c.values(good)
+    for pos in (0, 9, 18, 19):
+        for mask in (0x01, 0x08, 0x40, 0x80):
+            bad = bytearray(good)
+            bad[pos] ^= mask
+            try:
+                m = message_class("HallSample").FromString(bytes(bad))
+                want: Any = (m.stamp_ns, m.seq, list(m.volts))
+                if len(m.volts) != 6:
+                    want = ValueError
+            except Exception:  # noqa: BLE001 - any protobuf refusal
+                want = ValueError
+            if want is ValueError:
+                with pytest.raises(ValueError, match="^HallSample"):
+                    c.values(bytes(bad))
+            else:
+                assert c.values(bytes(bad)) == want
+    with pytest.raises(ValueError, match="^HallSample: cannot decode 3-byte payload"):
+        c.values(b"\xff\xff\xff")
+
+
+def test_pack_bytes_are_the_protobuf_serialization_for_every_message() -> None:
+    """The fixed layout is exactly what protobuf writes when no field is zero: the bytes on
+    Zenoh and in MCAP do not depend on which writer made them."""
+    rng = np.random.default_rng(5)
+    for spec in SPECS.values():
+        vals: list[Any] = []
+        for f in spec.fields:
+            if f.kind == "doubles":
+                vals.append(rng.normal(size=f.count).tolist())
+            elif f.kind == "double":
+                vals.append(float(rng.normal()))
+            elif f.kind == "sfixed32":
+                vals.append(-3)
+            else:
+                vals.append(int(rng.integers(1, 2**40)))
+        data = codec(spec.name).pack(*vals)
+        assert data == message_class(spec.name)(**_as_dict(spec, vals)).SerializeToString()
