@@ -123,12 +123,38 @@ def run(
 
 
 def _loop_line(loop: dict[str, int]) -> str:
+    samples, misses = loop.get("samples", 0), loop.get("misses", 0)
+    head = f"loop: {samples} samples, {misses} deadline misses"
+    late = loop.get("late_applied", 0)
+    if late:
+        head += f" ({late} commands applied late, at arrival)"
+    if samples and misses >= samples:
+        return head + "; no command arrived before its deadline"
     us = {k: loop.get(k, 0) / 1e3 for k in ("latency_p50_ns", "latency_p99_ns",
                                              "latency_p999_ns", "latency_max_ns")}
-    return (f"loop: {loop.get('samples', 0)} samples, {loop.get('misses', 0)} deadline misses; "
-            f"sample-to-command latency p50 {us['latency_p50_ns']:.0f} us, "
-            f"p99 {us['latency_p99_ns']:.0f} us, p99.9 {us['latency_p999_ns']:.0f} us, "
-            f"max {us['latency_max_ns']:.0f} us")
+    return (f"{head}; sample-to-command latency (commands in time) p50 "
+            f"{us['latency_p50_ns']:.0f} us, p99 {us['latency_p99_ns']:.0f} us, "
+            f"p99.9 {us['latency_p999_ns']:.0f} us, max {us['latency_max_ns']:.0f} us")
+
+
+def _alarms(path: Path) -> list[str]:
+    """Faults and safe states the recording's events hold, one line each."""
+    from positioner.datasets.reader import Recording
+
+    try:
+        with Recording(path) as rec:
+            topic = next((t for t in rec.topics() if t.endswith("/events")), None)
+            evs = rec.json(topic) if topic else []
+    except (OSError, ValueError):
+        return []
+    out = []
+    for e in evs:
+        if e.get("type") in ("fault", "safe_state"):
+            d = e.get("detail") or {}
+            why = d.get("reason", "") if isinstance(d, dict) else str(d)
+            out.append(f"{e.get('type')} from {e.get('node')} at "
+                       f"{int(e.get('stamp_ns', 0)) / 1e9:.3f} s: {why}")
+    return out
 
 
 def report(path: Path, stats: dict[str, dict[str, int]], console: Console) -> None:
@@ -137,6 +163,8 @@ def report(path: Path, stats: dict[str, dict[str, int]], console: Console) -> No
     gaps = {t: s["gaps"] for t, s in stats.items() if s.get("gaps")}
     if gaps:
         console.print(f"[yellow]seq gaps in the recording: {gaps}[/yellow]")
+    for line in _alarms(path):
+        console.print(f"[yellow]{line}[/yellow]")
     print_summary(path)
 
 
