@@ -14,10 +14,13 @@ unwrapped against the last angle to count whole pitches.
 
 Rotation (eq. 8): psi = atan((y_B - y_A) / AB). A and B sit at the same platen y, so B's y
 channel has no quadrature partner; y_B - y_A is read from the arcsin of B's and of A's own
-y channels, which carry the same harmonic error at the same angle, so it cancels. Where
-those channels are near their peak the triangle loses its sensitivity, so it is also read
+y channels, which carry the same harmonic error at the same angle, so it cancels (near A's
+own wave peak, where that arcsin saturates, A's end moves over to the tracked pair angle).
+Where B's channel is near its peak the triangle loses its sensitivity, so it is also read
 along x, from C's x channel against A's (lever AC), and the two are combined with weights
-by their sensitivity, as eqs. 6-7 combine the sensors of a pair.
+by their sensitivity, as eqs. 6-7 combine the sensors of a pair. Where B and C both sit at a
+peak (at home, near +9 deg) psi is unobservable to the triangles and the last psi carries it;
+the shipped rotate-psi experiment turns where that does not happen.
 
 The decoder knows nothing of field harmonics: that is the paper's method, and the source of
 its cyclic error.
@@ -79,21 +82,18 @@ class PaperDecoder:
         self.ab = math.hypot(bx - ax, by - ay)  # eq. 8's AB
         self.ac = math.hypot(cx - ax, cy - ay)
         self._alpha = tuple(float(v) for v in params.alpha)
+        ox, oy = (float(v) for v in params.field_origin_m)
+        self._origin = (ox, oy, oy, ox)  # of the coordinates of _coords
         self._beta = tuple(float(v) for v in params.beta)
         self.reset(np.zeros(6) if start_pose is None else start_pose)
 
     def reset(self, pose: np.ndarray) -> None:
         """Start tracking from a known pose (homing): the pitch count is not observable."""
         self.pose = np.array(pose, dtype=float)
-        self.angles = [self.g * (w - o) for w, o in zip(self._coords(self.pose),
-                                                         self._origins())]
+        self.angles = [self.g * (w - o) for w, o in zip(self._coords(self.pose), self._origin)]
         # per quadrature pair: which sensor is primary, and the carried switching offset
         self.primary = [-1, -1]
         self.offsets = [0.0, 0.0]
-
-    def _origins(self) -> tuple[float, float, float, float]:
-        ox, oy = (float(v) for v in self.p.field_origin_m)
-        return (ox, oy, oy, ox)
 
     def _coords(self, pose: np.ndarray) -> tuple[float, float, float, float]:
         """World x of A, y of A, y of B, x of C."""
@@ -192,7 +192,7 @@ class PaperDecoder:
         w_0 = _PSI_PRIOR * (self.ab ** 2 + self.ac ** 2)
         psi_new = (w_ab * psi_ab + w_ac * psi_ac + w_0 * prior) / (w_ab + w_ac + w_0)
         angles += [ang_b, ang_c]
-        ox, oy, _, _ = self._origins()
+        ox, oy = self._origin[0], self._origin[1]
         xa, ya = angles[0] / g + ox, angles[1] / g + oy
         c, s = math.cos(psi_new), math.sin(psi_new)
         return (psi_new, xa - (c * ax - s * ay), ya - (s * ax + c * ay), angles, sections,
