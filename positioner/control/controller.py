@@ -157,7 +157,7 @@ class PositionController:
             wrench[5] += mpsi * acc[5]
         currents, clipped = self.allocator.currents_f(est, wrench)
         if clipped:
-            achieved = self.allocator.geometry.wrench(np.array(est), np.array(currents)).tolist()
+            achieved = self.allocator.geometry.wrench_values(est, currents)
             self._saturated = [abs(a - w) > 1e-9 * (1.0 + abs(w))
                                for a, w in zip(achieved, wrench)]
         else:
