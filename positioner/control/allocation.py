@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from positioner.sensing.linalg import cramer3
-from positioner.stage.motor import ArmatureGeometry
+from positioner.stage.motor import ArmatureGeometry, floats
 from positioner.stage.params import RigParams
 
 _R3 = 1.0 / math.sqrt(3.0)
@@ -35,19 +35,13 @@ class Allocator:
         self.geometry = ArmatureGeometry(model)
         self.gamma1 = model.gamma1
         self.max_current = model.armature.max_current_a
-        self._pts = [(float(px), float(py)) for px, py in model.armature.points_m]
         self._axes = tuple(model.armature.drive_axes)
         self._h = model.armature.cm_height_m
-        # the gain of eq. 9 as ArmatureGeometry.state computes it (K cos(psi) e^(-gamma1 z_a))
-        self._k = model.armature.k_n_per_a
-        self._z0 = model.z0_m
 
     def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """[f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] that make ``wrench`` at ``pose``."""
-        psi = float(pose[5])
-        c, s = math.cos(psi), math.sin(psi)
-        r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
-        fh, fz = self._forces(r, [float(v) for v in wrench])
+        r = [(a[0], a[1]) for a in self.geometry.armatures(floats(pose, 6))]
+        fh, fz = self._forces(r, floats(wrench))
         return np.array([fh[0], fz[0], fh[1], fz[1], fh[2], fz[2]])
 
     def _forces(self, r: list[tuple[float, float]], w: list[float]) -> tuple[
@@ -81,17 +75,13 @@ class Allocator:
     def currents_f(self, pose: list[float], wrench: list[float]) -> tuple[list[float], bool]:
         """``currents`` on plain floats: a pose of six and a wrench of six floats in, nine
         currents (a new list) and the clip flag out. Scalar code: it runs every sample."""
-        x, y, z, theta, phi, psi = pose
-        c, s = math.cos(psi), math.sin(psi)
-        r = [(c * px - s * py, s * px + c * py) for px, py in self._pts]
-        fh, fz = self._forces(r, wrench)
-        k, g1, z0 = self._k * c, self.gamma1, self._z0
+        # per armature: lever, drive-axis coordinate, gap and gain of eq. 9 at the measured pose
+        arms = self.geometry.armatures(pose)
+        fh, fz = self._forces([(a[0], a[1]) for a in arms], wrench)
+        g1 = self.gamma1
         out: list[float] = []
-        for (rx, ry), axis, f_h, f_z in zip(r, self._axes, fh, fz):
-            # drive-axis coordinate, gap and gain of the armature (ArmatureGeometry.state)
-            gap = z0 + z + ry * theta - rx * phi
-            gain = k * math.exp(-g1 * gap)
-            a = g1 * (x + rx if axis == 0 else y + ry)
+        for (_, _, s_a, _, gain, _, _), f_h, f_z in zip(arms, fh, fz):
+            a = g1 * s_a
             ca, sa = math.cos(a), math.sin(a)
             # R(a)^T [fh, fz] with R = [[c, s], [-s, c]], then (3/2) T^T, over the gain
             d = (ca * f_h - sa * f_z) * 1.5 / gain

@@ -59,7 +59,7 @@ class ArmatureGeometry:
         self._k = a.k_n_per_a
         self._g1, self._z0 = rig.gamma1, rig.z0_m
 
-    def _armatures(self, pose: list[float]) -> list[tuple[float, float, float, float, float,
+    def armatures(self, pose: list[float]) -> list[tuple[float, float, float, float, float,
                                                           int, int]]:
         """Per armature at a pose of six floats: lever (rx, ry) from the centre of mass in the
         world frame (m), drive-axis coordinate s (m), gap z_a (m), gain factor (N/A), drive
@@ -78,7 +78,7 @@ class ArmatureGeometry:
 
     def state(self, pose: np.ndarray) -> tuple[list[float], list[float], list[float]]:
         """Per armature: drive-axis coordinate s (m), gap z_a (m), and gain factor (N/A)."""
-        arms = self._armatures(floats(pose, 6))
+        arms = self.armatures(floats(pose, 6))
         return [a[2] for a in arms], [a[3] for a in arms], [a[4] for a in arms]
 
     def _forces(self, pose: list[float], currents: list[float]) -> list[
@@ -87,7 +87,7 @@ class ArmatureGeometry:
         r3 = 1.0 / math.sqrt(3.0)
         g1 = self._g1
         out = []
-        for rx, ry, s, _, gain, axis, j in self._armatures(pose):
+        for rx, ry, s, _, gain, axis, j in self.armatures(pose):
             ia, ib, ic = currents[j], currents[j + 1], currents[j + 2]
             d = (2.0 * ia - ib - ic) / 3.0  # T [ia ib ic] (eq. 9)
             q = (ib - ic) * r3
