@@ -2,8 +2,9 @@
 
 The controller's wrench [Fx, Fy, Fz, Tx, Ty, Tz] (world frame, about the centre of mass) is
 split into the horizontal and vertical force of each armature by inverting the geometry map
-of ``stage.motor.ArmatureGeometry.wrench`` (torque = r x f about the centre of mass), then each armature's [f_h, f_z] becomes
-three phase currents by the minimum-norm inverse of eq. 9::
+of ``stage.motor.ArmatureGeometry.wrench`` (torque = r x f about the centre of mass), then
+each armature's [f_h, f_z] becomes three phase currents by the minimum-norm inverse of
+eq. 9::
 
     i = (3/2) T^T R(gamma1 s)^T [f_h, f_z] / (K e^(-gamma1 z_a))
 
