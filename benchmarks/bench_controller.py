@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from positioner.calibration.record import nominal_record_params
+from positioner.calibration.record import datasheet_record
 from positioner.control.controller import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
@@ -34,7 +34,7 @@ HALL_KEY, LASER_KEY = "positioner/sim0/sensors/hall", "positioner/sim0/sensors/l
 
 def record(slot, decoder: str, samples: int, seed: int) -> list[tuple[bytes, bytes]]:
     """Sensor payloads of a closed-loop run (untimed)."""
-    cal = nominal_record_params(NOMINAL)
+    cal = datasheet_record("sim0", NOMINAL).params(decoder)
     src = SimSource(NOMINAL, SourceConfig(seed=seed, truth=False),
                     np.asarray(slot.experiment.start))
     ctl = ControllerLogic.for_slot(NOMINAL, cal, slot, ControllerConfig(decoder=decoder))
@@ -61,7 +61,7 @@ class _Replayed:
 
 
 def _logic(slot, decoder: str) -> ControllerLogic:
-    cal = nominal_record_params(NOMINAL)
+    cal = datasheet_record("sim0", NOMINAL).params(decoder)
     return ControllerLogic.for_slot(NOMINAL, cal, slot, ControllerConfig(decoder=decoder))
 
 

@@ -112,6 +112,28 @@ def noise_rms(y: np.ndarray, detrend: bool = True, t: np.ndarray | None = None) 
     return float(np.sqrt(np.mean(residual * residual)))
 
 
+# DESIGN.md section 7 ("cyclic decoding error ... at most 10 um rms"): the decoding error that
+# repeats with the field's pitch. A scan at 8 mm/s crosses a pitch in 6.4 s, so even its 9th
+# harmonic lies below 2 Hz; the error is low-passed at 100 Hz (sensor noise above it is not
+# cyclic) and its mean removed (a constant offset is the platen frame's, not an error).
+CYCLIC_LOWPASS_HZ = 100.0
+
+
+def cyclic_error_rms(t: np.ndarray, error: np.ndarray,
+                     cutoff_hz: float = CYCLIC_LOWPASS_HZ) -> float:
+    """RMS of a decoding error (estimate less truth) low-passed at ``cutoff_hz`` (2nd-order
+    Butterworth, forward and backward) with its mean removed."""
+    t, e = np.asarray(t, dtype=float), np.asarray(error, dtype=float)
+    if e.size < 16:
+        return math.nan
+    fs = 1.0 / float(np.median(np.diff(t)))
+    if cutoff_hz < 0.5 * fs:
+        b, a = signal.butter(2, cutoff_hz / (0.5 * fs))
+        e = signal.filtfilt(b, a, e)
+    e = e - e.mean()
+    return float(np.sqrt(np.mean(e * e)))
+
+
 def noise_psd(
     t: np.ndarray, y: np.ndarray, nperseg: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:

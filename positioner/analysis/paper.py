@@ -24,10 +24,18 @@ from positioner.control import leadlag
 from positioner.control.loops import AxisPlant, margins
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
+from positioner.datasets.segments import Segment, find_rig, segments, slice_channel
 
-from .metrics import (first_crossing, noise_rms, settling_time, staircase_metrics,
-                      travel_metrics, velocity_metrics)
-from .segments import Segment, find_rig, segments, slice_channel
+from .metrics import (
+    CYCLIC_LOWPASS_HZ,
+    cyclic_error_rms,
+    first_crossing,
+    noise_rms,
+    settling_time,
+    staircase_metrics,
+    travel_metrics,
+    velocity_metrics,
+)
 
 AXES = ("x", "y", "z", "theta", "phi", "psi")
 LINEAR = ("x", "y", "z")
@@ -51,6 +59,10 @@ NOISE_TOL_UM = 1.5
 NOISE_SKIP_S = 0.2
 # DESIGN.md section 7: "position noise at most half the paper's through better decoding"
 NOISE_BETTER_UM = NOISE_PAPER_UM / 2
+
+# DESIGN.md section 7: "cyclic decoding error after a reference-free calibration at most 10 um
+# rms over the whole travel"
+CYCLIC_MAX_UM = 10.0
 
 # Section IV: "The crossover frequencies in the horizontal modes are 25.27 and 22.4 Hz with the
 # phase margins of 73.1 deg and 66.3 deg, respectively."
@@ -538,8 +550,8 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
-def _travel_rows(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray]
-                 ) -> list[Row]:
+def _travel_rows(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
+                 truth: dict[str, np.ndarray] | None, decoder: str) -> list[Row]:
     # Section V: "The travel ranges of 220 mm in the x-direction and 200 mm in the y-direction
     # were achieved in the x-y plane. The scanning velocity was 8 mm/s."
     axis = max(("x", "y"), key=lambda a: float(np.ptp(sp[a])))
@@ -573,7 +585,26 @@ def _travel_rows(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndar
                                 "8 mm/s +- 2 %", "estimate", seg.name,
                                 detail={"window_s": float(te[-1]),
                                         "commanded_mm_s": abs(vm) * 1e3}))
+    if truth is not None:
+        rows.append(_cyclic_row(seg, est, truth, axis, decoder))
     return rows
+
+
+def _cyclic_row(seg: Segment, est: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                axis: str, decoder: str) -> Row:
+    """DESIGN.md section 7: "cyclic decoding error after a reference-free calibration at most
+    10 um rms over the whole travel" (estimate less the simulator's truth, sample by sample)."""
+    seq, ei, ti = np.intersect1d(est["seq"], truth["seq"], return_indices=True)
+    t = est["stamp_ns"][ei] * 1e-9
+    rms = cyclic_error_rms(t, est[axis][ei] - truth[axis][ti]) * 1e6
+    judged = decoder != "paper"  # the paper's decoder ignores the field's harmonics
+    return Row("travel", f"{axis} cyclic decoding error over the travel (estimate - truth, "
+               f"{CYCLIC_LOWPASS_HZ:g} Hz low-pass, mean removed)", "not given", _num(rms), "um",
+               bool(rms <= CYCLIC_MAX_UM) if judged else None,
+               f"<= {CYCLIC_MAX_UM:g} um (DESIGN 7)" if judged else
+               "informational (the paper's decoder ignores the harmonics)", "truth", seg.name,
+               detail={"samples": int(seq.size), "calibration": "see the recording's "
+                       "calibration channel"})
 
 
 def _velocity_rows(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray]
@@ -680,7 +711,7 @@ def paper_table(path: str | os.PathLike[str] | Recording, rig: str | None = None
             if "rotation" in figs:
                 rows += _rotation_rows(seg, est, sp)
             if "travel" in figs and sp is not None:
-                rows += _travel_rows(seg, est, sp)
+                rows += _travel_rows(seg, est, sp, truth, decoder)
             if "velocity" in figs and sp is not None:
                 rows += _velocity_rows(seg, est, sp)
             if not seg.complete:  # the recording ends inside this experiment

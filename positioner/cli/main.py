@@ -6,6 +6,7 @@ from __future__ import annotations
 import typer
 
 from . import analyze as _analyze
+from . import calibrate as _calibrate
 from . import node as _node
 from . import router as _router
 from . import run as _run
@@ -21,6 +22,7 @@ app = typer.Typer(
 )
 app.command("run")(_run.run)
 app.command("experiments")(_run.experiments)
+app.command("calibrate")(_calibrate.calibrate)
 app.command("analyze")(_analyze.analyze)
 app.command("node")(_node.node)
 app.command("router")(_router.router)

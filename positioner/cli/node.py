@@ -23,6 +23,12 @@ def node(
         "--experiment", help="experiment or suite (source, controller)")] = "paper",
     duration: Annotated[float | None, typer.Option("--duration", help="override, s")] = None,
     seed: Annotated[int, typer.Option("--seed", help="noise seed (source)")] = 0,
+    stage_seed: Annotated[int, typer.Option(
+        "--stage-seed", help="the simulated build: its tolerances drawn from this seed "
+                             "(source; calibrator: recorded in its records)")] = 0,
+    calibrate_first: Annotated[bool, typer.Option(
+        "--calibrate-first", help="a suite that asks for it begins with the calibration scan "
+                                  "(source, controller)")] = False,
     truth: Annotated[str, typer.Option(
         "--truth", help="on|off: publish truth/pose (source; a real rig cannot)")] = "on",
     mode: Annotated[str, typer.Option(
@@ -37,7 +43,12 @@ def node(
         "--tilt-gain", help="scale of the tilt loops' gains, eqs. 15-16 (controller)")] = 1.0,
     calibration: Annotated[Path | None, typer.Option(
         "--calibration", help="calibration record TOML (controller, calibrator)")] = None,
-    out: Annotated[Path | None, typer.Option("--out", help="MCAP file (logger)")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", help="MCAP file (logger); calibration record TOML (calibrator)")] = None,
+    records_dir: Annotated[Path | None, typer.Option(
+        "--records-dir", help="where the calibrator writes the records it fits")] = None,
+    recording: Annotated[str, typer.Option(
+        "--recording", help="the run's recording, named in fitted records (calibrator)")] = "",
     epoch_ns: Annotated[int, typer.Option(
         "--epoch-ns", help="wall time of the run's stamp 0 (logger)")] = 0,
     metadata: Annotated[Path | None, typer.Option(
@@ -61,12 +72,13 @@ def node(
             if name == "source":
                 result = n.run_source(bus, n.SourceOptions(
                     experiment, duration, seed, truth == "on", mode, watchdog_ms,
-                    wait_for=tuple(w for w in wait_for.split(",") if w), parent=parent))
+                    wait_for=tuple(w for w in wait_for.split(",") if w), parent=parent,
+                    stage_seed=stage_seed, calibrate_first=calibrate_first))
                 print(json.dumps({"loop": result}), flush=True)
             elif name == "controller":
                 result = n.run_controller(bus, n.ControllerOptions(
                     experiment, duration, decoder, calibration, parent=parent,
-                    tilt_gain=tilt_gain))
+                    tilt_gain=tilt_gain, calibrate_first=calibrate_first))
                 print(json.dumps({"controller": result}), flush=True)
             elif name == "logger":
                 if out is None:
@@ -75,7 +87,10 @@ def node(
                     out, epoch_ns, n.metadata_from_file(metadata), parent=parent))
                 print(json.dumps({"logger": stats}), flush=True)
             else:
-                n.run_calibrator(bus, n.CalibratorOptions(calibration, parent=parent))
+                result = n.run_calibrator(bus, n.CalibratorOptions(
+                    calibration, parent=parent, recording=recording, stage_seed=stage_seed,
+                    records_dir=records_dir, out=out))
+                print(json.dumps({"calibrator": result}), flush=True)
     finally:
         bus.close()
     sys.exit(0)

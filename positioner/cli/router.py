@@ -18,8 +18,12 @@ def router(
 ) -> None:
     """Run a Zenoh router until Ctrl-C or SIGTERM (loopback only until authentication is
     configured: listening beyond loopback without credentials is refused)."""
-    from positioner.pipelines.zenoh_bus import DEFAULT_ENDPOINT, BusError, start_router, \
-        tune_process
+    from positioner.pipelines.zenoh_bus import (
+        DEFAULT_ENDPOINT,
+        BusError,
+        start_router,
+        tune_process,
+    )
 
     tune_process()
     endpoints = list(listen or [DEFAULT_ENDPOINT])

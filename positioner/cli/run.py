@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -12,7 +13,6 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from .errors import fail, user_errors
-
 
 DECODERS = ("paper", "quadrature")  # positioner.control.controller.DECODERS (checked in tests)
 
@@ -25,6 +25,11 @@ def run(
     out: Annotated[Path | None, typer.Option(
         "--out", help="MCAP file to write (default runs/<name>-<UTC time>.mcap)")] = None,
     seed: Annotated[int, typer.Option("--seed", help="noise seed (same seed, same run)")] = 0,
+    stage_seed: Annotated[int, typer.Option(
+        "--stage-seed", help="the simulated build: Hall offsets, gains, sensor places, "
+                             "rotations and heights drawn within their tolerances from this "
+                             "seed (0: the build of every run before tolerances were "
+                             "drawn)")] = 0,
     decoder: Annotated[str, typer.Option(
         "--decoder", help="Hall decoder: paper (Section III) or quadrature (better)")] =
         "quadrature",
@@ -42,7 +47,8 @@ def run(
     connect: Annotated[str | None, typer.Option(
         "--connect", help="use the router at this endpoint instead of starting one")] = None,
     calibration: Annotated[Path | None, typer.Option(
-        "--calibration", help="calibration record (TOML) for the decoder")] = None,
+        "--calibration", help="calibration record (TOML); default: the newest for the rig "
+                              "in calibrations/, else the datasheet record")] = None,
     watchdog_ms: Annotated[float, typer.Option(
         "--watchdog-ms", help="source: no command for this long -> safe state")] = 20.0,
     tilt_gain: Annotated[float | None, typer.Option(
@@ -70,16 +76,21 @@ def run(
         raise fail(f"--tilt-gain {tilt_gain:g}: allowed 0.05 to 2")
     if listen and connect:
         raise fail("give --listen (start a router) or --connect (use one), not both")
+    if stage_seed < 0:
+        raise fail(f"--stage-seed {stage_seed}: must be >= 0")
     with user_errors():
+        from positioner.calibration.store import RECORDS_DIR, choose_record
+        from positioner.pipelines.schedule import asks_to_calibrate
+
+        choice = choose_record(rig, calibration, stage_seed=stage_seed)
+        first = choice.record.is_datasheet and asks_to_calibrate(experiment)
         spec = RunSpec(experiment, seed=seed, decoder=decoder, duration_s=duration, rig=rig,
                        out=out, truth=truth == "on",
-                       mode="in-process" if in_process else mode)
+                       mode="in-process" if in_process else mode, stage_seed=stage_seed,
+                       calibrate_first=first)
         spec.experiments()  # validate before anything starts or is written
         if out is not None and out.suffix != ".mcap":
             raise ValueError(f"--out {out}: the recording must be a .mcap file")
-        if calibration is not None:
-            from positioner.calibration.record import load_record
-            load_record(calibration, rig)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.completed:.1f}/{task.total:.1f} s simulated"),
                   TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -88,21 +99,25 @@ def run(
         def progress(done: float, total: float) -> None:
             bar.update(task, completed=done, total=total)
 
+        def status(text: str) -> None:
+            bar.update(task, description=text)
+
         if in_process:
             with user_errors():
-                from positioner.calibration.record import load_record
-                cal = load_record(calibration, rig) if calibration else None
-                result = run_in_process(spec, progress=progress, calibration=cal)
+                result = run_in_process(spec, progress=progress, calibration=choice.record,
+                                        records_dir=RECORDS_DIR, status=status)
             console.print(f"recorded {result.path} ({result.sim_s:.1f} s simulated in "
                           f"{result.wall_s:.1f} s: {result.speed:.1f}x real time)")
+            for f in result.fitted:
+                console.print(f"calibration record written to {f}")
             path, stats = result.path, result.stats
         else:
             from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
             with user_errors(LaunchError):
                 res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
-                                           calibration=calibration, watchdog_ms=watchdog_ms,
-                                           tilt_gain=tilt_gain),
-                             progress=progress)
+                                           calibration=choice.path, watchdog_ms=watchdog_ms,
+                                           tilt_gain=tilt_gain, records_dir=RECORDS_DIR),
+                             progress=progress, on_event=_progress_events(status))
             path, stats = res.path, {}
             if not res.ok:
                 bar.stop()
@@ -119,7 +134,41 @@ def run(
                           f" {res.speed:.1f}x real time, {mode} over Zenoh)")
             if res.loop:
                 console.print(_loop_line(res.loop))
+            for line in calibration_lines(res.calibrations):
+                console.print(line)
+    # which record the run decoded with (after the run: an error must stay the only line)
+    if first:
+        console.print(f"calibration: {experiment} began with the calibration scan (no record "
+                      f"for rig {rig}); the experiments after it ran on its fit")
+    else:
+        console.print(f"calibration: {choice.how}")
+        if choice.warning:
+            console.print(f"[yellow]warning: {choice.warning}[/yellow]")
     report(path, stats, console)
+
+
+def _progress_events(status: Callable[[str], None]) -> Callable[[dict[str, Any]], None]:
+    """The run's events as progress text: which experiment runs, and the calibration fit."""
+    def on_event(e: dict[str, Any]) -> None:
+        d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+        if e.get("type") == "experiment_start":
+            status(f"{d.get('name', '')}")
+        elif e.get("type") == "experiment_end" and "calibration" in (d.get("figures") or []):
+            status("fitting the calibration")
+    return on_event
+
+
+def calibration_lines(evs: list[dict[str, Any]]) -> list[str]:
+    """One line per calibration fit of a run (a written record, or why there is none)."""
+    out = []
+    for e in evs:
+        d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+        if e.get("type") == "calibration_fitted":
+            out.append(f"calibration {d.get('name')} fitted from {d.get('scan')}"
+                       + (f", written to {d['file']}" if d.get("file") else ""))
+        else:
+            out.append(f"[yellow]calibration failed: {d.get('reason')}[/yellow]")
+    return out
 
 
 def _loop_line(loop: dict[str, int]) -> str:

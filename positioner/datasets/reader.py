@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 import zstandard
-from numpy.lib.stride_tricks import sliding_window_view
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Metadata, Schema
+from numpy.lib.stride_tricks import sliding_window_view
 
 from positioner.datasets.codec import JSON_SCHEMAS, Codec, codec, decode_json
 from positioner.datasets.schema import SPECS

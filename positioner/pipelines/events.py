@@ -13,6 +13,13 @@ FAULT = "fault"
 SENSOR_TIMEOUT = "sensor_timeout"
 NODE_LOST = "node_lost"
 RUN_END = "run_end"
+# calibration (DESIGN.md section 6): the calibrator fitted a scan (or could not), the
+# controller received a record (the source goes on after a scan once it has), and the
+# controller decodes with a record from this experiment on
+CALIBRATION_FITTED = "calibration_fitted"
+CALIBRATION_FAILED = "calibration_failed"
+CALIBRATION_RECEIVED = "calibration_received"
+CALIBRATION_LOADED = "calibration_loaded"
 
 
 def event(stamp_ns: int, node: str, type_: str, detail: Any = None) -> bytes:

@@ -29,9 +29,12 @@ from positioner.control.trajectory import (
     Trajectory,
     Trapezoid,
 )
+from positioner.datasets.segments import CALIBRATION_FIGURE
 from positioner.stage.limits import AXES, MAX_ACCEL_M_S2, MAX_SPEED_M_S, TRAVEL_M, TRAVEL_RAD
 
-FIGURES = ("step", "noise", "resolution", "psi_staircase", "rotation", "travel", "velocity")
+FIGURES = ("step", "noise", "resolution", "psi_staircase", "rotation", "travel", "velocity",
+           CALIBRATION_FIGURE)
+CALIBRATION_SCAN = "calibration-scan"  # the shipped scan a suite calibrates with first
 MAX_DURATION_S = 3600.0  # assumed: one hour bounds any single run
 _REL_TOL = 1e-9  # float rounding allowance when a reference sits exactly on a limit
 _LINEAR = ("x", "y", "z")
@@ -100,6 +103,9 @@ class Suite:
     description: str
     experiments: tuple[str, ...]
     source: str = ""
+    # begin with the calibration scan when the run has no calibration record (the paper's
+    # rig was calibrated before its experiments)
+    calibrate_first: bool = False
 
     def load(self) -> list[Experiment]:
         """Every member experiment, loaded and validated."""
@@ -163,11 +169,15 @@ def _load_any(path: Path, duration_s: float | None = None) -> Experiment | Suite
     name = doc.get("name", path.stem)
     err.check(isinstance(name, str) and name == path.stem, "name", f"must be {path.stem!r}")
     if "suite" in doc:
-        err.unknown(doc, {"name", "description", "suite"}, "")
+        err.unknown(doc, {"name", "description", "suite", "calibrate_first"}, "")
         members = doc["suite"]
         ok = isinstance(members, list) and members and all(isinstance(m, str) for m in members)
         err.check(bool(ok), "suite", "must be a non-empty list of experiment names")
-        suite = Suite(name, _text(doc, "description", err), tuple(members), str(path))
+        first = doc.get("calibrate_first", False)
+        err.check(isinstance(first, bool), "calibrate_first", f"must be true or false, got "
+                  f"{first!r}")
+        suite = Suite(name, _text(doc, "description", err), tuple(members), str(path),
+                      bool(first))
         for member in suite.experiments:
             _as_experiment(_load_any(_resolve(member, path.parent)))
         return suite

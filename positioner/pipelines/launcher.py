@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from positioner.calibration.record import load_record, nominal_record_params
+from positioner.calibration.record import datasheet_record, load_record
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import decode_json
 from positioner.stage.params import NOMINAL
@@ -63,6 +63,8 @@ class LaunchResult:
     problems: list[str] = field(default_factory=list)
     loop: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
+    # calibration_fitted / calibration_failed events of the run (the calibrator's fits)
+    calibrations: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def speed(self) -> float:
@@ -82,6 +84,8 @@ class LaunchOptions:
     # sample-to-command latency is several times the modelled 0.2 ms (see ControllerConfig)
     tilt_gain: float | None = None
     log_dir: Path | None = None
+    records_dir: Path | None = None  # where the calibrator writes the records it fits ...
+    record_out: Path | None = None  # ... or this one file
 
 
 def _node_cmd(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
@@ -100,7 +104,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     name, exps = spec.experiments()
     schedule = Schedule(exps, int(round(NOMINAL.sample_period_s * 1e9)))
     calibration = load_record(opt.calibration, spec.rig) if opt.calibration else \
-        nominal_record_params(NOMINAL)
+        datasheet_record(spec.rig, NOMINAL)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
     router = None
@@ -124,19 +128,25 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     meta_file = workdir / "metadata.json"
     meta_file.write_text(json.dumps(meta))
     common = ["--experiment", spec.target] + (
-        ["--duration", str(spec.duration_s)] if spec.duration_s is not None else [])
+        ["--duration", str(spec.duration_s)] if spec.duration_s is not None else []) + (
+        ["--calibrate-first"] if spec.calibrate_first else [])
     cal = ["--calibration", str(opt.calibration)] if opt.calibration else []
+    fit_to = (["--out", str(opt.record_out)] if opt.record_out else []) + (
+        ["--records-dir", str(opt.records_dir)] if opt.records_dir else [])
     argv = {
-        "calibrator": cal,
+        "calibrator": cal + fit_to + ["--recording", str(path),
+                                      "--stage-seed", str(spec.stage_seed)],
         "logger": ["--out", str(path), "--epoch-ns", str(start_ns), "--metadata", str(meta_file)],
         "controller": common + ["--decoder", spec.decoder, "--tilt-gain", str(tilt_gain)] + cal,
-        "source": common + ["--seed", str(spec.seed), "--truth", "on" if spec.truth else "off",
+        "source": common + ["--seed", str(spec.seed), "--stage-seed", str(spec.stage_seed),
+                            "--truth", "on" if spec.truth else "off",
                             "--mode", opt.mode, "--watchdog-ms", str(opt.watchdog_ms),
                             "--wait-for", "calibrator,logger,controller"],
     }
     wall0 = time.monotonic()
     problems: list[str] = []
     loop: dict[str, Any] = {}
+    calibrations: list[dict[str, Any]] = []
     bus = None
     started = False
     try:
@@ -184,6 +194,8 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
                     continue
                 if on_event is not None:
                     on_event(e)
+                if e.get("type") in ("calibration_fitted", "calibration_failed"):
+                    calibrations.append(e)
                 if e.get("type") == "experiment_end":
                     sim_done += float(e.get("detail", {}).get("duration_s", 0.0))
                 if e.get("type") == "run_end":
@@ -224,7 +236,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             p.unlink(missing_ok=True)
     final = path if path.exists() else Path(f"{path}.part")
     return LaunchResult(final, not problems and path.exists(), schedule.simulated_s, wall,
-                        problems, loop)
+                        problems, loop, calibrations=calibrations)
 
 
 def _own_signals() -> None:

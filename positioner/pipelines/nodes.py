@@ -20,18 +20,26 @@ from typing import Any
 
 import numpy as np
 
-from positioner.calibration.record import from_record, load_record, nominal_record_params, \
-    to_record
+from positioner.calibration.record import (
+    CalibrationRecord,
+    datasheet_record,
+    from_dict,
+    load_record,
+)
 from positioner.control.controller import ControllerConfig
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import decode_json, encode_json
+from positioner.datasets.codec import decode_json
+from positioner.sensing.quadrature import warm_up as decoder_warm_up
+from positioner.stage.build import built_rig
+from positioner.stage.field import warm_up as field_warm_up
 from positioner.stage.params import NOMINAL
 
 from . import events
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
+from .calibrator import CalibratorLogic
 from .control_node import ControllerLogic
 from .logger import LoggerLogic
-from .schedule import Schedule, load_run
+from .schedule import Schedule, is_scan, load_run
 from .source import SimSource, SourceConfig
 
 Out = list[tuple[ch.Channel, bytes]]
@@ -143,6 +151,13 @@ class SourceOptions:
     lockstep_timeout_ms: float = 500.0
     wait_for: tuple[str, ...] = ()
     parent: str | None = None
+    stage_seed: int = 0
+    calibrate_first: bool = False
+
+
+# after a calibration scan the source waits this long at most for the controller to have the
+# new record (or for the calibrator to say the fit failed) before the next experiment
+CALIBRATION_WAIT_S = 120.0
 
 
 def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
@@ -150,8 +165,9 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     if opt.mode not in MODES:
         raise ValueError(f"--mode {opt.mode!r}: choose lockstep or realtime")
     stop = Stop()
-    _, exps = load_run(opt.target, opt.duration_s)
-    rig = NOMINAL
+    _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
+    rig = built_rig(opt.stage_seed)  # the simulated rig as built: its truth stays in here
+    field_warm_up()  # the compiled field, loaded before sample 0 (not during it)
     period = int(round(rig.sample_period_s * 1e9))
     schedule = Schedule(exps, period)
     src = SimSource(rig, SourceConfig(seed=opt.seed, truth=opt.truth,
@@ -162,6 +178,8 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
     # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
     cmds = bus.subscribe("command/*", capacity=1024)
+    evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
+        is_scan(s.experiment) for s in schedule.slots) else None
     alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE))  # wakes the blocking wait at its deadline
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
@@ -208,6 +226,8 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     wall0 = time.monotonic_ns() - src.sim.t_ns  # the clock starts now
                 box.put(src.advance())
             box.put(src.end(slot))
+            if evs is not None and is_scan(slot.experiment):
+                _await_calibration(evs, stop, sup)
         fin = src.finish()
         box.put(fin)
         return decode_json(fin[0][1])["detail"]
@@ -220,6 +240,23 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
 
 
 _CHECK_NS = 20_000_000  # a long (lockstep) wait looks at the controller's token this often
+
+
+def _await_calibration(evs: Any, stop: Stop, sup: Supervision) -> None:
+    """After a calibration scan: hold the next experiment (or the run's end) until the
+    controller has the new record (``calibration_received``) or the calibrator says it has
+    none (``calibration_failed``), so every experiment after the scan runs on its fit and
+    the run's recording holds it."""
+    deadline = time.monotonic() + CALIBRATION_WAIT_S
+    while time.monotonic() < deadline:
+        if stop.flag or sup.lost():
+            raise KeyboardInterrupt
+        m = evs.recv(timeout=0.1)
+        if m is not None and (_is_event(m, events.CALIBRATION_RECEIVED)
+                              or _is_event(m, events.CALIBRATION_FAILED)):
+            return
+        if sup.gone("controller") or sup.gone("calibrator"):
+            return
 
 
 class _Alarm(threading.Thread):
@@ -288,23 +325,27 @@ class ControllerOptions:
     sensor_timeout_ms: float = 200.0
     parent: str | None = None
     tilt_gain: float = 1.0
+    calibrate_first: bool = False
 
 
-def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Any, str]:
+def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:
+    """The record the controller starts with: the file it is given, else the calibrator's
+    (queried on the bus), else the datasheet record."""
     if path is not None:
         return load_record(path, rig), f"file {path}"
     got = bus.query(ch.CALIBRATION, timeout=2.0)
     if got is not None:
-        return from_record(decode_json(got), rig, where="calibration from the bus"), "bus"
-    return nominal_record_params(NOMINAL), "nominal (no calibrator answered)"
+        return from_dict(decode_json(got), rig, where="calibration from the bus"), "bus"
+    return datasheet_record(rig, NOMINAL), "datasheet (no calibrator answered)"
 
 
 def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     stop = Stop()
-    _, exps = load_run(opt.target, opt.duration_s)
-    rig = NOMINAL
+    _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
+    rig = NOMINAL  # the controller's model of the rig: the design, never the simulated build
     schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
-    calibration, where = load_calibration(bus, bus.rig, opt.calibration)
+    record, where = load_calibration(bus, bus.rig, opt.calibration)
+    calibration = record.params(opt.decoder)
     config = ControllerConfig(decoder=opt.decoder, tilt_gain=opt.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
     sensors = bus.subscribe("sensors/*", capacity=4096)
@@ -316,9 +357,10 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     _warm_up(rig, calibration, slot, config)
     token = bus.token("controller")
     sup = Supervision(bus, opt.parent)
-    box.put([(ch.EVENTS, events.event(0, "controller", "calibration_loaded",
-                                      {"from": where, "source": calibration.source}))])
-    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3)
+    box.put([(ch.EVENTS, events.event(0, "controller", events.CALIBRATION_LOADED,
+                                      {"name": record.name, "decoder": opt.decoder,
+                                       "from": where}))])
+    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3, record)
     watch.start()
     try:
         while not watch.done:
@@ -338,6 +380,12 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                 s = schedule.slot_at(stamp)
                 if s is not slot:
                     slot = s
+                    new = watch.take_record()
+                    if new is not None:  # between experiments: decode with the new record
+                        record, calibration = new, new.params(opt.decoder)
+                        box.put([(ch.EVENTS, events.event(
+                            s.t0_ns, "controller", events.CALIBRATION_LOADED,
+                            {"name": record.name, "decoder": opt.decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(rig, calibration, s, config)
                 assert logic is not None
                 box.put(logic.on_sensor(x.key, x.payload))
@@ -355,7 +403,7 @@ class _ControllerWatch(threading.Thread):
     controller then has nothing to answer, so it stops commanding)."""
 
     def __init__(self, bus: Bus, evs: Any, sup: Supervision, stop: Stop,
-                 timeout_s: float) -> None:
+                 timeout_s: float, record: CalibrationRecord) -> None:
         super().__init__(daemon=True, name="controller-watch")
         self.bus, self.evs, self.sup, self.stop_ = bus, evs, sup, stop
         self.timeout_s = timeout_s
@@ -364,15 +412,45 @@ class _ControllerWatch(threading.Thread):
         self.last_stamp = 0
         self.wake = bus.publisher(ch.WAKE)
         self.events = bus.publisher(ch.EVENTS)
+        self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
+        self.known = record.name
+        self._pending: CalibrationRecord | None = None
+        self._lock = threading.Lock()
 
     def fed(self, stamp_ns: int) -> None:
         self.last_rx = time.monotonic()
         self.last_stamp = stamp_ns
 
+    def take_record(self) -> CalibrationRecord | None:
+        """A record that arrived on the bus since the last call (None if none did)."""
+        with self._lock:
+            new, self._pending = self._pending, None
+            return new
+
+    def _records(self) -> None:
+        """New records on ``calibration``: kept for the next experiment, acknowledged."""
+        for m in self.records.drain():
+            try:
+                rec = from_dict(decode_json(m.payload), self.bus.rig,
+                                where="calibration from the bus")
+            except ValueError as e:
+                self.events.put(events.event(self.last_stamp, "controller",
+                                             events.CALIBRATION_RECEIVED,
+                                             {"accepted": False, "reason": str(e)}))
+                continue
+            if rec.name == self.known:
+                continue
+            with self._lock:
+                self._pending, self.known = rec, rec.name
+            self.events.put(events.event(self.last_stamp, "controller",
+                                         events.CALIBRATION_RECEIVED,
+                                         {"accepted": True, "name": rec.name}))
+
     def run(self) -> None:
         timed_out = False
         while not self.done:
             time.sleep(0.02)
+            self._records()
             if self.stop_.flag or self.sup.lost() or \
                     any(_is_event(e, events.RUN_END) for e in self.evs.drain()):
                 self.done = True
@@ -390,6 +468,7 @@ class _ControllerWatch(threading.Thread):
 
 def _warm_up(rig: Any, calibration: Any, slot: Any, config: ControllerConfig) -> None:
     """Run a throwaway controller on a few simulated samples (first-call costs, caches)."""
+    decoder_warm_up()
     src = SimSource(rig, SourceConfig(seed=1), np.asarray(slot.experiment.start))
     logic = ControllerLogic.for_slot(rig, calibration, slot, config)
     for _ in range(20):
@@ -458,29 +537,44 @@ def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
 class CalibratorOptions:
     calibration: Path | None = None
     parent: str | None = None
+    recording: str = ""  # the run's recording (a record's provenance names it)
+    stage_seed: int | None = None  # the simulated build the run measures (provenance)
+    records_dir: Path | None = None  # where a fitted record is written ...
+    out: Path | None = None  # ... or this file
 
 
-def run_calibrator(bus: Bus, opt: CalibratorOptions) -> None:
-    """Serves the current calibration record (put on start and whenever a node joins, and
-    answered as a queryable). Fitting from recordings is the calibration issue's work."""
+def run_calibrator(bus: Bus, opt: CalibratorOptions) -> dict[str, Any]:
+    """Serves the current calibration record (put on start, whenever a logger joins, and
+    answered as a queryable), and fits every calibration scan of the run when it ends."""
     stop = Stop()
-    params = load_record(opt.calibration, bus.rig) if opt.calibration else \
-        nominal_record_params(NOMINAL)
-    record = encode_json(to_record(params, bus.rig) | {"stamp_ns": 0})
-    serving = bus.serve(ch.CALIBRATION, lambda: record)
-    pub = bus.publisher(ch.CALIBRATION)
+    record = load_record(opt.calibration, bus.rig) if opt.calibration else \
+        datasheet_record(bus.rig, NOMINAL)
+    logic = CalibratorLogic(bus.rig, record, NOMINAL, recording=opt.recording,
+                            stage_seed=opt.stage_seed, out=opt.out, records_dir=opt.records_dir)
+    inbox = bus.subscribe("sensors/*", capacity=1 << 16)
+    evs = bus.subscribe(ch.EVENTS, capacity=4096)
+    serving = bus.serve(ch.CALIBRATION, logic.record_payload)
+    box = Outbox(bus, (ch.CALIBRATION, ch.EVENTS))
     watch = bus.watch_nodes()
     token = bus.token("calibrator")
     sup = Supervision(bus, opt.parent)
-    pub.put(record)
+    box.put([(ch.CALIBRATION, logic.record_payload())])
     try:
         while not stop.flag and not sup.lost():
-            m = watch.recv(timeout=0.1)
-            if m is not None and m.encoding == LIVELINESS_PUT and m.key.endswith("/logger"):
-                pub.put(record)  # so that every recording holds the record in use
+            for m in evs.drain():  # events first: a scan's start opens its collection
+                box.put(logic.on_message(m.key, m.payload))
+            m = inbox.recv(timeout=0.05)
+            for x in ([m] if m is not None else []) + inbox.drain():
+                box.put(logic.on_message(x.key, x.payload))
+            box.put(logic.tick())
+            for w in watch.drain():
+                if w.encoding == LIVELINESS_PUT and w.key.endswith("/logger"):
+                    # so that every recording holds the record in use
+                    box.put([(ch.CALIBRATION, logic.record_payload())])
     finally:
         token.close()
         serving.close()
+    return {"fitted": [str(p) if p else r.name for r, p in logic.fitted]}
 
 
 def metadata_from_file(path: Path | None) -> dict[str, dict[str, str]]:

@@ -22,18 +22,19 @@ from typing import Any
 import numpy as np
 
 from positioner import __version__
-from positioner.calibration.record import nominal_record_params, to_record
+from positioner.calibration.record import CalibrationRecord, datasheet_record
 from positioner.control.controller import ControllerConfig
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import encode_json
-from positioner.sensing.params import DecoderParams
+from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL, RigParams
 
+from . import events
 from .bus import MemoryBus, MemoryHub
+from .calibrator import CalibratorLogic
 from .control_node import ControllerLogic
 from .experiments import Experiment
-from .schedule import Schedule, load_run
 from .logger import LoggerLogic
+from .schedule import Schedule, load_run
 from .source import SimSource, SourceConfig
 
 
@@ -47,9 +48,12 @@ class RunSpec:
     out: Path | None = None
     truth: bool = True
     mode: str = "in-process"
+    stage_seed: int = 0  # the simulated build (stage.build)
+    # a suite that asks for it begins with the calibration scan (no record was given)
+    calibrate_first: bool = False
 
     def experiments(self) -> tuple[str, list[Experiment]]:
-        return load_run(self.target, self.duration_s)
+        return load_run(self.target, self.duration_s, self.calibrate_first)
 
     def output_path(self, name: str, runs_dir: Path = Path("runs")) -> Path:
         if self.out is not None:
@@ -66,16 +70,19 @@ class RunResult:
     sim_s: float
     wall_s: float
     stats: dict[str, Any] = field(default_factory=dict)
+    fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
 
     @property
     def speed(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def run_metadata(spec: RunSpec, name: str, exps: list[Experiment], calibration: DecoderParams,
-                 nodes: list[str], start_ns: int) -> dict[str, dict[str, str]]:
+def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
+                 calibration: CalibrationRecord, nodes: list[str],
+                 start_ns: int) -> dict[str, dict[str, str]]:
     config = {"seed": str(spec.seed), "decoder": spec.decoder, "mode": spec.mode,
               "rig": spec.rig, "truth": str(spec.truth).lower(),
+              "stage_seed": str(spec.stage_seed),
               "duration_s": "" if spec.duration_s is None else str(spec.duration_s)}
     return {
         "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),
@@ -84,27 +91,39 @@ def run_metadata(spec: RunSpec, name: str, exps: list[Experiment], calibration: 
                 "start_time": _dt.datetime.fromtimestamp(start_ns / 1e9, _dt.timezone.utc)
                 .isoformat(), "start_ns": str(start_ns), "nodes": json.dumps(nodes)},
         "config": config,
-        "calibration": {"record": json.dumps(to_record(calibration, spec.rig))},
+        "calibration": {"name": calibration.name,
+                        "record": json.dumps(calibration.to_dict())},
     }
 
 
-def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
-                   calibration: DecoderParams | None = None,
-                   progress: Callable[[float, float], None] | None = None) -> RunResult:
-    """Source, controller and logger logic over one in-memory bus, in lockstep."""
+def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
+                   calibration: CalibrationRecord | None = None,
+                   record_out: Path | None = None, records_dir: Path | None = None,
+                   progress: Callable[[float, float], None] | None = None,
+                   status: Callable[[str], None] | None = None) -> RunResult:
+    """Source, controller, calibrator and logger logic over one in-memory bus, in lockstep.
+
+    The simulator runs the rig as built for ``spec.stage_seed``; the controller and the
+    calibrator know only ``design`` and the calibration record (the datasheet record unless
+    one is given). A calibration scan in the run is fitted when it ends, and the experiments
+    after it run on the fit (written to ``record_out``, or into ``records_dir``)."""
     name, exps = spec.experiments()
-    calibration = calibration or nominal_record_params(rig_params)
+    record = calibration or datasheet_record(spec.rig, design)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
     start_ns = time.time_ns()
     hub = MemoryHub()
-    nodes = ["source", "controller", "logger"]
-    meta = run_metadata(spec, name, exps, calibration, nodes, start_ns)
+    nodes = ["source", "controller", "calibrator", "logger"]
+    meta = run_metadata(spec, name, exps, record, nodes, start_ns)
     logger = LoggerLogic(path, start_ns, meta)
-    log_bus, src_bus, ctl_bus = (MemoryBus(spec.rig, hub) for _ in range(3))
+    log_bus, src_bus, ctl_bus, cal_bus = (MemoryBus(spec.rig, hub) for _ in range(4))
     everything = log_bus.subscribe("**", capacity=1 << 16)
     to_ctl = ctl_bus.subscribe("sensors/*")
     to_src = src_bus.subscribe(ch.CURRENTS)
+    to_cal = cal_bus.subscribe("**", capacity=1 << 16)
+    calibrator = CalibratorLogic(spec.rig, record, design, recording=str(path),
+                                 stage_seed=spec.stage_seed, out=record_out,
+                                 records_dir=records_dir, progress=status)
     pubs: dict[str, Any] = {}
 
     def put(bus: MemoryBus, out: list[tuple[ch.Channel, bytes]]) -> None:
@@ -119,19 +138,28 @@ def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
         for m in everything.drain():
             logger.on_message(m.key, m.payload)
 
-    schedule = Schedule(exps, int(round(rig_params.sample_period_s * 1e9)))
+    def drain_calibrator() -> None:
+        for m in to_cal.drain():
+            put(cal_bus, calibrator.on_message(m.key, m.payload))
+
+    schedule = Schedule(exps, int(round(design.sample_period_s * 1e9)))
     total = schedule.simulated_s
     wall0 = time.perf_counter()
-    source = SimSource(rig_params, SourceConfig(seed=spec.seed, truth=spec.truth),
+    source = SimSource(built_rig(spec.stage_seed), SourceConfig(seed=spec.seed,
+                                                                truth=spec.truth),
                        np.asarray(exps[0].start))
-    put(src_bus, [(ch.CALIBRATION, encode_json(to_record(calibration, spec.rig)
-                                                | {"stamp_ns": 0}))])
+    put(cal_bus, [(ch.CALIBRATION, calibrator.record_payload())])
+    config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
     try:
         for slot in schedule.slots:
             put(src_bus, source.begin(slot))
-            ctl = ControllerLogic.for_slot(rig_params, calibration, slot,
-                                           ControllerConfig(decoder=spec.decoder))
+            if calibrator.record is not record:  # a scan was fitted: decode with its record
+                record = calibrator.record
+                put(ctl_bus, [(ch.EVENTS, events.event(
+                    slot.t0_ns, "controller", events.CALIBRATION_LOADED,
+                    {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))])
+            ctl = ControllerLogic.for_slot(design, record.params(spec.decoder), slot, config)
             for k in range(slot.samples):
                 put(src_bus, source.sample())
                 for m in to_ctl.drain():
@@ -141,16 +169,19 @@ def run_in_process(spec: RunSpec, *, rig_params: RigParams = NOMINAL,
                 put(src_bus, source.advance())
                 if k % 100 == 99:
                     drain_logger()
+                    drain_calibrator()
                     if progress is not None:
                         progress(done + (k + 1) * 1e-3, total)
             put(src_bus, source.end(slot))
+            drain_calibrator()  # fits a scan that just ended
             drain_logger()
             done += slot.experiment.duration_s
         put(src_bus, source.finish())
     finally:
         drain_logger()
         stats = logger.close()
-        for b in (log_bus, src_bus, ctl_bus):
+        for b in (log_bus, src_bus, ctl_bus, cal_bus):
             b.close()
     wall = time.perf_counter() - wall0
-    return RunResult(path, name, [e.name for e in exps], total, wall, stats)
+    return RunResult(path, name, [e.name for e in exps], total, wall, stats,
+                     fitted=[p for _, p in calibrator.fitted if p is not None])

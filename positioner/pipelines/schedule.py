@@ -11,7 +11,9 @@ from __future__ import annotations
 from bisect import bisect_right
 from dataclasses import dataclass
 
-from .experiments import Experiment, Suite, load_experiment
+from positioner.datasets.segments import CALIBRATION_FIGURE
+
+from .experiments import CALIBRATION_SCAN, Experiment, Suite, load_experiment
 
 GAP_NS = 100_000_000  # source-clock pause between two experiments of a suite
 
@@ -49,14 +51,33 @@ class Schedule:
         return self.slots[max(0, bisect_right(self._starts, stamp_ns) - 1)]
 
 
-def load_run(target: str, duration_s: float | None = None) -> tuple[str, list[Experiment]]:
-    """Experiments of a target (name or TOML path of an experiment or suite)."""
+def load_run(target: str, duration_s: float | None = None,
+             calibrate_first: bool = False) -> tuple[str, list[Experiment]]:
+    """Experiments of a target (name or TOML path of an experiment or suite). With
+    ``calibrate_first``, a suite that asks for it (``calibrate_first = true``) begins with the
+    calibration scan."""
     loaded = load_experiment(target)
     if isinstance(loaded, Suite):
         if duration_s is not None:
             raise ValueError(f"--duration applies to one experiment, not the suite {target!r}")
-        return loaded.name, loaded.load()
+        exps = loaded.load()
+        if calibrate_first and loaded.calibrate_first:
+            scan = load_experiment(CALIBRATION_SCAN)
+            assert not isinstance(scan, Suite)
+            exps = [scan, *exps]
+        return loaded.name, exps
     if duration_s is not None:
         loaded = load_experiment(target, duration_s=duration_s)
         assert not isinstance(loaded, Suite)
     return loaded.name, [loaded]
+
+
+def asks_to_calibrate(target: str) -> bool:
+    """Whether a target is a suite that begins with the calibration scan when uncalibrated."""
+    loaded = load_experiment(target)
+    return isinstance(loaded, Suite) and loaded.calibrate_first
+
+
+def is_scan(experiment: Experiment) -> bool:
+    """Whether an experiment is a calibration scan (the calibrator fits when it ends)."""
+    return CALIBRATION_FIGURE in experiment.figures

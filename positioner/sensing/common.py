@@ -38,7 +38,8 @@ class Normaliser:
         self.offset = np.asarray(p.offset_v)
         self.points = np.asarray(p.sensor_points_m)
         self.lasers = np.asarray(p.laser_points_m)
-        self.sensor_gap0 = p.z0_m + p.sensor_height_offset_m
+        # each Hall sensor's gap at rest: the nominal air gap plus its own height
+        self.sensor_gap0 = [p.z0_m + float(h) for h in p.sensor_height_offset_m]
         self._lasers = LaserGeometry(self.lasers, p.z0_m)
         self._pts = [(float(x), float(y)) for x, y in self.points]
         self._omega = [float(w) for w in p.omega]

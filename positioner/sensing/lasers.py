@@ -56,9 +56,11 @@ class LaserGeometry:
                        gaps[0] - z0, gaps[1] - z0, gaps[2] - z0)
 
 
-def gaps_at(points: Sequence[tuple[float, float]], zthph: Sequence[float], z0: float,
-            psi: float) -> list[float]:
-    """``sensor_gaps`` on plain floats: the gap at each platen point."""
+def gaps_at(points: Sequence[tuple[float, float]], zthph: Sequence[float],
+            rest: Sequence[float], psi: float) -> list[float]:
+    """``sensor_gaps`` on plain floats: the gap at each platen point, whose gap at rest (the
+    platen level and untilted) is ``rest``."""
     c, s = math.cos(psi), math.sin(psi)
     z, th, ph = zthph
-    return [z0 + z + (s * x + c * y) * th + (s * y - c * x) * ph for x, y in points]
+    return [r + z + (s * x + c * y) * th + (s * y - c * x) * ph
+            for r, (x, y) in zip(rest, points)]

@@ -85,6 +85,7 @@ class PaperDecoder:
         ox, oy = (float(v) for v in params.field_origin_m)
         self._origin = (ox, oy, oy, ox)  # of the coordinates of _coords
         self._beta = tuple(float(v) for v in params.beta)
+        self._rotations = tuple(float(r) for r in params.sensor_rotation_rad)
         self.reset(np.zeros(6) if start_pose is None else start_pose)
 
     def reset(self, pose: np.ndarray) -> None:
@@ -120,31 +121,47 @@ class PaperDecoder:
         return DecodedPose(pose, sections[0], sections[1], int(angles[0] // two_pi),
                            int(angles[1] // two_pi))
 
-    def _solve(self, n: list[float], psi: float, prior: float) -> tuple[
-            float, float, float, list[float], list[int], tuple[list[int], list[float]]]:
-        """Decode the normalised channels turned back by ``psi``: psi, x, y, the tracked
-        angles, the sections and the switching state; ``prior`` is the last sample's psi."""
+    def pair_inputs(self, n: list[float], psi: float) -> tuple[
+            list[float], list[float], list[tuple[float, float]]]:
+        """The normalised channels turned back into the matrix axes (each sensor's axes
+        turn with the platen's psi and its own rotation on it): wx, wy per sensor; and per
+        quadrature pair the first sensor's reading s = sin(phi) and the quadrature c =
+        cos(phi) that the second sensor, Delta further along, gives."""
+        wx, wy = [], []
+        for k, rho in enumerate(self._rotations):
+            ca, sa = math.cos(psi + rho), math.sin(psi + rho)
+            wx.append(ca * n[2 * k] - sa * n[2 * k + 1])
+            wy.append(sa * n[2 * k] + ca * n[2 * k + 1])
         c, s = math.cos(psi), math.sin(psi)
-        # each sensor's reading in the matrix axes: wx[k], wy[k]
-        wx = [c * n[0] - s * n[1], c * n[2] - s * n[3], c * n[4] - s * n[5]]
-        wy = [s * n[0] + c * n[1], s * n[2] + c * n[3], s * n[4] + c * n[5]]
         world = (wx, wy)
         pts = self._pts
-        g = self.g
-        sections: list[int] = []
-        angles: list[float] = []
-        primaries: list[int] = []
-        offsets: list[float] = []
+        pairs = []
         for i, (first, second, axis) in enumerate(_PAIRS):
             dx = pts[second][0] - pts[first][0]
             dy = pts[second][1] - pts[first][1]
-            delta = g * ((c * dx - s * dy) if axis == 0 else (s * dx + c * dy))
+            delta = self.g * ((c * dx - s * dy) if axis == 0 else (s * dx + c * dy))
             s1, s2 = world[axis][first], world[axis][second]
             sd, cd = math.sin(delta), math.cos(delta)
             if abs(sd) > 0.2:
                 q = (s2 - s1 * cd) / sd
             else:  # the pair is out of quadrature: take cos from the tracked angle's sign
                 q = math.copysign(math.sqrt(max(0.0, 1.0 - s1 * s1)), math.cos(self.angles[i]))
+            pairs.append((s1, q))
+        return wx, wy, pairs
+
+    def _solve(self, n: list[float], psi: float, prior: float) -> tuple[
+            float, float, float, list[float], list[int], tuple[list[int], list[float]]]:
+        """Decode the normalised channels turned back by ``psi``: psi, x, y, the tracked
+        angles, the sections and the switching state; ``prior`` is the last sample's psi."""
+        wx, wy, pairs = self.pair_inputs(n, psi)
+        c, s = math.cos(psi), math.sin(psi)
+        pts = self._pts
+        g = self.g
+        sections: list[int] = []
+        angles: list[float] = []
+        primaries: list[int] = []
+        offsets: list[float] = []
+        for i, (s1, q) in enumerate(pairs):
             prev = self.angles[i] - self.offsets[i]
             a_s, a_c, k = section_angles(s1, q, self._alpha, self._beta)
             # the sensor in its sensitive interval (Fig. 3): the one nearer its zero crossing,

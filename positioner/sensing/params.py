@@ -3,13 +3,14 @@
 The normalisation of eqs. 2-5 is written here as n_j = omega_j (V_j - offset_j): omega_j is
 the reciprocal of channel j's amplitude at the reference gap and offset_j its zero-field
 voltage, so n_j ~ sin(electrical angle). (The paper's V_offset in eq. 2 is -omega * offset.)
-The decoder also rescales by e^(gamma1 (gap - gap_ref)) with the gap the lasers measure, so
-the normalisation holds when the platen moves vertically.
+The decoder also rescales by e^(gamma1 (gap - gap_ref)) with the gap the lasers measure at
+each sensor (its own height above the armature plane included), so the normalisation holds
+when the platen moves vertically.
 
-``calibration`` (a later layer) fits these numbers from recorded voltages and stores them as
-a versioned record; until then ``nominal_from_simulator`` computes them from the simulator's
-own parameters. That record is named as such everywhere it appears ("nominal-simulator"),
-because a real rig never knows its parameters that well.
+Until a calibration has measured the rig, the decoder runs on the ``datasheet`` record: Table
+II's sensitivity, zero offsets, the drawing's geometry and the design sensor height. That is
+what a real rig knows before it is calibrated; ``calibration`` fits the rest from recorded
+voltages and stores it as a versioned record.
 """
 
 from __future__ import annotations
@@ -17,12 +18,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-import numpy as np
-
-from positioner.stage.field import harmonic_amplitudes
+from positioner.stage.field import harmonic_amplitudes, harmonic_ratios
 from positioner.stage.params import RigParams
 
-NOMINAL_SOURCE = "nominal-simulator"
+DATASHEET = "datasheet"
 
 
 @dataclass(frozen=True)
@@ -35,15 +34,18 @@ class DecoderParams:
     field_origin_m: tuple[float, float] = (0.0, 0.0)
     laser_points_m: tuple[tuple[float, float], ...] = ()
     z0_m: float = 2.3e-3
-    sensor_height_offset_m: float = 0.0
-    # richer model: phase error of each channel (rad) and harmonic ratios bn/b1 (surface)
-    phase_rad: tuple[float, ...] = (0.0,) * 6
+    # each sensor's height above the armature plane (A, B, C), m
+    sensor_height_offset_m: tuple[float, ...] = (0.0, 0.0, 0.0)
+    # each sensor's rotation about z on the platen (A, B, C), rad
+    sensor_rotation_rad: tuple[float, ...] = (0.0, 0.0, 0.0)
+    # richer model: harmonic ratios bn/b1 at the magnet surface; a sensor's own harmonic
+    # content follows from its height (e^(-(n-1) gamma1 gap))
     harmonics: tuple[int, ...] = (5, 9)
     harmonic_ratio: tuple[float, ...] = (0.0, 0.0)
     # eqs. 6-7: scaling factors alpha, beta of the eight sections of a pitch
     alpha: tuple[float, ...] = (1.0,) * 8
     beta: tuple[float, ...] = (0.0,) * 8
-    source: str = NOMINAL_SOURCE
+    source: str = DATASHEET
     meta: dict[str, str] = field(default_factory=dict, compare=False)
 
     def with_(self, **changes: object) -> "DecoderParams":
@@ -51,38 +53,53 @@ class DecoderParams:
 
     def check(self) -> None:
         """Refuse a record that cannot be decoded with, naming the bad field."""
-        if len(self.omega) != 6 or len(self.offset_v) != 6 or len(self.phase_rad) != 6:
-            raise ValueError("calibration: omega, offset_v and phase_rad need 6 values each")
+        if len(self.omega) != 6 or len(self.offset_v) != 6:
+            raise ValueError("calibration: omega and offset_v need 6 values each")
         if not all(math.isfinite(w) and w != 0.0 for w in self.omega):
             raise ValueError("calibration: omega must be finite and non-zero")
-        if len(self.sensor_points_m) != 3 or len(self.laser_points_m) != 3:
-            raise ValueError("calibration: need 3 Hall sensor points and 3 laser points")
+        if not all(math.isfinite(o) and abs(o) < 1.0 for o in self.offset_v):
+            raise ValueError("calibration: offset_v must be finite, within +-1 V")
+        if len(self.sensor_points_m) != 3 or len(self.laser_points_m) != 3 or not all(
+                len(p) == 2 for p in (*self.sensor_points_m, *self.laser_points_m)):
+            raise ValueError("calibration: need 3 Hall sensor points and 3 laser points (x, y)")
+        if len(self.sensor_height_offset_m) != 3 or len(self.sensor_rotation_rad) != 3:
+            raise ValueError("calibration: sensor_height_offset_m and sensor_rotation_rad need "
+                             "3 values (A, B, C)")
+        if not all(0.0 <= h < 0.02 for h in self.sensor_height_offset_m):
+            raise ValueError("calibration: sensor_height_offset_m must lie in 0..20 mm")
+        if not all(abs(r) < 0.5 for r in self.sensor_rotation_rad):
+            raise ValueError("calibration: sensor_rotation_rad must lie within +-0.5 rad")
         if len(self.alpha) != 8 or len(self.beta) != 8:
             raise ValueError("calibration: alpha and beta need 8 values (one per section)")
         if len(self.harmonics) != len(self.harmonic_ratio):
             raise ValueError("calibration: one harmonic_ratio per harmonic")
+        if any(n % 4 != 1 or n < 5 for n in self.harmonics):
+            raise ValueError("calibration: harmonics must be 5, 9, 13, ... (n = 4k+1)")
         if not 50.0 < self.gamma1 < 500.0:
             raise ValueError(f"calibration: gamma1 {self.gamma1} 1/m is outside 50..500")
 
 
-def nominal_from_simulator(rig: RigParams, *, with_harmonics: bool = True) -> DecoderParams:
-    """The record a perfect calibration of the simulated rig would give (no fit involved)."""
-    bn = harmonic_amplitudes(rig.mu0_ms_t, rig.harmonics)
-    gap_ref = rig.z0_m + rig.hall.height_offset_m
-    amp_t = bn[0] * math.exp(-rig.gamma1 * gap_ref)
-    scale = rig.hall.sensitivity_v_per_t * np.asarray(rig.hall.gains) * amp_t
-    ratios = tuple(float(b / bn[0]) for b in bn[1:]) if with_harmonics else (0.0,) * (len(bn) - 1)
+def datasheet(design: RigParams) -> DecoderParams:
+    """The record a rig starts from before any calibration: Table II's nominal sensitivity
+    on every channel, zero offsets, the drawing's sensor places (Fig. 2) and the design
+    sensor height, and the field model's harmonic ratios. Nothing here is measured."""
+    bn = harmonic_amplitudes(design.mu0_ms_t, design.harmonics)
+    heights = tuple(float(h) for h in design.hall.height_offsets_m)
+    gap_ref = design.z0_m + sum(heights) / 3.0
+    amp_v = design.hall.sensitivity_v_per_t * float(bn[0]) * math.exp(-design.gamma1 * gap_ref)
+    ratios = harmonic_ratios(design.harmonics)
     return DecoderParams(
-        gamma1=rig.gamma1,
-        sensor_points_m=tuple(tuple(p) for p in rig.sensor_points_m),
+        gamma1=design.gamma1,
+        sensor_points_m=tuple((float(x), float(y)) for x, y in design.sensor_points_m),
         gap_ref_m=gap_ref,
-        omega=tuple(float(1.0 / s) for s in scale),
-        offset_v=tuple(rig.hall.offsets_v),
-        field_origin_m=tuple(rig.field_origin_m),
-        laser_points_m=tuple(tuple(p) for p in rig.laser.points_m),
-        z0_m=rig.z0_m,
-        sensor_height_offset_m=rig.hall.height_offset_m,
-        harmonics=tuple(rig.harmonics[1:]),
-        harmonic_ratio=ratios,
-        source=NOMINAL_SOURCE,
+        omega=(1.0 / amp_v,) * 6,
+        offset_v=(0.0,) * 6,
+        field_origin_m=(float(design.field_origin_m[0]), float(design.field_origin_m[1])),
+        laser_points_m=tuple((float(x), float(y)) for x, y in design.laser.points_m),
+        z0_m=design.z0_m,
+        sensor_height_offset_m=heights,
+        sensor_rotation_rad=tuple(float(r) for r in design.hall.rotations_rad),
+        harmonics=tuple(design.harmonics[1:]),
+        harmonic_ratio=tuple(float(r) for r in ratios[1:]),
+        source=DATASHEET,
     )

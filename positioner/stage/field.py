@@ -1,12 +1,18 @@
-"""Field of the superimposed Halbach magnet matrix (DESIGN.md section 5).
+"""Field of the superimposed Halbach magnet matrix (DESIGN.md section 5), read along the
+axes of the two-axis Hall sensors on the platen.
 
 Standard Trumper-type model, z measured up from the magnet surface,
 theta_x = gamma1 (x - x0), theta_y = gamma1 (y - y0)::
 
     Bx = sum_n bn e^(-n gamma1 z) sin(n theta_x)
     By = sum_n bn e^(-n gamma1 z) sin(n theta_y)
-    Bz = sum_n bn e^(-n gamma1 z) [cos(n theta_x) + cos(n theta_y)]      n = 1, 5, 9
     bn = sn mu0Ms (2 sqrt2 / pi) (1/n) (1 - e^(-n pi/2)),  s1 = +1, s5 = -1, s9 = +1
+
+``sensor_field`` is the one implementation of this series: the simulator evaluates it with
+the rig as built, the quadrature decoder and the calibration fits with their own parameters.
+It is compiled (numba, no fastmath: the same bits in every process) and returns the field
+relative to the fundamental at each sensor's own height, ``B / (b1 e^(-gamma1 z))``, which is
+what a normalised Hall channel reads; the simulator scales it back to tesla.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 
 def harmonic_amplitudes(mu0_ms_t: float, harmonics: tuple[int, ...] = (1, 5, 9)) -> np.ndarray:
@@ -28,24 +35,79 @@ def harmonic_amplitudes(mu0_ms_t: float, harmonics: tuple[int, ...] = (1, 5, 9))
     return np.array(out)
 
 
-def in_plane_field(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, bn: np.ndarray, harmonics: np.ndarray,
-    gamma1: float, origin: tuple[float, float] = (0.0, 0.0),
-) -> tuple[np.ndarray, np.ndarray]:
-    """(Bx, By) in T at world points (x, y) and heights z above the magnet surface (m)."""
-    n = harmonics[:, None]
-    decay = bn[:, None] * np.exp(-n * gamma1 * np.asarray(z)[None, :])
-    bx = (decay * np.sin(n * gamma1 * (np.asarray(x)[None, :] - origin[0]))).sum(axis=0)
-    by = (decay * np.sin(n * gamma1 * (np.asarray(y)[None, :] - origin[1]))).sum(axis=0)
-    return bx, by
+def harmonic_ratios(harmonics: tuple[int, ...]) -> np.ndarray:
+    """bn / b1 at the magnet surface (independent of the remanence); 1 for n = 1."""
+    bn = harmonic_amplitudes(1.0, harmonics)
+    return bn / bn[0]
 
 
-def vertical_field(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, bn: np.ndarray, harmonics: np.ndarray,
-    gamma1: float, origin: tuple[float, float] = (0.0, 0.0),
-) -> np.ndarray:
-    """Bz in T (not read by the two-axis sensors; kept for completeness and plots)."""
-    n = harmonics[:, None]
-    decay = bn[:, None] * np.exp(-n * gamma1 * np.asarray(z)[None, :])
-    return (decay * (np.cos(n * gamma1 * (np.asarray(x)[None, :] - origin[0]))
-                     + np.cos(n * gamma1 * (np.asarray(y)[None, :] - origin[1])))).sum(axis=0)
+@njit(cache=True)
+def lever(c: float, s: float, px: float, py: float) -> tuple[float, float]:
+    """A platen-frame point (px, py) turned by the platen's rotation (c = cos psi,
+    s = sin psi): its offset from the platen centre in world axes."""
+    return c * px - s * py, s * px + c * py
+
+
+@njit(cache=True)
+def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.ndarray,
+                 rotations: np.ndarray, ratios: np.ndarray, orders: np.ndarray, gamma1: float,
+                 origin_x: float, origin_y: float, out: np.ndarray, jac: np.ndarray) -> None:
+    """The in-plane field at three sensors, along each one's own axes, relative to the
+    fundamental at its height; and its Jacobian with respect to (x, y, psi) at fixed gaps.
+
+    x, y, psi: the platen pose; gaps (3): each sensor's height above the magnet surface (m);
+    points (3, 2): the sensors' platen-frame places; rotations (3): each sensor's rotation
+    about z on the platen; ratios, orders (H): bn/b1 and n of the harmonics (n = 1 first,
+    ratio 1). Writes out[2k], out[2k + 1] (sensor k's x and y axis) and jac (6, 3)."""
+    c, s = math.cos(psi), math.sin(psi)
+    for k in range(3):
+        rx, ry = lever(c, s, points[k, 0], points[k, 1])
+        tx = gamma1 * (x + rx - origin_x)
+        ty = gamma1 * (y + ry - origin_y)
+        fx = fy = dfx = dfy = 0.0
+        for i in range(orders.shape[0]):
+            n = orders[i]
+            a = ratios[i] if n == 1.0 else ratios[i] * math.exp(-(n - 1.0) * gamma1 * gaps[k])
+            fx += a * math.sin(n * tx)
+            fy += a * math.sin(n * ty)
+            dfx += a * n * gamma1 * math.cos(n * tx)
+            dfy += a * n * gamma1 * math.cos(n * ty)
+        ca, sa = math.cos(psi + rotations[k]), math.sin(psi + rotations[k])
+        u = ca * fx + sa * fy  # the sensor's axes turn with the platen
+        v = -sa * fx + ca * fy
+        out[2 * k] = u
+        out[2 * k + 1] = v
+        # d(world x)/d psi = -ry, d(world y)/d psi = rx; the axes turn as well
+        jac[2 * k, 0] = ca * dfx
+        jac[2 * k, 1] = sa * dfy
+        jac[2 * k, 2] = -ca * dfx * ry + sa * dfy * rx + v
+        jac[2 * k + 1, 0] = -sa * dfx
+        jac[2 * k + 1, 1] = ca * dfy
+        jac[2 * k + 1, 2] = sa * dfx * ry + ca * dfy * rx - u
+
+
+@njit(cache=True)
+def sensor_field_many(xyp: np.ndarray, gaps: np.ndarray, points: np.ndarray,
+                      rotations: np.ndarray, ratios: np.ndarray, orders: np.ndarray,
+                      gamma1: float, origin_x: float, origin_y: float) -> tuple[
+                          np.ndarray, np.ndarray]:
+    """``sensor_field`` for N poses: xyp (N, 3) of x, y, psi and gaps (N, 3); returns the
+    relative field (N, 6) and the Jacobian (N, 6, 3)."""
+    n = xyp.shape[0]
+    out = np.empty((n, 6))
+    jac = np.empty((n, 6, 3))
+    for i in range(n):
+        sensor_field(xyp[i, 0], xyp[i, 1], xyp[i, 2], gaps[i], points, rotations, ratios,
+                     orders, gamma1, origin_x, origin_y, out[i], jac[i])
+    return out, jac
+
+
+def warm_up() -> None:
+    """Load (or compile, on the first run after an install) the field kernels now, so that a
+    node's first sample does not wait for it."""
+    out, jac = np.empty(6), np.empty((6, 3))
+    pts, rot, one = np.zeros((3, 2)), np.zeros(3), np.ones(1)
+    sensor_field(0.0, 0.0, 0.0, np.full(3, 4e-3), pts, rot, one, one, 123.0, 0.0, 0.0, out,
+                 jac)
+    sensor_field_many(np.zeros((1, 3)), np.full((1, 3), 4e-3), pts, rot, one, one, 123.0, 0.0,
+                      0.0)

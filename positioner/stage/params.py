@@ -54,6 +54,9 @@ AC_M = 152.40e-3 - 13.77e-3 - 49.73e-3
 C_X_OFFSET_M = 33.57e-3 - 33.47e-3
 
 
+SENSOR_HEIGHT_M = 2.0e-3  # assumed: the Hall sensors' height above the armature plane (below)
+
+
 def _sensor_points() -> np.ndarray:
     """Platen-frame (x, y) of sensors A, B, C. assumed: A's absolute place (the paper gives
     edge distances from a drawing whose reference edges are not legible); the relative
@@ -64,24 +67,27 @@ def _sensor_points() -> np.ndarray:
 
 @dataclass(frozen=True)
 class HallParams:
-    """Table II and the A/D path of Section V."""
+    """Table II and the A/D path of Section V, as designed: the datasheet's sensor on the
+    drawing's place. A built rig differs within its tolerances (``stage.build``); the
+    simulator draws those, and nothing outside it reads them."""
 
     sensitivity_v_per_t: float = 0.400  # Table II: 400 mV/T at Ic = 2 mA
-    # Table II: offset voltage +-3 mV. assumed: the six channels' offsets, fixed per rig.
-    offsets_v: tuple[float, ...] = (2.1e-3, -1.4e-3, -2.6e-3, 0.8e-3, 1.7e-3, -2.9e-3)
-    # assumed: per-channel sensitivity spread of a few % (sensor-to-sensor tolerance)
-    gains: tuple[float, ...] = (1.000, 0.985, 1.021, 1.012, 0.978, 1.008)
+    offsets_v: tuple[float, ...] = (0.0,) * 6  # Table II: offset voltage 0 +- 3 mV
+    gains: tuple[float, ...] = (1.0,) * 6  # sensitivity of each channel / Table II's
+    # each sensor's rotation about z on the platen, rad (A, B, C); 0 as drawn (Fig. 2)
+    rotations_rad: tuple[float, ...] = (0.0,) * 3
     resolution_t: float = 2e-6  # Table II: resolution 2 uT (added as white field noise)
     # assumed: electronics noise referred to the sensor output, V rms per sample. Section V:
     # "The position noise is mainly caused by the Hall-effect sensors' electronics and the
-    # unsteady airflow"; set so the paper's decoder reproduces 6 um rms at hold.
-    electronics_noise_v: float = 30e-6
-    # assumed: height of the sensitive volume above the armature plane. The sensor sits in
-    # its package on a carrier board under the platen, so it reads the field 2 mm higher
-    # than the motor gap: at 4.3 mm b1 is 0.149 T (60 mV peak, 18 uT/um) and b5/b1 = -0.034,
-    # which leaves the harmonic-blind decoder ~180 um rms of cyclic error (0.48 mm at the
-    # motor gap itself, DESIGN.md section 5).
-    height_offset_m: float = 2.0e-3
+    # unsteady airflow"; set so the paper's decoder, calibrated by the paper's own model
+    # (eqs. 2-7), reproduces 6 um rms at hold (x 5.2, y 6.5 um at 36 uV; 4.3, 5.4 at 30 uV)
+    electronics_noise_v: float = 36e-6
+    # assumed: height of each sensor's sensitive volume above the armature plane (A, B, C).
+    # The sensor sits in its package on a carrier board under the platen, so it reads the
+    # field 2 mm higher than the motor gap: at 4.3 mm b1 is 0.149 T (60 mV peak, 18 uT/um)
+    # and b5/b1 = -0.034, which leaves a harmonic-blind decoder ~180 um rms of cyclic error
+    # (0.48 mm at the motor gap itself, DESIGN.md section 5).
+    height_offsets_m: tuple[float, ...] = (SENSOR_HEIGHT_M,) * 3
     # NI-6221 (Section V): 16-bit A/D; the +-0.2 V range (LSB 6.1 uV ~ 0.7 um) because on
     # +-10 V one LSB is ~33 um, far above the 10 um resolution of Section V (DESIGN.md 5).
     adc_range_v: float = 0.2

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from .field import harmonic_amplitudes
+from .field import harmonic_amplitudes, harmonic_ratios, sensor_field
 from .motor import floats
 from .noise import NoiseSource, quantize_values, rint
 from .params import RigParams
@@ -32,49 +32,48 @@ def body_points_world(pose: np.ndarray, points: np.ndarray, z_nominal: float) ->
 
 
 class HallModel:
-    """Noise-free forward map pose -> field in each sensor's axes -> output voltage."""
+    """Noise-free forward map pose -> field in each sensor's axes -> output voltage, for the
+    rig as built (its placement, rotation and height per sensor, gain and offset per
+    channel). The field is ``field.sensor_field``."""
 
     def __init__(self, rig: RigParams) -> None:
         self.rig = rig
-        self.points = np.asarray(rig.sensor_points_m, dtype=float)
-        self.harmonics = np.asarray(rig.harmonics, dtype=float)
-        self.bn = harmonic_amplitudes(rig.mu0_ms_t, rig.harmonics)
-        self.z_sensor = rig.z0_m + rig.hall.height_offset_m
         h = rig.hall
+        self.points = np.ascontiguousarray(rig.sensor_points_m, dtype=float)
+        self.rotations = np.asarray(h.rotations_rad, dtype=float)
+        self.heights = np.asarray(h.height_offsets_m, dtype=float)
+        self.orders = np.asarray(rig.harmonics, dtype=float)
+        self.ratios = harmonic_ratios(rig.harmonics)
+        self.b1 = float(harmonic_amplitudes(rig.mu0_ms_t, rig.harmonics)[0])
         self.scale = h.sensitivity_v_per_t * np.asarray(h.gains)
         self.offsets = np.asarray(h.offsets_v)
         self._pts = [(float(px), float(py)) for px, py in self.points]
-        # per harmonic: n, bn and the decay exponent's factor -n gamma1
-        g = rig.gamma1
-        self._terms = [(float(n), float(b), -float(n) * g) for n, b in zip(self.harmonics, self.bn)]
+        self._gap0 = [rig.z0_m + float(v) for v in self.heights]
         self._scale = self.scale.tolist()
         self._offsets = self.offsets.tolist()
+        self._gaps = np.empty(3)
+        self._out = np.empty(6)
+        self._jac = np.empty((6, 3))
 
     def field_values(self, pose: list[float]) -> list[float]:
         """``field`` on a pose of six floats, as six floats."""
         x, y, z, theta, phi, psi = pose
         c, s = math.cos(psi), math.sin(psi)
         g = self.rig.gamma1
-        ox, oy = self.rig.field_origin_m
-        out = []
-        for px, py in self._pts:
+        gaps, fund = self._gaps, []
+        for k, ((px, py), gap0) in enumerate(zip(self._pts, self._gap0)):
             rx, ry = c * px - s * py, s * px + c * py
-            gap = self.z_sensor + z + ry * theta - rx * phi
-            ax, ay = g * (x + rx - ox), g * (y + ry - oy)
-            bx = by = 0.0
-            for n, b, decay in self._terms:
-                amp = b * math.exp(decay * gap)
-                bx += amp * math.sin(n * ax)
-                by += amp * math.sin(n * ay)
-            out.append(c * bx + s * by)  # sensor x axis is rotated with the platen
-            out.append(-s * bx + c * by)
-        return out
+            gap = gap0 + z + ry * theta - rx * phi
+            gaps[k] = gap
+            fund.append(self.b1 * math.exp(-g * gap))
+        ox, oy = self.rig.field_origin_m
+        sensor_field(x, y, psi, gaps, self.points, self.rotations, self.ratios, self.orders,
+                     g, ox, oy, self._out, self._jac)
+        rel = self._out.tolist()
+        return [rel[j] * fund[j >> 1] for j in range(6)]
 
     def field(self, pose: np.ndarray) -> np.ndarray:
-        """Flux density (T) along each sensor's own axes, order A_x, A_y, B_x, B_y, C_x, C_y.
-
-        The model of ``field.in_plane_field`` at three points, in scalar code (it runs every
-        sample; on arrays this small plain floats are several times faster than numpy)."""
+        """Flux density (T) along each sensor's own axes, order A_x, A_y, B_x, B_y, C_x, C_y."""
         return np.array(self.field_values(floats(pose, 6)))
 
     def volts(self, pose: np.ndarray) -> np.ndarray:

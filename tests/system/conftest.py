@@ -19,10 +19,14 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from positioner.pipelines.zenoh_bus import free_port
+
+if TYPE_CHECKING:
+    from positioner.calibration.record import CalibrationRecord
 
 TAG_VAR = "POSITIONER_SYSTEST_TAG"
 REPO = Path(__file__).resolve().parents[2]
@@ -145,3 +149,16 @@ def wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
         assert time.monotonic() < deadline, "no data recorded within 25 s"
         time.sleep(0.05)
     time.sleep(seconds)
+
+
+@pytest.fixture(scope="session")
+def fitted_record(tmp_path_factory: pytest.TempPathFactory) -> "CalibrationRecord":
+    """The calibration of the simulated rig (stage seed 0) from the shipped scan, fitted
+    in-process: the paper's rig was calibrated before its experiments (DESIGN.md section 6)."""
+    from positioner.calibration.record import load_record
+    from positioner.pipelines.runner import RunSpec, run_in_process
+
+    tmp = tmp_path_factory.mktemp("calibration")
+    out = tmp / "sim0-fitted.toml"
+    run_in_process(RunSpec("calibration-scan", seed=3, out=tmp / "scan.mcap"), record_out=out)
+    return load_record(out, "sim0")

@@ -17,14 +17,16 @@ import pytest
 from conftest import assert_one_line_error, run_cli
 
 from positioner.analysis.paper import PaperTable, paper_table
+from positioner.calibration.record import CalibrationRecord
 from positioner.datasets.reader import Recording
 from positioner.pipelines.runner import RunSpec, run_in_process
 
 pytestmark = pytest.mark.slow
 
 
-def _run(tmp: Path, target: str, decoder: str) -> PaperTable:
-    res = run_in_process(RunSpec(target, decoder=decoder, seed=3, out=tmp / f"{target}.mcap"))
+def _run(tmp: Path, target: str, decoder: str, record: CalibrationRecord) -> PaperTable:
+    res = run_in_process(RunSpec(target, decoder=decoder, seed=3, out=tmp / f"{target}.mcap"),
+                         calibration=record)
     return paper_table(res.path)
 
 
@@ -34,9 +36,11 @@ def _rows(table: PaperTable, experiment: str, source: str = "estimate") -> dict[
 
 
 @pytest.fixture(scope="module")
-def paper_decoder(tmp_path_factory: pytest.TempPathFactory) -> dict[str, PaperTable]:
+def paper_decoder(tmp_path_factory: pytest.TempPathFactory,
+                  fitted_record: CalibrationRecord) -> dict[str, PaperTable]:
     tmp = tmp_path_factory.mktemp("paper-decoder")
-    return {e: _run(tmp, e, "paper") for e in ("hold", "step-x", "step-y", "stair-x")}
+    return {e: _run(tmp, e, "paper", fitted_record)
+            for e in ("hold", "step-x", "step-y", "stair-x")}
 
 
 def test_paper_decoder_hold_noise_is_6_um_rms(paper_decoder: dict[str, PaperTable]) -> None:
@@ -68,11 +72,11 @@ def test_paper_decoder_resolves_10_um_steps(paper_decoder: dict[str, PaperTable]
     assert rows and all(r.ok for r in rows), [(r.quantity, r.measured) for r in rows]
 
 
-def test_paper_decoder_turns_18_6_deg(tmp_path: Path) -> None:
+def test_paper_decoder_turns_18_6_deg(tmp_path: Path, fitted_record: CalibrationRecord) -> None:
     # Section V: "a rotation angle of 18.6 deg about the z-axis were achieved" (Fig. 6(a)),
     # with the loop closed on the paper's decoder, no fault on the way
     res = run_in_process(RunSpec("rotate-psi", decoder="paper", seed=3,
-                                 out=tmp_path / "rotate-psi.mcap"))
+                                 out=tmp_path / "rotate-psi.mcap"), calibration=fitted_record)
     rows = _rows(paper_table(res.path), "rotate-psi")
     assert rows["psi range"].ok, rows["psi range"]
     assert rows["psi range"].measured >= 18.6 * 0.99  # type: ignore[attr-defined]
@@ -85,8 +89,9 @@ def test_paper_decoder_turns_18_6_deg(tmp_path: Path) -> None:
 
 
 def test_better_decoder_halves_the_hold_noise(tmp_path: Path,
-                                              paper_decoder: dict[str, PaperTable]) -> None:
-    better = _rows(_run(tmp_path, "hold", "quadrature"), "hold")
+                                              paper_decoder: dict[str, PaperTable],
+                                              fitted_record: CalibrationRecord) -> None:
+    better = _rows(_run(tmp_path, "hold", "quadrature", fitted_record), "hold")
     paper = _rows(paper_decoder["hold"], "hold")
     for axis in ("x", "y"):
         q = better[f"{axis} noise rms (detrended)"].measured  # type: ignore[attr-defined]

@@ -20,19 +20,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import (
+    CliResult,
+    assert_one_line_error,
+    find_node,
+    run_cli,
+    start_run,
+    tagged_processes,
+    wait_for_data,
+)
 
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec, decode_json
 from positioner.datasets.reader import Recording
-from positioner.pipelines import launcher as launcher_mod
 from positioner.pipelines import events
+from positioner.pipelines import launcher as launcher_mod
 from positioner.pipelines.bus import LIVELINESS_PUT
 from positioner.pipelines.launcher import LaunchOptions, LaunchResult, launch
 from positioner.pipelines.runner import RunSpec, run_in_process
 from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
-
-from conftest import (CliResult, assert_one_line_error, find_node, run_cli,
-                      start_run, tagged_processes, wait_for_data)
 
 pytestmark = pytest.mark.slow
 

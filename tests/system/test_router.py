@@ -9,11 +9,10 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import POSITIONER, assert_one_line_error, run_cli
 
 from positioner.datasets.reader import Recording
 from positioner.pipelines.zenoh_bus import free_port
-
-from conftest import POSITIONER, assert_one_line_error, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -49,9 +48,9 @@ def test_router_refuses_to_listen_beyond_loopback_without_credentials() -> None:
 def test_ctrl_c_stops_every_node(tmp_path: Path, no_leftovers: str) -> None:
     """Issue 3: the launcher stops every process it started, also on Ctrl-C (zenoh's runtime
     takes SIGINT at the OS level; the launcher takes it back)."""
-    from positioner.datasets import channels as ch
-
     from conftest import find_node, start_run, tagged_processes, wait_for_data
+
+    from positioner.datasets import channels as ch
 
     p, out = start_run(tmp_path, "c")
     try:

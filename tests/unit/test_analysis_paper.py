@@ -11,11 +11,11 @@ import pytest
 
 from positioner.analysis.paper import paper_table
 from positioner.analysis.report import json_path, summary_text, write_json
-from positioner.analysis.segments import segments, slice_channel
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.mcap_io import RunWriter
 from positioner.datasets.reader import Recording
+from positioner.datasets.segments import segments, slice_channel
 
 RIG = "sim0"
 ZETA = -math.log(0.2) / math.sqrt(math.pi**2 + math.log(0.2) ** 2)  # 20 % overshoot

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 from scipy import signal
+from support import exact_params
 
 from positioner.control.allocation import Allocator
 from positioner.control.controller import ControllerConfig, PositionController
@@ -16,7 +17,6 @@ from positioner.control.leadlag import PAPER_DESIGNS, XY, ControllerBank, LeadLa
 from positioner.control.loops import AxisPlant, margins, plant_response
 from positioner.control.observer import AxisObserver, ObserverTuning
 from positioner.control.trajectory import Step, Trajectory
-from positioner.sensing.params import nominal_from_simulator
 from positioner.stage.dynamics import RigidBody
 from positioner.stage.motor import T_CLARKE, ArmatureGeometry, rotation
 from positioner.stage.params import GAMMA1, MOTOR_K_N_PER_A, NOMINAL, Z0_M
@@ -253,7 +253,7 @@ def test_closed_loop_100_um_x_step_matches_section_v() -> None:
     rig = NOMINAL
     sim = StageSimulator(rig, seed=2010)
     traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(100e-6, t0=0.05)]})  # Fig. 4(a)
-    ctl = PositionController(rig, nominal_from_simulator(rig), traj,
+    ctl = PositionController(rig, exact_params(rig), traj,
                              ControllerConfig(decoder="quadrature"))
     t, x = [], []
     for k in range(300):
@@ -401,8 +401,8 @@ def test_controller_step_and_step_f_agree() -> None:
     for config in (ControllerConfig(decoder="quadrature"), ControllerConfig(decoder="paper"),
                    ControllerConfig(decoder="quadrature", feedforward=True, tilt_gain=0.3)):
         sim = StageSimulator(rig, seed=5)
-        a = PositionController(rig, nominal_from_simulator(rig), traj, config)
-        f = PositionController(rig, nominal_from_simulator(rig), traj, config)
+        a = PositionController(rig, exact_params(rig), traj, config)
+        f = PositionController(rig, exact_params(rig), traj, config)
         clipped = 0
         for k in range(80):
             s = sim.sample()
@@ -427,7 +427,7 @@ def test_controller_logic_pairs_by_seq_and_emits_the_controllers_values() -> Non
     from positioner.pipelines.control_node import ControllerLogic
 
     rig = NOMINAL
-    cal = nominal_from_simulator(rig)
+    cal = exact_params(rig)
     traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(1e-4, t0=0.01)]})
     logic = ControllerLogic(rig, cal, traj, ControllerConfig(), np.zeros(6))
     twin = PositionController(rig, cal, traj, ControllerConfig(), np.zeros(6))

@@ -25,10 +25,10 @@ SHIPPED = [
 
 
 def test_list_experiments_has_section_v_runs_and_paper_suite() -> None:
-    assert set(list_experiments()) == {*SHIPPED, "paper"}
+    assert set(list_experiments()) == {*SHIPPED, "paper", "calibration-scan"}
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", [*SHIPPED, "calibration-scan"])
 def test_shipped_experiment_loads_and_stays_in_range(name: str) -> None:
     exp = load_experiment(name)
     assert isinstance(exp, Experiment)
@@ -50,6 +50,37 @@ def test_paper_suite_lists_every_experiment() -> None:
     assert isinstance(suite, Suite)
     assert list(suite.experiments) == SHIPPED
     assert [e.name for e in suite.load()] == SHIPPED
+
+
+def test_calibration_scan_sweeps_two_pitches_at_8_mm_s_and_turns_psi() -> None:
+    """DESIGN.md section 6: the scan moves the platen across at least two field pitches in x
+    and in y at the paper's 8 mm/s scanning speed (Section V: "The scanning velocity was 8
+    mm/s") and a few degrees in psi, one axis at a time, from home back to home."""
+    from positioner.stage.params import PITCH_M
+
+    exp = load_experiment("calibration-scan")
+    assert isinstance(exp, Experiment) and exp.figures == ("calibration",)
+    t = np.linspace(0.0, exp.duration_s, 41001)
+    pos, vel, _ = exp.trajectory().sample(t)
+    for i, axis in ((0, "x"), (1, "y")):
+        assert np.ptp(pos[:, i]) >= 2 * PITCH_M, axis  # two pitches (Table I: 50.977 mm)
+        scanning = np.isclose(np.abs(vel[:, i]), 8e-3, rtol=1e-9)
+        # the two pitches are covered at 8 mm/s
+        assert np.ptp(pos[scanning, i]) >= 2 * PITCH_M - 2e-3, axis
+    assert np.degrees(np.ptp(pos[:, 5])) >= 5.0  # +-3 deg about z
+    moving = np.abs(vel[:, [0, 1, 5]]) > 1e-12
+    assert moving.sum(axis=1).max() == 1  # one axis at a time
+    assert np.allclose(pos[0], 0.0) and np.allclose(pos[-1], 0.0, atol=1e-12)  # home
+
+
+def test_paper_suite_begins_with_the_scan_when_uncalibrated() -> None:
+    from positioner.pipelines.schedule import asks_to_calibrate, load_run
+
+    assert asks_to_calibrate("paper") and not asks_to_calibrate("step-x")
+    assert [e.name for e in load_run("paper")[1]] == SHIPPED
+    assert [e.name for e in load_run("paper", calibrate_first=True)[1]] == \
+        ["calibration-scan", *SHIPPED]
+    assert [e.name for e in load_run("step-x", calibrate_first=True)[1]] == ["step-x"]
 
 
 def test_step_x_is_a_100_um_step_fig4a() -> None:

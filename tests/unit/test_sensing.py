@@ -8,10 +8,11 @@ import math
 
 import numpy as np
 import pytest
+from support import exact_params
 
 from positioner.sensing.lasers import decode_lasers, sensor_gaps
 from positioner.sensing.paper import PaperDecoder, section_angle
-from positioner.sensing.params import DecoderParams, nominal_from_simulator
+from positioner.sensing.params import DecoderParams
 from positioner.sensing.quadrature import QuadratureDecoder
 from positioner.stage.params import NOMINAL, PITCH_M, RigParams
 from positioner.stage.sensors import HallModel, LaserModel
@@ -52,7 +53,7 @@ def test_quadrature_decoder_tracks_random_slow_paths_exactly() -> None:
         # slow: ~8 um per 1 ms sample per axis, Section V's 8 mm/s scanning velocity
         steps = rng.normal(size=(150, 6)) * np.array([8e-6, 8e-6, 1e-6, 5e-6, 5e-6, 2e-5])
         path = start + np.cumsum(steps, axis=0)
-        dec = QuadratureDecoder(nominal_from_simulator(rig), start_pose=start)
+        dec = QuadratureDecoder(exact_params(rig), start_pose=start)
         err = _track(dec, rig, path)
         assert np.max(np.abs(err[:, :2])) < 0.1e-6  # brief: < 0.1 um in x, y
         assert np.max(np.abs(err[:, 5])) < 1e-6  # < 1 urad in psi
@@ -72,7 +73,7 @@ def test_quadrature_decoder_keeps_up_at_the_maximum_velocity() -> None:
     x = np.where(t < t_acc, 0.5 * 3.6 * t**2, 0.5 * 3.6 * t_acc**2 + 0.3 * (t - t_acc))
     path = np.tile(start, (len(t), 1))
     path[:, 0] += x
-    err = _track(QuadratureDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    err = _track(QuadratureDecoder(exact_params(rig), start_pose=start), rig, path)
     assert np.max(np.abs(err[:, 0])) < 1e-6  # well under Section V's 10 um resolution
     assert np.max(np.abs(err[:, 5])) < 10e-6
 
@@ -82,7 +83,7 @@ def test_paper_decoder_is_exact_without_harmonics_in_quadrature_geometry() -> No
     start = np.array([0.01, -0.02, 0.0, 0.0, 0.0, 0.0])
     path = _x_sweep(start, PITCH_M, 300)
     path[:, 1] += np.linspace(0.0, 0.5 * PITCH_M, 300)
-    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    err = _track(PaperDecoder(exact_params(rig), start_pose=start), rig, path)
     assert np.max(np.abs(err[:, :2])) < 1e-9
     assert np.max(np.abs(err[:, 5])) < 1e-9
     # a wandering psi (1e-5 rad per sample) only adds a tracking lag: the weak prior on the
@@ -90,7 +91,7 @@ def test_paper_decoder_is_exact_without_harmonics_in_quadrature_geometry() -> No
     # sample's change; well under a micrometre
     rng = np.random.default_rng(6)
     path[:, 5] += np.cumsum(rng.normal(size=300)) * 1e-5
-    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=start), rig, path)
+    err = _track(PaperDecoder(exact_params(rig), start_pose=start), rig, path)
     assert np.max(np.abs(err[:, :2])) < 0.5e-6
     assert np.max(np.abs(err[:, 5])) < 5e-6  # half of one sample's change
 
@@ -104,7 +105,7 @@ def test_paper_psi_has_the_small_angle_bias_of_eq_8(psi: float) -> None:
     rig = NOMINAL.with_(harmonics=(1,))
     hall, laser = _models(rig)
     pose = np.array([0.01, -0.02, 0.0, 0.0, 0.0, psi])
-    dec = PaperDecoder(nominal_from_simulator(rig), start_pose=pose)
+    dec = PaperDecoder(exact_params(rig), start_pose=pose)
     for _ in range(5):  # hold still: let the psi refinement settle
         out = dec.decode(hall.volts(pose), laser.distances(pose))
     bias = math.atan(math.sin(psi)) - psi  # eq. 8 applied to the exact rigid-body geometry
@@ -114,7 +115,7 @@ def test_paper_psi_has_the_small_angle_bias_of_eq_8(psi: float) -> None:
 
 def _pitch_rms(decoder_cls, rig: RigParams) -> np.ndarray:
     start = np.zeros(6)
-    err = _track(decoder_cls(nominal_from_simulator(rig), start_pose=start), rig,
+    err = _track(decoder_cls(exact_params(rig), start_pose=start), rig,
                  _x_sweep(start, PITCH_M, 400))
     return np.sqrt(np.mean(err ** 2, axis=0))
 
@@ -140,7 +141,7 @@ def test_harmonics_give_the_paper_decoder_large_cyclic_error_not_the_quadrature_
 def test_multi_pitch_tracking_counts_three_pitches(decoder_cls) -> None:
     rig = NOMINAL
     start = np.array([-0.06, 0.004, 0.0, 0.0, 0.0, 0.0])
-    dec = decoder_cls(nominal_from_simulator(rig), start_pose=start)
+    dec = decoder_cls(exact_params(rig), start_pose=start)
     hall, laser = _models(rig)
     first = dec.decode(hall.volts(start), laser.distances(start))
     path = _x_sweep(start, 3 * PITCH_M, 1200)  # ~130 um per sample: a slow move
@@ -184,7 +185,7 @@ def test_section_angle_recovers_the_electrical_angle() -> None:
     (np.full(6, 0.01), np.full(2, 2.3e-3)),
 ])
 def test_bad_readings_raise(decoder_cls, hall_v, laser_m) -> None:
-    dec = decoder_cls(nominal_from_simulator(NOMINAL))
+    dec = decoder_cls(exact_params(NOMINAL))
     before = dec.pose.copy()
     with pytest.raises(ValueError):
         dec.decode(hall_v, laser_m)
@@ -196,7 +197,11 @@ def test_bad_readings_raise(decoder_cls, hall_v, laser_m) -> None:
     {"omega": (1.0,) * 5 + (0.0,)},
     {"omega": (1.0,) * 5 + (math.nan,)},
     {"offset_v": (0.0,) * 7},
-    {"phase_rad": (0.0,) * 3},
+    {"sensor_rotation_rad": (0.0,) * 2},
+    {"sensor_height_offset_m": (2e-3, 2e-3)},
+    {"sensor_height_offset_m": (2e-3, -1e-3, 2e-3)},
+    {"offset_v": (math.inf,) + (0.0,) * 5},
+    {"harmonics": (3, 9)},
     {"sensor_points_m": ((0.0, 0.0),) * 2},
     {"laser_points_m": ()},
     {"alpha": (1.0,) * 7},
@@ -206,7 +211,7 @@ def test_bad_readings_raise(decoder_cls, hall_v, laser_m) -> None:
     {"gamma1": math.nan},
 ])
 def test_decoder_params_check_refuses_malformed_records(changes) -> None:
-    good = nominal_from_simulator(NOMINAL)
+    good = exact_params(NOMINAL)
     good.check()
     bad = good.with_(**changes)
     with pytest.raises(ValueError):
@@ -215,8 +220,8 @@ def test_decoder_params_check_refuses_malformed_records(changes) -> None:
         QuadratureDecoder(bad)
 
 
-def test_nominal_record_matches_the_rig() -> None:
-    p: DecoderParams = nominal_from_simulator(NOMINAL)
+def test_exact_params_match_the_rig() -> None:
+    p: DecoderParams = exact_params(NOMINAL)
     assert p.gamma1 == pytest.approx(123.25, abs=0.01)  # Table I
     assert p.offset_v == NOMINAL.hall.offsets_v
     # omega_j (eq. 2) scales the channel's fundamental to 1: check at a peak of A_x
@@ -234,7 +239,7 @@ def test_paper_decoder_switching_sensors_does_not_jump() -> None:
     several switching points the decoded increments stay close to the true ones."""
     rig = NOMINAL  # harmonics 1, 5, 9 (DESIGN.md section 5)
     start = np.array([-0.02, 0.003, 0.0, 0.0, 0.0, 0.0])
-    dec = PaperDecoder(nominal_from_simulator(rig), start_pose=start)
+    dec = PaperDecoder(exact_params(rig), start_pose=start)
     hall, laser = _models(rig)
     path = _x_sweep(start, PITCH_M, 2000)  # one pitch: four switching points, ~25 um a sample
     out = np.array([dec.decode(hall.volts(p), laser.distances(p)).pose[0] for p in path])
@@ -290,7 +295,7 @@ def test_paper_decoder_follows_the_18_6_deg_sweep() -> None:
     through the commanded 18.6 deg (tests/system/test_paper_reproduction.py)."""
     rig = NOMINAL
     path = _rotate_psi_path()
-    err = _track(PaperDecoder(nominal_from_simulator(rig), start_pose=path[0]), rig, path)
+    err = _track(PaperDecoder(exact_params(rig), start_pose=path[0]), rig, path)
     psi_err = np.degrees(err[:, 5])
     assert np.max(np.abs(psi_err)) < 0.5
     assert np.max(np.abs(np.diff(psi_err))) < 0.01  # per 2 ms; the sweep turns 0.004 deg

@@ -11,7 +11,7 @@ import pytest
 
 from positioner.stage import params as P
 from positioner.stage.dynamics import RigidBody, axis_coefficients
-from positioner.stage.field import harmonic_amplitudes, in_plane_field, vertical_field
+from positioner.stage.field import harmonic_amplitudes, harmonic_ratios, sensor_field
 from positioner.stage.noise import NoiseSource, quantize
 from positioner.stage.params import NOMINAL, RigParams
 from positioner.stage.sensors import HallModel, HallSensors, LaserModel
@@ -81,25 +81,50 @@ def test_harmonic_amplitudes_refuse_non_matrix_harmonics() -> None:
         harmonic_amplitudes(0.355, (1, 3))  # DESIGN.md 5: only n = 1, 5, 9, ...
 
 
-def test_in_plane_field_matches_the_series_by_hand() -> None:
+def _series(b: np.ndarray, orders: tuple[int, ...], gap: float, w: float) -> float:
+    """DESIGN.md 5: sum_n bn e^(-n gamma1 z) sin(n gamma1 w), term by term."""
+    return sum(bn * math.exp(-n * P.GAMMA1 * gap) * math.sin(n * P.GAMMA1 * w)
+               for bn, n in zip(b, orders))
+
+
+def test_sensor_field_is_the_series_along_each_sensors_axes() -> None:
+    """The field at three sensors placed, turned and raised anywhere, against the series of
+    DESIGN.md section 5 written out by hand, relative to b1 e^(-gamma1 z) at each sensor."""
     rng = np.random.default_rng(11)
-    bn = harmonic_amplitudes(0.355, (1, 5, 9))
-    x, y = rng.uniform(-0.15, 0.15, 5), rng.uniform(-0.15, 0.15, 5)
-    z = rng.uniform(1e-3, 5e-3, 5)
-    bx, by = in_plane_field(x, y, z, bn, np.array([1.0, 5.0, 9.0]), P.GAMMA1, (0.01, -0.02))
-    bz = vertical_field(x, y, z, bn, np.array([1.0, 5.0, 9.0]), P.GAMMA1, (0.01, -0.02))
-    g = P.GAMMA1
-    for k in range(5):  # DESIGN.md 5 field formulas, term by term
-        ex = sum(b * math.exp(-n * g * z[k]) * math.sin(n * g * (x[k] - 0.01))
-                 for b, n in zip(bn, (1, 5, 9)))
-        ey = sum(b * math.exp(-n * g * z[k]) * math.sin(n * g * (y[k] + 0.02))
-                 for b, n in zip(bn, (1, 5, 9)))
-        ez = sum(b * math.exp(-n * g * z[k]) * (math.cos(n * g * (x[k] - 0.01))
-                                                 + math.cos(n * g * (y[k] + 0.02)))
-                 for b, n in zip(bn, (1, 5, 9)))
-        assert bx[k] == pytest.approx(ex, abs=1e-12)
-        assert by[k] == pytest.approx(ey, abs=1e-12)
-        assert bz[k] == pytest.approx(ez, abs=1e-12)
+    orders = (1, 5, 9)
+    bn = harmonic_amplitudes(0.355, orders)
+    origin = (0.01, -0.02)
+    for _ in range(20):
+        x, y, psi = rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(-0.2, 0.2)
+        points = rng.uniform(-0.06, 0.06, (3, 2))
+        rotations = rng.uniform(-0.05, 0.05, 3)
+        gaps = rng.uniform(1e-3, 5e-3, 3)
+        out, jac = np.empty(6), np.empty((6, 3))
+        sensor_field(x, y, psi, gaps, points, rotations, harmonic_ratios(orders),
+                     np.array(orders, float), P.GAMMA1, origin[0], origin[1], out, jac)
+        c, s = math.cos(psi), math.sin(psi)
+        for k in range(3):
+            wx = x + c * points[k, 0] - s * points[k, 1] - origin[0]
+            wy = y + s * points[k, 0] + c * points[k, 1] - origin[1]
+            bx, by = _series(bn, orders, gaps[k], wx), _series(bn, orders, gaps[k], wy)
+            a = psi + rotations[k]
+            fund = bn[0] * math.exp(-P.GAMMA1 * gaps[k])
+            assert out[2 * k] * fund == pytest.approx(math.cos(a) * bx + math.sin(a) * by,
+                                                      rel=1e-12, abs=1e-16)
+            assert out[2 * k + 1] * fund == pytest.approx(-math.sin(a) * bx + math.cos(a) * by,
+                                                          rel=1e-12, abs=1e-16)
+        # the Jacobian with respect to (x, y, psi) against central differences
+        for i, h in enumerate((1e-7, 1e-7, 1e-7)):
+            d = np.zeros(3)
+            d[i] = h
+            up, dn = np.empty(6), np.empty(6)
+            sensor_field(x + d[0], y + d[1], psi + d[2], gaps, points, rotations,
+                         harmonic_ratios(orders), np.array(orders, float), P.GAMMA1,
+                         origin[0], origin[1], up, np.empty((6, 3)))
+            sensor_field(x - d[0], y - d[1], psi - d[2], gaps, points, rotations,
+                         harmonic_ratios(orders), np.array(orders, float), P.GAMMA1,
+                         origin[0], origin[1], dn, np.empty((6, 3)))
+            np.testing.assert_allclose(jac[:, i], (up - dn) / (2 * h), rtol=1e-6, atol=1e-4)
 
 
 # --- Hall sensors and the A/D ---------------------------------------------------------------
@@ -116,7 +141,7 @@ def test_hall_volts_are_400_mv_per_tesla_plus_offset() -> None:
                                    atol=1e-15)
         # psi = 0: sensor A reads the matrix field at its own world point, by hand
         ax, _ = rig.sensor_points_m[0]
-        zs = rig.z0_m + rig.hall.height_offset_m
+        zs = rig.z0_m + rig.hall.height_offsets_m[0]
         b1 = harmonic_amplitudes(rig.mu0_ms_t, (1, 5, 9))
         bx = sum(bn * math.exp(-n * rig.gamma1 * zs) * math.sin(n * rig.gamma1 * (pose[0] + ax))
                  for bn, n in zip(b1, (1, 5, 9)))
@@ -364,27 +389,6 @@ def test_same_seed_same_samples_different_seed_differs() -> None:
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
     assert any(not np.array_equal(u, v) for u, v in zip(a, c))
-
-
-def test_hall_model_scalar_field_equals_the_array_model() -> None:
-    """HallModel.field is a scalar rewrite of field.in_plane_field at the three sensor points
-    (DESIGN.md section 5's model); both must agree to rounding for any pose in travel."""
-    from positioner.stage.field import in_plane_field
-    from positioner.stage.sensors import HallModel, body_points_world
-
-    rig = NOMINAL
-    h = HallModel(rig)
-    rng = np.random.default_rng(11)
-    for _ in range(100):
-        pose = np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
-                         rng.uniform(-3e-4, 3e-4), rng.uniform(-1e-3, 1e-3),
-                         rng.uniform(-1e-3, 1e-3), rng.uniform(-0.16, 0.16)])
-        xs, ys, zs = body_points_world(pose, h.points, h.z_sensor)
-        bx, by = in_plane_field(xs, ys, zs, h.bn, h.harmonics, rig.gamma1, rig.field_origin_m)
-        c, s = np.cos(pose[5]), np.sin(pose[5])
-        ref = np.empty(6)
-        ref[0::2], ref[1::2] = c * bx + s * by, -s * bx + c * by
-        assert np.allclose(h.field(pose), ref, rtol=0.0, atol=1e-15)
 
 
 # --- scalar per-sample path (the simulator's float code equals the array forms) -------------

@@ -19,6 +19,8 @@ from positioner.datasets.reader import Recording
 
 START = "experiment_start"
 END = "experiment_end"
+# an experiment with this figure is a calibration scan (the calibrator fits when it ends)
+CALIBRATION_FIGURE = "calibration"
 
 
 @dataclass(frozen=True)
@@ -39,6 +41,10 @@ class Segment:
     @property
     def duration_s(self) -> float:
         return (self.t1_ns - self.t0_ns) * 1e-9
+
+    @property
+    def is_calibration_scan(self) -> bool:
+        return CALIBRATION_FIGURE in self.figures
 
 
 def find_rig(rec: Recording) -> str:
@@ -121,4 +127,4 @@ def slice_channel(data: dict[str, np.ndarray], seg: Segment) -> dict[str, np.nda
     return {k: np.asarray(v)[sel] for k, v in data.items()}
 
 
-__all__ = ["Segment", "find_rig", "segments", "slice_channel"]
+__all__ = ["CALIBRATION_FIGURE", "Segment", "find_rig", "segments", "slice_channel"]
