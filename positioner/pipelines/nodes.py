@@ -29,6 +29,7 @@ from positioner.calibration.record import (
 from positioner.control.controller import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import decode_json
+from positioner.datasets.segments import CALIBRATION_FIGURE
 from positioner.sensing.quadrature import warm_up as decoder_warm_up
 from positioner.stage.build import built_rig
 from positioner.stage.field import warm_up as field_warm_up
@@ -191,6 +192,8 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     try:
         for slot in schedule.slots:
             box.put(src.begin(slot))
+            if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
+                wall0 = time.monotonic_ns() - src.sim.t_ns  # paced anew after the fit's pause
             for _ in range(slot.samples):
                 if stop.flag or sup.lost():
                     raise KeyboardInterrupt
@@ -414,6 +417,7 @@ class _ControllerWatch(threading.Thread):
         self.events = bus.publisher(ch.EVENTS)
         self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
         self.known = record.name
+        self.paused_at: float | None = None  # last sample before a scan's fit paused the run
         self._pending: CalibrationRecord | None = None
         self._lock = threading.Lock()
 
@@ -451,13 +455,19 @@ class _ControllerWatch(threading.Thread):
         while not self.done:
             time.sleep(0.02)
             self._records()
+            evs = self.evs.drain()
             if self.stop_.flag or self.sup.lost() or \
-                    any(_is_event(e, events.RUN_END) for e in self.evs.drain()):
+                    any(_is_event(e, events.RUN_END) for e in evs):
                 self.done = True
                 self.wake.put(b"{}")
                 return
+            if any(_is_scan_end(e) for e in evs):
+                # the source holds the run while the calibrator fits: a pause, not a timeout
+                self.paused_at = self.last_rx
             quiet = time.monotonic() - self.last_rx > self.timeout_s
-            if quiet and not timed_out and self.last_stamp:
+            if self.paused_at is not None and self.last_rx > self.paused_at:
+                self.paused_at = None  # samples again
+            if quiet and not timed_out and self.last_stamp and self.paused_at is None:
                 timed_out = True
                 self.events.put(events.event(self.last_stamp, "controller",
                                              events.SENSOR_TIMEOUT,
@@ -482,6 +492,17 @@ def _warm_up(rig: Any, calibration: Any, slot: Any, config: ControllerConfig) ->
 def _seq(payload: bytes) -> int:
     """seq of a fixed-layout sample payload (field 2, fixed64, after the stamp)."""
     return int.from_bytes(payload[10:18], "little")
+
+
+def _is_scan_end(m: Any) -> bool:
+    """Whether a message is the ``experiment_end`` of a calibration scan."""
+    try:
+        e = decode_json(m.payload)
+    except ValueError:
+        return False
+    d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+    return e.get("type") == events.EXPERIMENT_END and CALIBRATION_FIGURE in (
+        d.get("figures") or [])
 
 
 def _is_event(m: Any, kind: str) -> bool:

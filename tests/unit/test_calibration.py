@@ -270,3 +270,48 @@ def test_a_run_uses_the_given_record_else_the_newest_else_the_datasheet(
     assert "stage seed 7" in choose_record("sim0", old, d, 8).warning
     with pytest.raises(ValueError, match="not 'sim0'"):
         choose_record("sim0", d / "rig2-20261231T000000Z.toml", d)
+
+
+def test_calibrator_logic_fits_the_scan_it_collected_in_any_arrival_order() -> None:
+    """The calibrator node's logic gets the scan from the bus: the scan's start event may
+    come after its first samples and its end event before its last (different publishers);
+    it still fits exactly the scan's samples, so the live record equals an offline fit."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.codec import codec, decode_json
+    from positioner.pipelines import events
+    from positioner.pipelines.calibrator import CalibratorLogic
+
+    scan = synthetic_scan(built_rig(9), per_leg=4000)
+    n = scan.seq.size
+    hall, laser = codec("HallSample").pack, codec("LaserSample").pack
+    detail = {"name": "scan", "index": 0, "figures": ["calibration"], "t0_ns": 0,
+              "samples": n, "start": [0.0] * 6}
+    logic = CalibratorLogic("sim0", datasheet_record("sim0", NOMINAL))
+    key = "positioner/sim0/"
+    out = []
+
+    def feed(i: int) -> None:
+        out.extend(logic.on_message(key + "sensors/hall",
+                                    hall(int(scan.stamp_ns[i]), i, scan.hall_v[i])))
+        out.extend(logic.on_message(key + "sensors/laser",
+                                    laser(int(scan.stamp_ns[i]), i, scan.laser_m[i])))
+
+    for i in range(5):  # before the start event arrives
+        feed(i)
+    logic.on_message(key + "events", events.event(0, "source", events.EXPERIMENT_START, detail))
+    for i in range(5, n - 20):
+        feed(i)
+    end = events.event(int(scan.stamp_ns[-1]) + 1_000_000, "source", events.EXPERIMENT_END,
+                       detail)
+    assert logic.on_message(key + "events", end) == []  # 20 samples still on their way
+    for i in range(n - 20, n):
+        feed(i)
+    kinds = {c.suffix: p for c, p in out}
+    assert set(kinds) == {ch.CALIBRATION.suffix, ch.EVENTS.suffix}
+    fitted = decode_json(kinds[ch.EVENTS.suffix])
+    assert fitted["type"] == events.CALIBRATION_FITTED
+    live = from_dict(decode_json(kinds[ch.CALIBRATION.suffix]), "sim0")
+    offline = calibrate(scan, NOMINAL, live.name)
+    assert live.provenance["sha256"] == scan.digest() and live.provenance["samples"] == n
+    for m in ("quadrature", "paper"):
+        assert live.params(m) == offline.models[m].with_(source=live.name)
