@@ -17,13 +17,10 @@ import numpy as np
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 from positioner.datasets.segments import Segment, find_rig, segments
-from positioner.sensing.paper import PaperDecoder
+from positioner.sensing.decoder import DECODERS
 from positioner.sensing.params import DecoderParams
-from positioner.sensing.quadrature import QuadratureDecoder
 
 from .metrics import cyclic_error_rms
-
-DECODER_CLASSES = {"quadrature": QuadratureDecoder, "paper": PaperDecoder}
 
 
 @dataclass(frozen=True)
@@ -39,7 +36,7 @@ class DecodingError:
 def decode_samples(decoder: str, params: DecoderParams, hall_v: np.ndarray,
                    laser_m: np.ndarray, start: np.ndarray) -> np.ndarray:
     """(N, 6) poses: every sample through a fresh decoder started at ``start`` (homed)."""
-    dec = DECODER_CLASSES[decoder](params, start_pose=np.asarray(start, dtype=float))
+    dec = DECODERS[decoder](params, start_pose=np.asarray(start, dtype=float))
     out = np.empty((hall_v.shape[0], 6))
     for i in range(hall_v.shape[0]):
         out[i] = dec.decode(hall_v[i], laser_m[i]).pose

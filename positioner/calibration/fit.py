@@ -36,11 +36,11 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from positioner.sensing.common import wrap
-from positioner.sensing.lasers import LaserGeometry
-from positioner.sensing.paper import PaperDecoder, section_angles
+from positioner.sensing.common import Normaliser, wrap
+from positioner.sensing.decoder import PaperDecoder, QuadratureDecoder
+from positioner.sensing.paper import section_angles
 from positioner.sensing.params import DecoderParams, datasheet
-from positioner.sensing.quadrature import QuadratureDecoder, gauss_newton_many
+from positioner.sensing.quadrature import gauss_newton_many
 from positioner.stage.field import harmonic_amplitudes, sensor_field_many
 from positioner.stage.params import PITCH_M, RigParams
 from positioner.stage.sensors import HALL_CHANNELS
@@ -271,11 +271,11 @@ class _RichModel:
         return np.nan_to_num(r, nan=1e6).ravel(), poses
 
 
-def _vertical(scan: Scan, index: np.ndarray, psi: np.ndarray, laser_points: Any,
-              z0: float) -> np.ndarray:
-    geom = LaserGeometry(np.asarray(laser_points), z0)
-    return np.array([geom.decode(scan.laser_m[i].tolist(), float(p))
-                     for i, p in zip(index, psi)])
+def _vertical(scan: Scan, index: np.ndarray, psi: np.ndarray, params: DecoderParams
+              ) -> np.ndarray:
+    """(z, theta, phi) of the used samples from the lasers (the design's laser geometry)."""
+    norm = Normaliser(params)
+    return np.array([norm.vertical(scan.laser_m[i], float(p)) for i, p in zip(index, psi)])
 
 
 def _track(scan: Scan, index: np.ndarray, params: DecoderParams) -> np.ndarray:
@@ -315,7 +315,7 @@ def fit_rich(scan: Scan, design: RigParams, ellipses: list[Ellipse],
     if progress:
         progress("tracking the scan on the ellipses' parameters")
     poses = _track(scan, index, start_params)
-    vertical = _vertical(scan, index, poses[:, 2], base.laser_points_m, base.z0_m)
+    vertical = _vertical(scan, index, poses[:, 2], base)
     free0 = np.concatenate([gains0, offsets * 1e3, heights0 * 1e3, np.zeros(6)])
     model = _RichModel(scan, index, design, poses, vertical)
     res = None
@@ -421,11 +421,11 @@ def fit_paper(scan: Scan, rich: RichFit, rich_params: DecoderParams) -> PaperFit
     params = p.with_(omega=_tuple(omega), offset_v=_tuple(offsets))
     dec = PaperDecoder(params, start_pose=scan.start)
     prim, other, sect, axis_of = [], [], [], []
-    ones, zeros = (1.0,) * 8, (0.0,) * 8
+    ones, zeros = np.ones(8), np.zeros(8)
     (ax_, ay_), _, _ = rich.points_m
     for i in range(rich.index.size):
         zthph = (float(z[i]), float(th[i]), float(ph[i]))
-        n, _ = dec.norm.normalise_f(v[i].tolist(), zthph, float(psi[i]))
+        n, _ = dec.norm.normalise(v[i], zthph, float(psi[i]))
         _, _, pairs = dec.pair_inputs(n, float(psi[i]))
         c, s = math.cos(psi[i]), math.sin(psi[i])
         refs = (g * (x[i] + c * ax_ - s * ay_ - ox), g * (y[i] + s * ax_ + c * ay_ - oy))

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from positioner.sensing.common import Normaliser
-from positioner.sensing.quadrature import QuadratureDecoder
+from positioner.sensing.decoder import QuadratureDecoder
 from positioner.stage.field import sensor_field_many
 from positioner.stage.sensors import HALL_CHANNELS
 
@@ -89,13 +89,16 @@ def residual_png(scan: Scan, record: CalibrationRecord, path: Path,
     for i in range(n):  # every sample: the decoder tracks from the homed start
         pose = dec.decode(scan.hall_v[i], scan.laser_m[i]).pose
         if i in keep:
-            zthph = norm.vertical_f(scan.laser_m[i].tolist(), float(pose[5]))
-            gaps.append(norm.normalise_f(scan.hall_v[i].tolist(), zthph, float(pose[5]))[1])
+            zthph = norm.vertical(scan.laser_m[i], float(pose[5]))
+            gaps.append(norm.normalise(scan.hall_v[i], zthph, float(pose[5]))[1])
             poses.append((pose[0], pose[1], pose[5]))
             idx.append(i)
     xyp, g = np.array(poses), np.array(gaps)
-    rel, _ = sensor_field_many(xyp, g, dec.points, dec.rotations, dec.ratios, dec.orders,
-                               p.gamma1, *p.field_origin_m)
+    orders = np.array([1.0, *p.harmonics])
+    rel, _ = sensor_field_many(xyp, g, np.ascontiguousarray(p.sensor_points_m, dtype=float),
+                               np.asarray(p.sensor_rotation_rad, dtype=float),
+                               np.array([1.0, *p.harmonic_ratio]), orders, p.gamma1,
+                               *p.field_origin_m)
     amp = np.exp(-p.gamma1 * (np.repeat(g, 2, axis=1) - p.gap_ref_m)) / np.asarray(p.omega)
     resid = scan.hall_v[idx] - np.asarray(p.offset_v) - amp * rel
     fig, axes = plt.subplots(3, 2, figsize=(11, 9), sharey=True)

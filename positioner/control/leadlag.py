@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from positioner.stage.params import PSI_GAIN_N_PER_RAD, PSI_LEVER_M
 
@@ -45,66 +46,61 @@ PSI = LeadLagDesign(PSI_GAIN_N_PER_RAD * PSI_LEVER_M, 0.9673, 0.3433, 0.9901,
 PAPER_DESIGNS: tuple[LeadLagDesign, ...] = (XY, XY, Z, THETA, PHI, PSI)  # x y z theta phi psi
 
 
-class ControllerBank:
-    """Six lead-lag loops stepped together (x, y, z, theta, phi, psi order).
+def bank_coefficients(designs: tuple[LeadLagDesign, ...]) -> np.ndarray:
+    """(6, 4): gain, lead zero, lead pole, lag zero per axis."""
+    return np.array([(d.gain, d.lead_zero, d.lead_pole, d.lag_zero) for d in designs],
+                    dtype=float)
 
-    The state is kept in plain floats and ``step_f`` works on lists: on six values numpy's
-    per-call overhead costs more than the arithmetic, and this runs every sample. ``step``
-    is the same computation for callers that hold arrays."""
+
+@njit(cache=True, error_model="numpy")
+def bank_step(coef: np.ndarray, state: np.ndarray, error: np.ndarray, saturated: np.ndarray,
+              out: np.ndarray) -> None:
+    """One sample of the six loops: error (6) -> out (6). ``state`` (18): the previous error,
+    lead-section output and controller output of each axis. ``saturated`` (6, 0/1) marks
+    axes whose actuators clipped the previous output; their integrator holds where the new
+    output would grow the saturated output further (sign(u_k - u_k-1) == sign(u_k-1), numpy's
+    sign: NaN matches nothing)."""
+    n = coef.shape[0]
+    for i in range(n):
+        k, a, b, c = coef[i, 0], coef[i, 1], coef[i, 2], coef[i, 3]
+        e1, l1, u1 = state[i], state[n + i], state[2 * n + i]
+        lead = k * (error[i] - a * e1) + b * l1  # l_k = K (e_k - a e_k-1) + b l_k-1
+        u = u1 + lead - c * l1  # u_k = u_k-1 + l_k - c l_k-1
+        if saturated[i] != 0.0 and _sign(u - u1) == _sign(u1):
+            u = u1
+        state[i], state[n + i], state[2 * n + i] = error[i], lead, u
+        out[i] = u
+
+
+@njit(cache=True, error_model="numpy")
+def _sign(v: float) -> float:
+    """numpy.sign of a float: -1, 0 or 1, NaN for NaN."""
+    if math.isnan(v):
+        return math.nan
+    return float((v > 0.0) - (v < 0.0))
+
+
+class ControllerBank:
+    """Six lead-lag loops stepped together (x, y, z, theta, phi, psi order), for callers that
+    hold arrays; the controller steps the same ``bank_step`` in its compiled loop."""
 
     def __init__(self, designs: tuple[LeadLagDesign, ...] = PAPER_DESIGNS) -> None:
-        self.k = np.array([d.gain for d in designs])
-        self.a = np.array([d.lead_zero for d in designs])
-        self.b = np.array([d.lead_pole for d in designs])
-        self.c = np.array([d.lag_zero for d in designs])
-        self._coef = tuple((float(d.gain), float(d.lead_zero), float(d.lead_pole),
-                            float(d.lag_zero)) for d in designs)
-        self.reset()
+        self.coef = bank_coefficients(designs)
+        self.state = np.zeros(3 * len(designs))
 
     def reset(self) -> None:
-        n = len(self._coef)
-        self._e1 = [0.0] * n  # previous error
-        self._lead1 = [0.0] * n  # previous lead-section output
-        self._out1 = [0.0] * n  # previous controller output
-
-    # the state as arrays (copies), for inspection
-    @property
-    def e1(self) -> np.ndarray:
-        return np.array(self._e1)
-
-    @property
-    def lead1(self) -> np.ndarray:
-        return np.array(self._lead1)
+        self.state[:] = 0.0
 
     @property
     def out1(self) -> np.ndarray:
-        return np.array(self._out1)
+        """The previous controller outputs (a copy)."""
+        n = self.coef.shape[0]
+        return self.state[2 * n:3 * n].copy()
 
     def step(self, error: np.ndarray, saturated: np.ndarray | None = None) -> np.ndarray:
-        """One sample: error (6,) -> output (6,). ``saturated`` marks axes whose actuators
-        clipped the previous output in the direction of the new output; their integrator
-        holds."""
-        sat = None if saturated is None else np.asarray(saturated, dtype=bool).tolist()
-        return np.array(self.step_f(np.asarray(error, dtype=float).tolist(), sat))
-
-    def step_f(self, error: list[float], saturated: list[bool] | None = None) -> list[float]:
-        """``step`` on a list of floats (and of bools); returns a new list of floats."""
-        # lead: l_k = K (e_k - a e_k-1) + b l_k-1; PI: u_k = u_k-1 + l_k - c l_k-1
-        lead = [k * (e - a * e1) + b * l1 for (k, a, b, _), e, e1, l1
-                in zip(self._coef, error, self._e1, self._lead1)]
-        out = [u1 + ln - c * l1 for (_, _, _, c), u1, ln, l1
-               in zip(self._coef, self._out1, lead, self._lead1)]
-        if saturated is not None and any(saturated):
-            # hold where the new output would grow the saturated output further
-            # (sign(u_k - u_k-1) == sign(u_k-1), numpy's sign: NaN matches nothing)
-            out = [u1 if s and _sign(u - u1) == _sign(u1) else u
-                   for s, u, u1 in zip(saturated, out, self._out1)]
-        self._e1 = list(error)
-        self._lead1 = lead
-        self._out1 = out
-        return list(out)
-
-
-def _sign(v: float) -> float:
-    """numpy.sign of a float: -1, 0 or 1, NaN for NaN."""
-    return math.nan if math.isnan(v) else float((v > 0.0) - (v < 0.0))
+        """One sample: error (6,) -> output (6,); ``saturated`` marks clipped axes."""
+        n = self.coef.shape[0]
+        sat = np.zeros(n) if saturated is None else np.asarray(saturated, dtype=float)
+        out = np.empty(n)
+        bank_step(self.coef, self.state, np.asarray(error, dtype=float), sat, out)
+        return out

@@ -9,6 +9,10 @@ walk (air-bearing and cable forces, model error)::
 Because the filter predicts with the force actually commanded, its estimate responds to the
 command exactly as the plant does and the measurement noise enters only through the filter:
 the step response of the loop is the paper's while the noise fed back is smaller.
+
+The filter's matrices are set up here (the plant's ZOH is ``stage.dynamics.zoh``, the gain
+from the discrete Riccati equation); ``observer_update`` and ``observer_predict`` run it, in
+the controller's compiled loop.
 """
 
 from __future__ import annotations
@@ -16,7 +20,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_are
+from numba import njit
+from scipy.linalg import solve_discrete_are
+
+from positioner.stage.dynamics import zoh
+
+AXES = (0, 1, 5)  # x, y, psi; z, theta, phi come from the lasers, which need no filter
+# per axis, the terms: A (3x3, row by row), g0 (3), g1 (3), the gain K (3)
+TERMS = 18
+# per axis, the state: [q, v, w], the previous command, primed (0/1)
+STATE = 5
 
 
 @dataclass(frozen=True)
@@ -25,108 +38,104 @@ class ObserverTuning:
     force_walk: float  # rms change of the unknown force per sample (N or N m)
 
 
-def _ct(inertia: float, damping: float, t: float) -> tuple[np.ndarray, np.ndarray]:
-    a = np.array([[0.0, 1.0, 0.0], [0.0, -damping / inertia, 1.0 / inertia], [0.0, 0.0, 0.0]])
-    e = expm(a * t)
-    return e[:2, :2], e[:2, 2]
+def _phi_gam(inertia: float, damping: float, t: float) -> tuple[np.ndarray, np.ndarray]:
+    p00, p01, p10, p11, g0, g1 = zoh(inertia, 0.0, damping, t)
+    return np.array([[p00, p01], [p10, p11]]), np.array([g0, g1])
+
+
+def axis_terms(inertia: float, damping: float, period: float, delay: float,
+               tuning: ObserverTuning) -> np.ndarray:
+    """One axis's filter: (TERMS,) = A, g0, g1, K."""
+    phi, gam_t = _phi_gam(inertia, damping, period)
+    phi_b, gam_b = _phi_gam(inertia, damping, period - delay)
+    _, gam_d = _phi_gam(inertia, damping, delay)
+    a = np.zeros((3, 3))
+    a[:2, :2] = phi
+    a[:2, 2] = gam_t
+    a[2, 2] = 1.0
+    g0 = np.array([*gam_b, 0.0])
+    g1 = np.array([*(phi_b @ gam_d), 0.0])
+    c = np.array([[1.0, 0.0, 0.0]])
+    q = np.diag([0.0, 0.0, tuning.force_walk ** 2])
+    r = np.array([[tuning.meas_sigma ** 2]])
+    p = solve_discrete_are(a.T, c.T, q, r)
+    gain = (p @ c.T / (c @ p @ c.T + r)).ravel()  # current-estimator (a posteriori)
+    return np.concatenate([a.ravel(), g0, g1, gain])
+
+
+def planar_terms(inertias: tuple[float, float, float], dampings: tuple[float, float, float],
+                 period: float, delay: float,
+                 tunings: tuple[ObserverTuning, ObserverTuning, ObserverTuning]) -> np.ndarray:
+    """(3, TERMS): the x, y and psi filters."""
+    return np.array([axis_terms(m, c, period, delay, t)
+                     for m, c, t in zip(inertias, dampings, tunings)])
+
+
+@njit(cache=True, error_model="numpy")
+def axis_update(terms: np.ndarray, state: np.ndarray, y: float) -> float:
+    """Correct one axis with this sample's measurement; returns the filtered position."""
+    if state[4] == 0.0:  # not primed: start at the measurement, at rest
+        state[0], state[1], state[2], state[3], state[4] = y, 0.0, 0.0, 0.0, 1.0
+    r = y - state[0]
+    state[0] += terms[15] * r
+    state[1] += terms[16] * r
+    state[2] += terms[17] * r
+    return state[0]
+
+
+@njit(cache=True, error_model="numpy")
+def axis_predict(terms: np.ndarray, state: np.ndarray, u: float) -> None:
+    """Propagate one axis to the next sample with the force commanded from this one:
+    x = A x + g0 u + g1 u_k-1."""
+    q, v, w, u1 = state[0], state[1], state[2], state[3]
+    state[0] = terms[0] * q + terms[1] * v + terms[2] * w + terms[9] * u + terms[12] * u1
+    state[1] = terms[3] * q + terms[4] * v + terms[5] * w + terms[10] * u + terms[13] * u1
+    state[2] = terms[6] * q + terms[7] * v + terms[8] * w + terms[11] * u + terms[14] * u1
+    state[3] = u
+
+
+@njit(cache=True, error_model="numpy")
+def observer_update(terms: np.ndarray, state: np.ndarray, pose: np.ndarray,
+                    out: np.ndarray) -> None:
+    """The estimate (6) from a decoded pose: x, y, psi filtered, z, theta, phi as decoded."""
+    out[:] = pose
+    for k in range(3):
+        out[AXES[k]] = axis_update(terms[k], state[k], pose[AXES[k]])
+
+
+@njit(cache=True, error_model="numpy")
+def observer_predict(terms: np.ndarray, state: np.ndarray, wrench: np.ndarray) -> None:
+    for k in range(3):
+        axis_predict(terms[k], state[k], wrench[AXES[k]])
 
 
 class AxisObserver:
+    """One axis's filter, for callers that hold arrays (the controller runs all three in its
+    compiled loop)."""
+
     def __init__(self, inertia: float, damping: float, period: float, delay: float,
                  tuning: ObserverTuning) -> None:
-        phi, gam_t = _ct(inertia, damping, period)
-        phi_b, gam_b = _ct(inertia, damping, period - delay)
-        _, gam_d = _ct(inertia, damping, delay)
-        self.A = np.zeros((3, 3))
-        self.A[:2, :2] = phi
-        self.A[:2, 2] = gam_t
-        self.A[2, 2] = 1.0
-        self.g0 = np.array([*gam_b, 0.0])
-        self.g1 = np.array([*(phi_b @ gam_d), 0.0])
-        c = np.array([[1.0, 0.0, 0.0]])
-        q = np.diag([0.0, 0.0, tuning.force_walk ** 2])
-        r = np.array([[tuning.meas_sigma ** 2]])
-        p = solve_discrete_are(self.A.T, c.T, q, r)
-        self.gain = (p @ c.T / (c @ p @ c.T + r)).ravel()  # current-estimator (a posteriori)
-        # the same matrices as plain floats for the per-sample update and prediction
-        self._a = tuple(tuple(row) for row in self.A.tolist())
-        self._g0 = tuple(self.g0.tolist())
-        self._g1 = tuple(self.g1.tolist())
-        self._k = tuple(self.gain.tolist())
-        self._x = (0.0, 0.0, 0.0)  # [q, v, w]
-        self.u1 = 0.0
-        self.primed = False
+        self.terms = axis_terms(inertia, damping, period, delay, tuning)
+        self.state = np.zeros(STATE)
+
+    @property
+    def A(self) -> np.ndarray:  # noqa: N802 - the matrix's name
+        return self.terms[0:9].reshape(3, 3).copy()
+
+    @property
+    def gain(self) -> np.ndarray:
+        return self.terms[15:18].copy()
 
     @property
     def x(self) -> np.ndarray:
         """The state [q, v, w] (a copy)."""
-        return np.array(self._x)
-
-    @x.setter
-    def x(self, value: np.ndarray) -> None:
-        q, v, w = (float(e) for e in value)
-        self._x = (q, v, w)
+        return self.state[0:3].copy()
 
     def reset(self, q: float) -> None:
-        self._x = (float(q), 0.0, 0.0)
-        self.u1 = 0.0
-        self.primed = True
+        self.state[:] = (float(q), 0.0, 0.0, 0.0, 1.0)
 
     def update(self, y: float) -> float:
-        """Correct with the measurement of this sample; returns the filtered position."""
-        if not self.primed:
-            self.reset(y)
-        q, v, w = self._x
-        k0, k1, k2 = self._k
-        r = float(y) - q
-        q = q + k0 * r
-        self._x = (q, v + k1 * r, w + k2 * r)
-        return q
+        return float(axis_update(self.terms, self.state, float(y)))
 
     def predict(self, u: float) -> None:
-        """Propagate to the next sample with the force commanded from this sample:
-        x = A x + g0 u + g1 u_k-1, written out on floats (3x3: numpy costs more than the
-        arithmetic). numpy's matrix product may fuse multiply-adds, so this can differ from
-        ``A @ x`` in the last bit."""
-        q, v, w = self._x
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._a
-        (b0, b1, b2), (c0, c1, c2), u1 = self._g0, self._g1, self.u1
-        self._x = (a00 * q + a01 * v + a02 * w + b0 * u + c0 * u1,
-                   a10 * q + a11 * v + a12 * w + b1 * u + c1 * u1,
-                   a20 * q + a21 * v + a22 * w + b2 * u + c2 * u1)
-        self.u1 = u
-
-
-class PlanarObserver:
-    """x, y and psi observers; z, theta, phi come from the lasers, which need no filter."""
-
-    AXES = (0, 1, 5)
-
-    def __init__(self, inertias: tuple[float, float, float],
-                 dampings: tuple[float, float, float], period: float, delay: float,
-                 tunings: tuple[ObserverTuning, ObserverTuning, ObserverTuning]) -> None:
-        self.axes = [AxisObserver(m, c, period, delay, t)
-                     for m, c, t in zip(inertias, dampings, tunings)]
-
-    def reset(self, pose: np.ndarray) -> None:
-        for ax, obs in zip(self.AXES, self.axes):
-            obs.reset(float(pose[ax]))
-
-    def update(self, pose: np.ndarray) -> np.ndarray:
-        return np.array(self.update_f(np.asarray(pose, dtype=float).tolist()))
-
-    def update_f(self, pose: list[float]) -> list[float]:
-        """``update`` on a list of six floats; returns a new list."""
-        ox, oy, opsi = self.axes
-        x, y, z, theta, phi, psi = pose
-        return [ox.update(x), oy.update(y), z, theta, phi, opsi.update(psi)]
-
-    def predict(self, wrench: np.ndarray) -> None:
-        self.predict_f([float(u) for u in wrench[:6]])
-
-    def predict_f(self, wrench: list[float]) -> None:
-        """``predict`` with the wrench as a list of six floats."""
-        ox, oy, opsi = self.axes
-        ox.predict(wrench[0])
-        oy.predict(wrench[1])
-        opsi.predict(wrench[5])
+        axis_predict(self.terms, self.state, float(u))

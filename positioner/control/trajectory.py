@@ -3,7 +3,8 @@
 Every profile is a piecewise constant-acceleration curve: a sorted list of segment starts
 (the first at -inf) with the position, velocity and acceleration at each start. Profiles on
 one axis add up; a :class:`Trajectory` merges all of them into one table of segments over the
-union of break points, so evaluating it is a bisect plus one quadratic per axis.
+union of break points, so evaluating it (``reference``, compiled) is a binary search plus one
+quadratic per axis.
 
 The shapes follow the experiments of Section V of Yu & Kim (2010): steps (Fig. 4), staircases
 (Fig. 5, "resolution better than 10 um"), constant-velocity scans at 8 mm/s (Fig. 6(b)) and a
@@ -12,13 +13,13 @@ trapezoidal velocity profile reaching 0.3 m/s at 3.6 m/s^2 (Fig. 7).
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numba import njit
 
 from positioner.stage.limits import AXES
 
@@ -238,6 +239,26 @@ class Trapezoid(_SegmentsMixin):
         return Segments.build(rows, before=0.0)
 
 
+@njit(cache=True, error_model="numpy")
+def reference(t: float, knots: np.ndarray, table: np.ndarray, pos: np.ndarray,
+              vel: np.ndarray, acc: np.ndarray) -> None:
+    """A trajectory's (pos, vel, acc) at time t: the segment that holds t (right-continuous
+    at each start), then one quadratic per axis; before the first change, at rest."""
+    k = np.searchsorted(knots, t, side="right") - 1
+    if k <= 0:
+        pos[:] = table[0, 0:6]
+        vel[:] = 0.0
+        acc[:] = 0.0
+        return
+    tau = t - knots[k]
+    h = 0.5 * tau * tau
+    for i in range(6):
+        p, v, a = table[k, i], table[k, 6 + i], table[k, 12 + i]
+        pos[i] = p + v * tau + h * a
+        vel[i] = v + a * tau
+        acc[i] = a
+
+
 @dataclass(frozen=True)
 class Extrema:
     """Per-axis bounds of a trajectory over a time window (arrays of 6, SI)."""
@@ -252,8 +273,7 @@ class Trajectory:
     """Six-axis reference: ``start`` pose (6, SI; order x, y, z, theta, phi, psi) plus the
     sum of each axis's profiles."""
 
-    __slots__ = ("start", "profiles", "end_time", "_knots", "_knot_list", "_p", "_v", "_a",
-                 "_rows")
+    __slots__ = ("start", "profiles", "end_time", "_knots", "_p", "_v", "_a", "table")
 
     def __init__(self, start: np.ndarray, profiles: Mapping[str, Sequence[Profile]]) -> None:
         self.start = np.asarray(start, dtype=float).reshape(6).copy()
@@ -279,11 +299,15 @@ class Trajectory:
                 v[:, i] += vi
                 a[:, i] += ai
         v[0], a[0] = 0.0, 0.0
-        self._knots, self._knot_list = knots, knots.tolist()
+        self._knots = knots
         self._p, self._v, self._a = p, v, a
-        # per segment: (p, v, a) of each axis as floats, and the accelerations, for ``at_f``
-        self._rows = [(tuple(zip(pk, vk, ak)), tuple(ak))
-                      for pk, vk, ak in zip(p.tolist(), v.tolist(), a.tolist())]
+        # per segment, [p 6, v 6, a 6]: what the compiled ``reference`` evaluates
+        self.table = np.ascontiguousarray(np.hstack([p, v, a]))
+
+    @property
+    def knots(self) -> np.ndarray:
+        """Segment starts (the first is -inf)."""
+        return self._knots
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pos, vel, acc), each of shape ``(N, 6)`` for ``N`` times ``t``."""
@@ -294,25 +318,10 @@ class Trajectory:
         return self._p[k] + v * tau + 0.5 * a * tau * tau, v + a * tau, a
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(pos[6], vel[6], acc[6]) at one time; the fast path for a 1 kHz loop."""
-        k = bisect.bisect_right(self._knot_list, t) - 1
-        if k <= 0:
-            return self._p[0].copy(), np.zeros(6), np.zeros(6)
-        tau = t - self._knot_list[k]
-        v, a = self._v[k], self._a[k]
-        return self._p[k] + v * tau + (0.5 * tau * tau) * a, v + a * tau, a.copy()
-
-    def at_f(self, t: float) -> tuple[list[float], list[float], list[float]]:
-        """``at`` on plain floats: (pos, vel, acc) as new lists of six floats. The 1 kHz loop
-        calls this: on six values numpy costs more than the arithmetic."""
-        k = bisect.bisect_right(self._knot_list, t) - 1
-        if k <= 0:
-            return [p for p, _, _ in self._rows[0][0]], [0.0] * 6, [0.0] * 6
-        tau = t - self._knot_list[k]
-        h = 0.5 * tau * tau
-        axes, acc = self._rows[k]
-        return ([p + v * tau + h * a for p, v, a in axes], [v + a * tau for _, v, a in axes],
-                list(acc))
+        """(pos[6], vel[6], acc[6]) at one time (``reference``)."""
+        p, v, a = np.empty(6), np.empty(6), np.empty(6)
+        reference(float(t), self._knots, self.table, p, v, a)
+        return p, v, a
 
     def extrema(self, t_end: float, t_start: float = 0.0) -> Extrema:
         """Exact bounds of position, |velocity| and |acceleration| over [t_start, t_end].

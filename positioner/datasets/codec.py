@@ -164,6 +164,21 @@ class Codec:
                           f"({', '.join(names)}); doubles fields as lists of floats.")
         return values
 
+    def template(self) -> np.ndarray:
+        """One message's bytes with every value zero (the tag and length bytes in place)."""
+        return np.frombuffer(self.pack(*[[0.0] * s.field.count if s.field.kind == "doubles"
+                                         else 0 for s in self._slots]), dtype=np.uint8)
+
+    def pack_rows(self, columns: dict[str, np.ndarray]) -> np.ndarray:
+        """Many messages at once: {field: (N,) or (N, count) values} -> (N, size) uint8 rows,
+        the bytes ``pack`` gives message by message (one numpy pass)."""
+        n = len(next(iter(columns.values())))
+        rows = np.tile(self.template(), (n, 1))
+        view = rows.reshape(-1).view(self.dtype)
+        for name in self._names:
+            view[name] = columns[name]
+        return rows
+
     # -- decoding ----------------------------------------------------------------------------
     def decode(self, data: bytes) -> dict[str, Any]:
         """One payload -> {field: value}; doubles fields as lists of floats."""

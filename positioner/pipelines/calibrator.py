@@ -46,6 +46,7 @@ class CalibratorLogic:
         self.out, self.records_dir, self.progress = out, records_dir, progress
         self._payloads: dict[str, deque[bytes] | list[bytes]] = {
             "hall": deque(maxlen=PRE_SCAN), "laser": deque(maxlen=PRE_SCAN)}
+        self._columns_in: dict[str, list[dict[str, np.ndarray]]] = {"hall": [], "laser": []}
         self._scan: dict[str, Any] | None = None  # the running scan's start detail
         self._ended: tuple[int, dict[str, Any], float] | None = None  # end stamp, detail, when
         self.fitted: list[tuple[CalibrationRecord, Path | None]] = []
@@ -64,6 +65,12 @@ class CalibratorLogic:
         else:
             return []
         return self.tick() if self._ended is not None else []
+
+    def add_columns(self, hall: dict[str, np.ndarray], laser: dict[str, np.ndarray]) -> None:
+        """A running scan's samples in bulk, as the columns a recording's reader gives (the
+        in-process runner hands them over as it records them)."""
+        self._columns_in["hall"].append(hall)
+        self._columns_in["laser"].append(laser)
 
     def _on_event(self, payload: bytes) -> Out:
         try:
@@ -97,11 +104,14 @@ class CalibratorLogic:
         self._ended, self._scan = None, None
         for k in self._payloads:
             self._payloads[k] = deque(maxlen=PRE_SCAN)
+            self._columns_in[k] = []
         return self._fit(cols, t0, t1, detail)
 
     def _columns(self, kind: str) -> dict[str, np.ndarray]:
+        """The kept samples of one channel: payloads decoded, and columns handed over."""
         c = codec("HallSample" if kind == "hall" else "LaserSample")
-        return c.decode_many(list(self._payloads[kind]))
+        parts = [c.decode_many(list(self._payloads[kind])), *self._columns_in[kind]]
+        return {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
 
     def _fit(self, cols: dict[str, dict[str, np.ndarray]], t0: int, t1: int,
              detail: dict[str, Any]) -> Out:

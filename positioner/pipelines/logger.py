@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from positioner.datasets import channels as ch
 from positioner.datasets.mcap_io import RunWriter
 
@@ -54,6 +56,20 @@ class LoggerLogic:
         self.received += 1
         recv = time.time_ns() if recv_ns is None else recv_ns
         self.writer.write(cid, payload, self.epoch_ns + stamp, recv, seq)
+
+    def on_rows(self, key: str, rows: np.ndarray, stamps: np.ndarray, seqs: np.ndarray,
+                recv_ns: int | None = None) -> None:
+        """Many messages of one sample channel at once (the in-process runner's blocks)."""
+        entry = self._ids.get(key)
+        if entry is None:
+            channel = ch.channel_of(key)
+            if channel is None:
+                self.skipped += len(rows)
+                return
+            entry = self._ids[key] = (self.writer.channel(key, channel.message), False)
+        self.received += len(rows)
+        recv = time.time_ns() if recv_ns is None else recv_ns
+        self.writer.write_rows(entry[0], rows, self.epoch_ns + np.asarray(stamps), recv, seqs)
 
     def tick(self) -> None:
         self.writer.tick()

@@ -30,9 +30,7 @@ from positioner.control.controller import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import decode_json
 from positioner.datasets.segments import CALIBRATION_FIGURE
-from positioner.sensing.quadrature import warm_up as decoder_warm_up
 from positioner.stage.build import built_rig
-from positioner.stage.field import warm_up as field_warm_up
 from positioner.stage.params import NOMINAL
 
 from . import events
@@ -41,7 +39,7 @@ from .calibrator import CalibratorLogic
 from .control_node import ControllerLogic
 from .logger import LoggerLogic
 from .schedule import Schedule, is_scan, load_run
-from .source import SimSource, SourceConfig
+from .source import SimSource, SourceConfig, warm_source
 
 Out = list[tuple[ch.Channel, bytes]]
 MODES = ("lockstep", "realtime")
@@ -168,7 +166,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     stop = Stop()
     _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
     rig = built_rig(opt.stage_seed)  # the simulated rig as built: its truth stays in here
-    field_warm_up()  # the compiled field, loaded before sample 0 (not during it)
+    warm_source()  # the compiled stage, loaded before sample 0 (not during it)
     period = int(round(rig.sample_period_s * 1e9))
     schedule = Schedule(exps, period)
     src = SimSource(rig, SourceConfig(seed=opt.seed, truth=opt.truth,
@@ -478,7 +476,6 @@ class _ControllerWatch(threading.Thread):
 
 def _warm_up(rig: Any, calibration: Any, slot: Any, config: ControllerConfig) -> None:
     """Run a throwaway controller on a few simulated samples (first-call costs, caches)."""
-    decoder_warm_up()
     src = SimSource(rig, SourceConfig(seed=1), np.asarray(slot.experiment.start))
     logic = ControllerLogic.for_slot(rig, calibration, slot, config)
     for _ in range(20):

@@ -1,5 +1,5 @@
 """Runs: what to run (experiment or suite, seed, decoder), the run's metadata, and the
-in-process runner that drives the node logic over the in-memory bus in lockstep.
+in-process runner: the lockstep schedule in compiled blocks, recorded in bulk.
 
 A suite is one recording: its experiments run back to back on one sample clock, each
 between an ``experiment_start`` and an ``experiment_end`` event. Between two experiments the
@@ -12,7 +12,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import platform
+import queue
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,19 +25,29 @@ import numpy as np
 
 from positioner import __version__
 from positioner.calibration.record import CalibrationRecord, datasheet_record
-from positioner.control.controller import ControllerConfig
+from positioner.control.controller import (
+    COMMAND,
+    HALTED,
+    O_CUR,
+    O_EST,
+    O_SET,
+    O_WRENCH,
+    ControllerConfig,
+    PositionController,
+)
 from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec
 from positioner.stage.build import built_rig
+from positioner.stage.limits import AXES
 from positioner.stage.params import NOMINAL, RigParams
 
 from . import events
-from .bus import MemoryBus, MemoryHub
 from .calibrator import CalibratorLogic
-from .control_node import ControllerLogic
+from .control_node import fault_event
 from .experiments import Experiment
 from .logger import LoggerLogic
-from .schedule import Schedule, load_run
-from .source import SimSource, SourceConfig
+from .schedule import Schedule, is_scan, load_run
+from .source import Block, SimSource, SourceConfig
 
 
 @dataclass(frozen=True)
@@ -96,12 +108,91 @@ def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
     }
 
 
+BLOCK_SAMPLES = 2000  # samples per compiled call of the in-process loop (2 s simulated)
+
+
+class _Recorder(threading.Thread):
+    """Encodes and writes the run's messages in the order they are handed over, in its own
+    thread, so a block is recorded while the compiled loop runs the next one."""
+
+    def __init__(self, logger: LoggerLogic, rig: str, truth: bool) -> None:
+        super().__init__(daemon=True, name="in-process-recorder")
+        self.logger, self.rig, self.truth = logger, rig, truth
+        self.queue: queue.Queue[Block | list[tuple[ch.Channel, bytes]] | None] = \
+            queue.Queue(maxsize=4)
+        self.error: BaseException | None = None
+        self.start()
+
+    def put(self, item: Block | list[tuple[ch.Channel, bytes]]) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put(item)
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.join()
+        if self.error is not None:
+            raise self.error
+
+    def run(self) -> None:
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # keep draining so the producer never blocks
+            try:
+                if isinstance(item, Block):
+                    self._block(item)
+                else:
+                    self._messages(item)
+                self.logger.tick()
+            except BaseException as e:  # noqa: BLE001 - handed to the producer
+                self.error = e
+
+    def _rows(self, c: ch.Channel, columns: dict[str, np.ndarray]) -> None:
+        rows = codec(c.message).pack_rows(columns)
+        self.logger.on_rows(ch.key(self.rig, c), rows, columns["stamp_ns"], columns["seq"])
+
+    def _messages(self, out: list[tuple[ch.Channel, bytes]]) -> None:
+        for c, payload in out:
+            self.logger.on_message(ch.key(self.rig, c), payload)
+
+    def _block(self, b: Block) -> None:
+        """A block's messages, encoded from its arrays (one numpy pass per channel)."""
+        self._rows(ch.HALL, {"stamp_ns": b.stamp, "seq": b.seq, "volts": b.hall})
+        self._rows(ch.LASER, {"stamp_ns": b.stamp, "seq": b.seq, "distances": b.laser})
+        if self.truth:
+            self._rows(ch.TRUTH, {"stamp_ns": b.stamp, "seq": b.seq, "twist": b.twist,
+                                  **{a: b.pose[:, i] for i, a in enumerate(AXES)}})
+        ok = b.status == COMMAND
+        if ok.any():
+            s, q, o = b.stamp[ok], b.seq[ok], b.ctl[ok]
+            self._rows(ch.CURRENTS, {"stamp_ns": s, "seq": q,
+                                     "currents": o[:, O_CUR:O_CUR + 9]})
+            self._rows(ch.ESTIMATE, {"stamp_ns": s, "seq": q,
+                                     **{a: o[:, O_EST + i] for i, a in enumerate(AXES)},
+                                     "section_x": o[:, 6], "section_y": o[:, 7],
+                                     "pitch_x": o[:, 8], "pitch_y": o[:, 9],
+                                     "residual": o[:, 10]})
+            self._rows(ch.SETPOINT, {"stamp_ns": s, "seq": q,
+                                     **{a: o[:, O_SET + i] for i, a in enumerate(AXES)}})
+            self._rows(ch.WRENCH, {"stamp_ns": s, "seq": q,
+                                   "values": o[:, O_WRENCH:O_WRENCH + 6]})
+        for i in np.flatnonzero(~ok & (b.status != HALTED)):  # the controller's faults
+            self._messages([(ch.EVENTS, fault_event(int(b.status[i]), int(b.stamp[i]),
+                                                    int(b.seq[i]), b.ctl[i, O_EST:O_EST + 6]))])
+        self._messages(b.out)
+
+
 def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                    calibration: CalibrationRecord | None = None,
                    record_out: Path | None = None, records_dir: Path | None = None,
                    progress: Callable[[float, float], None] | None = None,
                    status: Callable[[str], None] | None = None) -> RunResult:
-    """Source, controller, calibrator and logger logic over one in-memory bus, in lockstep.
+    """Source, controller, calibrator and logger in this process, in lockstep: each
+    experiment runs in blocks of samples through the compiled loop (``lockstep``) and is
+    written to the recording in bulk.
 
     The simulator runs the rig as built for ``spec.stage_seed``; the controller and the
     calibrator know only ``design`` and the calibration record (the datasheet record unless
@@ -112,76 +203,60 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
     start_ns = time.time_ns()
-    hub = MemoryHub()
     nodes = ["source", "controller", "calibrator", "logger"]
-    meta = run_metadata(spec, name, exps, record, nodes, start_ns)
-    logger = LoggerLogic(path, start_ns, meta)
-    log_bus, src_bus, ctl_bus, cal_bus = (MemoryBus(spec.rig, hub) for _ in range(4))
-    everything = log_bus.subscribe("**", capacity=1 << 16)
-    to_ctl = ctl_bus.subscribe("sensors/*")
-    to_src = src_bus.subscribe(ch.CURRENTS)
-    to_cal = cal_bus.subscribe("**", capacity=1 << 16)
+    logger = LoggerLogic(path, start_ns, run_metadata(spec, name, exps, record, nodes,
+                                                      start_ns))
+    log = _Recorder(logger, spec.rig, spec.truth)
     calibrator = CalibratorLogic(spec.rig, record, design, recording=str(path),
                                  stage_seed=spec.stage_seed, out=record_out,
                                  records_dir=records_dir, progress=status)
-    pubs: dict[str, Any] = {}
-
-    def put(bus: MemoryBus, out: list[tuple[ch.Channel, bytes]]) -> None:
-        for channel, payload in out:
-            key = (id(bus), channel.suffix)
-            p = pubs.get(key)  # type: ignore[call-overload]
-            if p is None:
-                p = pubs[key] = bus.publisher(channel)  # type: ignore[index]
-            p.put(payload)
-
-    def drain_logger() -> None:
-        for m in everything.drain():
-            logger.on_message(m.key, m.payload)
-
-    def drain_calibrator() -> None:
-        for m in to_cal.drain():
-            put(cal_bus, calibrator.on_message(m.key, m.payload))
-
+    events_key = ch.key(spec.rig, ch.EVENTS)
     schedule = Schedule(exps, int(round(design.sample_period_s * 1e9)))
     total = schedule.simulated_s
     wall0 = time.perf_counter()
     source = SimSource(built_rig(spec.stage_seed), SourceConfig(seed=spec.seed,
                                                                 truth=spec.truth),
                        np.asarray(exps[0].start))
-    put(cal_bus, [(ch.CALIBRATION, calibrator.record_payload())])
+    log.put([(ch.CALIBRATION, calibrator.record_payload())])
     config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
     try:
         for slot in schedule.slots:
-            put(src_bus, source.begin(slot))
+            begin = source.begin(slot)
+            log.put(begin)
+            scan = is_scan(slot.experiment)
+            if scan:
+                calibrator.on_message(events_key, begin[0][1])
             if calibrator.record is not record:  # a scan was fitted: decode with its record
                 record = calibrator.record
-                put(ctl_bus, [(ch.EVENTS, events.event(
+                log.put([(ch.EVENTS, events.event(
                     slot.t0_ns, "controller", events.CALIBRATION_LOADED,
                     {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))])
-            ctl = ControllerLogic.for_slot(design, record.params(spec.decoder), slot, config)
-            for k in range(slot.samples):
-                put(src_bus, source.sample())
-                for m in to_ctl.drain():
-                    put(ctl_bus, ctl.on_sensor(m.key, m.payload))
-                for m in to_src.drain():
-                    put(src_bus, source.command(m.payload))
-                put(src_bus, source.advance())
-                if k % 100 == 99:
-                    drain_logger()
-                    drain_calibrator()
-                    if progress is not None:
-                        progress(done + (k + 1) * 1e-3, total)
-            put(src_bus, source.end(slot))
-            drain_calibrator()  # fits a scan that just ended
-            drain_logger()
+            ctl = PositionController(design, record.params(spec.decoder),
+                                     slot.experiment.trajectory(), config,
+                                     np.asarray(slot.experiment.start), t0_s=slot.t0_ns * 1e-9)
+            for k0 in range(0, slot.samples, BLOCK_SAMPLES):
+                n = min(BLOCK_SAMPLES, slot.samples - k0)
+                block = source.run_block(ctl, n)
+                log.put(block)
+                if scan:
+                    calibrator.add_columns(
+                        {"stamp_ns": block.stamp, "seq": block.seq, "volts": block.hall},
+                        {"stamp_ns": block.stamp, "seq": block.seq,
+                         "distances": block.laser})
+                if progress is not None:
+                    progress(done + (k0 + n) * 1e-3, total)
+            end = source.end(slot)
+            log.put(end)
+            if scan:  # fits the scan that just ended
+                log.put(calibrator.on_message(events_key, end[0][1]))
             done += slot.experiment.duration_s
-        put(src_bus, source.finish())
+        log.put(source.finish())
     finally:
-        drain_logger()
-        stats = logger.close()
-        for b in (log_bus, src_bus, ctl_bus, cal_bus):
-            b.close()
+        try:
+            log.close()
+        finally:
+            stats = logger.close()
     wall = time.perf_counter() - wall0
     return RunResult(path, name, [e.name for e in exps], total, wall, stats,
                      fitted=[p for _, p in calibrator.fitted if p is not None])

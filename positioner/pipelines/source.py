@@ -16,12 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from positioner.control.controller import COMMAND, CONTROL_OUT, PositionController
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.stage.params import RigParams
-from positioner.stage.simulator import Sample, StageSimulator
+from positioner.stage.simulator import LAST_COMMAND, SAFE, Sample, StageSimulator, sim_advance
 
 from . import events
+from .lockstep import BAD_COMMAND, RESUMED, SAFE_ENTERED, closed_loop
 from .schedule import Slot
 
 Out = list[tuple[ch.Channel, bytes]]
@@ -42,7 +44,7 @@ class LoopTiming:
         self.samples = 0
         self.misses = 0
         self.window: list[int] = []
-        self.all: list[int] = []
+        self._all: list[np.ndarray] = []  # answered latencies, in blocks
 
     def record(self, latency_ns: int | None) -> None:
         self.samples += 1
@@ -50,12 +52,57 @@ class LoopTiming:
             self.misses += 1
         else:
             self.window.append(latency_ns)
-            self.all.append(latency_ns)
+            self._all.append(np.array([latency_ns], dtype=np.int64))
+
+    def record_block(self, latencies: np.ndarray, every: int) -> list[tuple[int, int, int, int,
+                                                                           int, int]]:
+        """``record`` of a block of samples at once (latency -1: a miss). Returns, for each
+        status window that closes in the block (every ``every`` samples since the start), its
+        index in the block, the samples and misses so far and its p50, p99 and max."""
+        out = []
+        lat = np.asarray(latencies, dtype=np.int64)
+        start = 0
+        while start < lat.size:
+            stop = min(lat.size, start + every - self.samples % every)
+            part = lat[start:stop]
+            got = part[part >= 0]
+            self.samples += part.size
+            self.misses += int(part.size - got.size)
+            self.window.extend(got.tolist())
+            self._all.append(got)
+            if self.samples % every == 0:
+                out.append((stop - 1, self.samples, self.misses, *self.take_window()))
+            start = stop
+        return out
+
+    @property
+    def all(self) -> np.ndarray:
+        return np.concatenate(self._all) if self._all else np.zeros(0, dtype=np.int64)
 
     def take_window(self) -> tuple[int, int, int]:
         w = np.array(self.window or [0], dtype=np.int64)
         self.window = []
+        if w.min() == w.max():  # lockstep: every latency the modelled delay
+            return int(w[0]), int(w[0]), int(w[0])
         return (int(np.percentile(w, 50)), int(np.percentile(w, 99)), int(w.max()))
+
+
+@dataclass
+class Block:
+    """A block of samples run in one compiled call (``SimSource.run_block``): per sample its
+    stamp, seq, readings, true pose and twist, the controller's output and status, the flags
+    of ``lockstep``; and the status and event payloads the source would have sent."""
+
+    stamp: np.ndarray
+    seq: np.ndarray
+    hall: np.ndarray
+    laser: np.ndarray
+    pose: np.ndarray
+    twist: np.ndarray
+    ctl: np.ndarray
+    status: np.ndarray
+    flags: np.ndarray
+    out: Out
 
 
 class SimSource:
@@ -74,8 +121,6 @@ class SimSource:
         self._late_applied = False
         self.late = 0  # realtime commands applied after their deadline
         self._latency: int | None = None
-        self.last_command_ns: int | None = None
-        self.safe = False
         self._hall = codec("HallSample").pack
         self._laser = codec("LaserSample").pack
         self._truth = codec("TruthPose").pack
@@ -94,7 +139,7 @@ class SimSource:
             sim.t_ns = slot.t0_ns
             sim.q = np.asarray(slot.experiment.start, dtype=float).copy()
             sim.dq = np.zeros(6)
-            self.last_command_ns = None
+            sim.si[LAST_COMMAND] = -1
             self._next = None
         return [(ch.EVENTS, events.event(slot.t0_ns, self.name, events.EXPERIMENT_START,
                                          experiment_detail(slot)))]
@@ -105,7 +150,8 @@ class SimSource:
 
     def finish(self) -> Out:
         """The last message of a run: loop timing over the whole run."""
-        lat = np.array(self.timing.all or [0], dtype=np.int64)
+        lat = self.timing.all
+        lat = lat if lat.size else np.zeros(1, dtype=np.int64)
         detail = {"samples": self.timing.samples, "misses": self.timing.misses,
                   "late_applied": self.late,
                   "latency_p50_ns": int(np.percentile(lat, 50)),
@@ -158,41 +204,37 @@ class SimSource:
                                              {"reason": "non-finite command", "seq": seq}))]
         cur = np.array(values, dtype=float)
         out: Out = []
-        if self.safe:
-            self.safe = False
+        if self.sim.si[SAFE]:
+            self.sim.si[SAFE] = 0
             out.append((ch.EVENTS, events.event(self.t_k, self.name, "resumed", {"seq": seq})))
         if late:
             assert latency_ns is not None
-            at = self.t_k + max(0, int(latency_ns) - self.period_ns)
             self._late_applied = True
             self.late += 1
-            self.last_command_ns = at
-            self.sim.command(cur, at)
+            self.sim.command(cur, self.t_k + max(0, int(latency_ns) - self.period_ns))
             return out
         lat = self.delay_ns if latency_ns is None else int(latency_ns)
         if lat >= self.period_ns:
             return out  # arrived after t_k+1: a miss (applied by the late path next sample)
         self._answered = True
         self._latency = lat
-        self.last_command_ns = self.t_k + lat
         self.sim.command(cur, self.t_k + lat)
         return out
 
     def advance(self) -> Out:
-        """Integrate to t_k+1; returns status and event payloads due at this sample."""
+        """Integrate to t_k+1 (``stage.simulator.advance``: the watchdog, the plant, the
+        airflow); returns status and event payloads due at this sample."""
         out: Out = []
         self.timing.record(self._latency if self._answered else None)
-        t_next = self.t_k + self.period_ns
-        last = self.last_command_ns if self.last_command_ns is not None else 0
-        if not self.safe and not self._answered and t_next - last >= self.config.watchdog_ns:
-            self.sim.safe_state()
-            self.safe = True
+        sim = self.sim
+        last = int(sim.si[LAST_COMMAND])
+        if sim_advance(sim.sf, sim.si, sim.tf, sim.ti, self.t_k, self.period_ns,
+                       self._answered, self.config.watchdog_ns, sim.noise.normal("airflow", 6)):
             out.append((ch.EVENTS, events.event(
-                t_next, self.name, events.SAFE_STATE,
-                {"reason": "no command", "last_command_ns": self.last_command_ns,
+                self.t_k + self.period_ns, self.name, events.SAFE_STATE,
+                {"reason": "no command", "last_command_ns": last if last >= 0 else None,
                  "timeout_ns": self.config.watchdog_ns, "seq": self.k})))
-        self.sim.step(t_next)
-        self._next = self.sim.sample()
+        self._next = sim.sample()
         if (self.k + 1) % self.config.status_every == 0:
             p50, p99, pmax = self.timing.take_window()
             out.append((ch.LOOP, self._loop(self.t_k, self._status_seq, self.timing.samples,
@@ -200,9 +242,69 @@ class SimSource:
             self._status_seq += 1
         return out
 
+    def run_block(self, ctl: PositionController, n: int) -> Block:
+        """``n`` samples of lockstep with the controller in the loop, in one compiled call
+        (``lockstep.closed_loop``): the same sample, command and advance as ``sample``,
+        ``command`` and ``advance`` with a controller that answers every sample at t_k + d."""
+        sim, noise = self.sim, self.sim.noise
+        first = self._next if self._next is not None else sim.sample()
+        hall, laser = first.hall_v.copy(), first.laser_m.copy()
+        noise_read = np.empty((n, 15))
+        noise_read[:, 0:6] = noise.normal("hall.field", 6 * n).reshape(n, 6)
+        noise_read[:, 6:12] = noise.normal("hall.electronics", 6 * n).reshape(n, 6)
+        noise_read[:, 12:15] = noise.normal("laser", 3 * n).reshape(n, 3)
+        noise_air = noise.normal("airflow", 6 * n).reshape(n, 6)
+        b = Block(np.empty(n, dtype=np.int64), np.arange(self.k + 1, self.k + 1 + n),
+                  np.empty((n, 6)), np.empty((n, 3)), np.empty((n, 6)), np.empty((n, 6)),
+                  np.empty((n, CONTROL_OUT)), np.empty(n, dtype=np.int64),
+                  np.empty(n, dtype=np.int64), [])
+        last = int(sim.si[LAST_COMMAND])  # the arrival of the last command applied
+        closed_loop(n, sim.sf, sim.si, sim.tf, sim.ti, ctl.buf, ctl.index, ctl.state,
+                    ctl.knots, ctl.table, ctl.t0_s, self.period_ns, self.delay_ns,
+                    self.config.watchdog_ns, hall, laser, noise_read, noise_air, b.stamp,
+                    b.hall, b.laser, b.pose, b.twist, b.ctl, b.status, b.flags)
+        # what sample, command and advance report along the way
+        answered = (b.status == COMMAND) & (b.flags & BAD_COMMAND == 0)
+        for i in np.flatnonzero(b.flags & (RESUMED | SAFE_ENTERED)):
+            k, t = int(b.seq[i]), int(b.stamp[i])
+            if b.flags[i] & RESUMED:
+                b.out.append((ch.EVENTS, events.event(t, self.name, "resumed", {"seq": k})))
+            if b.flags[i] & SAFE_ENTERED:
+                before = np.flatnonzero(answered[:i])
+                at = int(b.stamp[before[-1]]) + self.delay_ns if before.size else last
+                b.out.append((ch.EVENTS, events.event(
+                    t + self.period_ns, self.name, events.SAFE_STATE,
+                    {"reason": "no command", "last_command_ns": at if at >= 0 else None,
+                     "timeout_ns": self.config.watchdog_ns, "seq": k})))
+        for i, samples, misses, p50, p99, pmax in self.timing.record_block(
+                np.where(answered, self.delay_ns, -1), self.config.status_every):
+            b.out.append((ch.LOOP, self._loop(int(b.stamp[i]), self._status_seq, samples,
+                                              misses, p50, p99, pmax)))
+            self._status_seq += 1
+        self.k += n
+        self.t_k = int(b.stamp[-1])
+        self._next = Sample(sim.t, hall, laser, sim.q, sim.dq)
+        return b
+
+    @property
+    def safe(self) -> bool:
+        """Whether the stage is in its safe state (currents dropped by the watchdog)."""
+        return bool(self.sim.si[SAFE])
+
 
 def experiment_detail(slot: Slot) -> dict[str, object]:
     e = slot.experiment
     return {"name": e.name, "index": slot.index, "duration_s": e.duration_s,
             "figures": list(e.figures), "paper_ref": e.paper_ref, "description": e.description,
             "start": list(e.start), "t0_ns": slot.t0_ns, "samples": slot.samples}
+
+
+def warm_source() -> None:
+    """Load (or, after an install, compile) the simulator's kernels now: a throwaway stage
+    samples, takes a command and steps once."""
+    from positioner.stage.params import NOMINAL
+
+    sim = StageSimulator(NOMINAL, seed=0)
+    sim.sample()
+    sim.command(np.zeros(9), 200_000)
+    sim_advance(sim.sf, sim.si, sim.tf, sim.ti, 0, 1_000_000, True, 20_000_000, np.zeros(6))

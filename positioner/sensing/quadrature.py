@@ -10,7 +10,8 @@ Gauss-Newton solve from the last pose moved on by the last velocity (one step pe
 suffices, even at the 0.3 m/s of Section V); the harmonic terms remove the cyclic error, and
 using every channel averages the electronics noise of three sensors per axis.
 
-``gauss_newton`` is the solve itself; the calibration fits run it over whole recordings.
+``gauss_newton`` is the solve itself; the calibration fits run it over whole recordings
+(``gauss_newton_many``), ``decode_quadrature`` one sample of the decoder.
 """
 
 from __future__ import annotations
@@ -21,13 +22,27 @@ import numpy as np
 from numba import njit
 
 from positioner.stage.field import sensor_field
-from positioner.stage.field import warm_up as field_warm_up
 
-from .common import DecodedPose, Normaliser, readings
-from .params import DecoderParams
+from .common import (
+    OK,
+    S_GAPS,
+    S_JAC,
+    S_LAST,
+    S_N,
+    S_ONES,
+    S_POSE,
+    S_PRED,
+    S_VEL,
+    SINGULAR,
+    DecoderTerms,
+    normalise,
+    vertical,
+)
+
+TWO_PI = 2.0 * math.pi
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gauss_newton(n: np.ndarray, weights: np.ndarray, x: float, y: float, psi: float,
                  gaps: np.ndarray, points: np.ndarray, rotations: np.ndarray,
                  ratios: np.ndarray, orders: np.ndarray, gamma1: float, origin_x: float,
@@ -73,7 +88,7 @@ def gauss_newton(n: np.ndarray, weights: np.ndarray, x: float, y: float, psi: fl
     return x, y, psi, resid
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gauss_newton_many(n: np.ndarray, weights: np.ndarray, start: np.ndarray, gaps: np.ndarray,
                       points: np.ndarray, rotations: np.ndarray, ratios: np.ndarray,
                       orders: np.ndarray, gamma1: float, origin_x: float, origin_y: float,
@@ -91,70 +106,44 @@ def gauss_newton_many(n: np.ndarray, weights: np.ndarray, start: np.ndarray, gap
     return out
 
 
-class QuadratureDecoder:
-    name = "quadrature"
-
-    def __init__(self, params: DecoderParams, start_pose: np.ndarray | None = None,
-                 iterations: int = 1) -> None:
-        self.p = params
-        self.norm = Normaliser(params)
-        self.g = float(params.gamma1)
-        self.iterations = iterations
-        self.points = np.ascontiguousarray(params.sensor_points_m, dtype=float)
-        self.rotations = np.asarray(params.sensor_rotation_rad, dtype=float)
-        self.orders = np.array([1.0, *params.harmonics])
-        self.ratios = np.array([1.0, *params.harmonic_ratio])
-        self._ox, self._oy = (float(v) for v in params.field_origin_m)
-        self._weights = np.ones(6)
-        self._n = np.empty(6)
-        self._gaps = np.empty(3)
-        self._pred = np.empty(6)
-        self._jac = np.empty((6, 3))
-        self.reset(np.zeros(6) if start_pose is None else start_pose)
-
-    def reset(self, pose: np.ndarray) -> None:
-        self.pose = np.array(pose, dtype=float)
-        self._last = (float(self.pose[0]), float(self.pose[1]), float(self.pose[5]))
-        self._velocity = (0.0, 0.0, 0.0)  # per sample, for the next solve's starting point
-
-    def model(self, u: np.ndarray, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted normalised channels (6,) and their Jacobian (6, 3) w.r.t. (x, y, psi)."""
-        pred, jac = np.empty(6), np.empty((6, 3))
-        sensor_field(float(u[0]), float(u[1]), float(u[2]), np.asarray(gaps, dtype=float),
-                     self.points, self.rotations, self.ratios, self.orders, self.g, self._ox,
-                     self._oy, pred, jac)
-        return pred, jac
-
-    def decode(self, hall_v: np.ndarray, laser_m: np.ndarray) -> DecodedPose:
-        hall, laser = readings(hall_v, laser_m)
-        psi0 = float(self.pose[5])
-        zthph = self.norm.vertical_f(laser, psi0)
-        n, gaps = self.norm.normalise_f(hall, zthph, psi0)
-        self._n[:] = n
-        self._gaps[:] = gaps
-        # start from where the platen will be if it keeps its velocity: one Gauss-Newton step
-        # from there is as good as two from the last pose, even at 0.3 m/s
-        (lx, ly, lp), (vx, vy, vp) = self._last, self._velocity
-        x, y, psi, resid = gauss_newton(
-            self._n, self._weights, lx + vx, ly + vy, lp + vp, self._gaps, self.points,
-            self.rotations, self.ratios, self.orders, self.g, self._ox, self._oy,
-            self.iterations, self._pred, self._jac)
-        if not math.isfinite(x):
-            raise np.linalg.LinAlgError("quadrature decoder: singular normal equations")
-        self.pose = np.array([x, y, zthph[0], zthph[1], zthph[2], psi])
-        self._velocity = (x - lx, y - ly, psi - lp)
-        self._last = (x, y, psi)
-        ox, oy = self._ox, self._oy
-        two_pi = 2.0 * math.pi
-        ang_x, ang_y = self.g * (x - ox), self.g * (y - oy)
-        return DecodedPose(self.pose.copy(), int((ang_x % two_pi) // (math.pi / 4)),
-                           int((ang_y % two_pi) // (math.pi / 4)), int(ang_x // two_pi),
-                           int(ang_y // two_pi), resid)
+@njit(cache=True, error_model="numpy")
+def decode_quadrature(t: DecoderTerms, st: np.ndarray, hall: np.ndarray, laser: np.ndarray,
+                      out: np.ndarray) -> int:
+    """One sample: (z, theta, phi) from the lasers, the channels normalised, then the
+    Gauss-Newton solve from where the platen will be if it keeps its velocity (one step from
+    there is as good as two from the last pose, even at 0.3 m/s)."""
+    psi0 = st[S_POSE + 5]
+    z, th, ph, ok = vertical(t.laser_points, t.z0, laser, psi0)
+    if not ok:
+        return SINGULAR
+    n, gaps = st[S_N:S_N + 6], st[S_GAPS:S_GAPS + 3]
+    normalise(t, hall, z, th, ph, psi0, n, gaps)
+    lx, ly, lp = st[S_LAST], st[S_LAST + 1], st[S_LAST + 2]
+    vx, vy, vp = st[S_VEL], st[S_VEL + 1], st[S_VEL + 2]
+    weights = st[S_ONES:S_ONES + 6]
+    weights[:] = 1.0
+    x, y, psi, resid = gauss_newton(n, weights, lx + vx, ly + vy, lp + vp, gaps, t.points,
+                                    t.rotations, t.ratios, t.orders, t.gamma1, t.origin_x,
+                                    t.origin_y, t.iterations, st[S_PRED:S_PRED + 6],
+                                    st[S_JAC:S_JAC + 18].reshape((6, 3)))
+    if not math.isfinite(x):
+        return SINGULAR
+    st[S_POSE], st[S_POSE + 1], st[S_POSE + 2] = x, y, z
+    st[S_POSE + 3], st[S_POSE + 4], st[S_POSE + 5] = th, ph, psi
+    st[S_VEL], st[S_VEL + 1], st[S_VEL + 2] = x - lx, y - ly, psi - lp
+    st[S_LAST], st[S_LAST + 1], st[S_LAST + 2] = x, y, psi
+    ang_x, ang_y = t.gamma1 * (x - t.origin_x), t.gamma1 * (y - t.origin_y)
+    out[0:6] = st[S_POSE:S_POSE + 6]
+    out[6] = (ang_x % TWO_PI) // (math.pi / 4)
+    out[7] = (ang_y % TWO_PI) // (math.pi / 4)
+    out[8], out[9], out[10] = ang_x // TWO_PI, ang_y // TWO_PI, resid
+    return OK
 
 
-def warm_up() -> None:
-    """Load (or compile) the decoder's kernels now (see ``stage.field.warm_up``)."""
-    field_warm_up()
-    pts, rot, one = np.zeros((3, 2)), np.zeros(3), np.ones(1)
-    gauss_newton_many(np.zeros((1, 6)), np.ones((1, 6)), np.zeros((1, 3)), np.full((1, 3), 4e-3),
-                      pts, rot, one, one, 123.0, 0.0, 0.0, 1)
+@njit(cache=True, error_model="numpy")
+def reset_quadrature(st: np.ndarray, pose: np.ndarray) -> None:
+    """Start tracking from a known pose (homing): the pitch count is not observable."""
+    st[S_POSE:S_POSE + 6] = pose
+    st[S_LAST], st[S_LAST + 1], st[S_LAST + 2] = pose[0], pose[1], pose[5]
+    st[S_VEL:S_VEL + 3] = 0.0
+

@@ -14,10 +14,9 @@ the command arriving at t_k + d), not by stability.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import expm
+from numba import njit
 
 from .params import RigParams
 
@@ -38,59 +37,61 @@ def axis_coefficients(rig: RigParams) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return inertia, stiffness, damping
 
 
-@lru_cache(maxsize=64)
-def _discretise(inertia: tuple[float, ...], stiffness: tuple[float, ...],
-                damping: tuple[float, ...], dt_ns: int) -> tuple[np.ndarray, np.ndarray]:
-    dt = dt_ns * 1e-9
-    phi = np.empty((6, 2, 2))
-    gam = np.empty((6, 2))
-    for i, (m, k, c) in enumerate(zip(inertia, stiffness, damping)):
-        a = np.array([[0.0, 1.0, 0.0], [-k / m, -c / m, 1.0 / m], [0.0, 0.0, 0.0]])
-        e = expm(a * dt)
-        phi[i] = e[:2, :2]
-        gam[i] = e[:2, 2]
-    return phi, gam
+@njit(cache=True, error_model="numpy")
+def zoh(inertia: float, stiffness: float, damping: float, dt: float) -> tuple[
+        float, float, float, float, float, float]:
+    """The exact zero-order-hold step of one axis ``m q'' = u - k q - c q'`` over ``dt``:
+    (phi00, phi01, phi10, phi11, gam0, gam1) with [q, q']_next = Phi [q, q'] + Gam u.
+
+    It is e^(A dt) of A = [[0, 1, 0], [-k/m, -c/m, 1/m], [0, 0, 0]] (the input held over the
+    step), by its Taylor series after scaling to a norm below 1/2 and squaring back (20 terms:
+    exact to rounding). The one discretisation of eqs. 10-12: the simulator steps with it, the
+    observer and the loop analysis model the plant with it."""
+    a = np.zeros((3, 3))
+    a[0, 1] = dt
+    a[1, 0] = -stiffness / inertia * dt
+    a[1, 1] = -damping / inertia * dt
+    a[1, 2] = dt / inertia
+    norm = 0.0
+    for i in range(3):
+        row = 0.0
+        for j in range(3):
+            row += abs(a[i, j])
+        norm = max(norm, row)
+    squarings = 0
+    while norm > 0.5:
+        norm *= 0.5
+        squarings += 1
+    a *= 0.5 ** squarings
+    e = np.eye(3)
+    term = np.eye(3)
+    for n in range(1, 21):
+        term = term @ a / n
+        e += term
+    for _ in range(squarings):
+        e = e @ e
+    return e[0, 0], e[0, 1], e[1, 0], e[1, 1], e[0, 2], e[1, 2]
 
 
 class RigidBody:
-    """Exact ZOH stepping of the six decoupled axes. State: q (6) and dq (6)."""
+    """Exact ZOH stepping of the six decoupled axes, for callers that hold arrays (the
+    simulator steps its own state with the same ``zoh``)."""
 
     def __init__(self, rig: RigParams) -> None:
-        inertia, stiffness, damping = axis_coefficients(rig)
-        self._key = (tuple(inertia), tuple(stiffness), tuple(damping))
-        # per step length (ns), per axis: the ZOH coefficients (phi00, phi01, gam0, phi10,
-        # phi11, gam1) as floats, for step_values
-        self._lists: dict[int, list[tuple[float, ...]]] = {}
+        self.inertia, self.stiffness, self.damping = axis_coefficients(rig)
 
     def step(self, q: np.ndarray, dq: np.ndarray, wrench: np.ndarray, dt: float) -> tuple[
             np.ndarray, np.ndarray]:
         if dt <= 0.0:
             return q, dq
-        phi, gam = _discretise(*self._key, int(round(dt * 1e9)))  # cached per step length
-        q_new = phi[:, 0, 0] * q + phi[:, 0, 1] * dq + gam[:, 0] * wrench
-        dq_new = phi[:, 1, 0] * q + phi[:, 1, 1] * dq + gam[:, 1] * wrench
-        return q_new, dq_new
-
-    def step_values(self, q: list[float], dq: list[float], wrench: list[float],
-                    dt: float) -> tuple[list[float], list[float]]:
-        """``step`` on lists of six floats (the simulator's per-sample path): the same
-        arithmetic, term by term, without numpy calls on six-element arrays."""
-        if dt <= 0.0:
-            return q, dq
-        dt_ns = int(round(dt * 1e9))  # noqa: RUF046 (an int even for numpy scalars on numpy 1.x)
-        axes = self._lists.get(dt_ns)
-        if axes is None:
-            phi, gam = _discretise(*self._key, dt_ns)
-            axes = self._lists[dt_ns] = list(zip(
-                phi[:, 0, 0].tolist(), phi[:, 0, 1].tolist(), gam[:, 0].tolist(),
-                phi[:, 1, 0].tolist(), phi[:, 1, 1].tolist(), gam[:, 1].tolist()))
-        q_new, dq_new = [], []
-        for (p00, p01, g0, p10, p11, g1), x, v, f in zip(axes, q, dq, wrench):
-            q_new.append(p00 * x + p01 * v + g0 * f)
-            dq_new.append(p10 * x + p11 * v + g1 * f)
+        q_new, dq_new = np.empty(6), np.empty(6)
+        for i in range(6):
+            p00, p01, p10, p11, g0, g1 = zoh(self.inertia[i], self.stiffness[i],
+                                             self.damping[i], dt)
+            q_new[i] = p00 * q[i] + p01 * dq[i] + g0 * wrench[i]
+            dq_new[i] = p10 * q[i] + p11 * dq[i] + g1 * wrench[i]
         return q_new, dq_new
 
     def derivative(self, q: np.ndarray, dq: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         """Acceleration (the plant's right-hand side), for tests of the closed forms."""
-        (inertia, stiffness, damping) = (np.array(k) for k in self._key)
-        return (wrench - stiffness * q - damping * dq) / inertia
+        return (wrench - self.stiffness * q - self.damping * dq) / self.inertia

@@ -22,6 +22,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .geometry import lever
+
 
 def harmonic_amplitudes(mu0_ms_t: float, harmonics: tuple[int, ...] = (1, 5, 9)) -> np.ndarray:
     """Surface amplitudes bn (T) of the listed odd harmonics n = 1, 5, 9, ... (n = 4k+1)."""
@@ -41,14 +43,7 @@ def harmonic_ratios(harmonics: tuple[int, ...]) -> np.ndarray:
     return bn / bn[0]
 
 
-@njit(cache=True)
-def lever(c: float, s: float, px: float, py: float) -> tuple[float, float]:
-    """A platen-frame point (px, py) turned by the platen's rotation (c = cos psi,
-    s = sin psi): its offset from the platen centre in world axes."""
-    return c * px - s * py, s * px + c * py
-
-
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.ndarray,
                  rotations: np.ndarray, ratios: np.ndarray, orders: np.ndarray, gamma1: float,
                  origin_x: float, origin_y: float, out: np.ndarray, jac: np.ndarray) -> None:
@@ -58,20 +53,37 @@ def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.nd
     x, y, psi: the platen pose; gaps (3): each sensor's height above the magnet surface (m);
     points (3, 2): the sensors' platen-frame places; rotations (3): each sensor's rotation
     about z on the platen; ratios, orders (H): bn/b1 and n of the harmonics (n = 1 first,
-    ratio 1). Writes out[2k], out[2k + 1] (sensor k's x and y axis) and jac (6, 3)."""
+    ratio 1, orders increasing). Writes out[2k], out[2k + 1] (sensor k's x and y axis) and
+    jac (6, 3).
+
+    The harmonics' sin(n theta), cos(n theta) come from (cos theta + i sin theta)^n and
+    their decay e^(-(n-1) gamma1 z) from powers of e^(-gamma1 z), multiplied up to the highest
+    order: five transcendental calls per sensor instead of five per harmonic (to rounding, the
+    same series)."""
     c, s = math.cos(psi), math.sin(psi)
+    top = int(orders[orders.shape[0] - 1])
     for k in range(3):
         rx, ry = lever(c, s, points[k, 0], points[k, 1])
         tx = gamma1 * (x + rx - origin_x)
         ty = gamma1 * (y + ry - origin_y)
+        cx1, sx1 = math.cos(tx), math.sin(tx)
+        cy1, sy1 = math.cos(ty), math.sin(ty)
+        e1 = math.exp(-gamma1 * gaps[k])
         fx = fy = dfx = dfy = 0.0
-        for i in range(orders.shape[0]):
-            n = orders[i]
-            a = ratios[i] if n == 1.0 else ratios[i] * math.exp(-(n - 1.0) * gamma1 * gaps[k])
-            fx += a * math.sin(n * tx)
-            fy += a * math.sin(n * ty)
-            dfx += a * n * gamma1 * math.cos(n * tx)
-            dfy += a * n * gamma1 * math.cos(n * ty)
+        cxn, sxn, cyn, syn, decay = cx1, sx1, cy1, sy1, 1.0  # order 1
+        i = 0
+        for n in range(1, top + 1):
+            if n > 1:  # one order up: (c + i s)^n = (c + i s)^(n-1) (c1 + i s1)
+                cxn, sxn = cxn * cx1 - sxn * sx1, sxn * cx1 + cxn * sx1
+                cyn, syn = cyn * cy1 - syn * sy1, syn * cy1 + cyn * sy1
+                decay *= e1
+            if n == orders[i]:
+                a = ratios[i] * decay
+                fx += a * sxn
+                fy += a * syn
+                dfx += a * n * gamma1 * cxn
+                dfy += a * n * gamma1 * cyn
+                i += 1
         ca, sa = math.cos(psi + rotations[k]), math.sin(psi + rotations[k])
         u = ca * fx + sa * fy  # the sensor's axes turn with the platen
         v = -sa * fx + ca * fy
@@ -86,7 +98,7 @@ def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.nd
         jac[2 * k + 1, 2] = sa * dfx * ry + ca * dfy * rx - u
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sensor_field_many(xyp: np.ndarray, gaps: np.ndarray, points: np.ndarray,
                       rotations: np.ndarray, ratios: np.ndarray, orders: np.ndarray,
                       gamma1: float, origin_x: float, origin_y: float) -> tuple[
@@ -101,13 +113,3 @@ def sensor_field_many(xyp: np.ndarray, gaps: np.ndarray, points: np.ndarray,
                      orders, gamma1, origin_x, origin_y, out[i], jac[i])
     return out, jac
 
-
-def warm_up() -> None:
-    """Load (or compile, on the first run after an install) the field kernels now, so that a
-    node's first sample does not wait for it."""
-    out, jac = np.empty(6), np.empty((6, 3))
-    pts, rot, one = np.zeros((3, 2)), np.zeros(3), np.ones(1)
-    sensor_field(0.0, 0.0, 0.0, np.full(3, 4e-3), pts, rot, one, one, 123.0, 0.0, 0.0, out,
-                 jac)
-    sensor_field_many(np.zeros((1, 3)), np.full((1, 3), 4e-3), pts, rot, one, one, 123.0, 0.0,
-                      0.0)

@@ -14,9 +14,9 @@ generator's), so the blocks give exactly the numbers, in the order, that per-cal
 from __future__ import annotations
 
 import hashlib
-import math
 
 import numpy as np
+from numba import njit
 
 # Normals drawn ahead per stream: big enough to amortise the numpy call (~0.03 us per value),
 # small enough that a short-lived simulator does not pay for draws it never uses.
@@ -64,46 +64,42 @@ class NoiseSource:
 
 
 def quantize(v: np.ndarray, full_scale: float, bits: int) -> np.ndarray:
-    """Ideal bipolar converter of +-full_scale with 2**bits codes: round to the LSB, clip."""
-    lsb = 2.0 * full_scale / (1 << bits)
-    codes = np.clip(np.round(np.asarray(v) / lsb), -(1 << (bits - 1)), (1 << (bits - 1)) - 1)
-    return codes * lsb
+    """``convert`` on an array (for callers that hold arrays)."""
+    out = np.asarray(v, dtype=float).copy()
+    flat = out.reshape(-1)
+    for i in range(flat.size):
+        flat[i] = convert(float(flat[i]), full_scale, bits)
+    return out
 
 
 # x + R - R rounds a float x with |x| < 2**51 to an integer, ties to even (IEEE
-# round-to-nearest: x + R lands where the spacing of doubles is exactly 1); two additions
-# instead of a call to round
+# round-to-nearest: x + R lands where the spacing of doubles is exactly 1)
 _ROUNDER = 1.5 * 2.0 ** 52
-_ROUNDER_RANGE = 2.0 ** 51
 
 
-def rint(x: float) -> float:
-    """``np.round`` of one float: to the nearest integer, ties to even, the sign of zero,
-    infinities and NaN kept (``round`` alone turns -0.3 into +0 and refuses inf and NaN)."""
-    if -_ROUNDER_RANGE < x < _ROUNDER_RANGE:
-        r = (x + _ROUNDER) - _ROUNDER
-        return r if r else 0.0 * x  # a zero keeps the sign of x, as np.round(-0.3) = -0.0
-    if not math.isfinite(x):
-        return x
-    return float(round(x))
-
-
-def quantize_values(values: list[float], full_scale: float, bits: int) -> list[float]:
-    """``quantize`` on a few floats, in scalar code (the A/D and D/A path of every sample).
-
-    Clipping before rounding gives the same codes as rounding first (the limits are integers
-    and rounding is monotonic); the codes then lie well inside ``rint``'s fast range."""
+@njit(cache=True, error_model="numpy")
+def convert(v: float, full_scale: float, bits: int) -> float:
+    """An ideal bipolar converter (A/D or D/A) of +-full_scale with 2**bits codes: clip to the
+    code range, round to the nearest code (ties to even), back to volts. Clipping first
+    gives the codes rounding first would (the limits are integers, rounding is monotonic);
+    NaN passes through; a zero code keeps the sign of v."""
     lsb = 2.0 * full_scale / (1 << bits)
     lo, hi = float(-(1 << (bits - 1))), float((1 << (bits - 1)) - 1)
-    out = []
-    for v in values:
-        c = v / lsb
-        if c < lo:
-            c = lo
-        elif c > hi:
-            c = hi
-        else:  # rint, inlined; NaN passes through as NaN (bool(NaN) is True)
-            r = (c + _ROUNDER) - _ROUNDER
-            c = r if r else 0.0 * c
-        out.append(c * lsb)
-    return out
+    c = v / lsb
+    if c < lo:
+        c = lo
+    elif c > hi:
+        c = hi
+    else:
+        r = (c + _ROUNDER) - _ROUNDER
+        c = r if r != 0.0 else 0.0 * c
+    return c * lsb
+
+
+@njit(cache=True, error_model="numpy")
+def to_grid(v: float, step: float) -> float:
+    """v rounded to the nearest multiple of ``step`` (ties to even): a digital sensor's
+    reading of resolution ``step`` (|v / step| < 2**51)."""
+    c = v / step
+    r = (c + _ROUNDER) - _ROUNDER
+    return (r if r != 0.0 else 0.0 * c) * step

@@ -1,140 +1,193 @@
-"""Two-axis Hall sensors, the A/D path, and the laser distance sensors.
+"""Two-axis Hall sensors, the A/D path, and the laser distance sensors (compiled).
 
-Pose convention everywhere: (x, y, z, theta, phi, psi) with x, y the platen centre over the
-matrix (m), z the deviation of the air gap from its nominal z0 (m), theta/phi the small tilts
-about x/y and psi the rotation about z (rad). Channel order of the six Hall voltages is
-A_x, A_y, B_x, B_y, C_x, C_y (DESIGN.md section 3).
+Channel order of the six Hall voltages is A_x, A_y, B_x, B_y, C_x, C_y (DESIGN.md section 3);
+the pose convention is ``geometry``'s. The field is ``field.sensor_field`` at each sensor's
+place, rotation and height; what the A/D card reads adds Table II's 2 uT resolution (as white
+field noise), the electronics noise, the channel's gain and offset, and the 16-bit converter.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from .field import harmonic_amplitudes, harmonic_ratios, sensor_field
-from .motor import floats
-from .noise import NoiseSource, quantize_values, rint
+from .geometry import lever, lift
+from .noise import NoiseSource, convert, to_grid
+from .packing import member, scalar
 from .params import RigParams
 
 HALL_CHANNELS = ("A_x", "A_y", "B_x", "B_y", "C_x", "C_y")
 
 
-def body_points_world(pose: np.ndarray, points: np.ndarray, z_nominal: float) -> tuple[
-        np.ndarray, np.ndarray, np.ndarray]:
-    """World (x, y) and gap z of platen-frame points (N, 2) for a pose (small tilts)."""
-    x, y, z, theta, phi, psi = pose[0], pose[1], pose[2], pose[3], pose[4], pose[5]
-    c, s = math.cos(psi), math.sin(psi)
-    rx = c * points[:, 0] - s * points[:, 1]
-    ry = s * points[:, 0] + c * points[:, 1]
-    gap = (z_nominal + z) + ry * theta - rx * phi
-    return x + rx, y + ry, gap
+class HallTerms(NamedTuple):
+    """The Hall sensors of a rig as built, as the compiled code needs them."""
+
+    points: np.ndarray  # (3, 2) platen-frame places, m
+    rotations: np.ndarray  # (3,) rad
+    gap0: np.ndarray  # (3,) each sensor's gap at rest: z0 + its height, m
+    scale: np.ndarray  # (6,) sensitivity x gain, V/T
+    offsets: np.ndarray  # (6,) V
+    ratios: np.ndarray  # (H,) bn/b1 of the field's harmonics, n = 1 first
+    orders: np.ndarray  # (H,) n
+    b1: float  # fundamental at the magnet surface, T
+    gamma1: float
+    origin_x: float
+    origin_y: float
+    resolution_t: float
+    noise_v: float
+    adc_range_v: float
+    adc_bits: int
+
+
+class LaserTerms(NamedTuple):
+    points: np.ndarray  # (3, 2)
+    z0: float
+    noise_m: float
+    resolution_m: float
+
+
+def hall_terms(rig: RigParams) -> HallTerms:
+    h = rig.hall
+    return HallTerms(
+        np.ascontiguousarray(rig.sensor_points_m, dtype=float),
+        np.asarray(h.rotations_rad, dtype=float),
+        rig.z0_m + np.asarray(h.height_offsets_m, dtype=float),
+        h.sensitivity_v_per_t * np.asarray(h.gains, dtype=float),
+        np.asarray(h.offsets_v, dtype=float), harmonic_ratios(rig.harmonics),
+        np.asarray(rig.harmonics, dtype=float),
+        float(harmonic_amplitudes(rig.mu0_ms_t, rig.harmonics)[0]), float(rig.gamma1),
+        float(rig.field_origin_m[0]), float(rig.field_origin_m[1]), float(h.resolution_t),
+        float(h.electronics_noise_v), float(h.adc_range_v), int(h.adc_bits))
+
+
+def laser_terms(rig: RigParams) -> LaserTerms:
+    return LaserTerms(np.ascontiguousarray(rig.laser.points_m, dtype=float), float(rig.z0_m),
+                      float(rig.laser.noise_m), float(rig.laser.resolution_m))
+
+
+HALL_MEMBERS, LASER_MEMBERS = len(HallTerms._fields), len(LaserTerms._fields)
+
+
+@njit(cache=True, error_model="numpy")
+def unpack_hall(buf: np.ndarray, index: np.ndarray, k: int) -> HallTerms:
+    """``HallTerms`` from members k, k+1, ... of a packed buffer (``packing.pack``)."""
+    return HallTerms(member(buf, index, k).reshape((3, 2)), member(buf, index, k + 1),
+                     member(buf, index, k + 2), member(buf, index, k + 3),
+                     member(buf, index, k + 4), member(buf, index, k + 5),
+                     member(buf, index, k + 6), scalar(buf, index, k + 7),
+                     scalar(buf, index, k + 8), scalar(buf, index, k + 9),
+                     scalar(buf, index, k + 10), scalar(buf, index, k + 11),
+                     scalar(buf, index, k + 12), scalar(buf, index, k + 13),
+                     int(scalar(buf, index, k + 14)))
+
+
+@njit(cache=True, error_model="numpy")
+def unpack_lasers(buf: np.ndarray, index: np.ndarray, k: int) -> LaserTerms:
+    return LaserTerms(member(buf, index, k).reshape((3, 2)), scalar(buf, index, k + 1),
+                      scalar(buf, index, k + 2), scalar(buf, index, k + 3))
+
+
+@njit(cache=True, error_model="numpy")
+def hall_field(pose: np.ndarray, t: HallTerms, out: np.ndarray, scratch: np.ndarray) -> None:
+    """Flux density (T) along each sensor's own axes at a pose, noise-free (``scratch``: 21
+    floats of working space)."""
+    c, s = math.cos(pose[5]), math.sin(pose[5])
+    gaps = scratch[0:3]
+    for k in range(3):
+        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
+        gaps[k] = t.gap0[k] + lift(pose[2], pose[3], pose[4], rx, ry)
+    jac = scratch[3:21].reshape((6, 3))
+    sensor_field(pose[0], pose[1], pose[5], gaps, t.points, t.rotations, t.ratios, t.orders,
+                 t.gamma1, t.origin_x, t.origin_y, out, jac)
+    for k in range(3):
+        fundamental = t.b1 * math.exp(-t.gamma1 * gaps[k])
+        out[2 * k] *= fundamental
+        out[2 * k + 1] *= fundamental
+
+
+@njit(cache=True, error_model="numpy")
+def hall_read(pose: np.ndarray, field_noise: np.ndarray, electronics_noise: np.ndarray,
+              t: HallTerms, out: np.ndarray, scratch: np.ndarray) -> None:
+    """What the A/D card reads (V): the field plus its resolution noise, times each
+    channel's sensitivity, plus its offset and electronics noise, converted (16 bit)."""
+    hall_field(pose, t, out, scratch)
+    for j in range(6):
+        v = (t.scale[j] * (out[j] + field_noise[j] * t.resolution_t) + t.offsets[j]
+             + electronics_noise[j] * t.noise_v)
+        out[j] = convert(v, t.adc_range_v, t.adc_bits)
+
+
+@njit(cache=True, error_model="numpy")
+def laser_gaps(pose: np.ndarray, t: LaserTerms, out: np.ndarray) -> None:
+    """The gap each laser distance sensor sees (m), noise-free."""
+    c, s = math.cos(pose[5]), math.sin(pose[5])
+    for k in range(3):
+        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
+        out[k] = t.z0 + lift(pose[2], pose[3], pose[4], rx, ry)
+
+
+@njit(cache=True, error_model="numpy")
+def laser_read(pose: np.ndarray, noise: np.ndarray, t: LaserTerms, out: np.ndarray) -> None:
+    """The laser readings: the gap plus noise, to the sensor's resolution."""
+    laser_gaps(pose, t, out)
+    for k in range(3):
+        out[k] = to_grid(out[k] + noise[k] * t.noise_m, t.resolution_m)
 
 
 class HallModel:
-    """Noise-free forward map pose -> field in each sensor's axes -> output voltage, for the
-    rig as built (its placement, rotation and height per sensor, gain and offset per
-    channel). The field is ``field.sensor_field``."""
+    """Noise-free forward map pose -> field -> volts of a rig as built (for tests, tools)."""
 
     def __init__(self, rig: RigParams) -> None:
         self.rig = rig
-        h = rig.hall
-        self.points = np.ascontiguousarray(rig.sensor_points_m, dtype=float)
-        self.rotations = np.asarray(h.rotations_rad, dtype=float)
-        self.heights = np.asarray(h.height_offsets_m, dtype=float)
-        self.orders = np.asarray(rig.harmonics, dtype=float)
-        self.ratios = harmonic_ratios(rig.harmonics)
-        self.b1 = float(harmonic_amplitudes(rig.mu0_ms_t, rig.harmonics)[0])
-        self.scale = h.sensitivity_v_per_t * np.asarray(h.gains)
-        self.offsets = np.asarray(h.offsets_v)
-        self._pts = [(float(px), float(py)) for px, py in self.points]
-        self._gap0 = [rig.z0_m + float(v) for v in self.heights]
-        self._scale = self.scale.tolist()
-        self._offsets = self.offsets.tolist()
-        self._gaps = np.empty(3)
-        self._out = np.empty(6)
-        self._jac = np.empty((6, 3))
-
-    def field_values(self, pose: list[float]) -> list[float]:
-        """``field`` on a pose of six floats, as six floats."""
-        x, y, z, theta, phi, psi = pose
-        c, s = math.cos(psi), math.sin(psi)
-        g = self.rig.gamma1
-        gaps, fund = self._gaps, []
-        for k, ((px, py), gap0) in enumerate(zip(self._pts, self._gap0)):
-            rx, ry = c * px - s * py, s * px + c * py
-            gap = gap0 + z + ry * theta - rx * phi
-            gaps[k] = gap
-            fund.append(self.b1 * math.exp(-g * gap))
-        ox, oy = self.rig.field_origin_m
-        sensor_field(x, y, psi, gaps, self.points, self.rotations, self.ratios, self.orders,
-                     g, ox, oy, self._out, self._jac)
-        rel = self._out.tolist()
-        return [rel[j] * fund[j >> 1] for j in range(6)]
+        self.terms = hall_terms(rig)
+        self.scale, self.offsets = self.terms.scale, self.terms.offsets
 
     def field(self, pose: np.ndarray) -> np.ndarray:
         """Flux density (T) along each sensor's own axes, order A_x, A_y, B_x, B_y, C_x, C_y."""
-        return np.array(self.field_values(floats(pose, 6)))
+        out = np.empty(6)
+        hall_field(np.asarray(pose, dtype=float), self.terms, out, np.empty(21))
+        return out
 
     def volts(self, pose: np.ndarray) -> np.ndarray:
         return self.scale * self.field(pose) + self.offsets
 
 
 class HallSensors:
-    """What the A/D card reads: field + resolution noise, electronics noise, offset, 16 bit."""
+    """The A/D readings with their noise, drawn from the noise source's streams."""
 
     def __init__(self, rig: RigParams, noise: NoiseSource) -> None:
         self.model = HallModel(rig)
         self.noise = noise
-        self.h = rig.hall
-
-    def read_values(self, pose: list[float]) -> list[float]:
-        """``read`` on a pose of six floats, as six floats (same noise draws, same order)."""
-        h = self.h
-        m = self.model
-        field_noise = self.noise.normals("hall.field", 6)
-        elec_noise = self.noise.normals("hall.electronics", 6)
-        rt, ev = h.resolution_t, h.electronics_noise_v
-        v = [k * (b + nb * rt) + o + ne * ev for b, nb, k, o, ne in
-             zip(m.field_values(pose), field_noise, m._scale, m._offsets, elec_noise)]
-        return quantize_values(v, h.adc_range_v, h.adc_bits)
 
     def read(self, pose: np.ndarray) -> np.ndarray:
-        return np.array(self.read_values(floats(pose, 6)))
+        out = np.empty(6)
+        hall_read(np.asarray(pose, dtype=float), self.noise.normal("hall.field", 6),
+                  self.noise.normal("hall.electronics", 6), self.model.terms, out, np.empty(21))
+        return out
 
 
 class LaserModel:
-    """Three vertical laser distance sensors: each reads the local gap (m)."""
-
     def __init__(self, rig: RigParams) -> None:
         self.rig = rig
-        self.points = np.asarray(rig.laser.points_m, dtype=float)
-        self._pts = [(float(px), float(py)) for px, py in self.points]
-
-    def distance_values(self, pose: list[float]) -> list[float]:
-        """``distances`` on a pose of six floats: ``body_points_world``'s gap, in scalar code."""
-        _, _, z, theta, phi, psi = pose
-        c, s = math.cos(psi), math.sin(psi)
-        z_level = self.rig.z0_m + z
-        return [z_level + (s * px + c * py) * theta - (c * px - s * py) * phi
-                for px, py in self._pts]
+        self.terms = laser_terms(rig)
 
     def distances(self, pose: np.ndarray) -> np.ndarray:
-        return np.array(self.distance_values(floats(pose, 6)))
+        out = np.empty(3)
+        laser_gaps(np.asarray(pose, dtype=float), self.terms, out)
+        return out
 
 
 class LaserSensors:
     def __init__(self, rig: RigParams, noise: NoiseSource) -> None:
         self.model = LaserModel(rig)
         self.noise = noise
-        self.p = rig.laser
-
-    def read_values(self, pose: list[float]) -> list[float]:
-        """``read`` on a pose of six floats, as three floats."""
-        res, sigma = self.p.resolution_m, self.p.noise_m
-        noise = self.noise.normals("laser", 3)
-        return [rint((d + n * sigma) / res) * res
-                for d, n in zip(self.model.distance_values(pose), noise)]
 
     def read(self, pose: np.ndarray) -> np.ndarray:
-        return np.array(self.read_values(floats(pose, 6)))
+        out = np.empty(3)
+        laser_read(np.asarray(pose, dtype=float), self.noise.normal("laser", 3),
+                   self.model.terms, out)
+        return out

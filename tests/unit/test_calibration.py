@@ -20,9 +20,8 @@ from positioner.calibration.record import (
 from positioner.calibration.store import choose_record, newest_record, write_record
 from positioner.sensing.params import datasheet
 from positioner.stage.build import TOLERANCES, built_rig
-from positioner.stage.noise import NoiseSource
 from positioner.stage.params import NOMINAL, PITCH_M, RigParams
-from positioner.stage.sensors import HallSensors, LaserSensors
+from positioner.stage.simulator import StageSimulator
 
 
 def synthetic_scan(rig: RigParams, per_leg: int = 9000, seed: int = 1) -> Scan:
@@ -43,13 +42,13 @@ def synthetic_scan(rig: RigParams, per_leg: int = 9000, seed: int = 1) -> Scan:
         np.column_stack([np.zeros(400), np.linspace(half, 0, 400), np.zeros(400)]),
         np.column_stack([np.zeros(turn.size), np.zeros(turn.size), turn])])
     xyp[:, :2] += rng.normal(0.0, 2e-6, (len(xyp), 2))
-    noise = NoiseSource(seed)
-    hall, laser = HallSensors(rig, noise), LaserSensors(rig, noise)
+    sim = StageSimulator(rig, seed)  # its sensors: placed, read and converted as built
     n = len(xyp)
     hv, lv = np.empty((n, 6)), np.empty((n, 3))
     for i, (x, y, psi) in enumerate(xyp.tolist()):
-        pose = [x, y, *rng.normal(0.0, 1e-6, 3).tolist(), psi]
-        hv[i], lv[i] = hall.read_values(pose), laser.read_values(pose)
+        sim.q = np.array([x, y, *rng.normal(0.0, 1e-6, 3).tolist(), psi])
+        s = sim.sample()
+        hv[i], lv[i] = s.hall_v, s.laser_m
     return Scan(np.arange(n, dtype=np.uint64), np.arange(n, dtype=np.int64) * 1_000_000,
                 hv, lv, np.zeros(6), "synthetic")
 

@@ -18,7 +18,7 @@ from positioner.control.loops import AxisPlant, margins, plant_response
 from positioner.control.observer import AxisObserver, ObserverTuning
 from positioner.control.trajectory import Step, Trajectory
 from positioner.stage.dynamics import RigidBody
-from positioner.stage.motor import T_CLARKE, ArmatureGeometry, rotation
+from positioner.stage.motor import ArmatureGeometry
 from positioner.stage.params import GAMMA1, MOTOR_K_N_PER_A, NOMINAL, Z0_M
 from positioner.stage.simulator import StageSimulator
 
@@ -137,6 +137,15 @@ def test_no_gain_puts_eq_13_within_10_percent_of_the_x_margin() -> None:
 
 # --- allocation, eq. 9 ----------------------------------------------------------------------
 
+# eq. 9's maps, written out here as the reference the compiled allocation must invert
+T_CLARKE = np.array([[2.0 / 3.0, -1.0 / 3.0, -1.0 / 3.0],
+                     [0.0, 1.0 / math.sqrt(3.0), -1.0 / math.sqrt(3.0)]])
+
+
+def rotation(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])
+
+
 def _random_pose(rng: np.random.Generator) -> np.ndarray:
     # brief: x +-0.11, y +-0.1 (Section V travel), psi +-0.16 rad (18.6 deg range), z, tilts
     return np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
@@ -165,9 +174,10 @@ def test_allocation_is_the_minimum_norm_inverse_of_eq_9() -> None:
         # the minimum-norm current lies in the row space of T: it sums to zero per armature
         np.testing.assert_allclose(currents.reshape(3, 3).sum(axis=1), 0.0, atol=1e-12)
         forces = alloc.armature_forces(pose, wrench)
-        s, _, gain = geom.state(pose)
+        arms = geom.armatures(pose)
         for j in range(3):  # the pseudo-inverse of eq. 9's 2x3 map, by numpy
-            m = gain[j] * rotation(GAMMA1 * s[j]) @ T_CLARKE
+            _, _, s, _, gain = arms[j]
+            m = gain * rotation(GAMMA1 * s) @ T_CLARKE
             np.testing.assert_allclose(currents[3 * j:3 * j + 3],
                                        np.linalg.pinv(m) @ forces[2 * j:2 * j + 2],
                                        rtol=1e-9, atol=1e-12)
@@ -275,11 +285,7 @@ def test_closed_loop_100_um_x_step_matches_section_v() -> None:
     assert t10 >= 0.05  # causal: nothing moves before the step
 
 
-# --- the per-sample float paths against the array formulas -----------------------------------
-# The 1 kHz path runs on plain floats (numpy's per-call overhead on six values costs more than
-# the arithmetic). These tests pin it to the array formulas it replaced: bit for bit where the
-# operations are the same, and to rounding where numpy's 3x3 matrix product fuses
-# multiply-adds.
+# --- the compiled kernels against reference formulas written out here -------------------------
 
 def _bank_reference(designs: tuple[LeadLagDesign, ...], errors: np.ndarray,
                     saturated: np.ndarray) -> np.ndarray:
@@ -299,7 +305,9 @@ def _bank_reference(designs: tuple[LeadLagDesign, ...], errors: np.ndarray,
     return np.array(rows)
 
 
-def test_bank_float_path_equals_the_array_formula_bit_for_bit() -> None:
+def test_bank_with_saturation_equals_the_array_formula_bit_for_bit() -> None:
+    """Eqs. 13-16 stepped with conditional integration: the same operations as elementwise
+    numpy, so the same bits."""
     rng = np.random.default_rng(31)
     err = rng.normal(size=(500, 6)) * np.array([1e-5, 1e-5, 1e-6, 1e-5, 1e-5, 1e-4])
     err[100:140] = 1e-3  # a long one-sided error: the integrators ramp, saturation holds them
@@ -307,13 +315,10 @@ def test_bank_float_path_equals_the_array_formula_bit_for_bit() -> None:
     sat = rng.random((500, 6)) < 0.3
     sat[:50] = False
     expected = _bank_reference(PAPER_DESIGNS, err, sat)
-    bank_f, bank_a = ControllerBank(), ControllerBank()
-    got_f = np.array([bank_f.step_f(e.tolist(), s.tolist()) for e, s in zip(err, sat)])
-    got_a = np.array([bank_a.step(e, s) for e, s in zip(err, sat)])
-    np.testing.assert_array_equal(got_f, expected)
-    np.testing.assert_array_equal(got_a, expected)
-    np.testing.assert_array_equal(bank_f.out1, expected[-1])
-    np.testing.assert_array_equal(bank_f.e1, err[-1])
+    bank = ControllerBank()
+    got = np.array([bank.step(e, s) for e, s in zip(err, sat)])
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(bank.out1, expected[-1])
 
 
 def test_bank_saturation_hold_treats_zero_and_nan_as_np_sign_does() -> None:
@@ -322,100 +327,69 @@ def test_bank_saturation_hold_treats_zero_and_nan_as_np_sign_does() -> None:
     err = np.array([0.0, 0.0, 0.0, 0.0, 0.0, math.nan, 0.0])
     designs = (XY,) * 7
     bank = ControllerBank(designs)
-    bank._out1, bank._e1, bank._lead1 = out1.tolist(), e1.tolist(), [0.0] * 7
+    bank.state[:] = np.concatenate([e1, np.zeros(7), out1])  # previous error, lead, output
     # the array formula from the same state, every axis saturated
     lead = XY.gain * (err - XY.lead_zero * e1)
     out = out1 + lead
     grow = np.sign(out - out1) == np.sign(out1)
     with np.errstate(invalid="ignore"):
         want = np.where(grow, out1, out)
-    got = bank.step_f(err.tolist(), [True] * 7)
+    got = bank.step(err, np.ones(7, dtype=bool))
     np.testing.assert_array_equal(got, want)
     # zero move at zero output holds; NaN holds nothing; a move back out of saturation passes
     assert grow.tolist() == [True, False, True, False, False, False, False]
 
 
-def test_observer_float_path_equals_the_matrix_formula() -> None:
+def test_observer_equals_the_matrix_formula() -> None:
     rng = np.random.default_rng(32)
     obs = _observer()
     obs.reset(0.01)
     x = obs.x
     u1 = 0.0
+    a = obs.A
+    g0, g1 = obs.terms[9:12], obs.terms[12:15]
     for _ in range(300):
         y = float(x[0] + rng.normal() * 4e-6)
         x = x + obs.gain * (y - x[0])  # a posteriori correction, as array code
         assert obs.update(y) == x[0]  # elementwise: the same operations, bit for bit
         np.testing.assert_array_equal(obs.x, x)
         u = float(rng.normal())
-        x = obs.A @ x + obs.g0 * u + obs.g1 * u1
+        x = a @ x + g0 * u + g1 * u1
         u1 = u
         obs.predict(u)
         # the 3x3 product: numpy (BLAS) may fuse multiply-adds; equal to rounding
         np.testing.assert_allclose(obs.x, x, rtol=1e-14, atol=1e-14 * np.abs(x).max())
-        x = obs.x  # continue from the float path's state
+        x = obs.x  # continue from the compiled state
 
 
-def test_allocation_float_path_equals_the_array_api() -> None:
-    rng = np.random.default_rng(33)
-    alloc = Allocator(NOMINAL)
-    lim = NOMINAL.armature.max_current_a
-    clipped_seen = 0
-    for n in range(300):
-        pose = _random_pose(rng)
-        wrench = rng.uniform(-1, 1, 6) * np.array([2.0, 2.0, 2.0, 0.02, 0.02, 0.05])
-        if n % 3 == 0:
-            wrench *= 200.0  # beyond the amplifiers: clipped
-        cur_a, clip_a = alloc.currents(pose, wrench)
-        cur_f, clip_f = alloc.currents_f(pose.tolist(), wrench.tolist())
-        assert clip_a == clip_f
-        np.testing.assert_array_equal(cur_a, cur_f)
-        assert max(abs(i) for i in cur_f) <= lim
-        clipped_seen += clip_f
-        if clip_f:
-            assert max(abs(i) for i in cur_f) == lim
-        else:
-            forces = alloc.armature_forces(pose, wrench)
-            np.testing.assert_allclose(ArmatureGeometry(NOMINAL).armature_forces(pose, cur_a),
-                                       forces, rtol=1e-9, atol=1e-12)
-    assert clipped_seen >= 90
+def test_observer_models_the_plant_with_the_simulators_zoh() -> None:
+    """The filter's plant (eq. 10 with the command at t_k + d) is ``stage.dynamics.zoh``,
+    which is e^(A T) of the augmented matrix: checked against scipy's expm."""
+    from scipy.linalg import expm
+
+    from positioner.stage.dynamics import zoh
+
+    for m, k, c, dt in ((1.52, 0.0, 2.0, 1e-3), (1.52, 620.0, 6.1, 2e-4),
+                        (0.0037, 65.0, 0.0098, 8e-4), (1.52, 0.0, 0.0, 1e-3)):
+        e = expm(np.array([[0.0, 1.0, 0.0], [-k / m, -c / m, 1.0 / m], [0.0, 0.0, 0.0]]) * dt)
+        got = zoh(m, k, c, dt)
+        np.testing.assert_allclose(got, [e[0, 0], e[0, 1], e[1, 0], e[1, 1], e[0, 2], e[1, 2]],
+                                   rtol=1e-13, atol=1e-18)
 
 
-def test_trajectory_float_path_equals_at_bit_for_bit() -> None:
+def test_trajectory_reference_equals_the_vectorised_sample() -> None:
     from positioner.control.trajectory import Scan, Trapezoid
     traj = Trajectory(np.array([0.01, -0.02, 1e-5, 0.0, 0.0, 0.05]),
                       {"x": [Trapezoid(0.05, 0.3, 3.6, t0=0.1, return_dwell=0.1)],
                        "y": [Scan(0.0, 0.01, 0.008, 0.1, t0=0.2)],
                        "psi": [Step(0.01, t0=0.15)]})
-    for t in [-1.0, 0.0, 0.1, 0.15, 0.2] + np.linspace(-0.01, 2.0, 777).tolist():
+    times = [-1.0, 0.0, 0.1, 0.15, 0.2] + np.linspace(-0.01, 2.0, 777).tolist()
+    pos, vel, acc = traj.sample(np.array(times))
+    for i, t in enumerate(times):
         p, v, a = traj.at(t)
-        pf, vf, af = traj.at_f(t)
-        assert all(type(x) is float for x in (*pf, *vf, *af))
-        np.testing.assert_array_equal(pf, p)
-        np.testing.assert_array_equal(vf, v)
-        np.testing.assert_array_equal(af, a)
-
-
-def test_controller_step_and_step_f_agree() -> None:
-    rig = NOMINAL
-    traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(2e-3, t0=0.02)]})
-    for config in (ControllerConfig(decoder="quadrature"), ControllerConfig(decoder="paper"),
-                   ControllerConfig(decoder="quadrature", feedforward=True, tilt_gain=0.3)):
-        sim = StageSimulator(rig, seed=5)
-        a = PositionController(rig, exact_params(rig), traj, config)
-        f = PositionController(rig, exact_params(rig), traj, config)
-        clipped = 0
-        for k in range(80):
-            s = sim.sample()
-            out = a.step(k * 1e-3, s.hall_v, s.laser_m)
-            vals = f.step_f(k * 1e-3, s.hall_v.tolist(), s.laser_m.tolist())
-            for name in ("estimate", "setpoint", "wrench", "currents"):
-                np.testing.assert_array_equal(getattr(out, name), getattr(vals, name))
-            assert out.saturated == vals.saturated
-            clipped += out.saturated
-            sim.command(out.currents, sim.t_ns + 200_000)
-            sim.step(sim.t_ns + 1_000_000)
-        assert clipped > 0  # the 2 mm step saturates the armatures: the held-integrator path
-        np.testing.assert_array_equal(a.capture_offset, f.capture_offset)
+        np.testing.assert_allclose(p, pos[i], rtol=1e-15, atol=1e-18)
+        np.testing.assert_allclose(v, vel[i], rtol=1e-15, atol=1e-18)
+        np.testing.assert_array_equal(a, acc[i])
 
 
 def test_controller_logic_pairs_by_seq_and_emits_the_controllers_values() -> None:

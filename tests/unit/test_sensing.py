@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from support import exact_params
 
-from positioner.sensing.lasers import decode_lasers, sensor_gaps
-from positioner.sensing.paper import PaperDecoder, section_angle
+from positioner.sensing.common import vertical
+from positioner.sensing.decoder import PaperDecoder, QuadratureDecoder
+from positioner.sensing.paper import section_angle
 from positioner.sensing.params import DecoderParams
-from positioner.sensing.quadrature import QuadratureDecoder
 from positioner.stage.params import NOMINAL, PITCH_M, RigParams
 from positioner.stage.sensors import HallModel, LaserModel
 
@@ -155,24 +155,27 @@ def test_multi_pitch_tracking_counts_three_pitches(decoder_cls) -> None:
     assert abs(out.pose[5]) < 0.05
 
 
-def test_lasers_decode_inverts_sensor_gaps() -> None:
+def test_lasers_decode_inverts_the_laser_gaps() -> None:
+    """Each laser at platen point p reads z0 + z + r_y theta - r_x phi, r = R(psi) p (small
+    tilts): three readings give (z, theta, phi) back; and the stage's laser model reads that."""
     rng = np.random.default_rng(8)
     pts = np.array(NOMINAL.laser.points_m)
     for _ in range(20):
-        zthph = rng.uniform(-1, 1, 3) * np.array([3e-4, 1e-3, 1e-3])
+        z, th, ph = rng.uniform(-1, 1, 3) * np.array([3e-4, 1e-3, 1e-3])
         psi = rng.uniform(-0.16, 0.16)
-        gaps = sensor_gaps(zthph, pts, 2.3e-3, psi)
-        np.testing.assert_allclose(decode_lasers(gaps, pts, 2.3e-3, psi), zthph, atol=1e-15)
-        # and against the stage's own laser model (a separate implementation)
-        pose = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), *zthph, psi])
-        d = LaserModel(NOMINAL).distances(pose)
-        np.testing.assert_allclose(decode_lasers(d, pts, NOMINAL.z0_m, psi), zthph, atol=1e-15)
+        c, s = math.cos(psi), math.sin(psi)
+        gaps = np.array([2.3e-3 + z + (s * px + c * py) * th - (c * px - s * py) * ph
+                         for px, py in pts])
+        got = vertical(pts, 2.3e-3, gaps, psi)
+        assert got[3] and np.allclose(got[:3], (z, th, ph), rtol=0, atol=1e-15)
+        pose = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), z, th, ph, psi])
+        np.testing.assert_allclose(LaserModel(NOMINAL).distances(pose), gaps, atol=1e-18)
 
 
 def test_section_angle_recovers_the_electrical_angle() -> None:
     # eqs. 6-7 with alpha = 1, beta = 0: the angle from the sensitive-interval sensor
     for a in np.linspace(-math.pi + 1e-6, math.pi, 97):
-        ang, section = section_angle(math.sin(a), math.cos(a), (1.0,) * 8, (0.0,) * 8)
+        ang, section = section_angle(math.sin(a), math.cos(a), np.ones(8), np.zeros(8))
         assert math.remainder(ang - a, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
         assert section == int((a % (2 * math.pi)) // (math.pi / 4))  # 8 sections per pitch
 

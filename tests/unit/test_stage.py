@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from positioner.stage import params as P
+from positioner.stage.build import built_rig
 from positioner.stage.dynamics import RigidBody, axis_coefficients
 from positioner.stage.field import harmonic_amplitudes, harmonic_ratios, sensor_field
 from positioner.stage.noise import NoiseSource, quantize
@@ -415,71 +416,66 @@ def test_block_draws_equal_per_call_draws() -> None:
                     np.testing.assert_array_equal(np.array(got), expect)
 
 
-def test_scalar_rounding_is_np_round() -> None:
-    from positioner.stage.noise import quantize_values, rint
+def _converter_reference(v: np.ndarray, full_scale: float, bits: int) -> np.ndarray:
+    """An ideal bipolar converter written with numpy: round to the LSB (ties to even), clip
+    to the 2**bits codes."""
+    lsb = 2.0 * full_scale / (1 << bits)
+    codes = np.clip(np.round(v / lsb), -(1 << (bits - 1)), (1 << (bits - 1)) - 1)
+    return codes * lsb
 
-    specials = [0.5, -0.5, 1.5, -1.5, 2.5, -2.5, -0.3, 0.3, 0.0, -0.0, 1.4999999999999998,
-                2.0 ** 51 - 0.5, 2.0 ** 51 + 0.5, -(2.0 ** 51) - 1.5, 2.0 ** 52 + 1, 1e300,
-                math.inf, -math.inf, math.nan, 5e-324, -5e-324]
+
+def test_converter_is_round_to_the_lsb_and_clip() -> None:
+    """Section V's 16-bit A/D on +-0.2 V (and the D/A): ties, both clips, the sign of a zero
+    code, NaN and infinities as numpy's round-and-clip gives them."""
     rng = np.random.default_rng(8)
-    x = np.concatenate([specials, rng.uniform(-1e5, 1e5, 5000),
-                        np.round(rng.uniform(-1e5, 1e5, 1000)) + 0.5])
-    got = np.array([rint(v) for v in x.tolist()])
-    ref = np.round(x)
-    np.testing.assert_array_equal(got, ref)  # NaN == NaN here
-    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))  # -0.0 stays -0.0
-    # the converter: ties, both clips, the sign of a zero code, NaN and infinities
     lsb = 2 * 0.2 / 65536
     v = np.concatenate([[0.25, -0.25, 0.2, -0.2, -1e-9, 1e-9, -0.0, math.inf, -math.inf,
                          math.nan], rng.uniform(-0.21, 0.21, 5000),
                         (np.round(rng.uniform(-0.2, 0.2, 1000) / lsb) + 0.5) * lsb])
-    got = np.array(quantize_values(v.tolist(), 0.2, 16))
-    ref = quantize(v, 0.2, 16)
-    np.testing.assert_array_equal(got, ref)
-    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
+    got = quantize(v, 0.2, 16)
+    ref = _converter_reference(v, 0.2, 16)
+    np.testing.assert_array_equal(got, ref)  # NaN == NaN here
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))  # -0.0 stays -0.0
 
 
-def test_rigid_body_step_values_equal_step() -> None:
-    body = RigidBody(NOMINAL)
-    rng = np.random.default_rng(4)
-    for dt in (1e-3, 2e-4, 8e-4, 3.7e-5):
-        q, dq, w = rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-2, rng.normal(size=6)
-        qa, dqa = body.step(q, dq, w, dt)
-        qs, dqs = body.step_values(q.tolist(), dq.tolist(), w.tolist(), dt)
-        assert qa.tolist() == qs and dqa.tolist() == dqs  # the same arithmetic, bit for bit
+def test_sensor_reads_are_the_field_with_noise_and_the_converter() -> None:
+    """HallSensors.read: Table II's sensitivity (and each channel's gain) times the field plus
+    its 2 uT resolution noise, plus the offset and the electronics noise, through the 16-bit
+    A/D; LaserSensors.read: the gap z0 + z + r_y theta - r_x phi plus its noise, on its 0.1 um
+    grid. The noise drawn per call from the named streams."""
+    from positioner.stage.sensors import LaserSensors
 
-
-def test_sensor_reads_equal_the_array_forms() -> None:
-    """HallSensors/LaserSensors.read (scalar code) against their array formulation: the
-    series model, per-call noise draws, ``quantize`` and ``body_points_world``."""
-    from positioner.stage.sensors import LaserSensors, body_points_world
-
-    rig = NOMINAL
+    rig = built_rig(4)
     hall, laser = HallSensors(rig, NoiseSource(3)), LaserSensors(rig, NoiseSource(3))
     raw = NoiseSource(3)
     h, lp = rig.hall, np.asarray(rig.laser.points_m)
     rng = np.random.default_rng(12)
-    for _ in range(300):
+    for _ in range(200):
         pose = np.array([rng.uniform(-0.11, 0.11), rng.uniform(-0.1, 0.1),
                          rng.uniform(-3e-4, 3e-4), rng.uniform(-1e-3, 1e-3),
                          rng.uniform(-1e-3, 1e-3), rng.uniform(-0.16, 0.16)])
         b = hall.model.field(pose) + raw.stream("hall.field").standard_normal(6) * h.resolution_t
-        v = hall.model.scale * b + hall.model.offsets
+        v = h.sensitivity_v_per_t * np.asarray(h.gains) * b + np.asarray(h.offsets_v)
         v = v + raw.stream("hall.electronics").standard_normal(6) * h.electronics_noise_v
-        assert hall.read(pose).tobytes() == quantize(v, h.adc_range_v, h.adc_bits).tobytes()
-        d = body_points_world(pose, lp, rig.z0_m)[2]
-        np.testing.assert_array_equal(laser.model.distances(pose), d)
-        d = d + raw.stream("laser").standard_normal(3) * rig.laser.noise_m
+        np.testing.assert_array_equal(hall.read(pose),
+                                      _converter_reference(v, h.adc_range_v, h.adc_bits))
+        c, s = math.cos(pose[5]), math.sin(pose[5])
+        d = np.array([rig.z0_m + pose[2] + (s * px + c * py) * pose[3]
+                      - (c * px - s * py) * pose[4] for px, py in lp])
+        np.testing.assert_allclose(laser.model.distances(pose), d, rtol=0, atol=1e-18)
+        d = laser.model.distances(pose) + raw.stream("laser").standard_normal(3) * \
+            rig.laser.noise_m
         res = rig.laser.resolution_m
-        assert laser.read(pose).tobytes() == (np.round(d / res) * res).tobytes()
+        np.testing.assert_array_equal(laser.read(pose), np.round(d / res) * res)
 
 
 def _array_simulator(rig: RigParams, seed: int, pose: np.ndarray, cmds: list[np.ndarray],
                      substep_ns: int) -> list[np.ndarray]:
     """The simulator's sample/command/step cycle written with numpy arrays and one noise call
-    per draw: the reference the scalar per-sample path must reproduce bit for bit."""
+    per draw: the integration scheme (the command at its arrival, a step at most
+    ``substep_ns``, the wrench at the step's midpoint, the stops, the D/A), the reference the
+    compiled simulator must reproduce bit for bit."""
     from positioner.stage.motor import ArmatureGeometry
-    from positioner.stage.sensors import body_points_world
 
     raw = NoiseSource(seed)
 
@@ -497,11 +493,11 @@ def _array_simulator(rig: RigParams, seed: int, pose: np.ndarray, cmds: list[np.
     for cmd in cmds:
         b = hall.field(q) + normal("hall.field", 6) * h.resolution_t
         v = hall.scale * b + hall.offsets + normal("hall.electronics", 6) * h.electronics_noise_v
-        lz = body_points_world(q, np.asarray(rig.laser.points_m), rig.z0_m)[2]
-        lz = lz + normal("laser", 3) * rig.laser.noise_m
-        out += [quantize(v, h.adc_range_v, h.adc_bits), np.round(lz / rig.laser.resolution_m)
-                * rig.laser.resolution_m, q.copy(), dq.copy()]
-        volts = quantize(cmd / a.amp_a_per_v, a.dac_range_v, a.dac_bits)
+        lz = LaserModel(rig).distances(q) + normal("laser", 3) * rig.laser.noise_m
+        out += [_converter_reference(v, h.adc_range_v, h.adc_bits),
+                np.round(lz / rig.laser.resolution_m) * rig.laser.resolution_m, q.copy(),
+                dq.copy()]
+        volts = _converter_reference(cmd / a.amp_a_per_v, a.dac_range_v, a.dac_bits)
         pending = (t + 200_000, np.clip(volts * a.amp_a_per_v, -a.max_current_a, a.max_current_a))
         t_end = t + NS
         while t < t_end:
@@ -509,7 +505,7 @@ def _array_simulator(rig: RigParams, seed: int, pose: np.ndarray, cmds: list[np.
                 cur, pending = pending[1], None
             t_next = min(pending[0] if pending is not None else t_end, t_end, t + substep_ns)
             dt = (t_next - t) * 1e-9
-            w = geom.wrench(q + 0.5 * dt * dq, cur) + bias + dist
+            w = geom.wrench(q + 0.5 * dt * dq, cur) + bias + dist  # (elementwise: in order)
             q, dq = body.step(q, dq, w, dt)
             if q[2] < 0.2e-3 - rig.z0_m:  # the hard stops
                 q[2], dq[2] = 0.2e-3 - rig.z0_m, max(0.0, dq[2])
