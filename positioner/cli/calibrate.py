@@ -104,6 +104,10 @@ def _scan(scan: str, out: Path | None, rig: str, stage_seed: int, truth: bool,
         def status(text: str) -> None:
             bar.update(task, description=text)
 
+        from positioner.pipelines import warm
+        if not warm.warmed():
+            status("compiling the 1 kHz kernels (first run after an install, about a minute)")
+            warm.warm()
         if in_process:
             with user_errors():
                 res = run_in_process(spec, calibration=datasheet_record(rig, NOMINAL),

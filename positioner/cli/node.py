@@ -32,7 +32,7 @@ def node(
     truth: Annotated[str, typer.Option(
         "--truth", help="on|off: publish truth/pose (source; a real rig cannot)")] = "on",
     mode: Annotated[str, typer.Option(
-        "--mode", help="lockstep or realtime (source)")] = "lockstep",
+        "--mode", help="lockstep or realtime (source, controller)")] = "lockstep",
     watchdog_ms: Annotated[float, typer.Option(
         "--watchdog-ms", help="no command for this long -> safe state (source)")] = 20.0,
     wait_for: Annotated[str, typer.Option(
@@ -45,6 +45,9 @@ def node(
         "--calibration", help="calibration record TOML (controller, calibrator)")] = None,
     out: Annotated[Path | None, typer.Option(
         "--out", help="MCAP file (logger); calibration record TOML (calibrator)")] = None,
+    loop: Annotated[str | None, typer.Option(
+        "--loop", help="the direct source-controller link: the controller listens on this "
+                       "endpoint, the source connects (default: through the router)")] = None,
     records_dir: Annotated[Path | None, typer.Option(
         "--records-dir", help="where the calibrator writes the records it fits")] = None,
     recording: Annotated[str, typer.Option(
@@ -73,12 +76,13 @@ def node(
                 result = n.run_source(bus, n.SourceOptions(
                     experiment, duration, seed, truth == "on", mode, watchdog_ms,
                     wait_for=tuple(w for w in wait_for.split(",") if w), parent=parent,
-                    stage_seed=stage_seed, calibrate_first=calibrate_first))
+                    stage_seed=stage_seed, calibrate_first=calibrate_first, loop=loop))
                 print(json.dumps({"loop": result}), flush=True)
             elif name == "controller":
                 result = n.run_controller(bus, n.ControllerOptions(
                     experiment, duration, decoder, calibration, parent=parent,
-                    tilt_gain=tilt_gain, calibrate_first=calibrate_first))
+                    tilt_gain=tilt_gain, calibrate_first=calibrate_first, loop=loop,
+                    realtime=mode == "realtime"))
                 print(json.dumps({"controller": result}), flush=True)
             elif name == "logger":
                 if out is None:

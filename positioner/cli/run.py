@@ -103,6 +103,11 @@ def run(
             bar.update(task, description=text)
 
         if in_process:
+            from positioner.pipelines import warm
+            if not warm.warmed():
+                status("compiling the 1 kHz kernels (first run after an install, about a "
+                       "minute)")
+                warm.warm()
             with user_errors():
                 result = run_in_process(spec, progress=progress, calibration=choice.record,
                                         records_dir=RECORDS_DIR, status=status)
@@ -117,7 +122,8 @@ def run(
                 res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
                                            calibration=choice.path, watchdog_ms=watchdog_ms,
                                            tilt_gain=tilt_gain, records_dir=RECORDS_DIR),
-                             progress=progress, on_event=_progress_events(status))
+                             progress=progress, on_event=_progress_events(status),
+                             status=status)
             path, stats = res.path, {}
             if not res.ok:
                 bar.stop()

@@ -20,6 +20,7 @@ CALIBRATION_FITTED = "calibration_fitted"
 CALIBRATION_FAILED = "calibration_failed"
 CALIBRATION_RECEIVED = "calibration_received"
 CALIBRATION_LOADED = "calibration_loaded"
+REALTIME = "realtime"  # what a realtime node got of CPU pinning, SCHED_FIFO and mlockall
 
 
 def event(stamp_ns: int, node: str, type_: str, detail: Any = None) -> bytes:

@@ -28,6 +28,7 @@ from positioner.datasets.codec import decode_json
 from positioner.stage.params import NOMINAL
 
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT
+from .realtime import OTHER_CPU
 from .runner import RunSpec, run_metadata
 from .schedule import Schedule
 
@@ -79,13 +80,18 @@ class LaunchOptions:
     connect: str | None = None
     calibration: Path | None = None
     watchdog_ms: float = 20.0
-    pin: bool = True  # realtime: source, controller and router share CPU 0, logger CPU 1
+    # realtime: source and controller on the loop CPU under SCHED_FIFO (they set that up
+    # themselves), the router (this process), logger and calibrator on the other
+    pin: bool = True
     # None: 1 (the paper's eqs. 15-16) in lockstep, REALTIME_TILT_GAIN in realtime, where the
     # sample-to-command latency is several times the modelled 0.2 ms (see ControllerConfig)
     tilt_gain: float | None = None
     log_dir: Path | None = None
     records_dir: Path | None = None  # where the calibrator writes the records it fits ...
     record_out: Path | None = None  # ... or this one file
+    # the loop over a direct link between source and controller (a unix socket: both run on
+    # this host), not through the router
+    direct: bool = True
 
 
 def _node_cmd(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
@@ -94,9 +100,15 @@ def _node_cmd(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]
 
 
 def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None = None,
-           on_event: Callable[[dict[str, Any]], None] | None = None) -> LaunchResult:
+           on_event: Callable[[dict[str, Any]], None] | None = None,
+           status: Callable[[str], None] | None = None) -> LaunchResult:
+    from . import warm
     from .zenoh_bus import BusError, ZenohBus, free_port, start_router, tune_process
 
+    if not warm.warmed():  # the first run after an install: compile once, not in every node
+        if status is not None:
+            status("compiling the 1 kHz kernels (first run after an install, about a minute)")
+        warm.warm()
     tune_process()
     spec = opt.spec
     tilt_gain = opt.tilt_gain if opt.tilt_gain is not None else (
@@ -107,6 +119,11 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         datasheet_record(spec.rig, NOMINAL)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
+        try:  # before the router starts: its threads inherit the CPU, and so do the nodes
+            os.sched_setaffinity(0, {OTHER_CPU})
+        except OSError:
+            pass
     router = None
     if opt.connect:
         endpoint = opt.connect
@@ -116,8 +133,6 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             router = start_router([endpoint])
         except BusError as e:
             raise LaunchError(str(e)) from None
-    if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {0})  # this thread; the router's threads stay free to move
     procs: dict[str, NodeProcess] = {}
     workdir = Path(tempfile.mkdtemp(prefix="positioner-run-"))
     log_dir = opt.log_dir or workdir
@@ -133,15 +148,17 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     cal = ["--calibration", str(opt.calibration)] if opt.calibration else []
     fit_to = (["--out", str(opt.record_out)] if opt.record_out else []) + (
         ["--records-dir", str(opt.records_dir)] if opt.records_dir else [])
+    loop = ["--loop", f"unixsock-stream/{workdir / 'loop.sock'}"] if opt.direct else []
     argv = {
         "calibrator": cal + fit_to + ["--recording", str(path),
                                       "--stage-seed", str(spec.stage_seed)],
         "logger": ["--out", str(path), "--epoch-ns", str(start_ns), "--metadata", str(meta_file)],
-        "controller": common + ["--decoder", spec.decoder, "--tilt-gain", str(tilt_gain)] + cal,
+        "controller": common + ["--decoder", spec.decoder, "--tilt-gain", str(tilt_gain),
+                                "--mode", opt.mode] + cal + loop,
         "source": common + ["--seed", str(spec.seed), "--stage-seed", str(spec.stage_seed),
                             "--truth", "on" if spec.truth else "off",
                             "--mode", opt.mode, "--watchdog-ms", str(opt.watchdog_ms),
-                            "--wait-for", "calibrator,logger,controller"],
+                            "--wait-for", "calibrator,logger,controller", *loop],
     }
     wall0 = time.monotonic()
     problems: list[str] = []
@@ -167,11 +184,6 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
                                  env=env, start_new_session=True)
             fh.close()
             procs[node] = NodeProcess(node, p, log)
-            if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
-                try:
-                    os.sched_setaffinity(p.pid, {1} if node in ("logger", "calibrator") else {0})
-                except OSError:
-                    pass
         _wait_started(procs, watch)
         started = True
         done = False

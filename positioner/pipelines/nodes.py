@@ -34,6 +34,7 @@ from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL
 
 from . import events
+from . import realtime as rt
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
 from .calibrator import CalibratorLogic
 from .control_node import ControllerLogic
@@ -71,6 +72,43 @@ class Outbox:
             if p is None:
                 p = self.pubs[channel.suffix] = self.bus.publisher(channel)
             p.put(payload)
+
+
+def realtime_setup(priority: int) -> str:
+    """``realtime.setup`` on the loop CPU, where this machine has one to spare."""
+    return rt.setup(priority, rt.LOOP_CPU if (os.cpu_count() or 1) > 1 else 0)
+
+
+class LoopLink:
+    """The loop's two channels (samples to the controller, commands back to the source).
+
+    With an endpoint they go over a direct zenoh link between the two (DESIGN.md section 4: a
+    peer session, over a unix socket where both run on one host), and the router still gets
+    them for the logger and monitors from a second put on the node's router session. Without
+    one they go through the router. ``put`` sends what of a node's output belongs on the loop
+    (its ``channels``); ``inbox`` receives the other node's."""
+
+    def __init__(self, bus: Bus, endpoint: str | None, channels: tuple[ch.Channel, ...],
+                 inbox: str, *, connect: bool) -> None:
+        from .zenoh_bus import ZenohBus
+
+        self.direct = endpoint is not None
+        self.bus: Bus = bus
+        if endpoint is not None:
+            self.bus = ZenohBus(bus.rig, mode="peer", connect=[endpoint] if connect else [],
+                                listen=[] if connect else [endpoint])
+        self._suffixes = {c.suffix for c in channels}
+        self._pubs = {c.suffix: self.bus.publisher(c) for c in channels}
+        self.inbox = self.bus.subscribe(inbox, capacity=4096)
+
+    def put(self, out: Out) -> None:
+        for channel, payload in out:
+            if channel.suffix in self._suffixes:
+                self._pubs[channel.suffix].put(payload)
+
+    def close(self) -> None:
+        if self.direct:
+            self.bus.close()
 
 
 class Supervision:
@@ -152,6 +190,10 @@ class SourceOptions:
     parent: str | None = None
     stage_seed: int = 0
     calibrate_first: bool = False
+    # the direct link to the controller (its listener), e.g. unixsock-stream//tmp/x/loop.sock;
+    # None: samples and commands go through the router
+    loop: str | None = None
+    realtime_setup: bool = True  # realtime: pin to the loop CPU, SCHED_FIFO, mlockall
 
 
 # after a calibration scan the source waits this long at most for the controller to have the
@@ -174,16 +216,25 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     np.asarray(exps[0].start))
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
     realtime = opt.mode == "realtime"
-    # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
-    # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
-    cmds = bus.subscribe("command/*", capacity=1024)
+    if realtime and opt.realtime_setup:
+        box.put([(ch.EVENTS, events.event(0, "source", events.REALTIME,
+                                          {"granted": realtime_setup(rt.SOURCE_PRIORITY)}))])
+    spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
     evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
         is_scan(s.experiment) for s in schedule.slots) else None
-    alarm = _Alarm(bus.publisher(ch.COMMAND_WAKE))  # wakes the blocking wait at its deadline
     token = bus.token("source")
     sup = Supervision(bus, opt.parent)
     wait_for_nodes(bus, opt.wait_for, 30.0)
+    # the loop's two channels: over the direct link when there is one (the controller
+    # listens; it is up now), else through the router
+    loop = LoopLink(bus, opt.loop, (ch.HALL, ch.LASER), "command/*", connect=True)
+    # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
+    # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
+    cmds = loop.inbox
+    alarm = _Alarm(loop.bus.publisher(ch.COMMAND_WAKE))
     wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
+    if realtime:
+        rt.freeze_gc()
     wall0 = time.monotonic_ns()
     t_pub = wall0
     first = True
@@ -196,9 +247,13 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                 if stop.flag or sup.lost():
                     raise KeyboardInterrupt
                 if realtime and not first:
-                    _sleep_until(wall0 + src.sim.t_ns)
+                    _sleep_until(wall0 + src.sim.t_ns, spin)
                 t_prev, t_pub = t_pub, time.monotonic_ns()
-                box.put(src.sample())
+                out = src.sample()
+                loop.put(out)  # the controller's two messages first ...
+                log_out = out if loop.direct else out[2:]  # ... then the log's (and truth):
+                if not realtime:  # while the controller computes, or in realtime
+                    box.put(log_out)  # once the command is in (the CPU is shared then)
                 wait = wait_ns
                 if first:  # the first exchange sets up the routes: wait for it, then pace
                     wait, first = int(opt.lockstep_timeout_ms * 1e6), False
@@ -225,10 +280,14 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     box.put(src.command(m.payload, lat))
                 if src.k == 0:
                     wall0 = time.monotonic_ns() - src.sim.t_ns  # the clock starts now
+                if realtime:
+                    box.put(log_out)
                 box.put(src.advance())
             box.put(src.end(slot))
             if evs is not None and is_scan(slot.experiment):
                 _await_calibration(evs, stop, sup)
+            if realtime:
+                rt.collect()  # between experiments, outside the loop
         fin = src.finish()
         box.put(fin)
         return decode_json(fin[0][1])["detail"]
@@ -237,6 +296,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
         return {}
     finally:
         alarm.close()
+        loop.close()
         token.close()
 
 
@@ -307,13 +367,16 @@ class _Alarm(threading.Thread):
             self.pub.put(b"{}")
 
 
-def _sleep_until(t_ns: int) -> None:
-    """Sleep to a wall-clock tick; the last ~150 us are spun for a punctual sample."""
+def _sleep_until(t_ns: int, spin: bool = True) -> None:
+    """Sleep to a wall-clock tick; with ``spin`` the last ~150 us are spun for a punctual
+    sample (not under SCHED_FIFO: the spin would keep the controller off its CPU)."""
     while True:
         left = t_ns - time.monotonic_ns()
         if left <= 0:
             return
-        if left > 300_000:
+        if not spin:
+            time.sleep(left * 1e-9)
+        elif left > 300_000:
             time.sleep((left - 150_000) * 1e-9)
 
 
@@ -327,6 +390,8 @@ class ControllerOptions:
     parent: str | None = None
     tilt_gain: float = 1.0
     calibrate_first: bool = False
+    loop: str | None = None  # the direct link's endpoint, listened on (see SourceOptions)
+    realtime: bool = False  # pin to the loop CPU, SCHED_FIFO, mlockall, GC out of the loop
 
 
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:
@@ -342,6 +407,7 @@ def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Calibration
 
 def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     stop = Stop()
+    granted = realtime_setup(rt.CONTROLLER_PRIORITY) if opt.realtime else ""
     _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
     rig = NOMINAL  # the controller's model of the rig: the design, never the simulated build
     schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
@@ -349,19 +415,25 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     calibration = record.params(opt.decoder)
     config = ControllerConfig(decoder=opt.decoder, tilt_gain=opt.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
-    sensors = bus.subscribe("sensors/*", capacity=4096)
+    loop = LoopLink(bus, opt.loop, (ch.CURRENTS,), "sensors/*", connect=False)
+    sensors = loop.inbox
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
     # Ready before the token says so: the first experiment's logic is built and the code
     # path warmed on a throwaway instance, so sample 0 is answered in time (realtime).
     slot = schedule.slots[0]
     logic: ControllerLogic | None = ControllerLogic.for_slot(rig, calibration, slot, config)
     _warm_up(rig, calibration, slot, config)
+    if opt.realtime:
+        rt.freeze_gc()
+        box.put([(ch.EVENTS, events.event(0, "controller", events.REALTIME,
+                                          {"granted": granted}))])
     token = bus.token("controller")
     sup = Supervision(bus, opt.parent)
     box.put([(ch.EVENTS, events.event(0, "controller", events.CALIBRATION_LOADED,
                                       {"name": record.name, "decoder": opt.decoder,
                                        "from": where}))])
-    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3, record)
+    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3, record,
+                             wake=loop.bus.publisher(ch.WAKE))
     watch.start()
     try:
         while not watch.done:
@@ -381,6 +453,8 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                 s = schedule.slot_at(stamp)
                 if s is not slot:
                     slot = s
+                    if opt.realtime:
+                        rt.collect()  # between experiments, outside the loop
                     new = watch.take_record()
                     if new is not None:  # between experiments: decode with the new record
                         record, calibration = new, new.params(opt.decoder)
@@ -389,12 +463,16 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                             {"name": record.name, "decoder": opt.decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(rig, calibration, s, config)
                 assert logic is not None
-                box.put(logic.on_sensor(x.key, x.payload))
+                out = logic.on_sensor(x.key, x.payload)
+                loop.put(out)  # the command to the source first ...
+                box.put(out if loop.direct else out[1:] if out and out[0][0] is ch.CURRENTS
+                        else out)  # ... then the log's
             watch.fed(logic.last_stamp_ns if logic else 0)
         return {"commands": logic.commands if logic else 0,
                 "faults": logic.faults if logic else 0}
     finally:
         watch.done = True
+        loop.close()
         token.close()
 
 
@@ -404,14 +482,14 @@ class _ControllerWatch(threading.Thread):
     controller then has nothing to answer, so it stops commanding)."""
 
     def __init__(self, bus: Bus, evs: Any, sup: Supervision, stop: Stop,
-                 timeout_s: float, record: CalibrationRecord) -> None:
+                 timeout_s: float, record: CalibrationRecord, wake: Any) -> None:
         super().__init__(daemon=True, name="controller-watch")
         self.bus, self.evs, self.sup, self.stop_ = bus, evs, sup, stop
         self.timeout_s = timeout_s
         self.done = False
         self.last_rx = time.monotonic()
         self.last_stamp = 0
-        self.wake = bus.publisher(ch.WAKE)
+        self.wake = wake  # on the session the controller's blocking receive listens on
         self.events = bus.publisher(ch.EVENTS)
         self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
         self.known = record.name

@@ -14,6 +14,7 @@ generator's), so the blocks give exactly the numbers, in the order, that per-cal
 from __future__ import annotations
 
 import hashlib
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -29,7 +30,7 @@ class NoiseSource:
         self._streams: dict[str, np.random.Generator] = {}
         # per stream: [standard normals already drawn from its generator, how many of them
         # were handed out]
-        self._ahead: dict[str, list] = {}
+        self._ahead: dict[str, list[Any]] = {}
 
     def stream(self, name: str) -> np.random.Generator:
         """The raw generator of a stream. ``normal``/``normals`` draw from it ahead in blocks:
@@ -42,25 +43,26 @@ class NoiseSource:
             self._streams[name] = gen
         return gen
 
-    def normals(self, name: str, size: int) -> list[float]:
-        """The next ``size`` standard normals of stream ``name`` as Python floats: the same
-        numbers as ``stream(name).standard_normal(size)``, without a numpy call per draw."""
+    def normal(self, name: str, size: int, sigma: float = 1.0) -> np.ndarray:
+        """The next ``size`` standard normals of stream ``name`` (times ``sigma``): the same
+        numbers as ``stream(name).standard_normal(size) * sigma``, drawn ahead in blocks."""
         slot = self._ahead.get(name)
         if slot is None:
-            slot = self._ahead[name] = [[], 0]
+            slot = self._ahead[name] = [np.empty(0), 0]
         ahead, used = slot
         end = used + size
-        if end > len(ahead):  # draw the next block, keeping what is left of this one
+        if end > ahead.size:  # draw the next block, keeping what is left of this one
             rest = ahead[used:]
-            fresh = self.stream(name).standard_normal(max(BLOCK, size - len(rest)))
-            ahead = slot[0] = rest + fresh.tolist()
+            fresh = self.stream(name).standard_normal(max(BLOCK, size - rest.size))
+            ahead = slot[0] = np.concatenate([rest, fresh])
             used, end = 0, size
         slot[1] = end
-        return ahead[used:end]
+        out = ahead[used:end]  # a view of numbers never written again
+        return out * sigma if sigma != 1.0 else out
 
-    def normal(self, name: str, size: int, sigma: float = 1.0) -> np.ndarray:
-        """``size`` normals of rms ``sigma`` from stream ``name`` (an array)."""
-        return np.array(self.normals(name, size)) * sigma
+    def normals(self, name: str, size: int) -> list[float]:
+        """``normal`` as Python floats."""
+        return self.normal(name, size).tolist()
 
 
 def quantize(v: np.ndarray, full_scale: float, bits: int) -> np.ndarray:

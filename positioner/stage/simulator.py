@@ -320,7 +320,7 @@ class StageSimulator:
         d = rig.disturbance
         sig = np.array([d.force_noise_n] * 3 + [d.torque_noise_nm] * 3)
         self.sf[30:36] = self.noise.normal("airflow", 6) * sig
-        self._hall, self._laser = np.empty(6), np.empty(3)
+        self._hall, self._laser, self._noise = np.empty(6), np.empty(3), np.empty(15)
 
     # the state, as copies
     @property
@@ -380,9 +380,11 @@ class StageSimulator:
 
     def sample_noise(self) -> np.ndarray:
         """The 15 standard normals a sample draws (field, electronics, laser)."""
-        n = self.noise
-        return np.concatenate([n.normal("hall.field", 6), n.normal("hall.electronics", 6),
-                               n.normal("laser", 3)])
+        n, out = self.noise, self._noise
+        out[0:6] = n.normal("hall.field", 6)
+        out[6:12] = n.normal("hall.electronics", 6)
+        out[12:15] = n.normal("laser", 3)
+        return out
 
     def sample(self) -> Sample:
         sim_read(self.sf, self.si, self.tf, self.ti, self.sample_noise(), self._hall,
