@@ -60,7 +60,7 @@ def gauss_newton(n: np.ndarray, weights: np.ndarray, x: float, y: float, psi: fl
         for j in range(6):
             w = weights[j]
             r = n[j] - pred[j]
-            j0, j1, j2 = jac[j, 0], jac[j, 1], jac[j, 2]
+            j0, j1, j2 = jac[3 * j], jac[3 * j + 1], jac[3 * j + 2]
             rr += w * r * r
             h00 += w * j0 * j0
             h01 += w * j0 * j1
@@ -97,7 +97,7 @@ def gauss_newton_many(n: np.ndarray, weights: np.ndarray, start: np.ndarray, gap
     (N, 6), start (N, 3) of x, y, psi, gaps (N, 3); returns the poses (N, 3)."""
     out = np.empty_like(start)
     pred = np.empty(6)
-    jac = np.empty((6, 3))
+    jac = np.empty(18)
     for i in range(n.shape[0]):
         x, y, psi, _ = gauss_newton(n[i], weights[i], start[i, 0], start[i, 1], start[i, 2],
                                     gaps[i], points, rotations, ratios, orders, gamma1,
@@ -125,7 +125,7 @@ def decode_quadrature(t: DecoderTerms, st: np.ndarray, hall: np.ndarray, laser: 
     x, y, psi, resid = gauss_newton(n, weights, lx + vx, ly + vy, lp + vp, gaps, t.points,
                                     t.rotations, t.ratios, t.orders, t.gamma1, t.origin_x,
                                     t.origin_y, t.iterations, st[S_PRED:S_PRED + 6],
-                                    st[S_JAC:S_JAC + 18].reshape((6, 3)))
+                                    st[S_JAC:S_JAC + 18])
     if not math.isfinite(x):
         return SINGULAR
     st[S_POSE], st[S_POSE + 1], st[S_POSE + 2] = x, y, z

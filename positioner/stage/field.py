@@ -54,7 +54,7 @@ def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.nd
     points (3, 2): the sensors' platen-frame places; rotations (3): each sensor's rotation
     about z on the platen; ratios, orders (H): bn/b1 and n of the harmonics (n = 1 first,
     ratio 1, orders increasing). Writes out[2k], out[2k + 1] (sensor k's x and y axis) and
-    jac (6, 3).
+    jac (18,): d out[j] / d (x, y, psi)[i] at jac[3 j + i].
 
     The harmonics' sin(n theta), cos(n theta) come from (cos theta + i sin theta)^n and
     their decay e^(-(n-1) gamma1 z) from powers of e^(-gamma1 z), multiplied up to the highest
@@ -90,12 +90,13 @@ def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.nd
         out[2 * k] = u
         out[2 * k + 1] = v
         # d(world x)/d psi = -ry, d(world y)/d psi = rx; the axes turn as well
-        jac[2 * k, 0] = ca * dfx
-        jac[2 * k, 1] = sa * dfy
-        jac[2 * k, 2] = -ca * dfx * ry + sa * dfy * rx + v
-        jac[2 * k + 1, 0] = -sa * dfx
-        jac[2 * k + 1, 1] = ca * dfy
-        jac[2 * k + 1, 2] = sa * dfx * ry + ca * dfy * rx - u
+        r = 6 * k
+        jac[r] = ca * dfx
+        jac[r + 1] = sa * dfy
+        jac[r + 2] = -ca * dfx * ry + sa * dfy * rx + v
+        jac[r + 3] = -sa * dfx
+        jac[r + 4] = ca * dfy
+        jac[r + 5] = sa * dfx * ry + ca * dfy * rx - u
 
 
 @njit(cache=True, error_model="numpy")
@@ -104,10 +105,10 @@ def sensor_field_many(xyp: np.ndarray, gaps: np.ndarray, points: np.ndarray,
                       gamma1: float, origin_x: float, origin_y: float) -> tuple[
                           np.ndarray, np.ndarray]:
     """``sensor_field`` for N poses: xyp (N, 3) of x, y, psi and gaps (N, 3); returns the
-    relative field (N, 6) and the Jacobian (N, 6, 3)."""
+    relative field (N, 6) and the Jacobian (N, 18), ``sensor_field``'s layout."""
     n = xyp.shape[0]
     out = np.empty((n, 6))
-    jac = np.empty((n, 6, 3))
+    jac = np.empty((n, 18))
     for i in range(n):
         sensor_field(xyp[i, 0], xyp[i, 1], xyp[i, 2], gaps[i], points, rotations, ratios,
                      orders, gamma1, origin_x, origin_y, out[i], jac[i])

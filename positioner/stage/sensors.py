@@ -96,15 +96,16 @@ def hall_field(pose: np.ndarray, t: HallTerms, out: np.ndarray, scratch: np.ndar
     """Flux density (T) along each sensor's own axes at a pose, noise-free (``scratch``: 21
     floats of working space)."""
     c, s = math.cos(pose[5]), math.sin(pose[5])
+    points, gap0, g = t.points, t.gap0, t.gamma1
     gaps = scratch[0:3]
     for k in range(3):
-        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
-        gaps[k] = t.gap0[k] + lift(pose[2], pose[3], pose[4], rx, ry)
-    jac = scratch[3:21].reshape((6, 3))
-    sensor_field(pose[0], pose[1], pose[5], gaps, t.points, t.rotations, t.ratios, t.orders,
-                 t.gamma1, t.origin_x, t.origin_y, out, jac)
+        rx, ry = lever(c, s, points[k, 0], points[k, 1])
+        gaps[k] = gap0[k] + lift(pose[2], pose[3], pose[4], rx, ry)
+    sensor_field(pose[0], pose[1], pose[5], gaps, points, t.rotations, t.ratios, t.orders,
+                 g, t.origin_x, t.origin_y, out, scratch[3:21])
+    b1 = t.b1
     for k in range(3):
-        fundamental = t.b1 * math.exp(-t.gamma1 * gaps[k])
+        fundamental = b1 * math.exp(-g * gaps[k])
         out[2 * k] *= fundamental
         out[2 * k + 1] *= fundamental
 
@@ -115,10 +116,11 @@ def hall_read(pose: np.ndarray, field_noise: np.ndarray, electronics_noise: np.n
     """What the A/D card reads (V): the field plus its resolution noise, times each
     channel's sensitivity, plus its offset and electronics noise, converted (16 bit)."""
     hall_field(pose, t, out, scratch)
+    scale, offsets = t.scale, t.offsets
+    res, noise, full, bits = t.resolution_t, t.noise_v, t.adc_range_v, t.adc_bits
     for j in range(6):
-        v = (t.scale[j] * (out[j] + field_noise[j] * t.resolution_t) + t.offsets[j]
-             + electronics_noise[j] * t.noise_v)
-        out[j] = convert(v, t.adc_range_v, t.adc_bits)
+        v = scale[j] * (out[j] + field_noise[j] * res) + offsets[j] + electronics_noise[j] * noise
+        out[j] = convert(v, full, bits)
 
 
 @njit(cache=True, error_model="numpy")

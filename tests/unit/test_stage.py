@@ -100,7 +100,7 @@ def test_sensor_field_is_the_series_along_each_sensors_axes() -> None:
         points = rng.uniform(-0.06, 0.06, (3, 2))
         rotations = rng.uniform(-0.05, 0.05, 3)
         gaps = rng.uniform(1e-3, 5e-3, 3)
-        out, jac = np.empty(6), np.empty((6, 3))
+        out, jac = np.empty(6), np.empty(18)
         sensor_field(x, y, psi, gaps, points, rotations, harmonic_ratios(orders),
                      np.array(orders, float), P.GAMMA1, origin[0], origin[1], out, jac)
         c, s = math.cos(psi), math.sin(psi)
@@ -121,11 +121,12 @@ def test_sensor_field_is_the_series_along_each_sensors_axes() -> None:
             up, dn = np.empty(6), np.empty(6)
             sensor_field(x + d[0], y + d[1], psi + d[2], gaps, points, rotations,
                          harmonic_ratios(orders), np.array(orders, float), P.GAMMA1,
-                         origin[0], origin[1], up, np.empty((6, 3)))
+                         origin[0], origin[1], up, np.empty(18))
             sensor_field(x - d[0], y - d[1], psi - d[2], gaps, points, rotations,
                          harmonic_ratios(orders), np.array(orders, float), P.GAMMA1,
-                         origin[0], origin[1], dn, np.empty((6, 3)))
-            np.testing.assert_allclose(jac[:, i], (up - dn) / (2 * h), rtol=1e-6, atol=1e-4)
+                         origin[0], origin[1], dn, np.empty(18))
+            np.testing.assert_allclose(jac.reshape(6, 3)[:, i], (up - dn) / (2 * h), rtol=1e-6,
+                                       atol=1e-4)
 
 
 # --- Hall sensors and the A/D ---------------------------------------------------------------
