@@ -90,7 +90,8 @@ def one_rate(endpoint: str, bus: ZenohBus, rate: float, seconds: float, tmp: Pat
         wait_token(bus, "logger", logger, 30)
         time.sleep(0.3)
         prod = subprocess.run([sys.executable, "-c", PRODUCER, endpoint, str(rate), str(seconds)],
-                              capture_output=True, text=True, timeout=120 + 2 * seconds)
+                              capture_output=True, text=True, timeout=120 + 2 * seconds,
+                              check=False)
         if prod.returncode:
             raise RuntimeError(f"producer failed: {prod.stderr.strip().splitlines()[-1:]}")
         p = json.loads(prod.stdout.strip().splitlines()[-1])

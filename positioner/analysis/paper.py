@@ -432,8 +432,8 @@ def _noise_rows(seg: Segment, est: dict[str, np.ndarray], truth: dict[str, np.nd
                 ok, crit = bool(abs(rms - NOISE_PAPER_UM) <= NOISE_TOL_UM), \
                     f"{NOISE_PAPER_UM:g} +- {NOISE_TOL_UM:g} um"
             else:  # DESIGN.md 7: at most half the paper's noise with better decoding
-                ok, crit = bool(rms <= NOISE_BETTER_UM), f"<= {NOISE_BETTER_UM:g} um " \
-                    "(DESIGN 7: half the paper's)"
+                ok, crit = bool(rms <= NOISE_BETTER_UM), (f"<= {NOISE_BETTER_UM:g} um "
+                                                          "(DESIGN 7: half the paper's)")
             rows.append(Row("noise", f"{axis} noise rms (detrended)", "6 um rms", _num(rms),
                             "um", ok, crit, source, seg.name,
                             detail={"samples": int(d[axis].size), "skip_s": NOISE_SKIP_S}))

@@ -72,7 +72,7 @@ def make_record(cal: Calibration, rig: str, name: str, *, recording: str = "",
         "fitted": fitted}
     if stage_seed is not None:
         prov["stage_seed"] = int(stage_seed)
-    created = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     models = {k: p.with_(source=name) for k, p in cal.models.items()}
     return CalibrationRecord(rig=rig, name=name, models=models, fit=cal.report(),
                              provenance=prov, fit_model=FIT_MODEL, created=created)

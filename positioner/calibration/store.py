@@ -22,7 +22,7 @@ RECORDS_DIR = Path("calibrations")
 
 
 def utc_stamp(when: _dt.datetime | None = None) -> str:
-    when = when or _dt.datetime.now(_dt.timezone.utc)
+    when = when or _dt.datetime.now(_dt.UTC)
     return when.strftime("%Y%m%dT%H%M%SZ")
 
 

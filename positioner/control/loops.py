@@ -33,7 +33,7 @@ def _discrete(p: AxisPlant, t: float) -> tuple[np.ndarray, np.ndarray]:
 
 def plant_response(p: AxisPlant, f_hz: np.ndarray, period: float, delay: float) -> np.ndarray:
     phi, _ = _discrete(p, period)
-    pa, ga = _discrete(p, delay)
+    _, ga = _discrete(p, delay)
     pb, gb = _discrete(p, period - delay)
     b0, b1 = gb, pb @ ga
     out = np.empty(len(np.atleast_1d(f_hz)), dtype=complex)

@@ -119,7 +119,7 @@ class AxisObserver:
         self.state = np.zeros(STATE)
 
     @property
-    def A(self) -> np.ndarray:  # noqa: N802 - the matrix's name
+    def A(self) -> np.ndarray:
         return self.terms[0:9].reshape(3, 3).copy()
 
     @property

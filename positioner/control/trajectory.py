@@ -47,8 +47,10 @@ class Segments:
             if t_k < starts[-1]:
                 raise ValueError(f"segment starts must increase, got {t_k} after {starts[-1]}")
             if t_k == starts[-1]:
-                starts.pop(), p.pop(), v.pop(), a.pop()
-            starts.append(t_k), p.append(p_k), v.append(v_k), a.append(a_k)
+                for col in (starts, p, v, a):
+                    col.pop()
+            for col, value in ((starts, t_k), (p, p_k), (v, v_k), (a, a_k)):
+                col.append(value)
         return Segments(np.array(starts), np.array(p), np.array(v), np.array(a))
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -273,7 +275,7 @@ class Trajectory:
     """Six-axis reference: ``start`` pose (6, SI; order x, y, z, theta, phi, psi) plus the
     sum of each axis's profiles."""
 
-    __slots__ = ("start", "profiles", "end_time", "_knots", "_p", "_v", "_a", "table")
+    __slots__ = ("_a", "_knots", "_p", "_v", "end_time", "profiles", "start", "table")
 
     def __init__(self, start: np.ndarray, profiles: Mapping[str, Sequence[Profile]]) -> None:
         self.start = np.asarray(start, dtype=float).reshape(6).copy()

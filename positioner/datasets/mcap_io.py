@@ -67,7 +67,7 @@ def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
 
 
 class _SeqStats:
-    __slots__ = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order", "checked")
+    __slots__ = ("checked", "count", "first_seq", "gaps", "last_seq", "missing", "out_of_order")
 
     def __init__(self, checked: bool) -> None:
         self.count = self.gaps = self.missing = self.out_of_order = 0
@@ -202,10 +202,8 @@ class RunWriter:
         if index is None:
             index = self._index[channel_id] = bytearray()
         index += _INDEX_ENTRY.pack(log_time_ns, offset)
-        if log_time_ns < self._chunk_start:
-            self._chunk_start = log_time_ns
-        if log_time_ns > self._chunk_end:
-            self._chunk_end = log_time_ns
+        self._chunk_start = min(self._chunk_start, log_time_ns)
+        self._chunk_end = max(self._chunk_end, log_time_ns)
         self._chunk_msgs += 1
         st.add(sequence)
         if len(buf) >= self.chunk_size or time.monotonic() >= self._flush_due:

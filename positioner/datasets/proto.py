@@ -90,8 +90,8 @@ def proto_text() -> str:
     lines = [
         "// Generated from positioner/datasets/schema.py by positioner.datasets.proto.",
         "// Do not edit: regenerate with",
-        "//   python -c 'from positioner.datasets.proto import proto_text; "
-        "print(proto_text(), end=\"\")' > positioner/datasets/messages.proto",
+        ("//   python -c 'from positioner.datasets.proto import proto_text; "
+         "print(proto_text(), end=\"\")' > positioner/datasets/messages.proto"),
         "// Every field is always written, in field-number order (fixed byte layout).",
         'syntax = "proto3";',
         "",

@@ -66,7 +66,7 @@ class ControllerLogic:
 
     @classmethod
     def for_slot(cls, model: RigParams, calibration: DecoderParams, slot: Slot,
-                 config: ControllerConfig) -> "ControllerLogic":
+                 config: ControllerConfig) -> ControllerLogic:
         """The controller of one experiment of the schedule; its trajectory's time is the
         source clock less the experiment's first stamp."""
         return cls(model, calibration, slot.experiment.trajectory(), config,

@@ -70,7 +70,7 @@ class RunSpec:
     def output_path(self, name: str, runs_dir: Path = Path("runs")) -> Path:
         if self.out is not None:
             return Path(self.out)
-        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
         return runs_dir / f"{name}-{stamp}.mcap"
 
 
@@ -100,7 +100,7 @@ def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
         "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),
                 "package_version": __version__, "host": socket.gethostname(),
                 "python": platform.python_version(),
-                "start_time": _dt.datetime.fromtimestamp(start_ns / 1e9, _dt.timezone.utc)
+                "start_time": _dt.datetime.fromtimestamp(start_ns / 1e9, _dt.UTC)
                 .isoformat(), "start_ns": str(start_ns), "nodes": json.dumps(nodes)},
         "config": config,
         "calibration": {"name": calibration.name,

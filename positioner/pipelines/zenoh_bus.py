@@ -55,8 +55,15 @@ from positioner.pipelines.bus import (
 )
 
 __all__ = [
-    "BusError", "ZenohBus", "Router", "start_router", "zenoh_config", "free_port", "tune_process",
-    "RUNTIME_TUNING", "DEFAULT_ENDPOINT",
+    "DEFAULT_ENDPOINT",
+    "RUNTIME_TUNING",
+    "BusError",
+    "Router",
+    "ZenohBus",
+    "free_port",
+    "start_router",
+    "tune_process",
+    "zenoh_config",
 ]
 
 log = logging.getLogger(__name__)
@@ -438,10 +445,11 @@ class ZenohBus(SessionBase):
                     except Exception as e:  # a broken handler must not kill the server
                         log.exception("queryable %s handler failed", full_key)
                         text = f"{type(e).__name__}: {e}"  # e is unbound after the block
-                        _quiet(lambda: query.reply_err(text))()
+                        _quiet(lambda q=query, t=text: q.reply_err(t))()
                         continue
                     if payload is not None:
-                        _quiet(lambda: query.reply(full_key, payload, encoding=encoding))()
+                        _quiet(lambda q=query, p=payload: q.reply(full_key, p,
+                                                                  encoding=encoding))()
 
         thread = threading.Thread(target=pump, name=f"serve:{channel.suffix}", daemon=True)
         thread.start()

@@ -62,7 +62,7 @@ TWO_PI = 2.0 * math.pi
 
 @njit(cache=True, error_model="numpy")
 def _clip(v: float) -> float:
-    return -1.0 if v < -1.0 else (1.0 if v > 1.0 else v)
+    return -1.0 if v < -1.0 else (min(v, 1.0))
 
 
 @njit(cache=True, error_model="numpy")

@@ -48,7 +48,7 @@ class DecoderParams:
     source: str = DATASHEET
     meta: dict[str, str] = field(default_factory=dict, compare=False)
 
-    def with_(self, **changes: object) -> "DecoderParams":
+    def with_(self, **changes: object) -> DecoderParams:
         return replace(self, **changes)  # type: ignore[arg-type]
 
     def check(self) -> None:

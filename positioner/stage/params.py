@@ -167,7 +167,7 @@ class RigParams:
     sample_period_s: float = SAMPLE_PERIOD_S
     command_delay_s: float = COMMAND_DELAY_S
 
-    def with_(self, **changes: object) -> "RigParams":
+    def with_(self, **changes: object) -> RigParams:
         return replace(self, **changes)  # type: ignore[arg-type]
 
 

@@ -239,7 +239,7 @@ def advance(st: SimState, t: SimTerms, t_k_ns: int, period_ns: int, answered: bo
     ``watchdog_ns``: the currents drop to zero), the plant to t_k+1, the airflow's next
     value. Returns whether the stage entered its safe state now."""
     t_next = t_k_ns + period_ns
-    last = st.clock[LAST_COMMAND] if st.clock[LAST_COMMAND] >= 0 else 0
+    last = max(st.clock[LAST_COMMAND], 0)
     entered = False
     if st.clock[SAFE] == 0 and not answered and t_next - last >= watchdog_ns:
         safe_state(st)

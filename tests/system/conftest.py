@@ -115,7 +115,7 @@ def run_cli(args: list[str], timeout: float = 40.0, cwd: Path | None = None,
     processes it starts carry the test's tag)."""
     t0 = time.monotonic()
     p = subprocess.run([POSITIONER, *args], capture_output=True, text=True, timeout=timeout,
-                       cwd=cwd, env=env, stdin=subprocess.DEVNULL)
+                       cwd=cwd, env=env, stdin=subprocess.DEVNULL, check=False)
     return CliResult(p.returncode, p.stdout, p.stderr, time.monotonic() - t0)
 
 
@@ -152,7 +152,7 @@ def wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
 
 
 @pytest.fixture(scope="session")
-def fitted_record(tmp_path_factory: pytest.TempPathFactory) -> "CalibrationRecord":
+def fitted_record(tmp_path_factory: pytest.TempPathFactory) -> CalibrationRecord:
     """The calibration of the simulated rig (stage seed 0) from the shipped scan, fitted
     in-process: the paper's rig was calibrated before its experiments (DESIGN.md section 6)."""
     from positioner.calibration.record import load_record

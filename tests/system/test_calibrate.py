@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 QUICK_SCAN = REPO / "tests" / "data" / "quick-scan.toml"
 
 
-def _models_equal(a, b, rel: float = 1e-9) -> None:  # noqa: ANN001 - two records
+def _models_equal(a, b, rel: float = 1e-9) -> None:
     for name in ("quadrature", "paper"):
         pa, pb = a.params(name), b.params(name)
         for field in ("omega", "offset_v", "sensor_points_m", "sensor_rotation_rad",

@@ -230,7 +230,7 @@ def test_kill_controller_safe_state_recorded_by_launched_run(tmp_path: Path,
     """The launched run keeps the source going long enough for its watchdog: the safe_state
     event is in the MCAP within 50 ms (source clock) of the last command (was a strict xfail:
     the launcher stopped the source first; fixed in 765788e)."""
-    rc, err, out = _kill_controller_run(tmp_path, no_leftovers)
+    _, _, out = _kill_controller_run(tmp_path, no_leftovers)
     path = out if out.exists() else Path(f"{out}.part")
     with Recording(path) as r:
         evs = event_list(r)

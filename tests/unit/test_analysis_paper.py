@@ -197,4 +197,5 @@ def test_report_json_and_text(suite: Path, tmp_path: Path) -> None:
     assert len(text.splitlines()) == len(table.rows) + 1
     from rich.console import Console
 
-    Console(file=open(tmp_path / "t.txt", "w"), width=160).print(table.render())
+    with open(tmp_path / "t.txt", "w") as f:
+        Console(file=f, width=160).print(table.render())

@@ -57,7 +57,7 @@ def test_shipped_proto_file_equals_generated_text() -> None:
 
 
 def test_proto_text_declares_the_descriptor_fields() -> None:
-    declared = re.findall(r"^\s+(?:repeated )?(\w+) (\w+) = (\d+)", proto_text(), re.M)
+    declared = re.findall(r"^\s+(?:repeated )?(\w+) (\w+) = (\d+)", proto_text(), re.MULTILINE)
     from_descriptor = [(f.name, f.number) for m in file_descriptor().message_type
                        for f in m.field]
     assert [(n, int(k)) for _, n, k in declared] == from_descriptor

@@ -160,7 +160,7 @@ def test_velocity_metrics_of_trapezoid() -> None:
 
 
 def test_velocity_metrics_overshoot_at_move_end() -> None:
-    t, ref, move = _fig7()
+    t, ref, _ = _fig7()
     t_end = 0.2 - 0.3 / 3.6 + 2 * 0.3 / 3.6 + 0.1  # end of the first move
     tau = 0.05
     amp = 0.03 * 0.055 * math.e / tau  # bump a*s*exp(-s/tau) peaks at a*tau/e = 3 % of 55 mm
