@@ -66,6 +66,9 @@ def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
     return SPECS[short].full_name, "protobuf", file_descriptor_set(), "protobuf"
 
 
+_SEQ_FIELDS = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order")
+
+
 class _SeqStats:
     __slots__ = ("checked", "count", "first_seq", "gaps", "last_seq", "missing", "out_of_order")
 
@@ -104,7 +107,7 @@ class _SeqStats:
         self.count += int(seq.size)
 
     def as_dict(self) -> dict[str, int | None]:
-        out: dict[str, int | None] = {k: getattr(self, k) for k in self.__slots__[:-1]}
+        out: dict[str, int | None] = {k: getattr(self, k) for k in _SEQ_FIELDS}
         if not self.count:
             out["last_seq"] = None
         return out
