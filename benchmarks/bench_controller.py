@@ -1,43 +1,49 @@
-"""Controller compute time per sample: ControllerLogic from one Hall + laser payload pair to
-its currents (and the estimate, setpoint and wrench payloads), for both decoders.
+"""Controller compute time per sample, for both decoders: the node's whole path (two sensor
+payloads in, four payloads out), the compiled controller step alone, and the decoder alone;
+the controller step again with numba's JIT disabled, for the ratio compiling buys.
 
 The sensor payloads are recorded first from a closed-loop run (simulated stage and the same
-controller, not timed), then replayed into a fresh controller: every timed sample is the
-controller's whole per-sample path (decode the two payloads, decode the pose, observer,
-six loops, allocation, pack four payloads). The same replay is timed again with the decoder
-replaced by one that hands back the poses it decoded (the decoders are tuned on their own):
-the difference is the decoder's share.
+controller, not timed), then replayed into a fresh controller:
 
-    .venv/bin/python benchmarks/bench_controller.py [--samples 2000] [--repeat 5]
+- node: ``ControllerLogic.on_sensor`` on the Hall and laser payloads (unpack, pair by seq,
+  the compiled step, pack currents, estimate, setpoint and wrench);
+- step: ``PositionController.step_status`` on the readings as arrays (decode, observer, six
+  loops, allocation: one compiled call);
+- decoder: the decoder's own ``decode`` on the same readings.
+
+    .venv/bin/python benchmarks/bench_controller.py [--samples 2000] [--repeat 5] [--no-compare]
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import time
 
 import numpy as np
+from _interpreted import interpreted
 
 from positioner.calibration.record import datasheet_record
-from positioner.control.controller import ControllerConfig
+from positioner.control.controller import COMMAND, ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.pipelines.control_node import ControllerLogic
-from positioner.pipelines.schedule import Schedule, load_run
+from positioner.pipelines.schedule import Schedule, Slot, load_run
 from positioner.pipelines.source import SimSource, SourceConfig
+from positioner.sensing.decoder import DECODERS
 from positioner.stage.params import NOMINAL
 
 HALL_KEY, LASER_KEY = "positioner/sim0/sensors/hall", "positioner/sim0/sensors/laser"
+Pairs = list[tuple[bytes, bytes]]
 
 
-def record(slot, decoder: str, samples: int, seed: int) -> list[tuple[bytes, bytes]]:
+def record(slot: Slot, decoder: str, samples: int, seed: int) -> Pairs:
     """Sensor payloads of a closed-loop run (untimed)."""
-    cal = datasheet_record("sim0", NOMINAL).params(decoder)
     src = SimSource(NOMINAL, SourceConfig(seed=seed, truth=False),
                     np.asarray(slot.experiment.start))
-    ctl = ControllerLogic.for_slot(NOMINAL, cal, slot, ControllerConfig(decoder=decoder))
+    ctl = _logic(slot, decoder)
     pairs = []
     for _ in range(samples):
         out = src.sample()
@@ -50,35 +56,22 @@ def record(slot, decoder: str, samples: int, seed: int) -> list[tuple[bytes, byt
     return pairs
 
 
-class _Replayed:
-    """A decoder that hands back the poses a real one decoded from the same readings."""
-
-    def __init__(self, decoded: list) -> None:
-        self._next = iter(decoded).__next__
-
-    def decode(self, hall_v: object, laser_m: object) -> object:
-        return self._next()
-
-
-def _logic(slot, decoder: str) -> ControllerLogic:
+def _logic(slot: Slot, decoder: str) -> ControllerLogic:
     cal = datasheet_record("sim0", NOMINAL).params(decoder)
     return ControllerLogic.for_slot(NOMINAL, cal, slot, ControllerConfig(decoder=decoder))
 
 
-def decoded_poses(slot, decoder: str, pairs: list[tuple[bytes, bytes]]) -> list:
-    dec = _logic(slot, decoder).controller.decoder
+def readings(pairs: Pairs) -> list[tuple[float, np.ndarray, np.ndarray]]:
     hc, lc = codec("HallSample"), codec("LaserSample")
-    return [dec.decode(hc.decode(h)["volts"], lc.decode(l)["distances"]) for h, l in pairs]
+    out = []
+    for h, l in pairs:
+        hv, lv = hc.values(h), lc.values(l)
+        out.append((hv[0] * 1e-9, np.asarray(hv[2], float), np.asarray(lv[2], float)))
+    return out
 
 
-def time_controller(slot, decoder: str, pairs: list[tuple[bytes, bytes]],
-                    decoded: list | None = None) -> float:
-    """Seconds per sample of ControllerLogic on the recorded payloads (fresh controller);
-    with ``decoded``, the decoder is replaced by one handing back those poses (no decoding
-    cost: the rest of the controller alone)."""
+def time_node(slot: Slot, decoder: str, pairs: Pairs) -> float:
     ctl = _logic(slot, decoder)
-    if decoded is not None:
-        ctl.controller.decoder = _Replayed(decoded)  # type: ignore[assignment]
     on = ctl.on_sensor
     t0 = time.perf_counter()
     for hall, laser in pairs:
@@ -89,28 +82,62 @@ def time_controller(slot, decoder: str, pairs: list[tuple[bytes, bytes]],
     return dt_s / len(pairs)
 
 
+def time_step(slot: Slot, decoder: str, rows: list[tuple[float, np.ndarray, np.ndarray]]) -> float:
+    step = _logic(slot, decoder).controller.step_status  # a fresh PositionController
+    t0 = time.perf_counter()
+    bad = sum(step(t, h, l) != COMMAND for t, h, l in rows)
+    dt_s = time.perf_counter() - t0
+    assert not bad, "the replay must command every sample"
+    return dt_s / len(rows)
+
+
+def time_decoder(slot: Slot, decoder: str,
+                 rows: list[tuple[float, np.ndarray, np.ndarray]]) -> float:
+    dec = DECODERS[decoder](datasheet_record("sim0", NOMINAL).params(decoder),
+                            np.asarray(slot.experiment.start))
+    t0 = time.perf_counter()
+    for _, h, l in rows:
+        dec.decode(h, l)
+    return (time.perf_counter() - t0) / len(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--repeat", type=int, default=5, help="best of this many replays")
     ap.add_argument("--experiment", default="step-x")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-compare", action="store_true", help="skip the interpreted run")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     _, exps = load_run(args.experiment)
     slot = Schedule(exps, round(NOMINAL.sample_period_s * 1e9)).slots[0]
-    print(f"bench_controller  {dt.datetime.now().isoformat(timespec='seconds')}  "
-          f"cpus={os.cpu_count()}  {args.experiment}, {args.samples} samples, "
-          f"best of {args.repeat}")
+    figures: dict[str, float] = {}
+    if not args.json:
+        print(f"bench_controller  {dt.datetime.now().isoformat(timespec='seconds')}  "
+              f"cpus={os.cpu_count()}  {args.experiment}, {args.samples} samples, "
+              f"best of {args.repeat}")
     for decoder in ("paper", "quadrature"):
         pairs = record(slot, decoder, args.samples, args.seed)
-        decoded = decoded_poses(slot, decoder, pairs)
-        total, rest = [], []
-        for _ in range(args.repeat):  # interleaved, so that both see the same machine load
-            total.append(time_controller(slot, decoder, pairs))
-            rest.append(time_controller(slot, decoder, pairs, decoded))
-        t, r = min(total), min(rest)
-        print(f"{decoder:>10}: {t * 1e6:7.1f} us per sample; without the decoder "
-              f"{r * 1e6:6.1f} us (decoder's share {(t - r) * 1e6:6.1f} us)")
+        rows = readings(pairs)
+        node, step, dec = [], [], []
+        for _ in range(args.repeat):  # interleaved, so that all see the same machine load
+            node.append(time_node(slot, decoder, pairs))
+            step.append(time_step(slot, decoder, rows))
+            dec.append(time_decoder(slot, decoder, rows))
+        figures[decoder] = min(step) * 1e6
+        if args.json:
+            continue
+        print(f"{decoder:>10}: node {min(node) * 1e6:6.1f} us per sample; compiled step "
+              f"{min(step) * 1e6:5.1f} us; decoder alone {min(dec) * 1e6:5.1f} us")
+    if args.json:
+        print("JSON " + json.dumps(figures))
+        return
+    if not args.no_compare:
+        slow = interpreted(__file__, "--samples", "200", "--repeat", "1")
+        for decoder, us in slow.items():
+            print(f"{decoder:>10}: step interpreted (NUMBA_DISABLE_JIT=1) {us:7.1f} us: "
+                  f"compiled is {us / figures[decoder]:.0f}x faster")
 
 
 if __name__ == "__main__":

@@ -1,21 +1,25 @@
-"""Per-sample cost of the simulated stage alone (DESIGN.md section 7: the 1 kHz loop runs in
-Python, so every microsecond of the stage's sample path counts).
+"""Per-sample cost of the simulated stage alone, compiled and (for comparison) interpreted.
 
-One simulated sample as the source node runs it (``positioner.pipelines.source``): take the
+One simulated sample as a Python source would run it through ``StageSimulator``: take the
 readings (``sample``), schedule the command at t_k + d (``command``), integrate to t_k+1
-(``step``). The commanded currents vary every sample, as a closed loop's would.
+(``step``), with the commanded currents varying every sample as a closed loop's would. The
+same loop is then run with numba's JIT disabled (the same code, interpreted), so the ratio is
+what compiling the stage's kernels buys. The in-process runner does not pay the wrapper's
+per-call dispatch: its whole loop is one compiled call (``bench_inprocess.py``).
 
-    .venv/bin/python benchmarks/bench_stage.py [--samples 20000] [--repeats 5]
+    .venv/bin/python benchmarks/bench_stage.py [--samples 20000] [--repeats 5] [--no-compare]
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import time
 
 import numpy as np
+from _interpreted import interpreted
 
 from positioner.stage.params import NOMINAL
 from positioner.stage.simulator import StageSimulator
@@ -24,11 +28,11 @@ PERIOD_NS = round(NOMINAL.sample_period_s * 1e9)  # Section IV: 1 kHz
 DELAY_NS = round(NOMINAL.command_delay_s * 1e9)  # DESIGN.md 4: arrival at t_k + d
 
 
-def commands(n: int) -> list[np.ndarray]:
+def commands(n: int) -> np.ndarray:
     """Pre-computed 9-phase commands (0.4 A sinusoids), so only the stage is timed."""
     k = np.arange(n)[:, None]
     j = np.arange(9)[None, :]
-    return list(0.4 * np.sin(0.013 * k * (j + 1) + 0.7 * j))
+    return np.ascontiguousarray(0.4 * np.sin(0.013 * k * (j + 1) + 0.7 * j))
 
 
 def run(n: int) -> float:
@@ -47,13 +51,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-compare", action="store_true", help="skip the interpreted run")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    run(min(args.samples, 1000))  # warm up (cached discretisations, imports)
-    us = [run(args.samples) / args.samples * 1e6 for _ in range(args.repeats)]
+    run(min(args.samples, 200))  # compile or load the kernels, allocate
+    us = sorted(run(args.samples) / args.samples * 1e6 for _ in range(args.repeats))
+    if args.json:
+        print("JSON " + json.dumps({"us": us[0]}))
+        return
     print(f"bench_stage  {dt.datetime.now().isoformat(timespec='seconds')}  cpus={os.cpu_count()}")
-    print(f"stage sample+command+step: {min(us):.1f} us/sample best of {args.repeats} "
-          f"(median {sorted(us)[len(us) // 2]:.1f}, {args.samples} samples each)")
-    print(f"= {1e3 / min(us):.1f} simulated s per wall s for the stage alone")
+    print(f"compiled:    {us[0]:8.1f} us/sample best of {args.repeats} "
+          f"(median {us[len(us) // 2]:.1f}, {args.samples} samples each) "
+          f"= {1e3 / us[0]:.1f} simulated s per wall s for the stage alone")
+    if not args.no_compare:
+        slow = interpreted(__file__, "--samples", "300", "--repeats", "1")["us"]
+        print(f"interpreted: {slow:8.1f} us/sample (NUMBA_DISABLE_JIT=1, 300 samples)  "
+              f"ratio {slow / us[0]:.0f}x")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ from positioner.stage.motor import (
     unpack_armatures,
     wrench,
 )
-from positioner.stage.packing import member, pack, scalar
+from positioner.stage.packing import borrowed, member, pack, scalar
 from positioner.stage.params import RigParams
 
 from .allocation import allocate
@@ -241,8 +241,9 @@ def control_step(t: ControllerTerms, cs: np.ndarray, knots: np.ndarray, table: n
 def _step_packed(buf: np.ndarray, index: np.ndarray, cs: np.ndarray, knots: np.ndarray,
                  table: np.ndarray, t0_s: float, t_s: float, hall: np.ndarray,
                  laser: np.ndarray, out: np.ndarray) -> int:
-    return control_step(unpack_controller(buf, index), cs, knots, table, t0_s, t_s, hall,
-                        laser, out)
+    b = borrowed  # every argument outlives the call
+    return control_step(unpack_controller(b(buf), b(index)), b(cs), b(knots), b(table), t0_s,
+                        t_s, b(hall), b(laser), b(out))
 
 
 @njit(cache=True, error_model="numpy")

@@ -23,6 +23,7 @@ from positioner.control.controller import (
     control_step,
     unpack_controller,
 )
+from positioner.stage.packing import borrowed
 from positioner.stage.simulator import (
     SAFE,
     T_NS,
@@ -54,6 +55,12 @@ def closed_loop(n: int, sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.n
     the next one); ``noise_read`` (n, 15) and ``noise_air`` (n, 6): the standard normals the
     periods draw. Rows out: stamp, readings, true pose and twist, the controller's output
     (``control.controller``'s layout), its status, the flags."""
+    b = borrowed  # every argument outlives the call
+    sf, si, tf, ti, ctf, cti, cs = b(sf), b(si), b(tf), b(ti), b(ctf), b(cti), b(cs)
+    knots, table, hall, laser = b(knots), b(table), b(hall), b(laser)
+    noise_read, noise_air, o_stamp, o_hall = b(noise_read), b(noise_air), b(o_stamp), b(o_hall)
+    o_laser, o_pose, o_twist, o_ctl = b(o_laser), b(o_pose), b(o_twist), b(o_ctl)
+    o_status, o_flags = b(o_status), b(o_flags)
     st, t = unpack_state(sf, si), unpack_terms(tf, ti)
     ct = unpack_controller(ctf, cti)
     for i in range(n):

@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from positioner.stage.packing import borrowed
+
 from .common import (
     OUT_SIZE,
     PAPER,
@@ -49,7 +51,8 @@ def reset(t: DecoderTerms, st: np.ndarray, pose: np.ndarray) -> None:
 @njit(cache=True, error_model="numpy")
 def _decode_packed(buf: np.ndarray, index: np.ndarray, st: np.ndarray, hall: np.ndarray,
                    laser: np.ndarray, out: np.ndarray) -> int:
-    return decode(unpack_decoder(buf, index), st, hall, laser, out)
+    b = borrowed  # every argument outlives the call
+    return decode(unpack_decoder(b(buf), b(index)), b(st), b(hall), b(laser), b(out))
 
 
 @njit(cache=True, error_model="numpy")

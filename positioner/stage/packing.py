@@ -5,15 +5,19 @@ checks the type of every member on every call: ~75 us for the simulator's parame
 ~1 us for two arrays). So what the per-sample entry points take is packed: every member, a
 scalar or an array, is laid flat into one float64 buffer, and an int64 index holds each one's
 offset and length. Inside the compiled code ``member`` hands back a view, and the kernels
-rebuild their named tuples from views at no cost.
+rebuild their named tuples from views at no cost (views of ``borrowed`` arrays: no
+reference counting either).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import cast
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 
 def pack(members: Sequence[np.ndarray | float | int]) -> tuple[np.ndarray, np.ndarray]:
@@ -27,6 +31,34 @@ def pack(members: Sequence[np.ndarray | float | int]) -> tuple[np.ndarray, np.nd
         pos += a.size
     buf = np.concatenate(flat) if flat else np.empty(0)
     return np.ascontiguousarray(buf, dtype=float), index
+
+
+@intrinsic
+def _borrowed(typingctx, arr):  # type: ignore[no-untyped-def]
+    """The same view of ``arr`` without its reference to the owner (a null meminfo).
+
+    numba counts references to every array it passes to a compiled function: each call of a
+    kernel that takes named tuples of arrays increments and decrements every member, two
+    atomic operations apiece, and on the closed loop's ~100 calls a sample that was a quarter
+    of its time (measured with perf, 2026-12-16). Views of a borrowed array are borrowed too,
+    and counting a null meminfo is a test and a return. Only for arrays whose owner outlives
+    the call: an entry point's arguments, inside the entry point."""
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        src = context.make_array(sig.args[0])(context, builder, args[0])
+        out = context.make_array(sig.return_type)(context, builder)
+        out.meminfo = cgutils.get_null_value(out.meminfo.type)
+        out.parent = cgutils.get_null_value(out.parent.type)
+        out.nitems, out.itemsize, out.data = src.nitems, src.itemsize, src.data
+        out.shape, out.strides = src.shape, src.strides
+        return out._getvalue()
+
+    return arr(arr), codegen
+
+
+borrowed = cast("Callable[[np.ndarray], np.ndarray]", _borrowed)  # as the kernels call it
 
 
 @njit(cache=True, error_model="numpy")

@@ -23,7 +23,7 @@ from numba import njit
 from .dynamics import axis_coefficients, zoh
 from .motor import ARMATURE_MEMBERS, ArmatureTerms, armature_terms, unpack_armatures, wrench
 from .noise import NoiseSource, convert
-from .packing import member, pack, scalar
+from .packing import borrowed, member, pack, scalar
 from .params import RigParams
 from .sensors import (
     HALL_MEMBERS,
@@ -256,14 +256,18 @@ def advance(st: SimState, t: SimTerms, t_k_ns: int, period_ns: int, answered: bo
 def sim_read(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray,
              noise: np.ndarray, hall_out: np.ndarray, laser_out: np.ndarray) -> None:
     """The sensors now; ``noise``: 6 field, 6 electronics, 3 laser standard normals."""
-    read(unpack_state(sf, si), unpack_terms(tf, ti), noise[0:6], noise[6:12], noise[12:15],
-         hall_out, laser_out)
+    b = borrowed
+    noise = b(noise)
+    read(unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti)), noise[0:6], noise[6:12],
+         noise[12:15], b(hall_out), b(laser_out))
 
 
 @njit(cache=True, error_model="numpy")
 def sim_command(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray,
                 currents: np.ndarray, apply_at_ns: int) -> bool:
-    return command(unpack_state(sf, si), unpack_terms(tf, ti), currents, apply_at_ns)
+    b = borrowed
+    return command(unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti)), b(currents),
+                   apply_at_ns)
 
 
 @njit(cache=True, error_model="numpy")
@@ -274,17 +278,19 @@ def sim_safe_state(sf: np.ndarray, si: np.ndarray) -> None:
 @njit(cache=True, error_model="numpy")
 def sim_step(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray, t_end_ns: int,
              airflow_noise: np.ndarray) -> None:
-    st, t = unpack_state(sf, si), unpack_terms(tf, ti)
+    b = borrowed
+    st, t = unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti))
     integrate(st, t, t_end_ns)
-    airflow(st, t, airflow_noise)
+    airflow(st, t, b(airflow_noise))
 
 
 @njit(cache=True, error_model="numpy")
 def sim_advance(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray, t_k_ns: int,
                 period_ns: int, answered: bool, watchdog_ns: int,
                 airflow_noise: np.ndarray) -> bool:
-    return advance(unpack_state(sf, si), unpack_terms(tf, ti), t_k_ns, period_ns, answered,
-                   watchdog_ns, airflow_noise)
+    b = borrowed
+    return advance(unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti)), t_k_ns, period_ns,
+                   answered, watchdog_ns, b(airflow_noise))
 
 
 @njit(cache=True, error_model="numpy")
