@@ -13,19 +13,28 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 # The compiled kernels (numba) are cached on disk. numba checks a cached function against its
-# own source file only, not against the files of the functions it calls, so a cache is kept
-# per version of all the compiled sources: their hash names the cache directory. (Set
-# NUMBA_CACHE_DIR to choose another place.)
+# own source file only (path, mtime and size), not against the files of the functions it
+# calls, so a cache is kept per version of all the compiled sources: their contents, and the
+# stamp numba itself checks, name the cache directory. A fresh checkout or a reinstall thus
+# gets a fresh directory, and ``pipelines.warm`` compiles into it once, instead of every node
+# finding its kernels stale at start-up. (Set NUMBA_CACHE_DIR to choose another place.)
 _COMPILED = ("stage", "sensing", "control", "pipelines/lockstep.py")
 
 
 def _numba_cache_dir() -> Path:
-    here = Path(__file__).parent
+    here = Path(__file__).resolve().parent
     h = hashlib.sha256()
+    for dist in ("numba", "llvmlite", "numpy"):
+        try:
+            h.update(f"{dist}={version(dist)};".encode())
+        except PackageNotFoundError:
+            pass
+    h.update(sys.version.encode())
     for part in _COMPILED:
         path = here / part
         for f in sorted(path.glob("*.py")) if path.is_dir() else [path]:
-            h.update(f.name.encode())
+            st = f.stat()
+            h.update(f"{f}:{st.st_mtime_ns}:{st.st_size}".encode())
             h.update(f.read_bytes())
     root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return root / "positioner" / "numba" / h.hexdigest()[:16]

@@ -10,6 +10,7 @@ leaves a marker so later runs skip it.
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -66,4 +67,24 @@ def warm() -> float:
             (d / MARKER).write_text(f"{time.time():.0f}\n")
         except OSError:
             pass  # an unwritable cache: numba keeps the code in memory only
+        prune(d)
     return time.perf_counter() - t0
+
+
+def prune(keep: Path, max_age_s: float = 14 * 86400.0) -> list[Path]:
+    """Remove the caches of other source versions (each checkout or edit makes one) that no
+    run has warmed for ``max_age_s``; returns what went. Another checkout's recent cache stays."""
+    gone: list[Path] = []
+    now = time.time()
+    for d in keep.parent.iterdir() if keep.parent.is_dir() else []:
+        marker = d / MARKER
+        if d == keep or not d.is_dir() or len(d.name) != 16:
+            continue
+        try:
+            age = now - (marker.stat().st_mtime if marker.exists() else d.stat().st_mtime)
+            if age > max_age_s:
+                shutil.rmtree(d)
+                gone.append(d)
+        except OSError:
+            pass  # in use or already gone: another run's business
+    return gone
