@@ -56,6 +56,10 @@ def node(
         "--epoch-ns", help="wall time of the run's stamp 0 (logger)")] = 0,
     metadata: Annotated[Path | None, typer.Option(
         "--metadata", help="JSON file of run metadata records (logger)")] = None,
+    user: Annotated[str | None, typer.Option(
+        "--user", help="Zenoh user name, for a router that asks for credentials")] = None,
+    password_file: Annotated[Path | None, typer.Option(
+        "--password-file", help="file whose first line is the password of --user")] = None,
     parent: Annotated[str | None, typer.Option(
         "--parent", help="exit when this node's liveliness token goes away")] = None,
 ) -> None:
@@ -67,22 +71,28 @@ def node(
         raise fail(f"unknown node {name!r}; choose one of {', '.join(NODES)}")
     if truth not in ("on", "off"):
         raise fail(f"--truth {truth!r}: choose on or off")
+    from positioner.pipelines.security import Credentials, client_overrides
+
     tune_process()
     with user_errors(BusError):
-        bus = ZenohBus(rig, connect=[connect])
+        auth = client_overrides(user, password_file)
+        creds = Credentials(auth["transport/auth/usrpwd/user"],
+                            auth["transport/auth/usrpwd/password"]) if auth else None
+        bus = ZenohBus(rig, connect=[connect], config_overrides=auth)
     try:
         with user_errors(BusError):
             if name == "source":
                 result = n.run_source(bus, n.SourceOptions(
                     experiment, duration, seed, truth == "on", mode, watchdog_ms,
                     wait_for=tuple(w for w in wait_for.split(",") if w), parent=parent,
-                    stage_seed=stage_seed, calibrate_first=calibrate_first, loop=loop))
+                    stage_seed=stage_seed, calibrate_first=calibrate_first, loop=loop,
+                    credentials=creds))
                 print(json.dumps({"loop": result}), flush=True)
             elif name == "controller":
                 result = n.run_controller(bus, n.ControllerOptions(
                     experiment, duration, decoder, calibration, parent=parent,
                     tilt_gain=tilt_gain, calibrate_first=calibrate_first, loop=loop,
-                    realtime=mode == "realtime"))
+                    realtime=mode == "realtime", credentials=creds))
                 print(json.dumps({"controller": result}), flush=True)
             elif name == "logger":
                 if out is None:

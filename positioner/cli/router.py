@@ -1,10 +1,12 @@
-"""``positioner router``: a Zenoh router in this process, for nodes on several machines."""
+"""``positioner router``: a Zenoh router in this process, for nodes on several machines, with
+authentication and access control from a config file (``pipelines/security.py``)."""
 
 from __future__ import annotations
 
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -14,25 +16,40 @@ from .errors import user_errors
 
 def router(
     listen: Annotated[list[str] | None, typer.Option(
-        "--listen", help="endpoint to listen on (repeatable); default tcp/127.0.0.1:7447")] = None,
+        "--listen", help="endpoint to listen on (repeatable); default: the config's, else "
+                         "tcp/127.0.0.1:7447")] = None,
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="router config TOML: listen, users with roles (node, monitor, "
+                         "operator), TLS; see the README")] = None,
+    insecure: Annotated[bool, typer.Option(
+        "--insecure", help="allow listening beyond loopback without credentials (a closed lab "
+                           "network only: anyone who reaches it can move the stage)")] = False,
 ) -> None:
-    """Run a Zenoh router until Ctrl-C or SIGTERM (loopback only until authentication is
-    configured: listening beyond loopback without credentials is refused)."""
-    from positioner.pipelines.zenoh_bus import (
-        DEFAULT_ENDPOINT,
-        BusError,
-        start_router,
-        tune_process,
-    )
+    """Run a Zenoh router until Ctrl-C or SIGTERM. Listening beyond loopback needs credentials
+    (users in --config, or TLS with client certificates) or --insecure; with users, monitors are
+    read-only and only nodes may command the stage."""
+    import dataclasses
+
+    from positioner.pipelines.security import RouterConfig
+    from positioner.pipelines.zenoh_bus import BusError, start_router, tune_process
 
     tune_process()
-    endpoints = list(listen or [DEFAULT_ENDPOINT])
-    with user_errors(BusError):
-        r = start_router(endpoints)
+    with user_errors(BusError, ValueError):
+        cfg = RouterConfig.load(config) if config is not None else RouterConfig()
+        if listen:
+            cfg = dataclasses.replace(cfg, listen=tuple(listen))
+        if insecure:
+            cfg = dataclasses.replace(cfg, insecure=True)
+        cfg.check_exposure()
+        r = start_router(config=cfg)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"positioner router listening on {', '.join(endpoints)} (zid {r.zid})", flush=True)
+    roles = ", ".join(f"{u.name} ({u.role})" for u in cfg.users) or "none: open to every client"
+    print(f"positioner router listening on {', '.join(r.endpoints)} (zid {r.zid}); "
+          f"users: {roles}", flush=True)
+    if (warning := cfg.warning()) is not None:
+        print(f"positioner router: {warning}", file=sys.stderr, flush=True)
     try:
         while not stop.wait(0.5):
             pass

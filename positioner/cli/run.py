@@ -46,6 +46,10 @@ def run(
                          "port)")] = None,
     connect: Annotated[str | None, typer.Option(
         "--connect", help="use the router at this endpoint instead of starting one")] = None,
+    router_config: Annotated[Path | None, typer.Option(
+        "--router-config", help="the router's config (users, roles, TLS; see `positioner "
+                                "router --help`): for the router this run starts with --listen, "
+                                "or the nodes' credentials with --connect")] = None,
     calibration: Annotated[Path | None, typer.Option(
         "--calibration", help="calibration record (TOML); default: the newest for the rig "
                               "in calibrations/, else the datasheet record")] = None,
@@ -67,9 +71,9 @@ def run(
         raise fail(f"--truth {truth!r}: choose on or off")
     if mode not in ("lockstep", "realtime"):
         raise fail(f"--mode {mode!r}: choose lockstep or realtime")
-    if in_process and (listen or connect or mode != "lockstep"):
+    if in_process and (listen or connect or router_config or mode != "lockstep"):
         raise fail("--in-process runs in lockstep without a router: drop --mode/--listen/"
-                   "--connect")
+                   "--connect/--router-config")
     if in_process and tilt_gain is not None:
         raise fail("--tilt-gain applies to the Zenoh pipeline (in-process runs use the paper's)")
     if tilt_gain is not None and not 0.05 <= tilt_gain <= 2.0:
@@ -79,6 +83,12 @@ def run(
     if stage_seed < 0:
         raise fail(f"--stage-seed {stage_seed}: must be >= 0")
     with user_errors():
+        from positioner.pipelines.security import RouterConfig
+
+        rcfg = RouterConfig.load(router_config) if router_config is not None else None
+        if rcfg is not None and rcfg.users and rcfg.node_user() is None:
+            raise ValueError(f"--router-config {router_config}: no user with role node and a "
+                             "password_file, as which the run's nodes would log in")
         from positioner.calibration.store import RECORDS_DIR, choose_record
         from positioner.pipelines.schedule import asks_to_calibrate
 
@@ -120,6 +130,7 @@ def run(
             from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
             with user_errors(LaunchError):
                 res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
+                                           router_config=rcfg,
                                            calibration=choice.path, watchdog_ms=watchdog_ms,
                                            tilt_gain=tilt_gain, records_dir=RECORDS_DIR),
                              progress=progress, on_event=_progress_events(status),

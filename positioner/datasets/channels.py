@@ -40,6 +40,9 @@ EVENTS = Channel("events", "json:event", 0.0)
 # the table below, so channel_of() does not know them)
 WAKE = Channel("sensors/wake", "json:wake", 0.0)
 COMMAND_WAKE = Channel("command/wake", "json:wake", 0.0)
+# query-only: the source answers with the experiment_start event of the experiment it runs, so
+# a monitor that joins mid-experiment can name it (not published, so not logged)
+EXPERIMENT = Channel("status/experiment", "json:event", 0.0)
 
 CHANNELS: tuple[Channel, ...] = (
     HALL, LASER, TRUTH, ESTIMATE, SETPOINT, WRENCH, CURRENTS, LOOP, CALIBRATION, EVENTS,

@@ -31,6 +31,7 @@ from .bus import LIVELINESS_DELETE, LIVELINESS_PUT
 from .realtime import OTHER_CPU
 from .runner import RunSpec, run_metadata
 from .schedule import Schedule
+from .security import RouterConfig
 
 START_TIMEOUT_S = 30.0
 REALTIME_TILT_GAIN = 0.3
@@ -78,6 +79,9 @@ class LaunchOptions:
     mode: str = "lockstep"
     listen: str | None = None
     connect: str | None = None
+    # users, roles and TLS of the router this run starts (with ``listen``); with users, the
+    # nodes (and the launcher) log in as its first node user, also through ``connect``
+    router_config: RouterConfig | None = None
     calibration: Path | None = None
     watchdog_ms: float = 20.0
     # realtime: source and controller on the loop CPU under SCHED_FIFO (they set that up
@@ -125,12 +129,18 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         except OSError:
             pass
     router = None
+    rcfg = opt.router_config
+    login = rcfg.node_user() if rcfg is not None else None
+    creds = login.credentials() if login is not None else None
+    auth = (["--user", login.name, "--password-file", str(login.password_file)]
+            if login is not None else [])
     if opt.connect:
         endpoint = opt.connect
     else:
-        endpoint = opt.listen or f"tcp/127.0.0.1:{free_port()}"
+        endpoint = opt.listen or (rcfg.listen[0] if rcfg is not None and rcfg.source else
+                                  f"tcp/127.0.0.1:{free_port()}")
         try:
-            router = start_router([endpoint])
+            router = start_router([endpoint], config=rcfg)
         except BusError as e:
             raise LaunchError(str(e)) from None
     procs: dict[str, NodeProcess] = {}
@@ -168,7 +178,8 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
     started = False
     try:
         try:
-            bus = ZenohBus(spec.rig, connect=[endpoint])
+            bus = ZenohBus(spec.rig, connect=[endpoint],
+                           config_overrides=creds.overrides() if creds else None)
         except BusError as e:
             raise LaunchError(str(e)) from None
         _own_signals()
@@ -179,7 +190,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             log = log_dir / f"{node}.log"
             fh = open(log, "wb")  # noqa: SIM115 - handed to the child
             env = dict(os.environ, PYTHONUNBUFFERED="1")
-            p = subprocess.Popen(_node_cmd(node, endpoint, spec.rig, argv[node]),
+            p = subprocess.Popen(_node_cmd(node, endpoint, spec.rig, argv[node] + auth),
                                  stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                  env=env, start_new_session=True)
             fh.close()

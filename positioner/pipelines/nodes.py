@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
+import tempfile
 import threading
 import time
 from collections.abc import Iterable
@@ -40,6 +42,7 @@ from .calibrator import CalibratorLogic
 from .control_node import ControllerLogic
 from .logger import LoggerLogic
 from .schedule import Schedule, is_scan, load_run
+from .security import Credentials, is_local
 from .source import SimSource, SourceConfig, warm_source
 
 Out = list[tuple[ch.Channel, bytes]]
@@ -86,17 +89,34 @@ class LoopLink:
     peer session, over a unix socket where both run on one host), and the router still gets
     them for the logger and monitors from a second put on the node's router session. Without
     one they go through the router. ``put`` sends what of a node's output belongs on the loop
-    (its ``channels``); ``inbox`` receives the other node's."""
+    (its ``channels``); ``inbox`` receives the other node's.
+
+    The link follows the router's rules (DESIGN.md section 8): loopback or a unix socket, or
+    else credentials: the listener then admits only the user the nodes logged in as."""
 
     def __init__(self, bus: Bus, endpoint: str | None, channels: tuple[ch.Channel, ...],
-                 inbox: str, *, connect: bool) -> None:
+                 inbox: str, *, connect: bool, credentials: Credentials | None = None) -> None:
         from .zenoh_bus import ZenohBus
 
         self.direct = endpoint is not None
         self.bus: Bus = bus
+        self._secrets: Path | None = None
         if endpoint is not None:
+            overrides: dict[str, Any] = {}
+            if not is_local(endpoint):
+                if credentials is None:
+                    raise BusError(f"the direct loop link on {endpoint} is beyond loopback: it "
+                                   "needs credentials (--user/--password-file)")
+                overrides = credentials.overrides()
+                if not connect:
+                    self._secrets = Path(tempfile.mkdtemp(prefix="positioner-loop-"))
+                    users = self._secrets / "users.txt"
+                    users.write_text(f"{credentials.user}:{credentials.password}\n")
+                    users.chmod(0o600)
+                    overrides["transport/auth/usrpwd/dictionary_file"] = str(users)
             self.bus = ZenohBus(bus.rig, mode="peer", connect=[endpoint] if connect else [],
-                                listen=[] if connect else [endpoint])
+                                listen=[] if connect else [endpoint],
+                                config_overrides=overrides)
         self._suffixes = {c.suffix for c in channels}
         self._pubs = {c.suffix: self.bus.publisher(c) for c in channels}
         self.inbox = self.bus.subscribe(inbox, capacity=4096)
@@ -109,6 +129,8 @@ class LoopLink:
     def close(self) -> None:
         if self.direct:
             self.bus.close()
+        if self._secrets is not None:
+            shutil.rmtree(self._secrets, ignore_errors=True)
 
 
 class Supervision:
@@ -194,6 +216,8 @@ class SourceOptions:
     # None: samples and commands go through the router
     loop: str | None = None
     realtime_setup: bool = True  # realtime: pin to the loop CPU, SCHED_FIFO, mlockall
+    # what the node logged in with; a direct link beyond loopback asks for the same
+    credentials: Credentials | None = None
 
 
 # after a calibration scan the source waits this long at most for the controller to have the
@@ -223,11 +247,14 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
         is_scan(s.experiment) for s in schedule.slots) else None
     token = bus.token("source")
+    running: list[bytes | None] = [None]  # the current experiment_start, for late monitors
+    serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
     sup = Supervision(bus, opt.parent)
     wait_for_nodes(bus, opt.wait_for, 30.0)
     # the loop's two channels: over the direct link when there is one (the controller
     # listens; it is up now), else through the router
-    loop = LoopLink(bus, opt.loop, (ch.HALL, ch.LASER), "command/*", connect=True)
+    loop = LoopLink(bus, opt.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
+                    credentials=opt.credentials)
     # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
     # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
     cmds = loop.inbox
@@ -240,7 +267,9 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     first = True
     try:
         for slot in schedule.slots:
-            box.put(src.begin(slot))
+            begun = src.begin(slot)
+            running[0] = begun[0][1]
+            box.put(begun)
             if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
                 wall0 = time.monotonic_ns() - src.sim.t_ns  # paced anew after the fit's pause
             for _ in range(slot.samples):
@@ -297,6 +326,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     finally:
         alarm.close()
         loop.close()
+        serving.close()
         token.close()
 
 
@@ -392,6 +422,7 @@ class ControllerOptions:
     calibrate_first: bool = False
     loop: str | None = None  # the direct link's endpoint, listened on (see SourceOptions)
     realtime: bool = False  # pin to the loop CPU, SCHED_FIFO, mlockall, GC out of the loop
+    credentials: Credentials | None = None  # see SourceOptions
 
 
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:
@@ -415,7 +446,8 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     calibration = record.params(opt.decoder)
     config = ControllerConfig(decoder=opt.decoder, tilt_gain=opt.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
-    loop = LoopLink(bus, opt.loop, (ch.CURRENTS,), "sensors/*", connect=False)
+    loop = LoopLink(bus, opt.loop, (ch.CURRENTS,), "sensors/*", connect=False,
+                    credentials=opt.credentials)
     sensors = loop.inbox
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
     # Ready before the token says so: the first experiment's logic is built and the code

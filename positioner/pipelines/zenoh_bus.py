@@ -30,15 +30,19 @@ Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import logging
 import os
 import re
+import shutil
 import socket
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -53,6 +57,7 @@ from positioner.pipelines.bus import (
     SessionBase,
     key_expr,
 )
+from positioner.pipelines.security import RouterConfig, is_local
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -76,7 +81,6 @@ _POLL_FINE_S = 50e-6  # poll step while a wait is young (a 1 kHz loop waits < 1 
 _POLL_FINE_FOR_S = 5e-3
 _POLL_COARSE_S = 1e-3
 _MODES = ("client", "peer", "router")
-_LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
 _PR_SET_TIMERSLACK = 29
 
 
@@ -328,7 +332,16 @@ class ZenohBus(SessionBase):
         where = f"connect={cfg.get_json('connect/endpoints')}"
         if mode != "client":
             where += f", listen={cfg.get_json('listen/endpoints')}"
-        self._session = _open(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
+        try:
+            self._session = _open(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
+        except BusError as e:
+            if mode == "client" and "Unable to connect" in str(e):
+                authed = any(k.startswith("transport/auth") for k in (config_overrides or {}))
+                raise BusError(f"{e}: no router there, or it refused "
+                               + ("these credentials" if authed else
+                                  "a client without credentials (--user/--password-file)")
+                               ) from None
+            raise
         self._subs: list[ZenohSubscription] = []
         self._handles: list[_Handle] = []
         self._pubs: list[ZenohPublisher] = []
@@ -495,19 +508,13 @@ class ZenohBus(SessionBase):
 # --------------------------------------------------------------------------------- router
 
 
-def _is_local(endpoint: str) -> bool:
-    proto, _, addr = endpoint.partition("/")
-    if proto.startswith("unixsock"):
-        return True
-    host = addr.split("?", 1)[0].split("#", 1)[0].rsplit(":", 1)[0]
-    return host.startswith("127.") or host in _LOOPBACK_HOSTS
-
-
 class Router(Closing):
     """A zenoh router running inside this process (no separate zenohd needed).
 
-    Listening beyond loopback is refused unless ``config_overrides`` configure authentication
-    (``transport/auth/...``) or TLS (DESIGN.md section 8).
+    With a :class:`~positioner.pipelines.security.RouterConfig` it authenticates its clients
+    and enforces the roles; listening beyond loopback is refused unless the config (or
+    ``config_overrides``) brings credentials (``transport/auth/...``, TLS) or says
+    ``insecure`` (DESIGN.md section 8).
     """
 
     def __init__(
@@ -516,20 +523,41 @@ class Router(Closing):
         *,
         low_latency: bool = True,
         config_overrides: Mapping[str, Any] | None = None,
+        config: RouterConfig | None = None,
     ) -> None:
-        self.endpoints = list(listen) or [DEFAULT_ENDPOINT]
-        overrides = dict(config_overrides or {})
+        self.endpoints = list(listen) or list(config.listen if config else [DEFAULT_ENDPOINT])
+        overrides: dict[str, Any] = {}
+        self._secrets: Path | None = None
+        if config is not None:
+            config = dataclasses.replace(config, listen=tuple(self.endpoints))
+            try:
+                config.check_exposure()
+            except ValueError as e:
+                raise BusError(str(e)) from None
+            self._secrets = Path(tempfile.mkdtemp(prefix="positioner-router-"))
+            overrides.update(config.overrides(self._secrets))
+        overrides.update(config_overrides or {})
         secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides)
-        exposed = [e for e in self.endpoints if not _is_local(e)]
-        if exposed and not secured:
+        exposed = [e for e in self.endpoints if not is_local(e)]
+        if exposed and not secured and not (config is not None and config.insecure):
+            self._cleanup()
             raise BusError(
                 f"router would listen beyond loopback on {', '.join(exposed)} without "
-                "credentials; configure transport/auth (user/password) or TLS"
+                "credentials; configure users (user/password) or TLS, or --insecure"
             )
         cfg = zenoh_config("router", (), self.endpoints, low_latency=low_latency,
                            overrides=overrides)
-        self._session = _open(cfg, f"zenoh router on {', '.join(self.endpoints)}")
+        try:
+            self._session = _open(cfg, f"zenoh router on {', '.join(self.endpoints)}")
+        except BusError:
+            self._cleanup()
+            raise
         self._closed = False
+
+    def _cleanup(self) -> None:
+        if self._secrets is not None:
+            shutil.rmtree(self._secrets, ignore_errors=True)
+            self._secrets = None
 
     @property
     def zid(self) -> str:
@@ -539,6 +567,7 @@ class Router(Closing):
         if not self._closed:
             self._closed = True
             _bounded(self._session.close, CLOSE_TIMEOUT_S, "zenoh router close")
+            self._cleanup()
 
 
 def start_router(
@@ -546,7 +575,9 @@ def start_router(
     *,
     low_latency: bool = True,
     config_overrides: Mapping[str, Any] | None = None,
+    config: RouterConfig | None = None,
 ) -> Router:
-    """Start an in-process router on ``listen`` (default ``tcp/127.0.0.1:7447``)."""
-    return Router(listen or (DEFAULT_ENDPOINT,), low_latency=low_latency,
-                  config_overrides=config_overrides)
+    """Start an in-process router on ``listen`` (default: the config's endpoints, else
+    ``tcp/127.0.0.1:7447``)."""
+    return Router(listen or (), low_latency=low_latency,
+                  config_overrides=config_overrides, config=config)

@@ -1,0 +1,273 @@
+"""The read-only monitor (DESIGN.md sections 1 and 8): what a colleague sees of a run from her
+laptop.
+
+``MonitorState`` is the logic, fed messages and liveliness changes, tested without a bus;
+``Monitor`` is its shell on a bus session. The monitor only subscribes and queries; on a router
+with roles it logs in as a ``monitor`` user, whose puts the router drops (``security.py``).
+
+It must cost the loop nothing. It subscribes only to the pose channels, ``status/loop``, the
+events and the calibration (not the Hall, laser and command channels), each pose channel into a
+small ring that keeps the newest samples, so a slow terminal never backs up the router: the
+ring drops, the socket keeps draining. A monitor process that stops altogether (SIGSTOP, a dead
+link) only fills its socket buffers: ~3 k samples/s of ~120 B fit a few seconds in them
+(measured: a ring subscriber SIGSTOPped for 2 s left another subscriber's largest gap at 15 ms,
+against 39 ms of noise without it; ``benchmarks/bench_monitor.py`` measures the loop itself).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec, decode_json
+
+from . import events
+from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus
+
+SCHEMA = "positioner.monitor/1"
+AXES = ("x", "y", "z", "theta", "phi", "psi")
+# display units: micrometres for translations, microradians for angles
+_SCALE = dict.fromkeys(AXES, 1e6)
+UNITS = {"x": "um", "y": "um", "z": "um", "theta": "urad", "phi": "urad", "psi": "urad"}
+POSE_CHANNELS = (ch.TRUTH, ch.ESTIMATE, ch.SETPOINT)
+RECENT_EVENTS = 12
+HISTORY = 2000  # samples of each pose channel kept for plots (2 s at 1 kHz)
+
+
+def _pose(values: dict[str, Any]) -> np.ndarray:
+    return np.array([float(values[a]) for a in AXES])
+
+
+@dataclass
+class _Latest:
+    stamp_ns: int
+    seq: int
+    pose: np.ndarray
+
+
+class MonitorState:
+    """What the monitor knows: fed bus messages, it answers ``snapshot()``."""
+
+    def __init__(self, rig: str, history: int = HISTORY) -> None:
+        self.rig = rig
+        self.nodes: set[str] = set()
+        self.latest: dict[str, _Latest] = {}
+        self.history: dict[str, deque[tuple[int, np.ndarray]]] = {
+            c.suffix: deque(maxlen=history) for c in POSE_CHANNELS}
+        self.loop: dict[str, int] | None = None
+        self.events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
+        self.experiment: dict[str, Any] | None = None
+        self.calibration: dict[str, Any] | None = None
+        self.received: dict[str, int] = {}
+        self.bad: int = 0
+        self._codecs = {c.suffix: codec(c.message) for c in (*POSE_CHANNELS, ch.LOOP)}
+
+    # -- feeding
+    def node(self, name: str, kind: str) -> None:
+        if kind == LIVELINESS_PUT:
+            self.nodes.add(name)
+        elif kind == LIVELINESS_DELETE:
+            self.nodes.discard(name)
+
+    def feed(self, suffix: str, payload: bytes) -> None:
+        """One message on ``positioner/<rig>/<suffix>``; undecodable ones are counted."""
+        self.received[suffix] = self.received.get(suffix, 0) + 1
+        try:
+            if suffix in self.history:
+                v = self._codecs[suffix].decode(payload)
+                pose = _pose(v)
+                if not np.all(np.isfinite(pose)):
+                    raise ValueError("non-finite pose")
+                self.latest[suffix] = _Latest(int(v["stamp_ns"]), int(v["seq"]), pose)
+                self.history[suffix].append((int(v["stamp_ns"]), pose))
+            elif suffix == ch.LOOP.suffix:
+                v = self._codecs[suffix].decode(payload)
+                self.loop = {k: int(v[k]) for k in ("stamp_ns", "samples", "misses",
+                                                    "latency_p50_ns", "latency_p99_ns",
+                                                    "latency_max_ns")}
+            elif suffix == ch.EVENTS.suffix:
+                self._event(decode_json(payload))
+            elif suffix == ch.CALIBRATION.suffix:
+                self._record(decode_json(payload), in_use=False)
+        except (ValueError, KeyError, TypeError):
+            self.bad += 1
+
+    def _event(self, e: dict[str, Any]) -> None:
+        kind, detail = str(e.get("type", "")), e.get("detail") or {}
+        self.events.append({"stamp_ns": int(e.get("stamp_ns", 0)), "node": e.get("node"),
+                            "type": kind, "detail": detail})
+        if kind == events.EXPERIMENT_START:
+            self.experiment = {"name": detail.get("name"), "state": "running",
+                               "start_ns": int(e.get("stamp_ns", 0)),
+                               "duration_s": detail.get("duration_s")}
+        elif kind == events.EXPERIMENT_END and self.experiment is not None:
+            self.experiment = {**self.experiment, "state": "ended"}
+        elif kind == events.RUN_END:
+            self.experiment = {**(self.experiment or {}), "state": "run ended"}
+        elif kind == events.CALIBRATION_LOADED:
+            self.calibration = {**(self.calibration or {}), "name": detail.get("name"),
+                                "decoder": detail.get("decoder"), "in_use": True}
+
+    def _record(self, rec: dict[str, Any], *, in_use: bool) -> None:
+        """A calibration record (the queryable's answer, or a put on ``calibration``)."""
+        name = rec.get("name")
+        resid = rec.get("residuals") or {}
+        keep = {"name": name, "model": rec.get("model"), "rig": rec.get("rig"),
+                "residual_rms": resid.get("rms") if isinstance(resid, dict) else None}
+        if self.calibration and self.calibration.get("in_use") and \
+                self.calibration.get("name") != name:
+            # a newer record on the bus; the controller takes it at the next experiment
+            self.calibration = {**self.calibration, "published": name}
+        else:
+            self.calibration = {**(self.calibration or {}), **keep,
+                                "in_use": in_use or bool((self.calibration or {}).get("in_use"))}
+
+    def joined(self, payload: bytes) -> None:
+        """The source's answer on ``status/experiment``: the start event of the running one."""
+        try:
+            e = decode_json(payload)
+        except ValueError:
+            self.bad += 1
+            return
+        if e.get("type") == events.EXPERIMENT_START:
+            d = e.get("detail") or {}
+            self.experiment = {"name": d.get("name"), "state": "running",
+                               "start_ns": int(e.get("stamp_ns", 0)),
+                               "duration_s": d.get("duration_s")}
+
+    def record(self, payload: bytes) -> None:
+        try:
+            self._record(decode_json(payload), in_use=False)
+        except ValueError:
+            self.bad += 1
+
+    # -- reading
+    def pose_source(self) -> str | None:
+        """The platen's pose: the simulator's truth where there is one, else the estimate."""
+        for c in (ch.TRUTH, ch.ESTIMATE):
+            if c.suffix in self.latest:
+                return c.suffix
+        return None
+
+    def snapshot(self) -> dict[str, Any]:
+        """One JSON-able view (schema ``positioner.monitor/1``, documented in the README)."""
+
+        def axes(p: np.ndarray) -> dict[str, float]:
+            return {f"{a}_{UNITS[a]}": round(float(p[i]) * _SCALE[a], 3)
+                    for i, a in enumerate(AXES)}
+
+        src = self.pose_source()
+        out: dict[str, Any] = {
+            "schema": SCHEMA, "rig": self.rig, "time_unix_s": round(time.time(), 3),
+            "nodes": sorted(self.nodes), "experiment": self.experiment,
+            "pose_from": src, "pose": None, "estimate": None, "setpoint": None,
+            "error": None, "decoder_error": None, "stamp_ns": None, "loop": None,
+            "events": list(self.events), "calibration": self.calibration,
+            "received": dict(sorted(self.received.items())), "undecodable": self.bad,
+        }
+        for key, c in (("estimate", ch.ESTIMATE), ("setpoint", ch.SETPOINT)):
+            if c.suffix in self.latest:
+                out[key] = axes(self.latest[c.suffix].pose)
+        if src is not None:
+            cur = self.latest[src]
+            out["pose"], out["stamp_ns"] = axes(cur.pose), cur.stamp_ns
+        est, sp = self.latest.get(ch.ESTIMATE.suffix), self.latest.get(ch.SETPOINT.suffix)
+        if est is not None and sp is not None:  # the tracking error, as the loop sees it
+            out["error"] = axes(sp.pose - est.pose)
+        if est is not None and src == ch.TRUTH.suffix:  # the simulator only: what the
+            out["decoder_error"] = axes(est.pose - cur.pose)  # decoder gets wrong
+        if self.loop is not None:
+            lp = self.loop
+            out["loop"] = {"samples": lp["samples"], "misses": lp["misses"],
+                           "latency_p50_us": lp["latency_p50_ns"] / 1e3,
+                           "latency_p99_us": lp["latency_p99_ns"] / 1e3,
+                           "latency_max_us": lp["latency_max_ns"] / 1e3,
+                           "miss_fraction": lp["misses"] / lp["samples"] if lp["samples"]
+                           else 0.0}
+        return out
+
+    def take_history(self, suffix: str) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps in s, poses (n, 6)) buffered for ``suffix`` since the last call; emptied."""
+        buf = self.history[suffix]
+        items = list(buf)
+        buf.clear()
+        if not items:
+            return np.zeros(0), np.zeros((0, 6))
+        return (np.array([s for s, _ in items], dtype=np.float64) * 1e-9,
+                np.array([p for _, p in items]))
+
+
+class Monitor:
+    """``MonitorState`` on a bus: reads in its own thread, so rendering never holds a reader."""
+
+    def __init__(self, bus: Bus, ring: int = 256) -> None:
+        self.bus = bus
+        self.state = MonitorState(bus.rig)
+        self._lock = threading.Lock()
+        self._subs = [(c.suffix, bus.subscribe(c, capacity=ring, lossy=True))
+                      for c in (*POSE_CHANNELS, ch.LOOP)]
+        # sparse channels: every message matters, and they are too rare to back anything up
+        self._subs += [(c.suffix, bus.subscribe(c, capacity=1024, lossy=True))
+                       for c in (ch.EVENTS, ch.CALIBRATION)]
+        self._nodes = bus.watch_nodes()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="monitor", daemon=True)
+        # who watches; on a router with roles a monitor's token is dropped, which is harmless
+        self.token = bus.token("monitor")
+
+    def start(self) -> Monitor:
+        """Asks for what a late joiner missed (the record, the running experiment), then reads."""
+        record = self.bus.query(ch.CALIBRATION, timeout=1.0)
+        running = self.bus.query(ch.EXPERIMENT, timeout=0.5)
+        with self._lock:
+            if record is not None:
+                self.state.record(record)
+            if running is not None and self.state.experiment is None:
+                self.state.joined(running)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            got = False
+            for suffix, sub in self._subs:
+                msgs = sub.drain()
+                if msgs:
+                    got = True
+                    with self._lock:
+                        for m in msgs:
+                            self.state.feed(suffix, m.payload)
+            for m in self._nodes.drain():
+                with self._lock:
+                    self.state.node(m.key.rsplit("/", 1)[-1], m.encoding)
+            if not got:
+                self._stop.wait(0.02)
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            return self.state.snapshot()
+
+    def with_state(self, fn: Callable[[MonitorState], Any]) -> Any:
+        with self._lock:
+            return fn(self.state)
+
+    def wait_for(self, ready: Callable[[dict[str, Any]], bool], timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if ready(self.snapshot()):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.token.close()
