@@ -205,35 +205,53 @@ class Codec:
         rows = np.zeros(n, dtype=self.dtype)
         return {name: np.array(rows[name]) for name in self.dtype.names or ()}
 
-    def decode_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, size) uint8 array of payloads -> columns; rows off the layout go generic."""
+    def decode_rows(self, rows: np.ndarray, bad: list[int] | None = None
+                    ) -> dict[str, np.ndarray]:
+        """(N, size) uint8 array of payloads -> columns; rows off the layout go generic
+        (``bad``: see :meth:`decode_many`)."""
         if rows.ndim != 2 or rows.shape[1] != self.size:
             raise ValueError(f"{self.name}: rows must be (N, {self.size}) bytes, got {rows.shape}")
         rows = np.ascontiguousarray(rows, dtype=np.uint8)
         view = rows.reshape(-1).view(self.dtype)
         out = {name: np.array(view[name]) for name in self.dtype.names or ()}
-        bad = np.flatnonzero((rows[:, self._const_pos] != self._const_val).any(axis=1))
-        for i in bad:
-            self._fill(out, int(i), self._decode_generic(rows[i].tobytes()))
+        for i in np.flatnonzero((rows[:, self._const_pos] != self._const_val).any(axis=1)):
+            try:
+                self._fill(out, int(i), self._decode_generic(rows[i].tobytes()))
+            except ValueError:
+                if bad is None:
+                    raise
+                bad.append(int(i))
         return out
 
-    def decode_many(self, payloads: Sequence[bytes]) -> dict[str, np.ndarray]:
-        """Payloads of one channel -> {field: array}; doubles fields as (N, count) arrays."""
+    def decode_many(self, payloads: Sequence[bytes], bad: list[int] | None = None
+                    ) -> dict[str, np.ndarray]:
+        """Payloads of one channel -> {field: array}; doubles fields as (N, count) arrays.
+
+        With ``bad`` given, a payload that does not decode leaves a zero row and its index is
+        appended to ``bad`` (the reader drops and counts those), instead of raising."""
         n = len(payloads)
         sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
         fast = sizes == self.size
         if fast.all():
             rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(n, self.size)
-            return self.decode_rows(rows)
+            return self.decode_rows(rows, bad)
         out = self.empty(n)
         idx = np.flatnonzero(fast)
         if len(idx):
             rows = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=np.uint8)
-            part = self.decode_rows(rows.reshape(len(idx), self.size))
+            part_bad: list[int] | None = None if bad is None else []
+            part = self.decode_rows(rows.reshape(len(idx), self.size), part_bad)
+            if bad is not None and part_bad:
+                bad.extend(int(idx[j]) for j in part_bad)
             for k, v in part.items():
                 out[k][idx] = v
         for i in np.flatnonzero(~fast):
-            self._fill(out, int(i), self._decode_generic(payloads[i]))
+            try:
+                self._fill(out, int(i), self._decode_generic(payloads[i]))
+            except ValueError:
+                if bad is None:
+                    raise
+                bad.append(int(i))
         return out
 
     @staticmethod

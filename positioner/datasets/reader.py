@@ -14,6 +14,7 @@ record by record instead.
 
 from __future__ import annotations
 
+import heapq
 import io
 import os
 import struct
@@ -58,6 +59,8 @@ class _Chunk:
     crc: int
     index: dict[int, tuple[int, int]] = field(default_factory=dict)  # channel -> (pos, length)
     indexed: bool = False  # True when its message indexes are known complete
+    start_ns: int = 0  # earliest and latest log time of its messages (the chunk header's)
+    end_ns: int = 0
 
 
 class Recording:
@@ -69,6 +72,7 @@ class Recording:
         try:
             self._size = os.fstat(self._fd).st_size
             self.truncated = False
+            self.undecodable = 0  # sample payloads read() skipped because they do not decode
             self.schemas: dict[int, Schema] = {}
             self.channels: dict[int, Channel] = {}
             self._metadata: dict[str, dict[str, str]] = {}
@@ -173,7 +177,7 @@ class Recording:
         head = self._pread(min(length, 64), pos + 9)
         if len(head) < _CHUNK_HEAD.size:
             raise self._bad(f"chunk record at offset {pos} is too short")
-        _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(head)
+        start_ns, end_ns, usize, crc, clen = _CHUNK_HEAD.unpack_from(head)
         c0 = _CHUNK_HEAD.size
         if len(head) < c0 + clen + 8:
             head = self._pread(c0 + clen + 8, pos + 9)
@@ -182,7 +186,8 @@ class Recording:
         data_offset = pos + 9 + c0 + clen + 8
         if data_offset + dlen > pos + 9 + length:
             raise self._bad(f"chunk record at offset {pos} is corrupt (bad data length)")
-        return _Chunk(pos, data_offset, dlen, compression, usize, crc)
+        return _Chunk(pos, data_offset, dlen, compression, usize, crc, start_ns=start_ns,
+                      end_ns=end_ns)
 
     def _record(self, op: int, body: bytes) -> None:
         stream = ReadDataStream(io.BytesIO(body))
@@ -333,14 +338,20 @@ class Recording:
         sizes = heads["len"].astype(np.int64) - (_MSG_HDR - 9)
         if (offsets + _MSG_HDR + sizes > len(raw)).any():
             raise self._bad(f"chunk at offset {where}: message record overruns the chunk")
+        bad: list[int] = []
         if (sizes == cdc.size).all():
             rows = sliding_window_view(raw, cdc.size)[offsets + _MSG_HDR]
-            out = cdc.decode_rows(rows)
+            out = cdc.decode_rows(rows, bad)
         else:
             out = cdc.decode_many([raw[o + _MSG_HDR:o + _MSG_HDR + n].tobytes()
                                    for o, n in zip(offsets.tolist(), sizes.tolist(),
-                                                   strict=True)])
+                                                   strict=True)], bad)
         out["log_time_ns"] = heads["log"].astype(np.uint64)
+        if bad:  # payloads that are not this channel's message: skipped, and counted
+            keep = np.ones(len(offsets), dtype=bool)
+            keep[bad] = False
+            out = {k: v[keep] for k, v in out.items()}
+            self.undecodable += len(bad)
         return out
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
@@ -353,18 +364,74 @@ class Recording:
         """(channel id, sequence, log time, publish time, payload) in file order."""
         ids = None if topics is None else set().union(*(self._ids(t) for t in topics))
         for block in self._blocks:
+            yield from self._block_records(block, ids)
+
+    def _block_records(self, block: _Chunk | tuple[int, int], ids: set[int] | None,
+                       by_time: bool = False) -> list[tuple[int, int, int, int, bytes]]:
+        """The records of one chunk (or one top-level message) of the given channels, in file
+        order or (``by_time``) stably sorted by log time. An indexed chunk's record heads
+        are read with numpy from its message indexes; others are walked."""
+        if not isinstance(block, _Chunk):
+            rec = self._unpack(self._pread(9 + block[1], block[0]), 0)
+            return [rec] if ids is None or rec[0] in ids else []
+        if ids is not None and block.indexed and not ids & block.index.keys():
+            return []
+        raw = self._decompress(block)
+        if not block.indexed:
+            found = self._walk(block, ids, raw)
+            recs = [self._unpack(raw, pos) for pos in sorted(p for ps in found.values()
+                                                             for p in ps)]
+            return sorted(recs, key=lambda r: r[2]) if by_time else recs
+        want = set(block.index) if ids is None else ids & block.index.keys()
+        offsets = self._indexed_offsets(block, want)
+        if offsets.max() + _MSG_HDR > len(raw):
+            raise self._bad(f"chunk at offset {block.offset}: message index points past the "
+                            "chunk")
+        heads = sliding_window_view(np.frombuffer(raw, np.uint8), _MSG_HDR)[offsets] \
+            .reshape(-1).view(_MSG_DTYPE)
+        ends = offsets + 9 + heads["len"].astype(np.int64)
+        if (heads["op"] != Opcode.MESSAGE).any() or not np.isin(heads["channel"],
+                                                                list(want)).all() \
+                or (ends > len(raw)).any() or (ends < offsets + _MSG_HDR).any():
+            raise self._bad(f"chunk at offset {block.offset}: message index does not match "
+                            "its records")
+        if by_time:
+            order = np.argsort(heads["log"], kind="stable")
+            heads, offsets, ends = heads[order], offsets[order], ends[order]
+        return list(zip(heads["channel"].tolist(), heads["seq"].tolist(),
+                        heads["log"].tolist(), heads["pub"].tolist(),
+                        [raw[a:b] for a, b in zip((offsets + _MSG_HDR).tolist(), ends.tolist(),
+                                                  strict=True)], strict=True))
+
+    def records_by_time(self, topics: Iterable[str] | None = None
+                        ) -> Iterator[tuple[int, int, int, int, bytes]]:
+        """``records`` in log-time order (file order among equal times), a chunk at a time.
+
+        Chunks are opened in order of their first log time and their messages merged; a
+        message goes out once no chunk still closed can hold an earlier one, so memory holds
+        only the chunks whose time spans overlap (an in-process run writes a block of samples
+        per channel, so neighbouring chunks do overlap), never the whole file.
+        """
+        ids = None if topics is None else set().union(*(self._ids(t) for t in topics))
+        spans = []  # (first log time, file order, block)
+        for order, block in enumerate(self._blocks):
             if isinstance(block, _Chunk):
                 if ids is not None and block.indexed and not ids & block.index.keys():
                     continue
-                raw = self._decompress(block)
-                found = self._walk(block, ids, raw)
-                for pos in sorted(p for ps in found.values() for p in ps):
-                    yield self._unpack(raw, pos)
+                start = block.start_ns if block.end_ns >= block.start_ns else 0
             else:
-                raw = self._pread(9 + block[1], block[0])
-                rec = self._unpack(raw, 0)
-                if ids is None or rec[0] in ids:
-                    yield rec
+                start = int(_MSG_HEAD.unpack(self._pread(_MSG_HEAD.size, block[0] + 9))[2])
+            spans.append((start, order, block))
+        spans.sort(key=lambda s: (s[0], s[1]))
+        # one heap entry per open block: (log time of its next record, file order, index of
+        # that record, the block's records sorted by log time)
+        heap: list[tuple[int, int, int, list[tuple[int, int, int, int, bytes]]]] = []
+        for start, order, block in spans:
+            yield from _merge_before(heap, start)
+            recs = self._block_records(block, ids, by_time=True)
+            if recs:
+                heapq.heappush(heap, (recs[0][2], order, 0, recs))
+        yield from _merge_before(heap, None)
 
     @staticmethod
     def _unpack(raw: bytes, pos: int) -> tuple[int, int, int, int, bytes]:
@@ -384,6 +451,29 @@ class Recording:
     def __repr__(self) -> str:
         state = "truncated" if self.truncated else "complete"
         return f"Recording({str(self.path)!r}, {len(self.channels)} channels, {state})"
+
+
+def _merge_before(heap: list[tuple[int, int, int, list[tuple[int, int, int, int, bytes]]]],
+                  bound: int | None) -> Iterator[tuple[int, int, int, int, bytes]]:
+    """Records of the open blocks in (log time, file order), those earlier than ``bound``
+    (None: all); a block alone in the heap goes out without a heap operation per record."""
+    while heap and (bound is None or heap[0][0] < bound):
+        _, order, i, recs = heap[0]
+        if len(heap) == 1:
+            n = len(recs)
+            while i < n and (bound is None or recs[i][2] < bound):
+                yield recs[i]
+                i += 1
+            if i < n:
+                heap[0] = (recs[i][2], order, i, recs)
+            else:
+                heap.clear()
+            return
+        yield recs[i]
+        if i + 1 < len(recs):
+            heapq.heapreplace(heap, (recs[i + 1][2], order, i + 1, recs))
+        else:
+            heapq.heappop(heap)
 
 
 __all__ = ["MAGIC", "Recording"]

@@ -99,6 +99,22 @@ def test_stock_mcap_reader_decodes_our_files_to_the_same_values(tmp_path: Path) 
             assert getattr(proto, name) == ours[name][i]
 
 
+def test_payloads_that_do_not_decode_are_skipped_and_counted(tmp_path: Path) -> None:
+    """DESIGN.md section 8: a bad payload (here one a client put on a sample channel) is a
+    counted, skipped record, never a traceback in every analysis of the file."""
+    path = tmp_path / "run.mcap"
+    with RunWriter(path, fsync=False) as w:
+        h = w.channel(HALL, "HallSample")
+        for i in range(10):
+            w.write(h, _hall(i), i, sequence=i)
+            if i in (3, 7):
+                w.write(h, b"OPERATOR-SETPOINT" if i == 3 else b"\xff" * len(_hall(0)), i)
+    with Recording(path) as rec:
+        got = rec.read(HALL)
+        assert rec.undecodable == 2
+        np.testing.assert_array_equal(got["seq"], np.arange(10))
+
+
 def test_truncated_part_file_reads_up_to_the_last_flushed_chunk(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     w = RunWriter(path, fsync=False, flush_interval_s=3600)

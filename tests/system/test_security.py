@@ -1,0 +1,261 @@
+"""A router that keeps strangers out and monitors read-only, and the monitor that watches through
+it (issue 9; DESIGN.md section 8): real processes over Zenoh, on loopback and across two network
+namespaces joined by a veth pair."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from conftest import POSITIONER, assert_one_line_error, run_cli
+
+from positioner.datasets import channels as ch
+from positioner.datasets.reader import Recording
+from positioner.pipelines.zenoh_bus import BusError, ZenohBus, free_port
+
+pytestmark = pytest.mark.slow
+
+MARK = b"MONITOR-WAS-HERE"
+
+
+def write_config(tmp: Path, listen: str) -> Path:
+    for name, pw in (("rig", "rig-secret"), ("alice", "alice-secret"), ("olga", "olga-secret"),
+                     ("wrong", "not-the-password")):
+        (tmp / f"{name}.pw").write_text(pw + "\n")
+    cfg = tmp / "router.toml"
+    cfg.write_text(f'''listen = ["{listen}"]
+rig = "sim0"
+
+[[users]]
+name = "rig"
+role = "node"
+password_file = "rig.pw"
+
+[[users]]
+name = "alice"
+role = "monitor"
+password_file = "alice.pw"
+
+[[users]]
+name = "olga"
+role = "operator"
+password_file = "olga.pw"
+''')
+    return cfg
+
+
+def login(tmp: Path, user: str, endpoint: str) -> ZenohBus:
+    return ZenohBus("sim0", connect=[endpoint], config_overrides={
+        "transport/auth/usrpwd/user": user,
+        "transport/auth/usrpwd/password": (tmp / f"{user}.pw").read_text().strip()})
+
+
+def monitor_once(endpoint: str, *auth: str, netns: str | None = None,
+                 timeout: float = 40) -> subprocess.CompletedProcess[str]:
+    cmd = [POSITIONER, "monitor", "--connect", endpoint, *auth, "--once", "--json",
+           "--wait", "8"]
+    if netns is not None:
+        cmd = ["ip", "netns", "exec", netns, *cmd]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL, check=False)
+
+
+def wait_for_pose(endpoint: str, auth: list[str], netns: str | None = None,
+                  within: float = 60) -> dict:
+    """Poll ``monitor --once --json`` until the run's poses show (its nodes may be compiling)."""
+    deadline = time.monotonic() + within
+    last = None
+    while time.monotonic() < deadline:
+        last = monitor_once(endpoint, *auth, netns=netns)
+        if last.returncode == 0:
+            snap = json.loads(last.stdout)
+            if snap["pose"] is not None:
+                return snap
+        time.sleep(1)
+    raise AssertionError(f"the monitor saw no pose within {within:g} s: {last}")
+
+
+def test_monitor_role_reads_but_cannot_move_the_stage(tmp_path: Path) -> None:
+    """A router with users: the run's nodes log in as ``node``; a ``monitor`` sees live poses,
+    and its puts on command/**, setpoint/** and calibration reach no node -- the logger, which
+    subscribes to everything a node may receive, never records them, and the controller never
+    acknowledges the record; an ``operator``'s setpoint does reach the nodes, its command does
+    not. Wrong credentials, and none at all, are refused."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = write_config(tmp_path, ep)
+    router = subprocess.Popen([POSITIONER, "router", "--config", str(cfg)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              stdin=subprocess.DEVNULL)
+    run = None
+    try:
+        assert router.stdout is not None
+        line = router.stdout.readline()
+        assert "listening on" in line and "alice (monitor)" in line, line
+        out = tmp_path / "run.mcap"
+        run = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "12", "--connect", ep,
+                                "--router-config", str(cfg), "--out", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               stdin=subprocess.DEVNULL, cwd=tmp_path)
+        snap = wait_for_pose(ep, ["--user", "alice", "--password-file", str(tmp_path / "alice.pw")])
+        assert {"source", "controller", "logger"} <= set(snap["nodes"])
+        assert snap["experiment"]["name"] == "hold"
+
+        bogus_record = json.dumps({"name": "MONITOR-RECORD", "rig": "sim0"}).encode()
+        with login(tmp_path, "alice", ep) as mon, login(tmp_path, "olga", ep) as op:
+            for _ in range(20):
+                mon.put(ch.CURRENTS, MARK)
+                mon.put(ch.SETPOINT, MARK)
+                mon.put(ch.CALIBRATION, bogus_record)
+                mon.put(ch.EVENTS, MARK)
+                op.put(ch.CURRENTS, MARK)
+                op.put(ch.SETPOINT, b"OPERATOR-SETPOINT")
+                time.sleep(0.01)
+        # strangers: a wrong password, and no credentials at all
+        wrong = monitor_once(ep, "--user", "alice", "--password-file", str(tmp_path / "wrong.pw"))
+        assert wrong.returncode == 2 and "refused these credentials" in wrong.stderr, wrong.stderr
+        anon = monitor_once(ep)
+        assert anon.returncode == 2 and "without credentials" in anon.stderr, anon.stderr
+        _, err = run.communicate(timeout=120)
+        assert run.returncode == 0, err
+    finally:
+        for p in (run, router):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.wait(15)
+    with Recording(out) as rec:
+        payloads = [(t, d) for t, _, d in rec.messages()]
+        evs = rec.json("positioner/sim0/events")
+    assert not [t for t, d in payloads if MARK in d], "a monitor's put reached a node"
+    assert not [e for e in evs if "MONITOR-RECORD" in json.dumps(e)]
+    # the operator's setpoint got through (the role may put there), its command did not
+    assert [t for t, d in payloads if d == b"OPERATOR-SETPOINT"]
+    assert sum(1 for t, _ in payloads if t.endswith("command/currents")) >= 12_000
+
+
+# --------------------------------------------------------------------------- two hosts
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
+
+
+@pytest.fixture
+def two_hosts() -> Iterator[tuple[str, str, str]]:
+    """Two network namespaces joined by a veth pair: (rig ns, laptop ns, rig address)."""
+    if shutil.which("ip") is None:
+        pytest.skip("no `ip` command (iproute2) on this machine")
+    tag = uuid.uuid4().hex[:6]
+    a, b = f"pos-rig-{tag}", f"pos-lap-{tag}"
+    probe = _ip("netns", "add", a)
+    if probe.returncode != 0:
+        pytest.skip(f"`ip netns add` is not permitted here: {probe.stderr.strip()}")
+    net = 100 + int(tag, 16) % 150
+    rig_ip, lap_ip = f"10.213.{net}.1", f"10.213.{net}.2"
+    try:
+        steps = [("netns", "add", b),
+                 ("link", "add", f"v{tag}a", "type", "veth", "peer", "name", f"v{tag}b"),
+                 ("link", "set", f"v{tag}a", "netns", a),
+                 ("link", "set", f"v{tag}b", "netns", b),
+                 ("-n", a, "addr", "add", f"{rig_ip}/24", "dev", f"v{tag}a"),
+                 ("-n", b, "addr", "add", f"{lap_ip}/24", "dev", f"v{tag}b"),
+                 ("-n", a, "link", "set", f"v{tag}a", "up"),
+                 ("-n", b, "link", "set", f"v{tag}b", "up"),
+                 ("-n", a, "link", "set", "lo", "up"),
+                 ("-n", b, "link", "set", "lo", "up")]
+        for step in steps:
+            r = _ip(*step)
+            if r.returncode != 0:
+                pytest.skip(f"`ip {' '.join(step)}` is not permitted here: {r.stderr.strip()}")
+        yield a, b, rig_ip
+    finally:
+        _ip("netns", "del", a)
+        _ip("netns", "del", b)  # deleting a namespace removes its end of the veth pair
+
+
+def test_a_monitor_on_another_host_sees_the_run_and_strangers_are_kept_out(
+        tmp_path: Path, two_hosts: tuple[str, str, str]) -> None:
+    """The pipeline (the launcher's router with credentials, listening on the veth address, and
+    every node) runs in one namespace; ``positioner monitor --once --json`` runs in the other
+    and sees live poses across the link. From there a wrong password is refused, a client
+    without credentials cannot connect, and a monitor-role client cannot move the stage."""
+    rig_ns, lap_ns, rig_ip = two_hosts
+    ep = f"tcp/{rig_ip}:{7447 + os.getpid() % 1000}"
+    cfg = write_config(tmp_path, ep)
+    out = tmp_path / "run.mcap"
+    run = subprocess.Popen(["ip", "netns", "exec", rig_ns, POSITIONER, "run", "hold",
+                            "--duration", "15", "--listen", ep, "--router-config", str(cfg),
+                            "--out", str(out)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           stdin=subprocess.DEVNULL, cwd=tmp_path)
+    try:
+        alice = ["--user", "alice", "--password-file", str(tmp_path / "alice.pw")]
+        snap = wait_for_pose(ep, alice, netns=lap_ns, within=90)
+        assert {"source", "controller", "logger"} <= set(snap["nodes"])
+        assert snap["loop"] is not None and snap["loop"]["samples"] > 0
+        first = snap["stamp_ns"]
+        time.sleep(1.0)
+        later = wait_for_pose(ep, alice, netns=lap_ns)
+        assert later["stamp_ns"] > first  # live: the poses move on across the link
+
+        wrong = monitor_once(ep, "--user", "alice", "--password-file",
+                             str(tmp_path / "wrong.pw"), netns=lap_ns)
+        assert wrong.returncode == 2 and "refused" in wrong.stderr, wrong.stderr
+        anon = monitor_once(ep, netns=lap_ns)
+        assert anon.returncode == 2 and "without credentials" in anon.stderr, anon.stderr
+
+        # a monitor-role client in the laptop namespace puts where only nodes may
+        script = (
+            "import sys, time\n"
+            "from positioner.pipelines.zenoh_bus import ZenohBus\n"
+            "from positioner.datasets import channels as ch\n"
+            f"b = ZenohBus('sim0', connect=['{ep}'], config_overrides={{"
+            "'transport/auth/usrpwd/user': 'alice', "
+            f"'transport/auth/usrpwd/password': '{(tmp_path / 'alice.pw').read_text().strip()}'}})\n"
+            "for _ in range(50):\n"
+            f"    b.put(ch.CURRENTS, {MARK!r}); b.put(ch.SETPOINT, {MARK!r}); time.sleep(0.01)\n"
+            "b.close()\n")
+        import sys
+        put = subprocess.run(["ip", "netns", "exec", lap_ns, sys.executable, "-c", script],
+                             capture_output=True, text=True, timeout=60, check=False)
+        assert put.returncode == 0, put.stderr
+        _, err = run.communicate(timeout=150)
+        assert run.returncode == 0, err
+    finally:
+        if run.poll() is None:
+            run.terminate()
+            run.wait(20)
+    with Recording(out) as rec:
+        assert not [t for t, _, d in rec.messages() if MARK in d]
+        assert rec.counts()["positioner/sim0/command/currents"] == 15_000
+
+
+def test_launcher_refuses_an_open_listener_in_one_line(tmp_path: Path) -> None:
+    res = run_cli(["run", "hold", "--duration", "0.5", "--listen",
+                   f"tcp/0.0.0.0:{free_port()}", "--out", str(tmp_path / "x.mcap")], timeout=60)
+    assert_one_line_error(res, "beyond loopback")
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_bad_router_config_is_one_line(tmp_path: Path) -> None:
+    cfg = tmp_path / "r.toml"
+    cfg.write_text('[[users]]\nname = "bob"\nrole = "admin"\npassword_file = "x"\n')
+    assert_one_line_error(run_cli(["router", "--config", str(cfg)]), "role 'admin'")
+
+
+def test_bus_error_names_refused_credentials(tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = write_config(tmp_path, ep)
+    from positioner.pipelines.security import RouterConfig
+    from positioner.pipelines.zenoh_bus import start_router
+    with start_router(config=RouterConfig.load(cfg)):
+        with pytest.raises(BusError, match="refused these credentials"):
+            login(tmp_path, "wrong", ep).close()
+        with login(tmp_path, "rig", ep) as ok:
+            assert ok.alive_nodes(0.2) == set()
