@@ -24,6 +24,12 @@ def monitor(
         "--user", help="Zenoh user (a monitor or operator role on the router)")] = None,
     password_file: Annotated[Path | None, typer.Option(
         "--password-file", help="file whose first line is the password of --user")] = None,
+    tls_ca: Annotated[Path | None, typer.Option(
+        "--tls-ca", help="tls/ endpoints: the CA that signed the router's certificate")] = None,
+    tls_cert: Annotated[Path | None, typer.Option(
+        "--tls-cert", help="tls/ endpoints: this client's certificate (mTLS)")] = None,
+    tls_key: Annotated[Path | None, typer.Option(
+        "--tls-key", help="tls/ endpoints: the key of --tls-cert")] = None,
     rerun: Annotated[bool, typer.Option(
         "--rerun", help="stream to a spawned Rerun viewer as well")] = False,
     rerun_save: Annotated[Path | None, typer.Option(
@@ -57,7 +63,7 @@ def monitor(
     if rerun_save is not None and rerun_save.suffix != ".rrd":
         raise fail(f"--rerun-save {rerun_save}: the file must end in .rrd")
     with user_errors(BusError):
-        auth = client_overrides(user, password_file)
+        auth = client_overrides(user, password_file, tls_ca, tls_cert, tls_key)
         bus = ZenohBus(rig, connect=[connect], config_overrides=auth, low_latency=False)
     mon = None
     try:

@@ -60,6 +60,12 @@ def node(
         "--user", help="Zenoh user name, for a router that asks for credentials")] = None,
     password_file: Annotated[Path | None, typer.Option(
         "--password-file", help="file whose first line is the password of --user")] = None,
+    tls_ca: Annotated[Path | None, typer.Option(
+        "--tls-ca", help="tls/ endpoints: the CA that signed the router's certificate")] = None,
+    tls_cert: Annotated[Path | None, typer.Option(
+        "--tls-cert", help="tls/ endpoints: this node's certificate (mTLS)")] = None,
+    tls_key: Annotated[Path | None, typer.Option(
+        "--tls-key", help="tls/ endpoints: the key of --tls-cert")] = None,
     parent: Annotated[str | None, typer.Option(
         "--parent", help="exit when this node's liveliness token goes away")] = None,
 ) -> None:
@@ -75,9 +81,10 @@ def node(
 
     tune_process()
     with user_errors(BusError):
-        auth = client_overrides(user, password_file)
+        auth = client_overrides(user, password_file, tls_ca, tls_cert, tls_key)
         creds = Credentials(auth["transport/auth/usrpwd/user"],
-                            auth["transport/auth/usrpwd/password"]) if auth else None
+                            auth["transport/auth/usrpwd/password"]) \
+            if "transport/auth/usrpwd/user" in auth else None
         bus = ZenohBus(rig, connect=[connect], config_overrides=auth)
     try:
         with user_errors(BusError):

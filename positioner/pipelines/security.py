@@ -115,14 +115,33 @@ def _read_password(path: Path) -> str:
     return password
 
 
-def client_overrides(user: str | None, password_file: str | os.PathLike[str] | None
-                     ) -> dict[str, Any]:
-    """``--user U --password-file F`` as ZenohBus ``config_overrides``; both or neither."""
-    if user is None and password_file is None:
-        return {}
-    if user is None or password_file is None:
+def client_overrides(user: str | None, password_file: str | os.PathLike[str] | None,
+                     tls_ca: str | os.PathLike[str] | None = None,
+                     tls_cert: str | os.PathLike[str] | None = None,
+                     tls_key: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """A client's credentials as ZenohBus ``config_overrides``: ``--user U --password-file F``
+    (both or neither), and for ``tls/`` endpoints ``--tls-ca`` (the CA the router's certificate
+    is checked against) with, where the router asks for client certificates,
+    ``--tls-cert``/``--tls-key`` (both or neither)."""
+    out: dict[str, Any] = {}
+    if (user is None) != (password_file is None):
         raise ValueError("--user and --password-file go together")
-    return Credentials.from_file(user, password_file).overrides()
+    if user is not None and password_file is not None:
+        out.update(Credentials.from_file(user, password_file).overrides())
+    if (tls_cert is None) != (tls_key is None):
+        raise ValueError("--tls-cert and --tls-key go together")
+    if tls_cert is not None and tls_ca is None:
+        raise ValueError("--tls-cert needs --tls-ca (the CA of the router's certificate)")
+    for flag, path in (("--tls-ca", tls_ca), ("--tls-cert", tls_cert), ("--tls-key", tls_key)):
+        if path is not None and not Path(path).is_file():
+            raise ValueError(f"{flag} {path}: no such file")
+    if tls_ca is not None:
+        out["transport/link/tls/root_ca_certificate"] = str(Path(tls_ca).resolve())
+    if tls_cert is not None and tls_key is not None:
+        out["transport/link/tls/connect_certificate"] = str(Path(tls_cert).resolve())
+        out["transport/link/tls/connect_private_key"] = str(Path(tls_key).resolve())
+        out["transport/link/tls/enable_mtls"] = True
+    return out
 
 
 @dataclass(frozen=True)

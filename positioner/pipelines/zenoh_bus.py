@@ -336,7 +336,8 @@ class ZenohBus(SessionBase):
             self._session = _open(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
         except BusError as e:
             if mode == "client" and "Unable to connect" in str(e):
-                authed = any(k.startswith("transport/auth") for k in (config_overrides or {}))
+                authed = any(k.startswith(("transport/auth", "transport/link/tls/connect_"))
+                             for k in (config_overrides or {}))
                 raise BusError(f"{e}: no router there, or it refused "
                                + ("these credentials" if authed else
                                   "a client without credentials (--user/--password-file)")

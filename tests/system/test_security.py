@@ -259,3 +259,69 @@ def test_bus_error_names_refused_credentials(tmp_path: Path) -> None:
             login(tmp_path, "wrong", ep).close()
         with login(tmp_path, "rig", ep) as ok:
             assert ok.alive_nodes(0.2) == set()
+
+
+@pytest.fixture
+def certificates(tmp_path: Path) -> Path:
+    """A CA, the router's certificate (localhost) and a laptop's client certificate."""
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl to make test certificates")
+    d = tmp_path / "pki"
+    d.mkdir()
+
+    def ssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, capture_output=True, check=True)
+
+    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=positioner-test-ca")
+    (d / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for name in ("router", "laptop"):
+        ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
+            f"{name}.csr", "-subj", f"/CN={name}")
+        ssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+            "-CAcreateserial", "-out", f"{name}.pem", "-days", "2", "-extfile", "san.ext")
+    return d
+
+
+def test_tls_listener_with_client_certificates(tmp_path: Path, certificates: Path) -> None:
+    """TLS with client certificates (mTLS) on the laptops' listener, user/password roles on
+    every link: a monitor with the CA, its certificate and its password sees the run over TLS;
+    without a client certificate the router does not let it in."""
+    pki = certificates
+    tcp, tls = f"tcp/127.0.0.1:{free_port()}", f"tls/localhost:{free_port()}"
+    cfg = write_config(tmp_path, tcp)
+    cfg.write_text(cfg.read_text().replace(f'listen = ["{tcp}"]',
+                                           f'listen = ["{tcp}", "{tls}"]')
+                   + f'\n[tls]\nroot_ca_certificate = "{pki}/ca.pem"\n'
+                     f'listen_certificate = "{pki}/router.pem"\n'
+                     f'listen_private_key = "{pki}/router.key"\nclient_auth = true\n')
+    router = subprocess.Popen([POSITIONER, "router", "--config", str(cfg)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              stdin=subprocess.DEVNULL)
+    try:
+        assert router.stdout is not None
+        assert "listening on" in router.stdout.readline()
+        tok = subprocess.Popen([POSITIONER, "node", "logger", "--connect", tcp, "--out",
+                                str(tmp_path / "l.mcap"), "--user", "rig", "--password-file",
+                                str(tmp_path / "rig.pw")], stdin=subprocess.DEVNULL,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        alice = ["--user", "alice", "--password-file", str(tmp_path / "alice.pw"),
+                 "--tls-ca", str(pki / "ca.pem")]
+        try:
+            deadline = time.monotonic() + 30
+            while True:
+                ok = monitor_once(tls, *alice, "--tls-cert", str(pki / "laptop.pem"),
+                                  "--tls-key", str(pki / "laptop.key"))
+                assert ok.returncode == 0, ok.stderr
+                if "logger" in json.loads(ok.stdout)["nodes"]:
+                    break
+                assert time.monotonic() < deadline, "the logger never showed over TLS"
+                time.sleep(0.5)
+            no_cert = monitor_once(tls, *alice)
+            assert no_cert.returncode == 2 and "refused" in no_cert.stderr, no_cert.stderr
+        finally:
+            tok.terminate()
+            tok.wait(15)
+    finally:
+        router.terminate()
+        router.wait(15)
