@@ -7,7 +7,9 @@ import typer
 
 from . import analyze as _analyze
 from . import calibrate as _calibrate
+from . import monitor as _monitor
 from . import node as _node
+from . import replay as _replay
 from . import router as _router
 from . import run as _run
 
@@ -26,6 +28,8 @@ app.command("calibrate")(_calibrate.calibrate)
 app.command("analyze")(_analyze.analyze)
 app.command("node")(_node.node)
 app.command("router")(_router.router)
+app.command("monitor")(_monitor.monitor)
+app.command("replay")(_replay.replay)
 
 
 def main() -> None:  # pragma: no cover - console entry point

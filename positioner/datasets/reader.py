@@ -369,8 +369,8 @@ class Recording:
     def _block_records(self, block: _Chunk | tuple[int, int], ids: set[int] | None,
                        by_time: bool = False) -> list[tuple[int, int, int, int, bytes]]:
         """The records of one chunk (or one top-level message) of the given channels, in file
-        order or (``by_time``) stably sorted by log time. An indexed chunk's record heads
-        are read with numpy from its message indexes; others are walked."""
+        order or (``by_time``) stably sorted by log time. An indexed chunk's records are found
+        from its message indexes; others are walked."""
         if not isinstance(block, _Chunk):
             rec = self._unpack(self._pread(9 + block[1], block[0]), 0)
             return [rec] if ids is None or rec[0] in ids else []
@@ -383,25 +383,26 @@ class Recording:
                                                              for p in ps)]
             return sorted(recs, key=lambda r: r[2]) if by_time else recs
         want = set(block.index) if ids is None else ids & block.index.keys()
-        offsets = self._indexed_offsets(block, want)
-        if offsets.max() + _MSG_HDR > len(raw):
-            raise self._bad(f"chunk at offset {block.offset}: message index points past the "
-                            "chunk")
-        heads = sliding_window_view(np.frombuffer(raw, np.uint8), _MSG_HDR)[offsets] \
-            .reshape(-1).view(_MSG_DTYPE)
-        ends = offsets + 9 + heads["len"].astype(np.int64)
-        if (heads["op"] != Opcode.MESSAGE).any() or not np.isin(heads["channel"],
-                                                                list(want)).all() \
-                or (ends > len(raw)).any() or (ends < offsets + _MSG_HDR).any():
+        entries = np.concatenate([np.frombuffer(self._pread(n, pos), dtype="<u8").reshape(-1, 2)
+                                  for pos, n in (block.index[c] for c in sorted(want))])
+        # (log time, offset) pairs of the message indexes: sorted without touching the
+        # records; then one short Python step per record, so a thread reading ahead (replay)
+        # never holds the GIL for long (numpy over a chunk's unaligned record heads did, ms)
+        order = (np.lexsort((entries[:, 1], entries[:, 0])) if by_time
+                 else np.argsort(entries[:, 1], kind="stable"))
+        out = []
+        size = len(raw)
+        for pos in entries[order, 1].tolist():
+            if pos + _MSG_HDR <= size:
+                op, length = _HEAD.unpack_from(raw, pos)
+                cid, seq, log, pub = _MSG_HEAD.unpack_from(raw, pos + 9)
+                end = pos + 9 + length
+                if op == Opcode.MESSAGE and end <= size and cid in want:
+                    out.append((cid, seq, log, pub, raw[pos + _MSG_HDR:end]))
+                    continue
             raise self._bad(f"chunk at offset {block.offset}: message index does not match "
                             "its records")
-        if by_time:
-            order = np.argsort(heads["log"], kind="stable")
-            heads, offsets, ends = heads[order], offsets[order], ends[order]
-        return list(zip(heads["channel"].tolist(), heads["seq"].tolist(),
-                        heads["log"].tolist(), heads["pub"].tolist(),
-                        [raw[a:b] for a, b in zip((offsets + _MSG_HDR).tolist(), ends.tolist(),
-                                                  strict=True)], strict=True))
+        return out
 
     def records_by_time(self, topics: Iterable[str] | None = None
                         ) -> Iterator[tuple[int, int, int, int, bytes]]:
