@@ -20,7 +20,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -32,35 +31,38 @@ POSITIONER = str(Path(sys.executable).parent / "positioner")
 
 
 def one(case: str, seconds: float, tmp: Path) -> dict[str, Any]:
+    """One realtime run (the launcher in this thread: it takes the signals); the monitor is
+    started, stopped and continued from a helper thread."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     spec = RunSpec("hold", duration_s=seconds, out=tmp / f"{case}.mcap", mode="realtime")
-    box: dict[str, LaunchResult] = {}
-    t = threading.Thread(target=lambda: box.update(r=launch(LaunchOptions(
-        spec, mode="realtime", listen=ep))), daemon=True)
-    t.start()
-    mon = None
-    stopped = False
-    if case != "alone":
-        time.sleep(3.0)  # the router is up; the monitor joins while the nodes start
+    procs: list[subprocess.Popen[bytes]] = []
+    done = threading.Event()
+
+    def watch() -> None:
+        if done.wait(3.0):  # the router is up; the monitor joins while the nodes start
+            return
         mon = subprocess.Popen([POSITIONER, "monitor", "--connect", ep, "--seconds",
-                                str(seconds + 30)], stdout=subprocess.DEVNULL,
+                                str(seconds + 60)], stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
-    try:
-        if case == "stalled" and mon is not None:
-            time.sleep(3.0 + seconds / 2)
+        procs.append(mon)
+        if case == "stalled" and not done.wait(4.0 + seconds / 2):
             mon.send_signal(signal.SIGSTOP)
-            stopped = True
-            time.sleep(2.0)
+            done.wait(2.0)
             mon.send_signal(signal.SIGCONT)
-            stopped = False
-        t.join()
+
+    helper = threading.Thread(target=watch, daemon=True) if case != "alone" else None
+    if helper is not None:
+        helper.start()
+    try:
+        res: LaunchResult = launch(LaunchOptions(spec, mode="realtime", listen=ep))
     finally:
-        if mon is not None:
-            if stopped:
-                mon.send_signal(signal.SIGCONT)
+        done.set()
+        if helper is not None:
+            helper.join(10)
+        for mon in procs:
+            mon.send_signal(signal.SIGCONT)
             mon.terminate()
             mon.wait(10)
-    res = box["r"]
     lp = dict(res.loop)
     lp["problems"] = res.problems
     return lp
