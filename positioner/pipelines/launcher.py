@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -258,8 +259,33 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
         for p in (path, Path(f"{path}.part")):
             p.unlink(missing_ok=True)
     final = path if path.exists() else Path(f"{path}.part")
-    return LaunchResult(final, not problems and path.exists(), schedule.simulated_s, wall,
-                        problems, loop, calibrations=calibrations)
+    ok = not problems and path.exists()
+    if opt.log_dir is None:
+        problems = _keep_logs(workdir, path, problems, keep=not ok)
+    else:  # the logs are where the caller asked; the scratch holds the metadata and socket
+        shutil.rmtree(workdir, ignore_errors=True)
+    return LaunchResult(final, ok, schedule.simulated_s, wall, problems, loop,
+                        calibrations=calibrations)
+
+
+def _keep_logs(workdir: Path, path: Path, problems: list[str], keep: bool) -> list[str]:
+    """The run's scratch directory (node logs, metadata, the loop's socket) goes when the run
+    went well; after a failure the node logs move beside the recording, where one looks, and
+    the first problem names them."""
+    try:
+        if keep and any(workdir.glob("*.log")):
+            logs = path.with_name(path.name.removesuffix(".mcap") + ".logs")
+            shutil.rmtree(logs, ignore_errors=True)
+            logs.mkdir(parents=True)
+            for f in workdir.glob("*.log"):
+                shutil.move(str(f), logs / f.name)
+            if problems:
+                problems = [f"{problems[0]} (node logs: {logs})", *problems[1:]]
+    except OSError:
+        pass  # the logs stay in the scratch directory, which then stays too
+    else:
+        shutil.rmtree(workdir, ignore_errors=True)
+    return problems
 
 
 def _own_signals() -> None:

@@ -11,9 +11,11 @@ kills what is left (by pid) and fails the test.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Iterator
@@ -70,6 +72,32 @@ def find_node(tag: str, node: str, timeout: float = 20.0) -> int:
                 return pid
         time.sleep(0.05)
     raise AssertionError(f"no {node} node process appeared within {timeout:g} s")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_scratch_left(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Session-level: the runs, routers and loop links of the system tests leave no scratch
+    file or directory behind (a failed run's node logs go beside its recording, under
+    tmp_path). The processes get a temporary directory of this session's own (TMPDIR,
+    inherited), so other people's runs on this machine never count."""
+    tmp_path_factory.getbasetemp()  # pytest's own temporary directories stay where they are
+    mine = Path(tempfile.mkdtemp(prefix="positioner-systest-"))
+    old = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = str(mine)
+    tempfile.tempdir = None  # re-read TMPDIR
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = old
+        tempfile.tempdir = None
+        left = sorted(p.name for p in mine.iterdir())
+        shutil.rmtree(mine, ignore_errors=True)
+    if left:
+        pytest.fail(f"left behind in the temporary directory by the system tests (removed "
+                    f"now): {', '.join(left)}")
 
 
 @pytest.fixture(autouse=True)

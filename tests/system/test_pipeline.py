@@ -220,6 +220,9 @@ def test_kill_controller_launcher_reports(tmp_path: Path, no_leftovers: str) -> 
     errs = _error_lines(err)
     assert len(errs) == 1, err
     assert "controller" in errs[0] and "SIGKILL" in errs[0], err
+    # the node logs of a failed run are kept beside its recording, and the error names them
+    logs = out.with_name("killctl.logs")
+    assert f"node logs: {logs}" in errs[0] and (logs / "source.log").is_file(), err
     path = out if out.exists() else Path(f"{out}.part")
     with Recording(path) as r:
         assert r.counts()[topic(ch.CURRENTS)] > 0
