@@ -1,31 +1,247 @@
-"""``positioner analyze LOG.mcap``: the report of one recording."""
+"""``positioner analyze LOG.mcap``: the report of one recording, and its exports.
+
+The table (or ``--json``) goes to stdout, as it always has; what else was written (figures,
+an ``.rrd``, Parquet files) is reported on stderr, one line each, and under ``"outputs"`` in
+the JSON. Every output place is tried before the recording is read, so a bad ``--plot`` or
+``--parquet`` directory is one error line at once, not after a minute of reading.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sys
+import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .errors import user_errors
+
+if TYPE_CHECKING:
+    from positioner.datasets.reader import Recording
+
+LARGE_BYTES = 32 * 1024 * 1024  # a progress bar from this size on (smaller files take < 1 s)
+
+ProgressFn = Callable[[float, float], None]
+
+
+class Stages:
+    """One transient progress bar on stderr across the named stages of a command; each stage
+    fills its share of the bar through the ``(done, total)`` callback it hands out. Without a
+    terminal, or for a small file, it draws nothing."""
+
+    def __init__(self, stages: list[str], show: bool) -> None:
+        self._names = stages
+        self._bar: Progress | None = None
+        self._current = ""
+        if show:
+            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                                 TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
+                                 console=Console(stderr=True), transient=True)
+            self._task = self._bar.add_task(stages[0] if stages else "", total=len(stages))
+
+    def __enter__(self) -> Stages:
+        if self._bar is not None:
+            self._bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def note(self, text: str) -> None:
+        """Say what the current stage is doing (e.g. the file it just wrote)."""
+        if self._bar is not None:
+            self._bar.update(self._task, description=f"{self._current}: {text}")
+
+    def stage(self, name: str) -> ProgressFn:
+        """Start stage ``name``; its callback maps (done, total) into the stage's share."""
+        i = self._names.index(name)
+        self._current = name
+        bar = self._bar
+        if bar is None:
+            return lambda done, total: None
+        bar.update(self._task, description=name, completed=i)
+
+        def update(done: float, total: float) -> None:
+            frac = min(max(done / total, 0.0), 1.0) if total > 0 else 0.0
+            bar.update(self._task, completed=i + frac)
+
+        return update
+
+
+def show_progress(path: Path) -> bool:
+    """A bar for a large file, and only where someone can see it."""
+    try:
+        large = path.stat().st_size >= LARGE_BYTES
+    except OSError:
+        return False
+    return large and Console(stderr=True).is_terminal
+
+
+def check_input(path: Path) -> None:
+    """The errors of a recording path a user can cause, as one-line ValueErrors."""
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not a recording (.mcap)")
+
+
+def writable_dir(path: Path, what: str, label: str | None = None) -> Path:
+    """Create ``path`` if needed and prove a file can be written in it (root ignores mode
+    bits, so asking ``os.access`` is not enough). Errors name ``label`` (default: the path)."""
+    label = label or f"{what} {path}"
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{label}: {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".positioner-probe-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{label}: cannot write in {path} ({e.strerror or e})") from None
+    return path
+
+
+def writable_file(path: Path, what: str) -> Path:
+    if path.is_dir():
+        raise ValueError(f"{what} {path}: is a directory; give a file name")
+    writable_dir(path.parent, what, f"{what} {path}")
+    return path
 
 
 def analyze(
     log: Annotated[Path, typer.Argument(help="recording (.mcap, or a truncated .mcap.part)")],
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] =
         False,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="write the figures (PNG) into this directory")] = None,
+    rerun: Annotated[Path | None, typer.Option(
+        "--rerun", help="write the poses, their error and the events to this .rrd file "
+                        "(open with `rerun FILE.rrd`)")] = None,
+    parquet: Annotated[Path | None, typer.Option(
+        "--parquet", help="write one Parquet file per sample channel into this directory "
+                          "(sensors-hall.parquet, estimate-pose.parquet, ...)")] = None,
 ) -> None:
-    """Paper-vs-measured figures of one recording."""
+    """Paper-vs-measured figures of one recording; optionally its figures, a Rerun file and
+    Parquet tables."""
     from positioner.analysis.paper import paper_table
+    from positioner.datasets.reader import Recording
 
     with user_errors():
-        if not log.exists():
-            raise ValueError(f"{log}: no such file")
-        table = paper_table(log)
+        check_input(log)
+        if plot is not None:
+            writable_dir(plot, "--plot")
+        if parquet is not None:
+            writable_dir(parquet, "--parquet")
+        if rerun is not None:
+            writable_file(rerun, "--rerun")
+            if rerun.suffix != ".rrd":
+                raise ValueError(f"--rerun {rerun}: the Rerun file must end in .rrd")
+        rec = Recording(log)
+    names = ["reading and measuring"] + (["figures"] if plot else []) + \
+        (["Rerun export"] if rerun else []) + (["Parquet"] if parquet else [])
+    lines: list[str] = []
+    outputs: dict[str, Any] = {}
+    with rec, Stages(names, show_progress(log)) as stages:
+        if rec.truncated:
+            # one line, before the work: the figures below are of what the file holds
+            print(f"positioner: warning: {log} is truncated (a killed logger's file?): "
+                  f"analysing its complete chunks; `positioner recover {log} OUT.mcap` writes "
+                  f"a finalised copy", file=sys.stderr)
+        stages.stage("reading and measuring")
+        with user_errors():
+            try:
+                table = paper_table(rec)
+            except ValueError as e:
+                if "corrupt" not in str(e):
+                    raise
+                raise ValueError(f"{e}; `positioner recover {log} OUT.mcap` copies what is "
+                                 "intact") from None
+        if plot is not None:
+            stages.stage("figures")
+            files = _plots(log, plot, stages)
+            outputs["plots"] = [str(f) for f in files]
+            lines.append(f"figures: {len(files)} written to {plot}"
+                         + (f" ({', '.join(f.name for f in files)})" if files else ""))
+        if rerun is not None:
+            counts = _rerun(log, rerun, stages.stage("Rerun export"))
+            outputs["rerun"] = {"file": str(rerun), "counts": counts}
+            lines.append(f"rerun: {rerun} written ("
+                         + ", ".join(f"{v} {k}" for k, v in counts.items()) + ")")
+        if parquet is not None:
+            written = _parquet(rec, table.rig, parquet, stages.stage("Parquet"))
+            outputs["parquet"] = {str(p): n for p, n in written.items()}
+            lines.append(f"parquet: {len(written)} files written to {parquet} ("
+                         + ", ".join(f"{p.name} {n} rows" for p, n in written.items()) + ")")
+        if rec.undecodable:
+            lines.append(f"warning: {rec.undecodable} sample payloads did not decode and "
+                         "were skipped")
     if as_json:
-        print(json.dumps(table.to_json(), indent=2))
+        doc = table.to_json()
+        if outputs:
+            doc["outputs"] = outputs
+        print(json.dumps(doc, indent=2))
     else:
         Console(width=None if sys.stdout.isatty() else 120).print(table.render())
+    for line in lines:
+        print(f"positioner: {line}", file=sys.stderr)
+
+
+def _plots(log: Path, out_dir: Path, stages: Stages) -> list[Path]:
+    """The figures (``analysis.figures.write_all``); the bar names each file as it lands."""
+    with user_errors(ImportError):
+        from positioner.analysis.figures import write_all
+
+        return list(write_all(log, out_dir, progress=lambda name: stages.note(name)))
+
+
+def _rerun(log: Path, rrd: Path, progress: ProgressFn) -> dict[str, int]:
+    with user_errors(ImportError):
+        from positioner.analysis.rerun_view import export_recording
+
+        return export_recording(log, rrd, progress=progress)
+
+
+def _parquet(rec: Recording, rig: str, out_dir: Path, progress: ProgressFn) -> dict[Path, int]:
+    """One Parquet file per sample channel of ``rig``, named after the key below the rig
+    (``sensors/hall`` -> ``sensors-hall.parquet``); each written to a temporary name and
+    renamed, so a file there is always whole. Returns file -> rows."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.frames import to_dataframe
+    from positioner.datasets.schema import SPECS
+
+    topics = []
+    for topic, message in sorted(rec.topics().items()):
+        with contextlib.suppress(ValueError):  # topics outside positioner/<rig>/ are not ours
+            r, suffix = ch.split_key(topic)
+            if r == rig and message in SPECS:
+                topics.append((topic, suffix))
+    written: dict[Path, int] = {}
+    for i, (topic, suffix) in enumerate(topics):
+        out = out_dir / f"{suffix.replace('/', '-')}.parquet"
+        with user_errors(ImportError), _temporary(out) as tmp:
+            frame = to_dataframe(rec, topic)
+            frame.to_parquet(tmp)
+        written[out] = len(frame)
+        progress(i + 1, len(topics))
+    return written
+
+
+@contextlib.contextmanager
+def _temporary(out: Path) -> Iterator[Path]:
+    """A temporary name beside ``out``, renamed onto it on success and removed on failure."""
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.part")
+    try:
+        yield tmp
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+__all__ = ["Stages", "analyze", "check_input", "show_progress", "writable_dir", "writable_file"]

@@ -9,6 +9,7 @@ from . import analyze as _analyze
 from . import calibrate as _calibrate
 from . import monitor as _monitor
 from . import node as _node
+from . import recover as _recover
 from . import replay as _replay
 from . import router as _router
 from . import run as _run
@@ -30,6 +31,7 @@ app.command("node")(_node.node)
 app.command("router")(_router.router)
 app.command("monitor")(_monitor.monitor)
 app.command("replay")(_replay.replay)
+app.command("recover")(_recover.recover)
 
 
 def main() -> None:  # pragma: no cover - console entry point

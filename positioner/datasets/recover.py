@@ -1,49 +1,415 @@
-"""Repair a truncated recording (DESIGN.md section 8).
+"""Repair a damaged or truncated recording (DESIGN.md section 8).
 
-A killed logger leaves ``<run>.mcap.part``: complete chunks, no summary. ``recover`` copies
-every complete record it holds -- schemas verbatim, channels, metadata, messages with their
-times and sequence numbers -- into a finalised MCAP written under a temporary name and renamed
-into place, so the result is indexed and readable by every MCAP tool. Recovering in place
-(``dst == src``) is safe: the source stays open while the copy is written elsewhere.
+A killed logger leaves ``<run>.mcap.part``: complete chunks, no summary; a bad disk or a copy
+cut short leaves worse. ``recover`` salvages every record it can trust -- schemas verbatim,
+channels, metadata, messages with their times and sequence numbers -- into a finalised,
+indexed MCAP that every MCAP tool reads. It scans the file itself instead of going through
+``Recording``, because it must go on where the reader rightly stops:
+
+- a chunk that does not decompress or fails its CRC is skipped and counted; the messages it
+  held are counted as lost from the message indexes that follow it, when they are readable;
+- where a record is garbage (a flipped length or opcode), the scan looks for the next record
+  that parses exactly and goes on from there; the bytes in between are counted;
+- a record cut short at the end of the file (a torn tail) ends the scan.
+
+The copy is written under ``<dst>.recovering`` and renamed into place, so ``dst`` is either
+the old file or the complete new one. Recovering in place (``dst == src``) is safe: the
+source stays mapped while the copy is written elsewhere.
 """
 
 from __future__ import annotations
 
+import io
+import mmap
 import os
+import struct
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import zstandard
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Metadata, Schema
+
 from positioner.datasets.mcap_io import RunWriter
-from positioner.datasets.reader import Recording
+from positioner.datasets.reader import MAGIC
+
+_HEAD = struct.Struct("<BQ")  # opcode, record length
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
+_MSG_HEAD = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
+_MSG_FIXED = _MSG_HEAD.size  # 22
+# records the resync looks for: they parse exactly, so garbage rarely passes for one
+_RESYNC_OPS = np.array([Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
+                        Opcode.METADATA, Opcode.DATA_END], dtype=np.uint8)
+_KNOWN_OPS = {int(op) for op in Opcode}
+_RESYNC_BLOCK = 16 * 1024 * 1024
 
 
-def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> dict[str, Any]:
-    """Rewrite what ``src`` holds into a proper MCAP at ``dst``; returns what was kept."""
-    dst = Path(dst)
-    tmp = dst.with_name(dst.name + ".recovering")
-    with Recording(src) as rec:
-        writer = RunWriter(tmp, part_path=f"{tmp}.part", fsync=False)
+@dataclass
+class _Skip:
+    """A chunk left out: where, why, and how many messages it held (None: unknown)."""
+
+    offset: int
+    reason: str
+    lost: int | None = None
+
+
+@dataclass
+class _Salvage:
+    """What the scan found and wrote, and what it had to leave."""
+
+    messages: int = 0
+    chunks: int = 0
+    skipped: list[_Skip] = field(default_factory=list)
+    orphans: int = 0  # messages on a channel whose channel record is lost
+    bad_records: int = 0  # schema/channel/metadata records that do not parse
+    garbage_bytes: int = 0  # bytes stepped over to the next record that parses
+    tail_bytes: int = 0  # bytes of a record cut short at the end (the torn tail)
+    complete: bool = False  # the data end record was reached
+    metadata: int = 0
+
+
+class _Copier:
+    """Copies records into a RunWriter, mapping channel ids (the writer numbers its own)."""
+
+    def __init__(self, writer: RunWriter, out: _Salvage) -> None:
+        self.writer = writer
+        self.out = out
+        self.schemas: dict[int, Schema] = {}
+        self.ids: dict[int, int] = {}  # source channel id -> writer channel id
+        self.top_level = 0  # messages found outside chunks (files of other writers)
+
+    def record(self, op: int, body: bytes | memoryview) -> bool:
+        """Copy a schema, channel or metadata record; False when it does not parse."""
         try:
-            ids: dict[int, int] = {}
-            for cid, ch in rec.channels.items():
-                schema = rec.schemas.get(ch.schema_id)
-                ids[cid] = writer.add_channel(
-                    ch.topic, schema.name if schema else "", schema.encoding if schema else "",
-                    schema.data if schema else b"", ch.message_encoding, ch.metadata)
-            for name, data in rec.metadata().items():
-                writer.metadata(name, data)
-            total = 0
-            for cid, seq, log, pub, data in rec.records():
-                writer.write(ids[cid], data, log, pub, seq)
-                total += 1
-            stats = writer.stats()
-            writer.close()
-        except BaseException:
-            writer.abort()
-            Path(writer.part_path).unlink(missing_ok=True)
-            raise
-        truncated = rec.truncated
-    os.replace(tmp, dst)
-    return {"src": str(src), "dst": str(dst), "truncated": truncated, "messages": total,
-            "counts": {t: s["count"] for t, s in stats.items()}, "stats": stats,
-            "metadata": len(rec.metadata())}
+            parsed = _parse(op, body)
+        except Exception:  # noqa: BLE001 - any parse failure means a corrupt record
+            self.out.bad_records += 1
+            return False
+        if isinstance(parsed, Schema):
+            self.schemas[parsed.id] = parsed
+        elif isinstance(parsed, Channel):
+            if parsed.id not in self.ids:
+                s = self.schemas.get(parsed.schema_id)
+                try:
+                    self.ids[parsed.id] = self.writer.add_channel(
+                        parsed.topic, s.name if s else "", s.encoding if s else "",
+                        s.data if s else b"", parsed.message_encoding, parsed.metadata)
+                except ValueError:  # a second channel of a topic, with another schema
+                    self.out.bad_records += 1
+                    return False
+        elif isinstance(parsed, Metadata):
+            self.writer.metadata(parsed.name, parsed.metadata)
+            self.out.metadata += 1
+        return True
+
+    def message(self, raw: bytes | mmap.mmap, pos: int, length: int) -> None:
+        cid, seq, log, pub = _MSG_HEAD.unpack_from(raw, pos + 9)
+        new = self.ids.get(cid)
+        if new is None:
+            self.out.orphans += 1
+            return
+        self.writer.write(new, bytes(raw[pos + 9 + _MSG_FIXED:pos + 9 + length]), log, pub, seq)
+        self.out.messages += 1
+
+
+def _parse(op: int, body: bytes | memoryview) -> Schema | Channel | Metadata:
+    stream = ReadDataStream(io.BytesIO(bytes(body)))
+    rec: Schema | Channel | Metadata
+    if op == Opcode.SCHEMA:
+        rec = Schema.read(stream)
+    elif op == Opcode.CHANNEL:
+        rec = Channel.read(stream)
+    else:
+        rec = Metadata.read(stream)
+    if stream.count != len(body):
+        raise ValueError("record length does not match its fields")
+    return rec
+
+
+def _chunk_header(mm: mmap.mmap, pos: int, length: int) -> tuple[int, int, str, int, int] | None:
+    """(data offset, data length, compression, uncompressed size, crc) of the chunk record at
+    ``pos``, or None when its fields do not add up to its length."""
+    if length < _CHUNK_HEAD.size + 8:
+        return None
+    _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(mm, pos + 9)
+    if clen > 16 or _CHUNK_HEAD.size + clen + 8 > length:
+        return None
+    c0 = pos + 9 + _CHUNK_HEAD.size
+    try:
+        compression = mm[c0:c0 + clen].decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    (dlen,) = struct.unpack_from("<Q", mm, c0 + clen)
+    if _CHUNK_HEAD.size + clen + 8 + dlen != length:
+        return None
+    return c0 + clen + 8, dlen, compression, usize, crc
+
+
+def _decompress(data: bytes, compression: str, usize: int) -> bytes | str:
+    """The chunk's records, or why not."""
+    try:
+        if compression == "zstd":
+            raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+        elif compression == "lz4":
+            import lz4.frame  # only for files from other writers
+
+            raw = lz4.frame.decompress(data)
+        elif compression == "":
+            raw = data
+        else:
+            return f"unsupported compression {compression!r}"
+    except Exception:  # noqa: BLE001 - zstd and lz4 raise their own kinds on corrupt data
+        return "does not decompress"
+    return raw
+
+
+def _chunk_records(raw: bytes) -> list[tuple[int, int, int]] | None:
+    """(opcode, position, length) of the records in a chunk, or None when one overruns."""
+    out = []
+    pos, size = 0, len(raw)
+    while pos < size:
+        if pos + 9 > size:
+            return None
+        op, length = _HEAD.unpack_from(raw, pos)
+        if pos + 9 + length > size or (op == Opcode.MESSAGE and length < _MSG_FIXED):
+            return None
+        out.append((op, pos, length))
+        pos += 9 + length
+    return out
+
+
+def _plausible(mm: mmap.mmap, pos: int, size: int, copier: _Copier, chain: bool = True
+               ) -> bool:
+    """Whether a record that parses exactly starts at ``pos``, followed by the end of the
+    file or (``chain``) by another such record: the resync test. Compressed data passes for a
+    record only by a long chance; for one followed by another, a longer one still."""
+    op, length = _HEAD.unpack_from(mm, pos)
+    end = pos + 9 + length
+    if end > size:
+        return False
+    if op == Opcode.CHUNK:
+        ok = _chunk_header(mm, pos, length) is not None
+    elif op == Opcode.DATA_END:
+        ok = length == 4
+    elif op == Opcode.MESSAGE:
+        # only in files that hold top-level messages (ours never do: their messages are in
+        # chunks); its channel must be known
+        ok = copier.top_level > 0 and length >= _MSG_FIXED and \
+            struct.unpack_from("<H", mm, pos + 9)[0] in copier.ids
+    elif op == Opcode.MESSAGE_INDEX:
+        ok = _index_entries(mm, pos, length) is not None
+    elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
+        ok = _parses(mm, pos, op, length)
+    else:
+        ok = op in _KNOWN_OPS
+    if not ok or not chain or end == size:
+        return ok
+    return end + 9 <= size and _plausible(mm, end, size, copier, chain=False)
+
+
+def _torn_chunk(mm: mmap.mmap, pos: int, length: int, size: int) -> bool:
+    """Whether the chunk record at ``pos``, running past the end of the file, was cut short
+    (its header agrees with its length) rather than damaged."""
+    head_end = pos + 9 + _CHUNK_HEAD.size
+    if head_end + 16 + 8 > size:
+        return True  # too little left to tell: a tear
+    _, _, _, _, clen = _CHUNK_HEAD.unpack_from(mm, pos + 9)
+    if clen > 16:
+        return False
+    (dlen,) = struct.unpack_from("<Q", mm, head_end + clen)
+    return _CHUNK_HEAD.size + clen + 8 + dlen == length
+
+
+def _parses(mm: mmap.mmap, pos: int, op: int, length: int) -> bool:
+    try:
+        _parse(op, memoryview(mm)[pos + 9:pos + 9 + length])
+    except Exception:  # noqa: BLE001 - any parse failure: not this record
+        return False
+    return True
+
+
+def _resync(mm: mmap.mmap, start: int, size: int, copier: _Copier) -> int:
+    """The offset of the next plausible record at or after ``start``, or ``size``."""
+    arr = np.frombuffer(mm, dtype=np.uint8)
+    a = start
+    while a + 9 <= size:
+        b = min(size - 8, a + _RESYNC_BLOCK)  # candidates p in [a, b): p + 9 <= size
+        # an opcode we want, then a length below 2**40 (its three top bytes zero)
+        cand = (np.isin(arr[a:b], _RESYNC_OPS) & (arr[a + 6:b + 6] == 0)
+                & (arr[a + 7:b + 7] == 0) & (arr[a + 8:b + 8] == 0))
+        for p in (np.flatnonzero(cand) + a).tolist():
+            if _plausible(mm, p, size, copier):
+                return int(p)
+        a = b
+    return size
+
+
+def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
+            progress: Callable[[float, float], None] | None = None) -> dict[str, Any]:
+    """Rewrite what ``src`` holds into a finalised MCAP at ``dst``; returns what was kept and
+    what was lost (see the module doc). ``progress(bytes done, bytes total)`` per chunk.
+
+    Raises ValueError (one line naming the file) when ``src`` is not an MCAP file."""
+    src, dst = Path(src), Path(dst)
+    if src.is_dir():
+        raise ValueError(f"{src}: is a directory, not a recording")
+    with open(src, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise ValueError(f"{src}: empty file, not an MCAP recording")
+        if size < len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
+            raise ValueError(f"{src}: not an MCAP file (no MCAP magic at the start)")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+            out, stats = _copy(mm, size, dst, progress)
+    return {"src": str(src), "dst": str(dst), "truncated": not out.complete,
+            "messages": out.messages, "counts": {t: s["count"] for t, s in stats.items()},
+            "stats": stats, "metadata": out.metadata, "chunks": out.chunks,
+            "skipped_chunks": [{"offset": k.offset, "reason": k.reason, "lost": k.lost}
+                               for k in out.skipped],
+            "lost": sum(k.lost or 0 for k in out.skipped),
+            "lost_unknown_chunks": sum(k.lost is None for k in out.skipped),
+            "orphans": out.orphans, "bad_records": out.bad_records,
+            "garbage_bytes": out.garbage_bytes, "tail_bytes": out.tail_bytes,
+            "missing": sum(int(s.get("missing", 0)) for s in stats.values())}
+
+
+def _copy(mm: mmap.mmap, size: int, dst: Path, progress: Callable[[float, float], None] | None
+          ) -> tuple[_Salvage, dict[str, dict[str, Any]]]:
+    out = _Salvage()
+    # bounded by size only: the wall-time flush of a live logger means nothing here
+    writer = RunWriter(dst, part_path=f"{dst}.recovering", fsync=False,
+                       flush_interval_s=3600.0)
+    try:
+        copier = _Copier(writer, out)
+        _scan(mm, size, copier, out, progress)
+        stats = writer.stats()
+        writer.close()
+    except BaseException:
+        writer.abort()
+        Path(writer.part_path).unlink(missing_ok=True)
+        raise
+    return out, stats
+
+
+def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
+          progress: Callable[[float, float], None] | None) -> None:
+    pos = len(MAGIC)
+    prev = int(Opcode.HEADER)
+    skip: _Skip | None = None  # the chunk just skipped: its message indexes count its loss
+    while pos < size:
+        if pos + 9 > size:
+            out.tail_bytes = size - pos
+            return
+        op, length = _HEAD.unpack_from(mm, pos)
+        end = pos + 9 + length
+        if op == 0 and not any(mm[pos:min(size, pos + 4096)]):  # zero fill: the end
+            out.tail_bytes = size - pos
+            return
+        if op not in _KNOWN_OPS or end > size:
+            if op == Opcode.CHUNK and _torn_chunk(mm, pos, length, size):
+                out.tail_bytes = size - pos
+                return
+            nxt = _resync(mm, pos + 1, size, copier)
+            if nxt >= size and op in _KNOWN_OPS:  # a record cut short: the torn tail
+                out.tail_bytes = size - pos
+                return
+            if op == Opcode.CHUNK:
+                out.skipped.append(_Skip(pos, "damaged length"))
+            out.garbage_bytes += nxt - pos
+            pos, prev, skip = nxt, 0, None
+            continue
+        kind = _classify(mm, pos, op, length, prev)
+        if kind == Opcode.CHUNK:
+            head = _chunk_header(mm, pos, length)
+            if head is None:  # its length or header is damaged: find the next record
+                out.skipped.append(_Skip(pos, "damaged header"))
+                nxt = _resync(mm, pos + 1, size, copier)
+                out.garbage_bytes += nxt - pos
+                pos, prev, skip = nxt, 0, None
+                continue
+            skip = None if _copy_chunk(mm, pos, head, copier, out) else out.skipped[-1]
+            if progress is not None:
+                progress(float(end), float(size))
+        elif kind == Opcode.MESSAGE_INDEX:
+            n = _index_entries(mm, pos, length)
+            if skip is not None and prev in (Opcode.CHUNK, Opcode.MESSAGE_INDEX) and n:
+                skip.lost = (skip.lost or 0) + n
+        elif kind in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
+            copier.record(kind, memoryview(mm)[pos + 9:end])
+        elif kind == Opcode.MESSAGE:
+            copier.top_level += 1
+            copier.message(mm, pos, length)
+        elif kind in (Opcode.DATA_END, Opcode.FOOTER):
+            out.complete = True
+            return
+        elif kind < 0:
+            out.bad_records += 1
+        prev = max(0, kind)
+        pos = end
+
+
+def _index_entries(mm: mmap.mmap, pos: int, length: int) -> int | None:
+    """The entry count of a message index record at ``pos``, or None when it is not one."""
+    if length < 6:
+        return None
+    (n,) = struct.unpack_from("<I", mm, pos + 9 + 2)
+    return n // 16 if 6 + n == length and n % 16 == 0 else None
+
+
+def _classify(mm: mmap.mmap, pos: int, op: int, length: int, prev: int) -> int:
+    """The record a top-level record at ``pos`` really is, checked against its layout: its
+    opcode; CHUNK or MESSAGE_INDEX when a flipped opcode hides one (the chunk's CRC then
+    vouches for its data); -1 for a record that fits no layout."""
+    after_chunk = prev in (Opcode.CHUNK, Opcode.MESSAGE_INDEX)
+    if op == Opcode.CHUNK:
+        return op  # (its header is checked where it is copied)
+    if op == Opcode.MESSAGE_INDEX and _index_entries(mm, pos, length) is not None:
+        return op
+    if op == Opcode.MESSAGE and length >= _MSG_FIXED and not (
+            after_chunk and _index_entries(mm, pos, length) is not None):
+        return op
+    if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA) and _parses(mm, pos, op, length):
+        return op
+    if (op == Opcode.DATA_END and length == 4) or (op == Opcode.FOOTER and length == 20) \
+            or (op == Opcode.HEADER and pos == len(MAGIC)):
+        return op
+    if _chunk_header(mm, pos, length) is not None:
+        return int(Opcode.CHUNK)
+    if after_chunk and _index_entries(mm, pos, length) is not None:
+        return int(Opcode.MESSAGE_INDEX)
+    if op in (Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
+              Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET):
+        return op  # not copied, so not checked
+    return -1
+
+
+def _copy_chunk(mm: mmap.mmap, pos: int, head: tuple[int, int, str, int, int],
+                copier: _Copier, out: _Salvage) -> bool:
+    """Copy a chunk's records; False (and the chunk counted as skipped) when it is corrupt."""
+    data_offset, dlen, compression, usize, crc = head
+    raw = _decompress(mm[data_offset:data_offset + dlen], compression, usize)
+    why = raw if isinstance(raw, str) else ""
+    if not why and isinstance(raw, bytes):
+        if len(raw) != usize:
+            why = "size mismatch"
+        elif crc and zlib.crc32(raw) != crc:
+            why = "CRC mismatch"
+    records = None if why or not isinstance(raw, bytes) else _chunk_records(raw)
+    if records is None or not isinstance(raw, bytes):
+        out.skipped.append(_Skip(pos, why or "records overrun"))
+        return False
+    for op, p, length in records:
+        if op == Opcode.MESSAGE:
+            copier.message(raw, p, length)
+        elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            copier.record(op, memoryview(raw)[p + 9:p + 9 + length])
+    out.chunks += 1
+    return True
+
+
+__all__ = ["recover"]
