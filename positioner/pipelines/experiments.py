@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ FIGURES = ("step", "noise", "resolution", "psi_staircase", "rotation", "travel",
            CALIBRATION_FIGURE)
 CALIBRATION_SCAN = "calibration-scan"  # the shipped scan a suite calibrates with first
 MAX_DURATION_S = 3600.0  # assumed: one hour bounds any single run
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _REL_TOL = 1e-9  # float rounding allowance when a reference sits exactly on a limit
 _LINEAR = ("x", "y", "z")
 
@@ -166,8 +168,10 @@ def _load_any(path: Path, duration_s: float | None = None) -> Experiment | Suite
     except tomllib.TOMLDecodeError as exc:
         raise ExperimentError(f"{path}: not valid TOML: {exc}".replace("\n", " ")) from None
     err = _Errors(str(path))
+    # the name defaults to the file's stem; any other is fine if it can name a recording file
     name = doc.get("name", path.stem)
-    err.check(isinstance(name, str) and name == path.stem, "name", f"must be {path.stem!r}")
+    err.check(isinstance(name, str) and _NAME_RE.match(name), "name",
+              "must be 1-64 letters, digits, '_', '.' or '-' (it names the recording)")
     if "suite" in doc:
         err.unknown(doc, {"name", "description", "suite", "calibrate_first"}, "")
         members = doc["suite"]

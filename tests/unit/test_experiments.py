@@ -173,7 +173,8 @@ BAD = {
     "missing duration": ('name = "bad"\n', "duration_s"),
     "profiles not an array": (HEAD + "[x]\nkind = 'step'\n", "x"),
     "unknown figure": (HEAD + 'figures = ["bode"]\n', "figures"),
-    "wrong name": ('name = "other"\nduration_s = 1.0\n', "name"),
+    "name unfit for a file name": ('name = "a b/c"\nduration_s = 1.0\n', "name"),
+    "name not a string": ('name = 3\nduration_s = 1.0\n', "name"),
     "out of travel": (
         HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 150\n',
         "x: reference reaches x = 150 mm, outside the travel [-110, 110] mm",
@@ -221,6 +222,15 @@ def test_bad_file_gives_one_line_error_naming_the_key(case: str, tmp_path: Path)
     assert "\n" not in message
     assert message.startswith(str(path))
     assert expected in message
+
+
+def test_name_defaults_to_the_stem_and_may_differ_from_it(tmp_path: Path) -> None:
+    """Issue 10: writing one's own experiment is as easy as analysing it; a file's own name
+    wins, and without one the stem names it."""
+    (tmp_path / "mine.toml").write_text('name = "my-step-2"\nduration_s = 1.0\n')
+    (tmp_path / "plain.toml").write_text("duration_s = 1.0\n")
+    assert load_experiment(tmp_path / "mine.toml").name == "my-step-2"
+    assert load_experiment(tmp_path / "plain.toml").name == "plain"
 
 
 def test_suite_with_unknown_member_is_refused(tmp_path: Path) -> None:
