@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ from scipy import signal
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 from positioner.datasets.segments import Segment, find_rig, segments, slice_channel
+from positioner.figure_io import pyplot, save_png
 
 from . import noise as nz
 from .paper import Ensemble, step_figures
@@ -34,32 +34,8 @@ CROSSOVER_HZ = 25.0
 STYLE = {"font.size": 10, "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8.5,
          "figure.titlesize": 12, "axes.grid": True, "grid.alpha": 0.3, "lines.linewidth": 1.0,
          "axes.formatter.useoffset": False}
-DPI = 110
 EST, TRUTH, SP, ERR = "C0", "C1", "k", "C2"
 Progress = Callable[[str], None]
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig: Any, path: Path) -> Path:
-    """Write a figure atomically (temporary name in the same directory, then a rename)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=DPI)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _t(d: dict[str, np.ndarray], t0_ns: int) -> np.ndarray:
@@ -135,7 +111,7 @@ def _overlay(d: dict[str, np.ndarray], axis: str, step_ns: np.ndarray, sizes: np
 
 def fig_step(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
              truth: dict[str, np.ndarray] | None) -> Any:
-    plt = _pyplot()
+    plt = pyplot()
     axis = _moving_axis(sp, ("x", "y", "z"))
     step_ns, sizes, ends = _step_windows(sp, axis, seg)
     if step_ns.size == 0:
@@ -209,7 +185,7 @@ def _series(ax: Any, seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.
 
 def fig_psi_staircase(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
                       truth: dict[str, np.ndarray] | None) -> Any:
-    plt = _pyplot()
+    plt = pyplot()
     j = _jumps(sp["psi"])
     if j.size == 0:
         return None
@@ -237,7 +213,7 @@ def fig_psi_staircase(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np
 
 def fig_resolution(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
                    truth: dict[str, np.ndarray] | None) -> Any:
-    plt = _pyplot()
+    plt = pyplot()
     axis = _moving_axis(sp, ("x", "y"))
     fig, ax = plt.subplots(figsize=(10, 4.8))
     _series(ax, seg, est, sp, truth, axis, 1e6)
@@ -269,7 +245,7 @@ def _errors(ax: Any, seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.
 def _large_motion(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
                   truth: dict[str, np.ndarray] | None, axis: str, title: str,
                   speed: bool) -> Any:
-    plt = _pyplot()
+    plt = pyplot()
     angle = axis not in nz.LINEAR
     pos_scale, pos_unit = (math.degrees(1.0), "deg") if angle else (1e3, "mm")
     err_scale, err_unit = (math.degrees(1.0) * 1e3, "mdeg") if angle else (1e6, "µm")
@@ -349,7 +325,7 @@ SIGNAL_STYLE = {"estimate": (EST, "-", "estimate"), "platen": (TRUTH, "--", "pla
 
 
 def _noise_axes(title: str) -> tuple[Any, Any]:
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(NOISE_AXES), figsize=(5.0 * len(NOISE_AXES), 4.6))
     fig.suptitle(title)
     return fig, axes
@@ -493,7 +469,7 @@ def write_all(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str]
               progress: Progress | None = None) -> list[Path]:
     """Write every figure the recording holds into ``out_dir`` (created if missing); returns
     the paths written, in order. ``progress`` is called with each file's name."""
-    plt = _pyplot()
+    plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -503,7 +479,7 @@ def write_all(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str]
         if fig is None:
             return
         try:
-            path = _save(fig, out / f"{_unique(stem, taken)}.png")
+            path = save_png(fig, out / f"{_unique(stem, taken)}.png")
         finally:
             plt.close(fig)
         written.append(path)

@@ -7,13 +7,11 @@ Made from the recorded scan and the record alone (matplotlib, no screen needed).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from positioner.figure_io import pyplot, save_png
 from positioner.sensing.common import Normaliser
 from positioner.sensing.decoder import QuadratureDecoder
 from positioner.stage.field import sensor_field_many
@@ -23,31 +21,8 @@ from .fit import PAIRS, Scan
 from .record import CalibrationRecord
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig: Any, path: Path) -> Path:
-    """Write a figure atomically (temporary name in the same directory, then a rename)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def lissajous_png(scan: Scan, record: CalibrationRecord, path: Path) -> Path:
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 9))
     ell = record.fit.get("ellipse", {})
     t = np.linspace(0, 2 * math.pi, 400)
@@ -70,7 +45,7 @@ def lissajous_png(scan: Scan, record: CalibrationRecord, path: Path) -> Path:
         ax.set_title(f"{a} against {b}")
     fig.suptitle(f"Lissajous curves of the quadrature pairs - {record.name}")
     fig.tight_layout()
-    out = _save(fig, path)
+    out = save_png(fig, path)
     plt.close(fig)
     return out
 
@@ -79,7 +54,7 @@ def residual_png(scan: Scan, record: CalibrationRecord, path: Path,
                  max_samples: int = 8000) -> Path:
     """Each channel's measured voltage less the rich model's, at the pose the quadrature
     decoder finds with the record, against the platen position along the channel's axis."""
-    plt = _pyplot()
+    plt = pyplot()
     p = record.params("quadrature")
     dec = QuadratureDecoder(p, start_pose=scan.start)
     norm = Normaliser(p)
@@ -111,7 +86,7 @@ def residual_png(scan: Scan, record: CalibrationRecord, path: Path,
         ax.grid(alpha=0.3)
     fig.suptitle(f"Residuals of the rich model along the scan - {record.name}")
     fig.tight_layout()
-    out = _save(fig, path)
+    out = save_png(fig, path)
     plt.close(fig)
     return out
 
