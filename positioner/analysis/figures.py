@@ -27,7 +27,7 @@ from positioner.datasets.segments import Segment, find_rig, segments, slice_chan
 from positioner.figure_io import pyplot, save_png
 
 from . import noise as nz
-from .paper import Ensemble, step_figures
+from .steps import Ensemble, jumps, step_figures, step_windows
 
 # the crossover of the x/y loops (Section IV: 25.27 and 22.4 Hz), marked on the noise plots
 CROSSOVER_HZ = 25.0
@@ -40,13 +40,6 @@ Progress = Callable[[str], None]
 
 def _t(d: dict[str, np.ndarray], t0_ns: int) -> np.ndarray:
     return (np.asarray(d["stamp_ns"]) - t0_ns) * 1e-9
-
-
-def _jumps(ref: np.ndarray) -> np.ndarray:
-    """Indices k where the reference jumps between samples k-1 and k."""
-    d = np.abs(np.diff(ref))
-    scale = max(float(np.max(np.abs(ref))), 1e-12) if ref.size else 1.0
-    return np.flatnonzero(d > 1e-9 * scale) + 1
 
 
 def _moving_axis(sp: dict[str, np.ndarray], axes: tuple[str, ...]) -> str:
@@ -79,19 +72,6 @@ class _Data:
 
 
 # -- Fig. 4: step responses -------------------------------------------------------------
-def _step_windows(sp: dict[str, np.ndarray], axis: str, seg: Segment
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(step stamps, signed sizes, window ends) of the steps of ``axis``; a window ends at the
-    next change of the reference in any axis (or the segment's end)."""
-    stamps = np.asarray(sp["stamp_ns"])
-    j = _jumps(sp[axis])
-    all_j = np.unique(np.concatenate([_jumps(sp[a]) for a in nz.AXES]))
-    nxt = np.searchsorted(stamps[all_j], stamps[j], side="right")
-    ends = np.where(nxt < all_j.size, stamps[all_j[np.minimum(nxt, all_j.size - 1)]],
-                    min(seg.t1_ns, int(stamps[-1]) + 1))
-    return stamps[j], sp[axis][j] - sp[axis][j - 1], ends
-
-
 def _overlay(d: dict[str, np.ndarray], axis: str, step_ns: np.ndarray, sizes: np.ndarray,
              grid: np.ndarray) -> np.ndarray:
     """Each step's response on ``grid`` (s from the step), less its pre-step level, flipped
@@ -113,7 +93,8 @@ def fig_step(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray]
              truth: dict[str, np.ndarray] | None) -> Any:
     plt = pyplot()
     axis = _moving_axis(sp, ("x", "y", "z"))
-    step_ns, sizes, ends = _step_windows(sp, axis, seg)
+    w = step_windows(sp, axis, nz.AXES, seg.t0_ns, seg.t1_ns)
+    step_ns, sizes, ends = w.step_ns, w.sizes, w.ends_ns
     if step_ns.size == 0:
         return None
     dt = float(np.median(np.diff(est["stamp_ns"]))) * 1e-9
@@ -186,7 +167,7 @@ def _series(ax: Any, seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.
 def fig_psi_staircase(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray],
                       truth: dict[str, np.ndarray] | None) -> Any:
     plt = pyplot()
-    j = _jumps(sp["psi"])
+    j = jumps(sp["psi"])
     if j.size == 0:
         return None
     t_sp = _t(sp, seg.t0_ns)
@@ -217,7 +198,7 @@ def fig_resolution(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.nd
     axis = _moving_axis(sp, ("x", "y"))
     fig, ax = plt.subplots(figsize=(10, 4.8))
     _series(ax, seg, est, sp, truth, axis, 1e6)
-    j = _jumps(sp[axis])
+    j = jumps(sp[axis])
     step = float(np.median(np.abs(np.diff(sp[axis])[j - 1]))) * 1e6 if j.size else math.nan
     ax.set_xlabel("time in the experiment (s)")
     ax.set_ylabel(f"{axis} (µm)")

@@ -1,8 +1,7 @@
 """Performance metrics on recorded signals (pure numpy/scipy; t in s, y in SI units).
 
-Each metric measures a claim of Section V of Yu & Kim (2010): step response (Fig. 4: rise time
-< 25 ms, overshoot about 20 %, settling < 220 ms, no steady-state error), position noise
-(6 um rms), resolution (10 um steps distinguishable), travel (220 mm x, 200 mm y, 18.6 deg
+Each metric measures a claim of Section V of Yu & Kim (2010) (the step response of Fig. 4 and
+the position noise have their own modules, ``steps`` and ``noise``): resolution (10 um steps distinguishable), travel (220 mm x, 200 mm y, 18.6 deg
 about z), velocity profile (Fig. 7: 0.3 m/s at 3.6 m/s^2, < 5 % overshoot at the step ends),
 and, beyond the paper, loop latency.
 """
@@ -14,103 +13,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import signal
-
-
-@dataclass(frozen=True)
-class StepMetrics:
-    """Step-response figures; times are measured from the step instant ``t_step``.
-
-    rise_time_s: from the first 10 % to the first 90 % crossing of the step size (linear
-        interpolation between samples); NaN if 90 % is never reached.
-    overshoot_pct: largest excursion beyond the target in the step's direction, in % of the
-        step size; 0 if the response never passes the target.
-    settling_time_2pct_s / settling_time_5pct_s: instant after which the response stays
-        within +-2 % (+-5 %) of the step size around the target until the end of the
-        window; NaN if it is outside the band at the last sample.
-    steady_state_error: mean(y over the tail) - target, the tail being the last 10 % of the
-        post-step window but at least 100 ms (the whole window if shorter). Same unit as y.
-    peak: y at its largest excursion in the step's direction; peak_time_s its time.
-    """
-
-    rise_time_s: float
-    overshoot_pct: float
-    settling_time_2pct_s: float
-    settling_time_5pct_s: float
-    steady_state_error: float
-    peak: float
-    peak_time_s: float
-
-
-def first_crossing(t: np.ndarray, r: np.ndarray, level: float) -> float:
-    """Time of the first sample-interpolated crossing of ``r`` upward through ``level``."""
-    above = np.flatnonzero(r >= level)
-    if above.size == 0:
-        return math.nan
-    i = int(above[0])
-    if i == 0:
-        return float(t[0])
-    r0, r1 = r[i - 1], r[i]
-    return float(t[i - 1] + (level - r0) / (r1 - r0) * (t[i] - t[i - 1]))
-
-
-def settling_time(t: np.ndarray, r: np.ndarray, band: float, t_step: float = 0.0) -> float:
-    """When the normalised response r (target 1) enters ``band`` for the last time, from
-    ``t_step``: 0 if it never leaves, NaN if it is outside at the last sample."""
-    err = np.abs(r - 1.0) - band
-    outside = np.flatnonzero(err > 0)
-    if outside.size == 0:
-        return 0.0
-    i = int(outside[-1])
-    if i == r.size - 1:
-        return math.nan
-    e0, e1 = err[i], err[i + 1]  # e0 > 0 >= e1: interpolate where the error enters the band
-    return float(t[i] + e0 / (e0 - e1) * (t[i + 1] - t[i]) - t_step)
-
-
-def step_metrics(
-    t: np.ndarray, y: np.ndarray, t_step: float, y_before: float, y_target: float
-) -> StepMetrics:
-    """Rise, overshoot, settling, steady-state error and peak of a step from ``y_before`` to
-    ``y_target`` commanded at ``t_step`` (definitions on :class:`StepMetrics`)."""
-    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
-    size = y_target - y_before
-    if size == 0:
-        raise ValueError("step size y_target - y_before must be non-zero")
-    after = t >= t_step
-    if after.sum() < 2:
-        raise ValueError(f"need samples after t_step = {t_step} s")
-    ta, ya = t[after], y[after]
-    r = (ya - y_before) / size  # normalised: 0 before, 1 at target, whatever the sign
-    rise = first_crossing(ta, r, 0.9) - first_crossing(ta, r, 0.1)
-    k = int(np.argmax(r))
-    window = ta[-1] - ta[0]
-    tail = ta >= ta[-1] - min(max(0.1 * window, 0.1), window)
-    return StepMetrics(
-        rise_time_s=rise,
-        overshoot_pct=max(0.0, float(r[k]) - 1.0) * 100.0,
-        settling_time_2pct_s=settling_time(ta, r, 0.02, t_step),
-        settling_time_5pct_s=settling_time(ta, r, 0.05, t_step),
-        steady_state_error=float(np.mean(ya[tail]) - y_target),
-        peak=float(ya[k]),
-        peak_time_s=float(ta[k] - t_step),
-    )
-
-
-def noise_rms(y: np.ndarray, detrend: bool = True, t: np.ndarray | None = None) -> float:
-    """RMS of ``y`` about a least-squares line (``detrend``) or about its mean.
-
-    The line is fitted against ``t`` if given, else against the sample index (uniform
-    sampling). This is the population rms (divides by N), the paper's "6 um rms".
-    """
-    y = np.asarray(y, dtype=float)
-    if detrend:
-        x = np.arange(y.size, dtype=float) if t is None else np.asarray(t, dtype=float)
-        residual = y - np.polyval(np.polyfit(x, y, 1), x)
-    else:
-        residual = y - y.mean()
-    return float(np.sqrt(np.mean(residual * residual)))
-
 
 # DESIGN.md section 7 ("cyclic decoding error ... at most 10 um rms"): the decoding error that
 # repeats with the field's pitch. A scan at 8 mm/s crosses a pitch in 6.4 s, so even its 9th
@@ -128,22 +30,12 @@ def cyclic_error_rms(t: np.ndarray, error: np.ndarray,
         return math.nan
     fs = 1.0 / float(np.median(np.diff(t)))
     if cutoff_hz < 0.5 * fs:
+        from scipy import signal  # here: importing scipy.signal costs ~1 s (a hold needs none)
+
         b, a = signal.butter(2, cutoff_hz / (0.5 * fs))
         e = signal.filtfilt(b, a, e)
     e = e - e.mean()
     return float(np.sqrt(np.mean(e * e)))
-
-
-def noise_psd(
-    t: np.ndarray, y: np.ndarray, nperseg: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided power spectral density (unit**2/Hz) by Welch's method, linear detrend per
-    segment, Hann window. Returns (frequency in Hz, psd). Sampling rate from median dt."""
-    t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
-    fs = 1.0 / float(np.median(np.diff(t)))
-    seg = min(y.size, nperseg if nperseg is not None else 1024)
-    f, p = signal.welch(y, fs=fs, nperseg=seg, detrend="linear")
-    return f, p
 
 
 def staircase_metrics(
@@ -253,6 +145,8 @@ def velocity_metrics(
     t, y, y_ref = (np.asarray(a, dtype=float) for a in (t, y, y_ref))
     dt = float(np.median(np.diff(t)))
     n = max(int(round(window_s / dt)) | 1, polyorder + 2 | 1)
+    from scipy import signal  # here: importing scipy.signal costs ~1 s (a hold needs none)
+
     vel = signal.savgol_filter(y, n, polyorder, deriv=1, delta=dt)
     acc = signal.savgol_filter(y, n, polyorder, deriv=2, delta=dt)
     speed = np.abs(vel)

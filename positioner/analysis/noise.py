@@ -13,7 +13,7 @@ setpoint, and returns a JSON-able dict in um / urad (the report is an edge, STYL
 
 Conventions, once:
 - rms and peak-to-peak are taken about a least-squares line against time (``trend="linear"``,
-  as ``metrics.noise_rms`` and the paper table do) or about the mean (``trend="mean"``).
+  as the paper table does) or about the mean (``trend="mean"``).
 - The PSD is one-sided (unit**2/Hz), Welch's method, Hann window, linear detrend per segment.
   Its rectangle sum ``sum(psd) * df`` is the variance (Parseval for the windowed periodogram,
   which scipy normalises to the window's energy), so ``cumulative_rms`` is
@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import signal
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
@@ -65,7 +64,15 @@ def detrend(y: np.ndarray, t: np.ndarray | None = None, trend: str = "linear") -
         return y - y.mean()
     x = np.arange(y.size, dtype=float) if t is None else np.asarray(t, dtype=float)
     x = x - x.mean()  # conditioning: stamps in s since the run began
-    return y - np.polyval(np.polyfit(x, y, 1), x)
+    return y - y.mean() - line_slope(x, y) * x
+
+
+def line_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the least-squares line of ``y`` against ``x`` (closed form; 0 if x is
+    constant)."""
+    xc = np.asarray(x, dtype=float) - float(np.mean(x))
+    sxx = float(np.sum(xc * xc))  # sums, not BLAS dot: no thread start-up on a busy machine
+    return float(np.sum(xc * np.asarray(y, dtype=float))) / sxx if sxx > 0 else 0.0
 
 
 def rms_pp(y: np.ndarray, t: np.ndarray | None = None, trend: str = "linear"
@@ -88,13 +95,24 @@ def welch_segment(n: int) -> int:
 
 def psd(y: np.ndarray, fs: float, nperseg: int | None = None
         ) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided PSD (unit**2/Hz) by Welch's method: Hann window, half overlap, linear detrend
-    per segment; ``nperseg`` default ``welch_segment``. Returns (f in Hz, psd)."""
+    """One-sided PSD (unit**2/Hz) by Welch's method: periodic Hann window, half overlap,
+    linear detrend per segment, density scaling; ``nperseg`` default ``welch_segment``.
+    Returns (f in Hz, psd): the estimate of ``scipy.signal.welch`` with those settings
+    (tests/unit/test_noise.py holds them equal), in numpy alone, because importing
+    scipy.signal costs more than the whole analysis of a hold."""
     y = np.asarray(y, dtype=float)
     seg = welch_segment(y.size) if nperseg is None else min(y.size, nperseg)
-    f, p = signal.welch(y, fs=fs, window="hann", nperseg=seg,
-                        detrend="linear", scaling="density")
-    return np.asarray(f), np.asarray(p)
+    step = seg - seg // 2
+    count = (y.size - seg) // step + 1
+    frames = np.lib.stride_tricks.sliding_window_view(y, seg)[::step][:count]
+    x = np.arange(seg, dtype=float) - (seg - 1) / 2.0  # centred: the line's slope and mean
+    slope = (frames * x).sum(axis=1) / float(np.sum(x * x))
+    frames = frames - frames.mean(axis=1, keepdims=True) - slope[:, None] * x
+    win = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(seg) / seg)
+    spec = np.abs(np.fft.rfft(frames * win, axis=1)) ** 2
+    p = spec.mean(axis=0) / (fs * float(win @ win))
+    p[1:seg // 2 + (seg % 2)] *= 2.0  # one-sided: all but DC and (even seg) Nyquist
+    return np.fft.rfftfreq(seg, 1.0 / fs), p
 
 
 def cumulative_rms(f: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -229,7 +247,7 @@ def axis_noise(y: np.ndarray, fs: float, t: np.ndarray | None = None, trend: str
         raise ValueError(f"need at least 4 samples for a noise analysis, got {y.size}")
     tt = np.arange(y.size) / fs if t is None else np.asarray(t, dtype=float)
     r = detrend(y, tt, trend)
-    slope = 0.0 if trend == "mean" else float(np.polyfit(tt - tt.mean(), y, 1)[0])
+    slope = 0.0 if trend == "mean" else line_slope(tt, y)
     rms, pp = float(np.sqrt(np.mean(r * r))), float(np.ptp(r))
     f, p = psd(r, fs, nperseg)
     tau, adev = allan_deviation(y, fs)
@@ -246,6 +264,9 @@ def align(estimate: dict[str, np.ndarray], truth: dict[str, np.ndarray]
     """Indices (into estimate, into truth) of the samples both hold: by ``seq`` when both
     carry it (the estimate answers the sensor sample of the same seq), else by ``stamp_ns``."""
     key = "seq" if "seq" in estimate and "seq" in truth else "stamp_ns"
+    a, b = np.asarray(estimate[key]), np.asarray(truth[key])
+    if a.shape == b.shape and (a == b).all() and (np.diff(a) > 0).all():
+        return np.arange(a.size), np.arange(b.size)  # the usual case: the same samples
     _, ie, it = np.intersect1d(np.asarray(estimate[key]), np.asarray(truth[key]),
                                assume_unique=False, return_indices=True)
     return ie, it

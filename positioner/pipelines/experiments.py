@@ -14,7 +14,7 @@ import os
 import re
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -208,7 +208,7 @@ def _load_any(path: Path, duration_s: float | None = None) -> Experiment | Suite
                 f"must be an array of tables ([[{axis}]])",
             )
             profiles[axis] = tuple(
-                _profile(t, axis, f"{axis}[{i}]", err) for i, t in enumerate(tables)
+                p for i, t in enumerate(tables) for p in _profile(t, axis, f"{axis}[{i}]", err)
             )
     exp = Experiment(
         name=name,
@@ -302,11 +302,35 @@ _BUILDERS: dict[str, Callable[[dict[str, Any]], Profile]] = {
 }
 
 
-def _profile(table: dict[str, Any], axis: str, prefix: str, err: _Errors) -> Profile:
+def _profile(table: dict[str, Any], axis: str, prefix: str, err: _Errors
+             ) -> tuple[Profile, ...]:
+    """The profile of one ``[[axis]]`` entry, ``repeat`` times, ``period_s`` apart (each copy
+    adds to the others, as every profile of an axis does)."""
     kind = table.get("kind")
     err.check(kind in _KINDS, prefix + ".kind", f"must be one of {list(_KINDS)}, got {kind!r}")
+    repeat, period = table.get("repeat", 1), table.get("period_s")
+    if "repeat" in table or "period_s" in table:
+        err.check(kind != "hold", prefix + ".repeat", "a hold has no start time to repeat")
+        ok = isinstance(repeat, int) and not isinstance(repeat, bool) and 1 <= repeat <= 1000
+        err.check(ok, prefix + ".repeat", f"must be an integer in [1, 1000], got {repeat!r}")
+        err.check(period is not None or repeat == 1, prefix + ".period_s",
+                  "missing; required with repeat > 1 (the time between the copies' starts)")
+        if period is not None:
+            period = err.number(period, prefix + ".period_s", 0.0, MAX_DURATION_S,
+                                open_low=True)
+    one = _one_profile({k: v for k, v in table.items() if k not in ("repeat", "period_s")},
+                       axis, prefix, err)
+    if repeat == 1:
+        return (one,)
+    # to the ns, as if each start were written out: 0.2 + 3 * 0.8 is 2.6000000000000005
+    return tuple(replace(one, t0=round(one.t0 + k * float(period), 9))  # type: ignore
+                 for k in range(int(repeat)))
+
+
+def _one_profile(table: dict[str, Any], axis: str, prefix: str, err: _Errors) -> Profile:
+    kind = table.get("kind")
     fields = _KINDS[str(kind)]
-    allowed = {"kind"}
+    allowed = {"kind", "repeat", "period_s"}
     for base, (quantity, _) in fields.items():
         if quantity in _UNITS:
             allowed |= {f"{base}_{u}" for u in _units(quantity, axis)}

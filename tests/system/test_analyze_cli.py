@@ -34,7 +34,7 @@ def test_analyze_writes_parquet_rerun_and_figures_beside_the_json(recording: Pat
                    "--plot", str(figs), "--json"], timeout=120)
     assert res.returncode == 0, res.stderr
     doc = json.loads(res.stdout)  # stdout is the JSON alone
-    assert doc["experiments"] == ["hold"] and doc["truncated"] is False
+    assert [e["name"] for e in doc["experiments"]] == ["hold"] and doc["truncated"] is False
 
     with Recording(recording) as rec:
         counts = rec.counts()

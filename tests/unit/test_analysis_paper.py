@@ -151,7 +151,9 @@ def test_noise_rms_of_known_sigma(suite: Path) -> None:
 
 def test_loop_design_rows_always_present(suite: Path) -> None:
     table = paper_table(suite)
-    loop = [r for r in table.rows if r.figure == "loop_design"]
+    # model figures, shown once apart from the recording's rows (issue 10)
+    assert not [r for r in table.rows if r.figure == "loop_design"]
+    loop = table.model_rows
     assert {r.quantity for r in loop} == {"x crossover", "x phase margin", "y crossover",
                                           "y phase margin", "x/y crossover as run",
                                           "x/y phase margin as run"}
@@ -161,6 +163,10 @@ def test_loop_design_rows_always_present(suite: Path) -> None:
     # margin is out of reach of eq. 13 on eq. 10's plant (tests/unit/test_control.py)
     assert judged["x crossover"].ok and judged["y crossover"].ok
     assert judged["y phase margin"].ok and not judged["x phase margin"].ok
+    # DESIGN.md section 7: "Report it beside the paper's figure as the paper's inconsistency"
+    assert "inconsistency" in judged["x phase margin"].note
+    assert not any(r.note for q, r in judged.items() if q != "x phase margin")
+    assert table.failed() == [r for r in table.rows if r.ok is False]
 
 
 def test_without_step_experiment_no_step_rows(tmp_path: Path) -> None:
@@ -194,7 +200,7 @@ def test_report_json_and_text(suite: Path, tmp_path: Path) -> None:
             "experiment"} <= data["rows"][0].keys()
     assert json_path(tmp_path / "a.mcap.part").name == "a.paper.json"
     text = summary_text(table)
-    assert len(text.splitlines()) == len(table.rows) + 1
+    assert len(text.splitlines()) == len(table.rows) + len(table.model_rows) + 1
     from rich.console import Console
 
     with open(tmp_path / "t.txt", "w") as f:

@@ -39,8 +39,11 @@ def test_json_output_keeps_its_keys_and_adds_nothing_unasked() -> None:
     res = _analyze(str(GOLDEN), "--json")
     assert res.exit_code == 0, res.stderr
     doc = json.loads(res.stdout)
-    assert set(doc) == {"recording", "rig", "decoder", "truncated", "experiments", "rows",
-                        "passed", "failed"}
+    # the documented schema (docs/report-schema.md), versioned
+    assert doc["schema"] == "positioner.report/1"
+    assert set(doc) == {"schema", "recording", "rig", "decoder", "truncated", "undecodable",
+                        "experiments", "channels", "run_end", "rows", "model", "passed",
+                        "failed"}
     assert doc["rig"] == "golden" and doc["truncated"] is False and res.stderr == ""
 
 

@@ -208,7 +208,43 @@ BAD = {
         "x: reference speed 0.4",
     ),
     "not toml": ("name = \n", "not valid TOML"),
+    "repeat without period": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = 5\nrepeat = 3\n',
+        "x[0].period_s: missing",
+    ),
+    "repeat not an integer": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = 5\nrepeat = 2.5\n'
+        "period_s = 0.2\n", "x[0].repeat",
+    ),
+    "repeat of a hold": (HEAD + '[[x]]\nkind = "hold"\nvalue_um = 5\nrepeat = 2\n'
+                         "period_s = 0.2\n", "x[0].repeat: a hold"),
+    "zero period": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_um = 5\nrepeat = 2\n'
+        "period_s = 0\n", "x[0].period_s",
+    ),
+    "repeats add beyond travel": (
+        HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 60\nrepeat = 2\n'
+        "period_s = 0.2\n", "x = 120 mm",
+    ),
 }
+
+
+def test_a_repeated_entry_is_its_copies_period_apart(tmp_path: Path) -> None:
+    """Issue 10: "a profile entry takes a repeat count and period, so eight repeated steps
+    are one entry, not eight" -- the same reference as the entries written out."""
+    entry = '[[x]]\nkind = "staircase"\nat_s = {at}\nsize_um = 100\ncount = 1\n' \
+        'dwell_s = 0.4\nback_down = true\n'
+    (tmp_path / "one.toml").write_text("duration_s = 6.6\n" + entry.format(at=0.2)
+                                       + "repeat = 8\nperiod_s = 0.8\n")
+    (tmp_path / "eight.toml").write_text("duration_s = 6.6\n" + "".join(
+        entry.format(at=round(0.2 + 0.8 * k, 9)) for k in range(8)))
+    one, eight = load_experiment(tmp_path / "one.toml"), load_experiment(tmp_path / "eight.toml")
+    assert [p.t0 for p in one.profiles["x"]] == [p.t0 for p in eight.profiles["x"]]
+    t = np.arange(6600) * 1e-3
+    for a, b in zip(one.trajectory().sample(t), eight.trajectory().sample(t)):
+        np.testing.assert_array_equal(a, b)
+    # the shipped step-x is written so: eight 100 um steps up and back (Fig. 4(a))
+    assert len(load_experiment("step-x").profiles["x"]) == 8
 
 
 @pytest.mark.parametrize("case", sorted(BAD))

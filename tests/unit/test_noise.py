@@ -37,6 +37,30 @@ def test_white_noise_psd_integrates_back_to_its_variance() -> None:
     assert n.band_rms[3] == pytest.approx(SIGMA * math.sqrt(400 / 500), rel=0.03)
 
 
+@pytest.mark.parametrize("n, nperseg", [(2**15, None), (5000, 1024), (3001, 999), (700, None)])
+def test_psd_is_scipy_welch_with_the_documented_settings(n: int, nperseg: int | None) -> None:
+    """noise.psd is numpy alone (scipy.signal's import costs ~1 s); it must be the estimate
+    of scipy.signal.welch with a periodic Hann window, half overlap, linear detrend."""
+    from scipy import signal
+
+    rng = np.random.default_rng(n)
+    y = np.cumsum(rng.normal(0.0, SIGMA, n)) + 3e-6 * np.sin(np.arange(n) * 0.3)
+    f, p = nz.psd(y, FS, nperseg)
+    seg = nz.welch_segment(n) if nperseg is None else min(n, nperseg)
+    f_ref, p_ref = signal.welch(y, fs=FS, window="hann", nperseg=seg, detrend="linear",
+                                scaling="density")
+    np.testing.assert_allclose(f, f_ref, rtol=1e-12)
+    np.testing.assert_allclose(p, p_ref, rtol=1e-9, atol=1e-12 * float(p_ref.max()))
+
+
+def test_white_noise_psd_is_flat_at_2_sigma2_over_fs() -> None:
+    # a one-sided density of white noise of variance sigma^2 sampled at fs: 2 sigma^2 / fs
+    rng = np.random.default_rng(2)
+    f, p = nz.psd(rng.normal(0.0, SIGMA, 100_000), FS, 1024)
+    assert f[-1] == pytest.approx(FS / 2)
+    assert np.mean(p[1:-1]) == pytest.approx(2 * SIGMA**2 / FS, rel=0.02)
+
+
 def test_sine_variance_sits_at_its_frequency() -> None:
     t = np.arange(2**14) / FS
     a, f0 = 5e-6, 62.5  # on a bin of the 4096-sample segment (df = 0.244 Hz)
