@@ -27,7 +27,7 @@ from positioner.datasets.segments import Segment, find_rig, segments, slice_chan
 from positioner.figure_io import pyplot, save_png
 
 from . import noise as nz
-from .steps import Ensemble, jumps, step_figures, step_windows
+from .steps import Ensemble, ensemble, jumps, step_figures, step_windows
 
 # the crossover of the x/y loops (Section IV: 25.27 and 22.4 Hz), marked on the noise plots
 CROSSOVER_HZ = 25.0
@@ -120,7 +120,11 @@ def fig_step(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.ndarray]
                     label="mean (truth)")
     a0.step(ms, np.where(grid >= 0, size, 0.0) * sc, where="post", color=SP, lw=1.0,
             label="setpoint")
-    sf = step_figures(Ensemble(grid, mean / size, r_est.shape[0], size, sizes))
+    # the figures of the report (analysis.measure), not of the plot's grid
+    ens = ensemble(est["stamp_ns"], est[axis], step_ns, sizes, ends, step_ns - w.starts_ns, dt,
+                   w.targets)
+    sf = step_figures(ens if ens is not None else Ensemble(grid, mean / size,
+                                                             r_est.shape[0], size, sizes))
     txt = (f"rise 10-90 %: {sf.rise_time_s * 1e3:.1f} ms (paper < 25)\n"
            f"overshoot: {sf.overshoot_pct:.1f} % (paper ≈ 20)\n"
            f"settling ±{sf.band * 100:.0f} %: {sf.settling_time_s * 1e3:.0f} ms (paper < 220)\n"

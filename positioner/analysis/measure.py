@@ -234,7 +234,8 @@ def measure_steps(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.nda
                 if data is None:
                     continue
                 e = ensemble(data["stamp_ns"], data[axis], w.step_ns[group], w.sizes[group],
-                             w.ends_ns[group], w.step_ns[group] - w.starts_ns[group], dt)
+                             w.ends_ns[group], w.step_ns[group] - w.starts_ns[group], dt,
+                             w.targets[group] if source == "estimate" else None)
                 if e is None:
                     continue
                 scale = math.nan

@@ -16,7 +16,8 @@ steady-state errors in the x- and y-axes." This module measures those four figur
   raw samples is biased upward by the noise); settling time, the last entry into a band of
   max(2 %, 3 sigma) around the target on the 9-sample average (sigma: that average's noise
   on the pre-step plateau and the tail); steady-state error, the mean of the last 30 % of the
-  window less the target, in the axis unit.
+  window less the setpoint, signed positive beyond it in the step's direction, in the axis
+  unit (without the setpoint: less the pre-step level plus the step).
 
 For a noise-free response (sigma = 0) the band is the classical 2 %, and the figures are the
 textbook ones up to the averaging's smoothing (tests/unit/test_steps.py holds them against the
@@ -101,6 +102,7 @@ class StepWindows:
     sizes: np.ndarray
     starts_ns: np.ndarray
     ends_ns: np.ndarray
+    targets: np.ndarray  # the setpoint after each step
 
 
 def step_windows(sp: dict[str, np.ndarray], axis: str, axes: tuple[str, ...],
@@ -112,12 +114,16 @@ def step_windows(sp: dict[str, np.ndarray], axis: str, axes: tuple[str, ...],
     every = np.unique(np.concatenate([changes(sp[a]) for a in axes]))
     at = stamps[every]
     nxt = np.searchsorted(at, stamps[j], side="right")
+    # without a next change the window runs to the experiment's end, or one sample period
+    # past the last sample (the last sample is inside the window)
+    period = int(np.median(np.diff(stamps))) if stamps.size > 1 else 1
     ends = np.where(nxt < every.size, at[np.minimum(nxt, max(every.size - 1, 0))],
-                    min(int(t1_ns), int(stamps[-1]) + 1)) if j.size else np.zeros(0, np.int64)
+                    min(int(t1_ns), int(stamps[-1]) + period)) if j.size \
+        else np.zeros(0, np.int64)
     prv = np.searchsorted(at, stamps[j], side="left") - 1
     starts = np.where(prv >= 0, at[np.maximum(prv, 0)],
                       max(int(t0_ns), int(stamps[0]))) if j.size else np.zeros(0, np.int64)
-    return StepWindows(stamps[j], sp[axis][j] - sp[axis][j - 1], starts, ends)
+    return StepWindows(stamps[j], sp[axis][j] - sp[axis][j - 1], starts, ends, sp[axis][j])
 
 
 def size_groups(sizes: np.ndarray) -> list[np.ndarray]:
@@ -148,20 +154,25 @@ class Ensemble:
     size: float
     sizes: np.ndarray
     each: np.ndarray | None = None
+    errors: np.ndarray | None = None  # per step: tail mean less the setpoint, sign-normalised
 
     def scaled(self, scale: float) -> Ensemble:
-        """The same steps judged against ``scale`` as their final level (the size times it)."""
+        """The same steps judged against ``scale`` as their final level (the size times it);
+        the errors against the setpoint no longer apply."""
         each = None if self.each is None else self.each / scale
         return Ensemble(self.t, self.r / scale, self.n_steps, self.size * scale, self.sizes,
                         each)
 
 
 def ensemble(stamp_ns: np.ndarray, y: np.ndarray, step_ns: np.ndarray, steps: np.ndarray,
-             ends_ns: np.ndarray, pre_ns: np.ndarray, dt: float) -> Ensemble | None:
+             ends_ns: np.ndarray, pre_ns: np.ndarray, dt: float,
+             targets: np.ndarray | None = None) -> Ensemble | None:
     """Average the steps commanded at ``step_ns`` (signed sizes ``steps``), each observed from
     ``pre_ns`` before it to just before ``ends_ns`` (the next change, or the segment end), on a
     common grid of period ``dt``. Steps whose window is shorter than half the longest are
-    dropped (the last step of a truncated recording)."""
+    dropped (the last step of a truncated recording). With ``targets`` (the setpoint after
+    each step) each step's steady-state error is its tail's mean less its target, signed
+    positive beyond the target in the step's direction."""
     if step_ns.size == 0:
         return None
     t_s = (stamp_ns - stamp_ns[0]) * 1e-9
@@ -175,8 +186,10 @@ def ensemble(stamp_ns: np.ndarray, y: np.ndarray, step_ns: np.ndarray, steps: np
     if n_pre < 3 or n_post < 10:
         return None
     grid = np.arange(-n_pre, n_post) * dt
-    rs, used = [], []
-    for s_ns, size in zip(step_ns[keep], steps[keep]):
+    n_tail = max(1, int(round(TAIL_FRACTION * n_post)))
+    tg = np.full(step_ns.size, np.nan) if targets is None else np.asarray(targets, float)
+    rs, used, errs = [], [], []
+    for s_ns, size, target in zip(step_ns[keep], steps[keep], tg[keep]):
         ts = (s_ns - stamp_ns[0]) * 1e-9 + grid
         if ts[0] < t_s[0] - dt / 2 or ts[-1] > t_s[-1] + dt / 2:
             continue
@@ -184,11 +197,12 @@ def ensemble(stamp_ns: np.ndarray, y: np.ndarray, step_ns: np.ndarray, steps: np
         before = float(np.mean(yy[:n_pre]))
         rs.append((yy - before) / size)
         used.append(size)
+        errs.append((float(np.mean(yy[-n_tail:])) - target) * math.copysign(1.0, size))
     if not rs:
         return None
     each = np.array(rs)
     return Ensemble(grid, each.mean(axis=0), len(rs), float(np.mean(np.abs(used))),
-                    np.array(used), each)
+                    np.array(used), each, None if targets is None else np.array(errs))
 
 
 @dataclass(frozen=True)
@@ -206,8 +220,8 @@ class StepFigures:
     settling_time_raw_s: float = math.nan  # the same band on the unsmoothed mean response
 
 
-def response_figures(t_all: np.ndarray, r_all: np.ndarray, size: float, n_steps: int = 1
-                     ) -> StepFigures:
+def response_figures(t_all: np.ndarray, r_all: np.ndarray, size: float, n_steps: int = 1,
+                     error: float | None = None) -> StepFigures:
     """Rise, overshoot, settling and steady-state error of a normalised step response
     ``r_all`` on the uniform grid ``t_all`` (s from the step; negative before it; at least
     three samples on each side). Definitions in the module docstring."""
@@ -248,13 +262,15 @@ def response_figures(t_all: np.ndarray, r_all: np.ndarray, size: float, n_steps:
     band = max(BAND_MIN, 3.0 * sigma)
     settle = settling_time(t[:-4], smooth9[post][:-4], band)
     settle_raw = settling_time(t, r, band)
-    sse = (float(np.mean(r[-n_tail:])) - 1.0) * size
+    sse = (float(np.mean(r[-n_tail:])) - 1.0) * size if error is None else error
     return StepFigures(rise, overshoot, t_peak, settle, band, sigma, sse, n_steps, settle_raw)
 
 
 def step_figures(e: Ensemble) -> StepFigures:
-    """The figures of an ensemble's mean response."""
-    return response_figures(e.t, e.r, e.size, e.n_steps)
+    """The figures of an ensemble's mean response; its steady-state error, where the targets
+    are known, is the mean of the steps' errors against the setpoint."""
+    err = None if e.errors is None else float(np.mean(e.errors))
+    return response_figures(e.t, e.r, e.size, e.n_steps, err)
 
 
 @dataclass(frozen=True)
@@ -283,7 +299,9 @@ def each_figures(e: Ensemble) -> list[StepFigures]:
     repeatability; each is noisier than the mean by about sqrt(n_steps))."""
     if e.each is None:
         return []
-    return [response_figures(e.t, r, abs(float(s)), 1) for r, s in zip(e.each, e.sizes)]
+    errs = [None] * len(e.sizes) if e.errors is None else [float(v) for v in e.errors]
+    return [response_figures(e.t, r, abs(float(s)), 1, err)
+            for r, s, err in zip(e.each, e.sizes, errs)]
 
 
 __all__ = ["Ensemble", "Spread", "StepFigures", "StepWindows", "changes", "each_figures",

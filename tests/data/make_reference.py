@@ -9,8 +9,8 @@ report ``positioner analyze --json`` made of it when it was written.
 tests/unit/test_reference.py analyses the committed recordings and compares with the committed
 reports (an analysis change that moves a figure fails there), and, as a slow test, runs this
 script's ``make`` into a temporary directory to show the simulator still writes the same runs.
-Regenerate only on purpose (a change of the simulator or of a figure's definition), and say
-why in the commit.
+Regenerate only on purpose, and say why in the commit: ``--reports-only`` after a change of a
+figure's definition (the recordings stay), no option after a change of the simulator.
 """
 
 from __future__ import annotations
@@ -71,9 +71,15 @@ def report_of(path: Path) -> dict[str, Any]:
 
 
 def main() -> None:
-    for path, (name, _) in zip(make(HERE), RUNS):
+    """``--reports-only``: rewrite the expected reports from the committed recordings (a
+    figure's definition changed, the runs did not)."""
+    if "--reports-only" in sys.argv[1:]:
+        paths = [recording(name) for name, _ in RUNS]
+    else:
+        paths = make(HERE)
+    for path, (name, _) in zip(paths, RUNS):
         expected_path(name).write_text(json.dumps(report_of(path), indent=1) + "\n")
-        print(f"wrote {path} ({path.stat().st_size} bytes) and {expected_path(name)}")
+        print(f"wrote {expected_path(name)} from {path} ({path.stat().st_size} bytes)")
 
 
 if __name__ == "__main__":
