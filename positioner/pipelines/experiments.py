@@ -307,7 +307,8 @@ def _profile(table: dict[str, Any], axis: str, prefix: str, err: _Errors
     """The profile of one ``[[axis]]`` entry, ``repeat`` times, ``period_s`` apart (each copy
     adds to the others, as every profile of an axis does)."""
     kind = table.get("kind")
-    err.check(kind in _KINDS, prefix + ".kind", f"must be one of {list(_KINDS)}, got {kind!r}")
+    err.check(isinstance(kind, str) and kind in _KINDS, prefix + ".kind",
+              f"must be one of {list(_KINDS)}, got {kind!r}")
     repeat, period = table.get("repeat", 1), table.get("period_s")
     if "repeat" in table or "period_s" in table:
         err.check(kind != "hold", prefix + ".repeat", "a hold has no start time to repeat")
