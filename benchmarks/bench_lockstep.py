@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from positioner.pipelines.launcher import LaunchOptions, launch
+from positioner.pipelines.config import NetworkSettings, RunConfig
+from positioner.pipelines.launcher import launch
 from positioner.pipelines.runner import RunSpec
 from positioner.pipelines.zenoh_bus import free_port
 
@@ -36,7 +37,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         spec = RunSpec(args.experiment, duration_s=args.seconds, out=Path(tmp) / "ls.mcap",
                        mode="lockstep")
-        res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}"),
+        res = launch(RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}")),
                      on_event=on_event)
     print(f"bench_lockstep  {dt.datetime.now().isoformat(timespec='seconds')}  "
           f"cpus={os.cpu_count()}")

@@ -23,7 +23,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from positioner.pipelines.launcher import LaunchOptions, LaunchResult, launch
+from positioner.pipelines.config import NetworkSettings, RunConfig
+from positioner.pipelines.launcher import LaunchResult, launch
 from positioner.pipelines.runner import RunSpec
 from positioner.pipelines.zenoh_bus import free_port
 
@@ -54,7 +55,7 @@ def one(case: str, seconds: float, tmp: Path) -> dict[str, Any]:
     if helper is not None:
         helper.start()
     try:
-        res: LaunchResult = launch(LaunchOptions(spec, mode="realtime", listen=ep))
+        res: LaunchResult = launch(RunConfig(spec, network=NetworkSettings(listen=ep)))
     finally:
         done.set()
         if helper is not None:

@@ -22,7 +22,8 @@ import numpy as np
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
-from positioner.pipelines.launcher import LaunchOptions, launch
+from positioner.pipelines.config import LaunchSettings, NetworkSettings, RunConfig
+from positioner.pipelines.launcher import launch
 from positioner.pipelines.runner import RunSpec
 from positioner.pipelines.zenoh_bus import free_port
 
@@ -36,8 +37,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         spec = RunSpec(args.experiment, duration_s=args.seconds, out=Path(tmp) / "rt.mcap",
                        mode="realtime")
-        res = launch(LaunchOptions(spec, mode="realtime",
-                                   listen=f"tcp/127.0.0.1:{free_port()}", pin=not args.no_pin))
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        res = launch(RunConfig(spec, network=NetworkSettings(listen=ep),
+                               launch=LaunchSettings(pin=not args.no_pin)))
         windows, kinds = None, Counter()
         if res.path.exists():
             with Recording(res.path) as r:

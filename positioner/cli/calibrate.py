@@ -4,14 +4,25 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from .errors import fail, user_errors
-from .run import DECODERS, calibration_lines
+from .run import calibration_lines
+from .run_config import build, on_off
+
+if TYPE_CHECKING:
+    from positioner.pipelines.config import RunConfig
+
+# config key -> option of `positioner calibrate`, for errors
+FLAGS = {
+    "run.target": "--scan", "run.seed": "--seed", "run.decoder": "--decoder",
+    "run.rig": "--rig", "run.out": "--recording", "run.stage_seed": "--stage-seed",
+    "calibration.out": "--out", "network.connect": "--connect",
+}
 
 
 def calibrate(
@@ -49,23 +60,22 @@ def calibrate(
     a richer model (gain, offset, placement, rotation, height per sensor), write the record
     and print the fit report."""
     console = Console(stderr=True)
-    if truth not in ("on", "off"):
-        raise fail(f"--truth {truth!r}: choose on or off")
-    if decoder not in DECODERS:
-        raise fail(f"--decoder {decoder!r}: choose one of {', '.join(DECODERS)}")
-    if stage_seed < 0:
-        raise fail(f"--stage-seed {stage_seed}: must be >= 0")
-    if out is not None and out.suffix != ".toml":
-        raise fail(f"--out {out}: a calibration record is a .toml file")
     if from_ is not None and (in_process or recording is not None):
         raise fail("--from refits a recording: drop --in-process/--recording")
+    # the scan's run config (with --from, its checks of --out, --rig and --connect)
+    cfg = build({
+        "run": {"target": scan, "seed": seed, "decoder": decoder, "rig": rig,
+                "out": recording, "truth": on_off("--truth", truth),
+                "mode": "in-process" if in_process else "lockstep", "stage_seed": stage_seed},
+        "calibration": {"out": out},
+        "network": {"connect": connect},
+    }, FLAGS)
     if from_ is not None:
         path, record_path = _refit(from_, out, rig, console)
         if connect:
             _publish(record_path, rig, connect, console)
     else:
-        path, record_path = _scan(scan, out, rig, stage_seed, truth == "on", in_process,
-                                  decoder, seed, recording, connect, console)
+        path, record_path = _scan(cfg, console)
     _report(path, record_path, rig, plot, console)
 
 
@@ -75,26 +85,22 @@ def _progress(console: Console) -> Progress:
                     TimeRemainingColumn(), console=console, transient=True)
 
 
-def _scan(scan: str, out: Path | None, rig: str, stage_seed: int, truth: bool,
-          in_process: bool, decoder: str, seed: int, recording: Path | None,
-          connect: str | None, console: Console) -> tuple[Path, Path]:
+def _scan(cfg: RunConfig, console: Console) -> tuple[Path, Path]:
     from positioner.calibration.record import datasheet_record
     from positioner.calibration.store import RECORDS_DIR
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.pipelines.runner import run_in_process
     from positioner.pipelines.schedule import is_scan
     from positioner.stage.params import NOMINAL
 
+    spec = cfg.run
+    scan, rig, out = spec.target, spec.rig, cfg.calibration.out
     with user_errors():
-        spec = RunSpec(scan, seed=seed, decoder=decoder, rig=rig, out=recording, truth=truth,
-                       mode="in-process" if in_process else "lockstep", stage_seed=stage_seed)
         _, exps = spec.experiments()
         if not any(is_scan(e) for e in exps):
             raise ValueError(f"--scan {scan}: not a calibration scan (its figures must "
                              "include \"calibration\")")
-        if recording is not None and recording.suffix != ".mcap":
-            raise ValueError(f"--recording {recording}: the recording must be a .mcap file")
-    console.print(f"scanning with {scan} on the datasheet record ({decoder} decoder, stage "
-                  f"seed {stage_seed}, truth {'on' if truth else 'off'})")
+    console.print(f"scanning with {scan} on the datasheet record ({spec.decoder} decoder, "
+                  f"stage seed {spec.stage_seed}, truth {'on' if spec.truth else 'off'})")
     with _progress(console) as bar:
         task = bar.add_task(scan, total=1.0)
 
@@ -108,7 +114,7 @@ def _scan(scan: str, out: Path | None, rig: str, stage_seed: int, truth: bool,
         if not warm.warmed():
             status("compiling the 1 kHz kernels (first run after an install, about a minute)")
             warm.warm()
-        if in_process:
+        if spec.mode == "in-process":
             with user_errors():
                 res = run_in_process(spec, calibration=datasheet_record(rig, NOMINAL),
                                      record_out=out, records_dir=RECORDS_DIR,
@@ -119,12 +125,11 @@ def _scan(scan: str, out: Path | None, rig: str, stage_seed: int, truth: bool,
                            f"`positioner calibrate --from {path}`")
             record_path = fitted[-1]
         else:
-            from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
+            from positioner.pipelines.launcher import LaunchError, launch
 
             from .run import _progress_events
             with user_errors(LaunchError):
-                lres = launch(LaunchOptions(spec, connect=connect, records_dir=RECORDS_DIR,
-                                            record_out=out),
+                lres = launch(cfg.updated({"calibration": {"records_dir": RECORDS_DIR}}),
                               progress=progress, on_event=_progress_events(status))
             bar.stop()
             path = lres.path

@@ -13,8 +13,17 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from .errors import fail, user_errors
+from .run_config import build, on_off
 
-DECODERS = ("paper", "quadrature")  # positioner.control.controller.DECODERS (checked in tests)
+# config key -> option of `positioner run`, for errors
+FLAGS = {
+    "run.target": "EXPERIMENT", "run.seed": "--seed", "run.stage_seed": "--stage-seed",
+    "run.decoder": "--decoder", "run.duration_s": "--duration", "run.rig": "--rig",
+    "run.out": "--out", "run.mode": "--mode", "source.watchdog_ms": "--watchdog-ms",
+    "controller.tilt_gain": "--tilt-gain", "network.listen": "--listen",
+    "network.connect": "--connect", "network.router_config": "--router-config",
+    "calibration.record": "--calibration",
+}
 
 
 def run(
@@ -62,45 +71,35 @@ def run(
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
     Every node runs as its own process over Zenoh unless --in-process is given."""
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.pipelines.runner import run_in_process
 
     console = Console(stderr=True)
-    if decoder not in DECODERS:
-        raise fail(f"--decoder {decoder!r}: choose one of {', '.join(DECODERS)}")
-    if truth not in ("on", "off"):
-        raise fail(f"--truth {truth!r}: choose on or off")
-    if mode not in ("lockstep", "realtime"):
-        raise fail(f"--mode {mode!r}: choose lockstep or realtime")
-    if in_process and (listen or connect or router_config or mode != "lockstep"):
-        raise fail("--in-process runs in lockstep without a router: drop --mode/--listen/"
-                   "--connect/--router-config")
-    if in_process and tilt_gain is not None:
-        raise fail("--tilt-gain applies to the Zenoh pipeline (in-process runs use the paper's)")
-    if tilt_gain is not None and not 0.05 <= tilt_gain <= 2.0:
-        raise fail(f"--tilt-gain {tilt_gain:g}: allowed 0.05 to 2")
-    if listen and connect:
-        raise fail("give --listen (start a router) or --connect (use one), not both")
-    if stage_seed < 0:
-        raise fail(f"--stage-seed {stage_seed}: must be >= 0")
+    if in_process and mode != "lockstep":
+        raise fail("--in-process runs in lockstep without a router: drop --mode")
+    cfg = build({
+        "run": {"target": experiment, "seed": seed, "stage_seed": stage_seed,
+                "decoder": decoder, "duration_s": duration, "rig": rig, "out": out,
+                "truth": on_off("--truth", truth),
+                "mode": "in-process" if in_process else mode},
+        "source": {"watchdog_ms": watchdog_ms},
+        "controller": {"tilt_gain": tilt_gain},
+        "network": {"listen": listen, "connect": connect, "router_config": router_config},
+        "calibration": {"record": calibration},
+    }, FLAGS)
     with user_errors():
-        from positioner.pipelines.security import RouterConfig
-
-        rcfg = RouterConfig.load(router_config) if router_config is not None else None
-        if rcfg is not None and rcfg.users and rcfg.node_user() is None:
-            raise ValueError(f"--router-config {router_config}: no user with role node and a "
-                             "password_file, as which the run's nodes would log in")
         from positioner.calibration.store import RECORDS_DIR, choose_record
         from positioner.pipelines.schedule import asks_to_calibrate
 
-        choice = choose_record(rig, calibration, stage_seed=stage_seed)
+        if not in_process:  # the router config and the nodes' login, before anything starts
+            from positioner.pipelines.launcher import login
+            login(cfg)
+        choice = choose_record(rig, cfg.calibration.record, stage_seed=stage_seed)
         first = choice.record.is_datasheet and asks_to_calibrate(experiment)
-        spec = RunSpec(experiment, seed=seed, decoder=decoder, duration_s=duration, rig=rig,
-                       out=out, truth=truth == "on",
-                       mode="in-process" if in_process else mode, stage_seed=stage_seed,
-                       calibrate_first=first)
+        cfg = cfg.updated({"run": {"calibrate_first": first},
+                           "calibration": {"record": choice.path,
+                                           "records_dir": RECORDS_DIR}})
+        spec = cfg.run
         spec.experiments()  # validate before anything starts or is written
-        if out is not None and out.suffix != ".mcap":
-            raise ValueError(f"--out {out}: the recording must be a .mcap file")
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.completed:.1f}/{task.total:.1f} s simulated"),
                   TimeRemainingColumn(), console=console, transient=True) as bar:
@@ -127,13 +126,9 @@ def run(
                 console.print(f"calibration record written to {f}")
             path, stats = result.path, result.stats
         else:
-            from positioner.pipelines.launcher import LaunchError, LaunchOptions, launch
+            from positioner.pipelines.launcher import LaunchError, launch
             with user_errors(LaunchError):
-                res = launch(LaunchOptions(spec, mode=mode, listen=listen, connect=connect,
-                                           router_config=rcfg,
-                                           calibration=choice.path, watchdog_ms=watchdog_ms,
-                                           tilt_gain=tilt_gain, records_dir=RECORDS_DIR),
-                             progress=progress, on_event=_progress_events(status),
+                res = launch(cfg, progress=progress, on_event=_progress_events(status),
                              status=status)
             path, stats = res.path, {}
             if not res.ok:

@@ -45,6 +45,9 @@ from .observer import ObserverTuning, observer_predict, observer_update, planar_
 from .trajectory import Trajectory, reference
 
 DECODERS = ("paper", "quadrature")
+# allowed scale of the tilt loops' gains (ControllerConfig.tilt_gain, the run config's
+# controller.tilt_gain); assumed bounds: far from 1 the loops are no longer the paper's design
+TILT_GAIN_RANGE = (0.05, 2.0)
 ESTIMATORS = ("none", "kalman")
 DECODER_MEMBERS = len(DecoderTerms._fields)
 
@@ -96,8 +99,9 @@ class ControllerConfig:
             raise ValueError(f"decoder {self.decoder!r}: choose one of {', '.join(DECODERS)}")
         if self.estimator not in (*ESTIMATORS, "auto"):
             raise ValueError(f"estimator {self.estimator!r}: choose one of none, kalman, auto")
-        if not 0.05 <= self.tilt_gain <= 2.0:
-            raise ValueError(f"tilt gain {self.tilt_gain:g}: allowed 0.05 to 2")
+        lo, hi = TILT_GAIN_RANGE
+        if not lo <= self.tilt_gain <= hi:
+            raise ValueError(f"tilt gain {self.tilt_gain:g}: allowed {lo:g} to {hi:g}")
 
     @property
     def uses_observer(self) -> bool:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 ROOT = "positioner"
 DEFAULT_RIG = "sim0"
-_RIG_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+_RIG_RE = re.compile(r"[A-Za-z0-9_\-]{1,64}")
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ NODE_NAMES = ("source", "controller", "calibrator", "logger", "monitor", "launch
 
 
 def check_rig(rig: str) -> str:
-    if not _RIG_RE.match(rig):
+    if not isinstance(rig, str) or not _RIG_RE.fullmatch(rig):
         raise ValueError(f"rig name {rig!r} must be 1-64 characters of letters, digits, '_' or '-'")
     return rig
 

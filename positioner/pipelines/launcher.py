@@ -1,11 +1,14 @@
 """The launcher: a Zenoh router in this process, every node its own OS process, one run.
 
 It starts the router (loopback unless ``--listen`` says otherwise) or connects to an
-existing one (``--connect``), spawns calibrator, logger, controller and source as fresh
-interpreters, waits until each has declared its liveliness token, lets the run go, and
-watches the processes. On success it waits for the logger to finalise the MCAP. On a node
-crash or Ctrl-C it stops every process it started (SIGTERM, then SIGKILL after a grace
-period) and reports what happened; the logger gets its SIGTERM last so it closes the file.
+existing one (``--connect``), writes the run's config (``config.RunConfig``, with what it
+resolved: the endpoint, the recording, the loop's socket, the nodes' login) once into the
+run's scratch directory, spawns calibrator, logger, controller and source as fresh
+interpreters that each read it, waits until each has declared its liveliness token, lets the
+run go, and watches the processes. On success it waits for the logger to finalise the MCAP.
+On a node crash or Ctrl-C it stops every process it started (SIGTERM, then SIGKILL after a
+grace period) and reports what happened; the logger gets its SIGTERM last so it closes the
+file.
 """
 
 from __future__ import annotations
@@ -29,13 +32,13 @@ from positioner.datasets.codec import decode_json
 from positioner.stage.params import NOMINAL
 
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT
+from .config import RunConfig
 from .realtime import OTHER_CPU
-from .runner import RunSpec, run_metadata
+from .runner import run_metadata
 from .schedule import Schedule
-from .security import RouterConfig
+from .security import Credentials, RouterConfig
 
 START_TIMEOUT_S = 30.0
-REALTIME_TILT_GAIN = 0.3
 GRACE_S = 5.0
 
 
@@ -74,103 +77,108 @@ class LaunchResult:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-@dataclass(frozen=True)
-class LaunchOptions:
-    spec: RunSpec
-    mode: str = "lockstep"
-    listen: str | None = None
-    connect: str | None = None
-    # users, roles and TLS of the router this run starts (with ``listen``); with users, the
-    # nodes (and the launcher) log in as its first node user, also through ``connect``
-    router_config: RouterConfig | None = None
-    calibration: Path | None = None
-    watchdog_ms: float = 20.0
-    # realtime: source and controller on the loop CPU under SCHED_FIFO (they set that up
-    # themselves), the router (this process), logger and calibrator on the other
-    pin: bool = True
-    # None: 1 (the paper's eqs. 15-16) in lockstep, REALTIME_TILT_GAIN in realtime, where the
-    # sample-to-command latency is several times the modelled 0.2 ms (see ControllerConfig)
-    tilt_gain: float | None = None
-    log_dir: Path | None = None
-    records_dir: Path | None = None  # where the calibrator writes the records it fits ...
-    record_out: Path | None = None  # ... or this one file
-    # the loop over a direct link between source and controller (a unix socket: both run on
-    # this host), not through the router
-    direct: bool = True
+CONFIG_FILE = "run.toml"  # the run's config in its scratch directory, read by every node
 
 
-def _node_cmd(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "positioner.cli.main", "node", name, "--connect", endpoint,
-            "--rig", rig, "--parent", "launcher", *extra]
+def _node_cmd(name: str, config: Path) -> list[str]:
+    return [sys.executable, "-m", "positioner.cli.main", "node", name, "--config", str(config)]
 
 
-def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None = None,
+def login(cfg: RunConfig) -> tuple[RouterConfig | None, str | None, Path | None]:
+    """The router config the run names (checked here, before anything starts) and the login
+    of the nodes (and of the launcher): the config's user, else the router's first node user."""
+    net = cfg.network
+    rcfg = RouterConfig.load(net.router_config) if net.router_config is not None else None
+    if net.user is not None:
+        return rcfg, net.user, net.password_file
+    login = rcfg.node_user() if rcfg is not None else None
+    if login is not None:
+        return rcfg, login.name, login.password_file
+    if rcfg is not None and rcfg.users:
+        raise ValueError(f"router config {net.router_config}: no user with role node and a "
+                         "password_file, as which the run's nodes would log in")
+    return rcfg, None, None
+
+
+def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path,
+                start_ns: int, metadata: Path,
+                login: tuple[str, Path | None] | None = None) -> RunConfig:
+    """The one config of a launched run's nodes: the run's, with what the launcher resolved
+    (the router's endpoint, the recording, the loop's socket in the scratch ``workdir``, the
+    tilt gain of the mode, the nodes' ``login``: a user and its password file, never the
+    password)."""
+    net = cfg.network
+    network: dict[str, Any] = {"connect": endpoint} if net.connect else {"listen": endpoint}
+    if login is not None:
+        network |= {"user": login[0], "password_file": login[1]}
+    if cfg.launch.direct and net.loop is None:
+        network["loop"] = f"unixsock-stream/{workdir / 'loop.sock'}"
+    return cfg.updated({
+        "run": {"out": recording},
+        "source": {"wait_for": ["calibrator", "logger", "controller"]},
+        "controller": {"tilt_gain": cfg.tilt_gain},
+        "logger": {"epoch_ns": start_ns, "metadata": metadata},
+        "network": network,
+        "launch": {"parent": "launcher"},
+    })
+
+
+def launch(cfg: RunConfig, *, log_dir: Path | None = None,
+           progress: Callable[[float, float], None] | None = None,
            on_event: Callable[[dict[str, Any]], None] | None = None,
            status: Callable[[str], None] | None = None) -> LaunchResult:
+    """Run ``cfg`` over Zenoh: its router (or the one at ``network.connect``), and every node
+    a process of its own reading the one config this writes into the run's scratch directory.
+    The node logs go to ``log_dir`` (default: the scratch directory, kept beside the recording
+    after a failure)."""
     from . import warm
     from .zenoh_bus import BusError, ZenohBus, free_port, start_router, tune_process
 
+    cfg.require_pipeline()
+    rcfg, user, password_file = login(cfg)  # a bad router config: one line, nothing started
+    creds = Credentials.from_file(user, password_file) \
+        if user is not None and password_file is not None else None
     if not warm.warmed():  # the first run after an install: compile once, not in every node
         if status is not None:
             status("compiling the 1 kHz kernels (first run after an install, about a minute)")
         warm.warm()
     tune_process()
-    spec = opt.spec
-    tilt_gain = opt.tilt_gain if opt.tilt_gain is not None else (
-        REALTIME_TILT_GAIN if opt.mode == "realtime" else 1.0)
+    spec = cfg.run
     name, exps = spec.experiments()
     schedule = Schedule(exps, int(round(NOMINAL.sample_period_s * 1e9)))
-    calibration = load_record(opt.calibration, spec.rig) if opt.calibration else \
+    record_path = cfg.calibration.record
+    calibration = load_record(record_path, spec.rig) if record_path else \
         datasheet_record(spec.rig, NOMINAL)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if opt.pin and opt.mode == "realtime" and hasattr(os, "sched_setaffinity"):
+    realtime = spec.mode == "realtime"
+    if cfg.launch.pin and realtime and hasattr(os, "sched_setaffinity"):
         try:  # before the router starts: its threads inherit the CPU, and so do the nodes
             os.sched_setaffinity(0, {OTHER_CPU})
         except OSError:
             pass
-    router = None
-    rcfg = opt.router_config
-    login = rcfg.node_user() if rcfg is not None else None
-    creds = login.credentials() if login is not None else None
-    auth = (["--user", login.name, "--password-file", str(login.password_file)]
-            if login is not None else [])
-    if opt.connect:
-        endpoint = opt.connect
-    else:
-        endpoint = opt.listen or (rcfg.listen[0] if rcfg is not None and rcfg.source else
-                                  f"tcp/127.0.0.1:{free_port()}")
-        try:
-            router = start_router([endpoint], config=rcfg)
-        except BusError as e:
-            raise LaunchError(str(e)) from None
+    net = cfg.network
+    endpoint = net.connect or net.listen or (
+        rcfg.listen[0] if rcfg is not None and rcfg.source else f"tcp/127.0.0.1:{free_port()}")
     procs: dict[str, NodeProcess] = {}
     workdir = Path(tempfile.mkdtemp(prefix="positioner-run-"))
-    log_dir = opt.log_dir or workdir
+    log_dir = log_dir or workdir
     start_ns = time.time_ns()
     nodes = ["calibrator", "logger", "controller", "source"]
-    meta = run_metadata(spec, name, exps, calibration, nodes, start_ns)
-    meta["config"]["mode"] = opt.mode
-    meta_file = workdir / "metadata.json"
-    meta_file.write_text(json.dumps(meta))
-    common = ["--experiment", spec.target] + (
-        ["--duration", str(spec.duration_s)] if spec.duration_s is not None else []) + (
-        ["--calibrate-first"] if spec.calibrate_first else [])
-    cal = ["--calibration", str(opt.calibration)] if opt.calibration else []
-    fit_to = (["--out", str(opt.record_out)] if opt.record_out else []) + (
-        ["--records-dir", str(opt.records_dir)] if opt.records_dir else [])
-    loop = ["--loop", f"unixsock-stream/{workdir / 'loop.sock'}"] if opt.direct else []
-    argv = {
-        "calibrator": cal + fit_to + ["--recording", str(path),
-                                      "--stage-seed", str(spec.stage_seed)],
-        "logger": ["--out", str(path), "--epoch-ns", str(start_ns), "--metadata", str(meta_file)],
-        "controller": common + ["--decoder", spec.decoder, "--tilt-gain", str(tilt_gain),
-                                "--mode", opt.mode] + cal + loop,
-        "source": common + ["--seed", str(spec.seed), "--stage-seed", str(spec.stage_seed),
-                            "--truth", "on" if spec.truth else "off",
-                            "--mode", opt.mode, "--watchdog-ms", str(opt.watchdog_ms),
-                            "--wait-for", "calibrator,logger,controller", *loop],
-    }
+    try:
+        meta_file = workdir / "metadata.json"
+        meta_file.write_text(json.dumps(run_metadata(spec, name, exps, calibration, nodes,
+                                                     start_ns)))
+        config_file = node_config(cfg, endpoint=endpoint, recording=path, workdir=workdir,
+                                  start_ns=start_ns, metadata=meta_file,
+                                  login=(user, password_file) if creds else None,
+                                  ).write(workdir / CONFIG_FILE)
+        router = None if net.connect else start_router([endpoint], config=rcfg)
+    except BaseException as e:
+        shutil.rmtree(workdir, ignore_errors=True)
+        if isinstance(e, BusError):
+            raise LaunchError(str(e)) from None
+        raise
     wall0 = time.monotonic()
     problems: list[str] = []
     loop: dict[str, Any] = {}
@@ -191,7 +199,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             log = log_dir / f"{node}.log"
             fh = open(log, "wb")  # noqa: SIM115 - handed to the child
             env = dict(os.environ, PYTHONUNBUFFERED="1")
-            p = subprocess.Popen(_node_cmd(node, endpoint, spec.rig, argv[node] + auth),
+            p = subprocess.Popen(_node_cmd(node, config_file),
                                  stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                  env=env, start_new_session=True)
             fh.close()
@@ -260,7 +268,7 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
             p.unlink(missing_ok=True)
     final = path if path.exists() else Path(f"{path}.part")
     ok = not problems and path.exists()
-    if opt.log_dir is None:
+    if log_dir == workdir:
         problems = _keep_logs(workdir, path, problems, keep=not ok)
     else:  # the logs are where the caller asked; the scratch holds the metadata and socket
         shutil.rmtree(workdir, ignore_errors=True)
@@ -269,16 +277,17 @@ def launch(opt: LaunchOptions, progress: Callable[[float, float], None] | None =
 
 
 def _keep_logs(workdir: Path, path: Path, problems: list[str], keep: bool) -> list[str]:
-    """The run's scratch directory (node logs, metadata, the loop's socket) goes when the run
-    went well; after a failure the node logs move beside the recording, where one looks, and
-    the first problem names them."""
+    """The run's scratch directory (node logs, the config, metadata, the loop's socket) goes
+    when the run went well; after a failure the node logs and the config move beside the
+    recording, where one looks, and the first problem names them."""
     try:
         if keep and any(workdir.glob("*.log")):
             logs = path.with_name(path.name.removesuffix(".mcap") + ".logs")
             shutil.rmtree(logs, ignore_errors=True)
             logs.mkdir(parents=True)
-            for f in workdir.glob("*.log"):
-                shutil.move(str(f), logs / f.name)
+            for f in [*workdir.glob("*.log"), workdir / CONFIG_FILE]:
+                if f.exists():
+                    shutil.move(str(f), logs / f.name)
             if problems:
                 problems = [f"{problems[0]} (node logs: {logs})", *problems[1:]]
     except OSError:

@@ -16,7 +16,6 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,14 +38,14 @@ from . import events
 from . import realtime as rt
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
 from .calibrator import CalibratorLogic
+from .config import RunConfig
 from .control_node import ControllerLogic
 from .logger import LoggerLogic
-from .schedule import Schedule, is_scan, load_run
+from .schedule import Schedule, is_scan
 from .security import Credentials, is_local
 from .source import SimSource, SourceConfig, warm_source
 
 Out = list[tuple[ch.Channel, bytes]]
-MODES = ("lockstep", "realtime")
 
 
 class Stop:
@@ -197,27 +196,10 @@ def wait_for_nodes(bus: Bus, names: Iterable[str], timeout_s: float) -> None:
         watch.close()
 
 
-@dataclass(frozen=True)
-class SourceOptions:
-    target: str = "paper"
-    duration_s: float | None = None
-    seed: int = 0
-    truth: bool = True
-    mode: str = "lockstep"
-    watchdog_ms: float = 20.0
-    # lockstep waits this long for a command before counting a miss; it does not wait at
-    # all once the controller's liveliness token has gone
-    lockstep_timeout_ms: float = 500.0
-    wait_for: tuple[str, ...] = ()
-    parent: str | None = None
-    stage_seed: int = 0
-    calibrate_first: bool = False
-    # the direct link to the controller (its listener), e.g. unixsock-stream//tmp/x/loop.sock;
-    # None: samples and commands go through the router
-    loop: str | None = None
-    realtime_setup: bool = True  # realtime: pin to the loop CPU, SCHED_FIFO, mlockall
-    # what the node logged in with; a direct link beyond loopback asks for the same
-    credentials: Credentials | None = None
+# lockstep waits this long for a command before counting a miss; it does not wait at all once
+# the controller's liveliness token has gone
+LOCKSTEP_TIMEOUT_MS = 500.0
+SENSOR_TIMEOUT_MS = 200.0  # the controller raises sensor_timeout after this long without one
 
 
 # after a calibration scan the source waits this long at most for the controller to have the
@@ -225,22 +207,25 @@ class SourceOptions:
 CALIBRATION_WAIT_S = 120.0
 
 
-def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
-    """The source node's loop. Returns the loop-timing summary."""
-    if opt.mode not in MODES:
-        raise ValueError(f"--mode {opt.mode!r}: choose lockstep or realtime")
+def run_source(bus: Bus, cfg: RunConfig,
+               credentials: Credentials | None = None) -> dict[str, Any]:
+    """The source node's loop (in realtime pinned to the loop CPU, SCHED_FIFO, mlockall).
+    Returns the loop-timing summary. ``credentials``: what the node logged in with (a direct
+    link beyond loopback asks for the same)."""
+    cfg.require_node("source")
     stop = Stop()
-    _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
-    rig = built_rig(opt.stage_seed)  # the simulated rig as built: its truth stays in here
+    spec = cfg.run
+    _, exps = spec.experiments()
+    rig = built_rig(spec.stage_seed)  # the simulated rig as built: its truth stays in here
     warm_source()  # the compiled stage, loaded before sample 0 (not during it)
     period = int(round(rig.sample_period_s * 1e9))
     schedule = Schedule(exps, period)
-    src = SimSource(rig, SourceConfig(seed=opt.seed, truth=opt.truth,
-                                      watchdog_ns=int(opt.watchdog_ms * 1e6)),
+    src = SimSource(rig, SourceConfig(seed=spec.seed, truth=spec.truth,
+                                      watchdog_ns=int(cfg.source.watchdog_ms * 1e6)),
                     np.asarray(exps[0].start))
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
-    realtime = opt.mode == "realtime"
-    if realtime and opt.realtime_setup:
+    realtime = spec.mode == "realtime"
+    if realtime:
         box.put([(ch.EVENTS, events.event(0, "source", events.REALTIME,
                                           {"granted": realtime_setup(rt.SOURCE_PRIORITY)}))])
     spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
@@ -249,17 +234,17 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
     token = bus.token("source")
     running: list[bytes | None] = [None]  # the current experiment_start, for late monitors
     serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
-    sup = Supervision(bus, opt.parent)
-    wait_for_nodes(bus, opt.wait_for, 30.0)
+    sup = Supervision(bus, cfg.launch.parent)
+    wait_for_nodes(bus, cfg.source.wait_for, 30.0)
     # the loop's two channels: over the direct link when there is one (the controller
     # listens; it is up now), else through the router
-    loop = LoopLink(bus, opt.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
-                    credentials=opt.credentials)
+    loop = LoopLink(bus, cfg.network.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
+                    credentials=credentials)
     # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
     # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
     cmds = loop.inbox
     alarm = _Alarm(loop.bus.publisher(ch.COMMAND_WAKE))
-    wait_ns = (period - 50_000) if realtime else int(opt.lockstep_timeout_ms * 1e6)
+    wait_ns = (period - 50_000) if realtime else int(LOCKSTEP_TIMEOUT_MS * 1e6)
     if realtime:
         rt.freeze_gc()
     wall0 = time.monotonic_ns()
@@ -285,7 +270,7 @@ def run_source(bus: Bus, opt: SourceOptions) -> dict[str, Any]:
                     box.put(log_out)  # once the command is in (the CPU is shared then)
                 wait = wait_ns
                 if first:  # the first exchange sets up the routes: wait for it, then pace
-                    wait, first = int(opt.lockstep_timeout_ms * 1e6), False
+                    wait, first = int(LOCKSTEP_TIMEOUT_MS * 1e6), False
                 deadline = t_pub + (0 if sup.gone("controller") else wait)
                 ticket = alarm.set(min(deadline, t_pub + _CHECK_NS))
                 while not src.answered:
@@ -410,21 +395,6 @@ def _sleep_until(t_ns: int, spin: bool = True) -> None:
             time.sleep((left - 150_000) * 1e-9)
 
 
-@dataclass(frozen=True)
-class ControllerOptions:
-    target: str = "paper"
-    duration_s: float | None = None
-    decoder: str = "quadrature"
-    calibration: Path | None = None
-    sensor_timeout_ms: float = 200.0
-    parent: str | None = None
-    tilt_gain: float = 1.0
-    calibrate_first: bool = False
-    loop: str | None = None  # the direct link's endpoint, listened on (see SourceOptions)
-    realtime: bool = False  # pin to the loop CPU, SCHED_FIFO, mlockall, GC out of the loop
-    credentials: Credentials | None = None  # see SourceOptions
-
-
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:
     """The record the controller starts with: the file it is given, else the calibrator's
     (queried on the bus), else the datasheet record."""
@@ -436,18 +406,24 @@ def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Calibration
     return datasheet_record(rig, NOMINAL), "datasheet (no calibrator answered)"
 
 
-def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
+def run_controller(bus: Bus, cfg: RunConfig,
+                   credentials: Credentials | None = None) -> dict[str, Any]:
+    """The controller node's loop (in realtime pinned to the loop CPU, SCHED_FIFO, mlockall,
+    the GC out of the loop). ``credentials``: see ``run_source``."""
+    cfg.require_node("controller")
     stop = Stop()
-    granted = realtime_setup(rt.CONTROLLER_PRIORITY) if opt.realtime else ""
-    _, exps = load_run(opt.target, opt.duration_s, opt.calibrate_first)
+    realtime = cfg.run.mode == "realtime"
+    decoder = cfg.run.decoder
+    granted = realtime_setup(rt.CONTROLLER_PRIORITY) if realtime else ""
+    _, exps = cfg.run.experiments()
     rig = NOMINAL  # the controller's model of the rig: the design, never the simulated build
     schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
-    record, where = load_calibration(bus, bus.rig, opt.calibration)
-    calibration = record.params(opt.decoder)
-    config = ControllerConfig(decoder=opt.decoder, tilt_gain=opt.tilt_gain)
+    record, where = load_calibration(bus, bus.rig, cfg.calibration.record)
+    calibration = record.params(decoder)
+    config = ControllerConfig(decoder=decoder, tilt_gain=cfg.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
-    loop = LoopLink(bus, opt.loop, (ch.CURRENTS,), "sensors/*", connect=False,
-                    credentials=opt.credentials)
+    loop = LoopLink(bus, cfg.network.loop, (ch.CURRENTS,), "sensors/*", connect=False,
+                    credentials=credentials)
     sensors = loop.inbox
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
     # Ready before the token says so: the first experiment's logic is built and the code
@@ -455,16 +431,16 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
     slot = schedule.slots[0]
     logic: ControllerLogic | None = ControllerLogic.for_slot(rig, calibration, slot, config)
     _warm_up(rig, calibration, slot, config)
-    if opt.realtime:
+    if realtime:
         rt.freeze_gc()
         box.put([(ch.EVENTS, events.event(0, "controller", events.REALTIME,
                                           {"granted": granted}))])
     token = bus.token("controller")
-    sup = Supervision(bus, opt.parent)
+    sup = Supervision(bus, cfg.launch.parent)
     box.put([(ch.EVENTS, events.event(0, "controller", events.CALIBRATION_LOADED,
-                                      {"name": record.name, "decoder": opt.decoder,
+                                      {"name": record.name, "decoder": decoder,
                                        "from": where}))])
-    watch = _ControllerWatch(bus, evs, sup, stop, opt.sensor_timeout_ms * 1e-3, record,
+    watch = _ControllerWatch(bus, evs, sup, stop, SENSOR_TIMEOUT_MS * 1e-3, record,
                              wake=loop.bus.publisher(ch.WAKE))
     watch.start()
     try:
@@ -485,14 +461,14 @@ def run_controller(bus: Bus, opt: ControllerOptions) -> dict[str, Any]:
                 s = schedule.slot_at(stamp)
                 if s is not slot:
                     slot = s
-                    if opt.realtime:
+                    if realtime:
                         rt.collect()  # between experiments, outside the loop
                     new = watch.take_record()
                     if new is not None:  # between experiments: decode with the new record
-                        record, calibration = new, new.params(opt.decoder)
+                        record, calibration = new, new.params(decoder)
                         box.put([(ch.EVENTS, events.event(
                             s.t0_ns, "controller", events.CALIBRATION_LOADED,
-                            {"name": record.name, "decoder": opt.decoder, "from": "bus"}))])
+                            {"name": record.name, "decoder": decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(rig, calibration, s, config)
                 assert logic is not None
                 out = logic.on_sensor(x.key, x.payload)
@@ -619,23 +595,20 @@ def _is_event(m: Any, kind: str) -> bool:
         return False
 
 
-@dataclass(frozen=True)
-class LoggerOptions:
-    out: Path
-    epoch_ns: int = 0
-    metadata: dict[str, dict[str, str]] | None = None
-    flush_interval_s: float = 1.0
-    quiet_s: float = 0.3  # after run_end: close once nothing arrived for this long
-    parent: str | None = None
+FLUSH_INTERVAL_S = 1.0  # the logger's chunks reach the file at least this often
+QUIET_S = 0.3  # after run_end the logger closes once nothing arrived for this long
 
 
-def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
+def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
+    """Records everything under the rig into ``run.out`` until the run ends."""
+    cfg.require_node("logger")
+    assert cfg.run.out is not None
     stop = Stop()
     sub = bus.subscribe("**", capacity=1 << 16)
-    logic = LoggerLogic(opt.out, opt.epoch_ns or time.time_ns(), opt.metadata or {},
-                        opt.flush_interval_s)
+    logic = LoggerLogic(cfg.run.out, cfg.logger.epoch_ns or time.time_ns(),
+                        metadata_from_file(cfg.logger.metadata), FLUSH_INTERVAL_S)
     token = bus.token("logger")
-    sup = Supervision(bus, opt.parent)
+    sup = Supervision(bus, cfg.launch.parent)
     ended_at: float | None = None
     try:
         while True:
@@ -649,7 +622,7 @@ def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
                 continue
             logic.tick()
             quiet_since = ended_at if ended_at is not None else None
-            if quiet_since is not None and now - quiet_since > opt.quiet_s:
+            if quiet_since is not None and now - quiet_since > QUIET_S:
                 break
             if stop.flag or sup.lost():
                 for m in sub.drain():  # what already arrived still goes in
@@ -661,31 +634,25 @@ def run_logger(bus: Bus, opt: LoggerOptions) -> dict[str, Any]:
     return stats
 
 
-@dataclass(frozen=True)
-class CalibratorOptions:
-    calibration: Path | None = None
-    parent: str | None = None
-    recording: str = ""  # the run's recording (a record's provenance names it)
-    stage_seed: int | None = None  # the simulated build the run measures (provenance)
-    records_dir: Path | None = None  # where a fitted record is written ...
-    out: Path | None = None  # ... or this file
-
-
-def run_calibrator(bus: Bus, opt: CalibratorOptions) -> dict[str, Any]:
+def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
     """Serves the current calibration record (put on start, whenever a logger joins, and
-    answered as a queryable), and fits every calibration scan of the run when it ends."""
+    answered as a queryable), and fits every calibration scan of the run when it ends (the
+    records name the run's recording and stage seed)."""
+    cfg.require_node("calibrator")
     stop = Stop()
-    record = load_record(opt.calibration, bus.rig) if opt.calibration else \
-        datasheet_record(bus.rig, NOMINAL)
-    logic = CalibratorLogic(bus.rig, record, NOMINAL, recording=opt.recording,
-                            stage_seed=opt.stage_seed, out=opt.out, records_dir=opt.records_dir)
+    given = cfg.calibration.record
+    record = load_record(given, bus.rig) if given else datasheet_record(bus.rig, NOMINAL)
+    logic = CalibratorLogic(bus.rig, record, NOMINAL,
+                            recording=str(cfg.run.out) if cfg.run.out else "",
+                            stage_seed=cfg.run.stage_seed, out=cfg.calibration.out,
+                            records_dir=cfg.calibration.records_dir)
     inbox = bus.subscribe("sensors/*", capacity=1 << 16)
     evs = bus.subscribe(ch.EVENTS, capacity=4096)
     serving = bus.serve(ch.CALIBRATION, logic.record_payload)
     box = Outbox(bus, (ch.CALIBRATION, ch.EVENTS))
     watch = bus.watch_nodes()
     token = bus.token("calibrator")
-    sup = Supervision(bus, opt.parent)
+    sup = Supervision(bus, cfg.launch.parent)
     box.put([(ch.CALIBRATION, logic.record_payload())])
     try:
         while not stop.flag and not sup.lost():

@@ -43,35 +43,12 @@ from positioner.stage.params import NOMINAL, RigParams
 
 from . import events
 from .calibrator import CalibratorLogic
+from .config import RunSpec
 from .control_node import fault_event
 from .experiments import Experiment
 from .logger import LoggerLogic
-from .schedule import Schedule, is_scan, load_run
+from .schedule import Schedule, is_scan
 from .source import Block, SimSource, SourceConfig
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    target: str  # experiment or suite name, or a TOML path
-    seed: int = 0
-    decoder: str = "quadrature"
-    duration_s: float | None = None
-    rig: str = ch.DEFAULT_RIG
-    out: Path | None = None
-    truth: bool = True
-    mode: str = "in-process"
-    stage_seed: int = 0  # the simulated build (stage.build)
-    # a suite that asks for it begins with the calibration scan (no record was given)
-    calibrate_first: bool = False
-
-    def experiments(self) -> tuple[str, list[Experiment]]:
-        return load_run(self.target, self.duration_s, self.calibrate_first)
-
-    def output_path(self, name: str, runs_dir: Path = Path("runs")) -> Path:
-        if self.out is not None:
-            return Path(self.out)
-        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-        return runs_dir / f"{name}-{stamp}.mcap"
 
 
 @dataclass

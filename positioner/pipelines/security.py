@@ -51,15 +51,17 @@ __all__ = [
     "User",
     "acl_config",
     "client_overrides",
+    "credential_problem",
     "is_local",
 ]
 
 ROLES = ("node", "monitor", "operator")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
-_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
-_RIG_RE = re.compile(r"^(\*|[A-Za-z0-9_\-]{1,64})$")
-_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/\S+$")
+# user names and endpoints, matched whole (fullmatch: ``$`` alone lets a trailing newline in)
+NAME_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
+_RIG_RE = re.compile(r"\*|[A-Za-z0-9_\-]{1,64}")
+ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|unixsock-stream|ws)/\S+")
 _TOP_KEYS = {"listen", "rig", "insecure", "users", "tls"}
 _USER_KEYS = {"name", "role", "password_file", "cert_common_name"}
 _TLS_KEYS = {"root_ca_certificate", "listen_certificate", "listen_private_key", "client_auth"}
@@ -91,7 +93,7 @@ class Credentials:
     @classmethod
     def from_file(cls, user: str, password_file: str | os.PathLike[str]) -> Credentials:
         """The password is the file's first line (so it stays out of ``ps`` and shell history)."""
-        if not _NAME_RE.match(user or ""):
+        if not NAME_RE.fullmatch(user or ""):
             raise ValueError(f"user name {user!r}: 1-64 letters, digits, '_', '.' or '-'")
         return cls(user, _read_password(Path(password_file)))
 
@@ -124,14 +126,13 @@ def client_overrides(user: str | None, password_file: str | os.PathLike[str] | N
     is checked against) with, where the router asks for client certificates,
     ``--tls-cert``/``--tls-key`` (both or neither)."""
     out: dict[str, Any] = {}
-    if (user is None) != (password_file is None):
-        raise ValueError("--user and --password-file go together")
+    flags = {"user": "--user", "password_file": "--password-file", "tls_ca": "--tls-ca",
+             "tls_cert": "--tls-cert", "tls_key": "--tls-key"}
+    problem = credential_problem(user, password_file, tls_ca, tls_cert, tls_key)
+    if problem is not None:
+        raise ValueError(problem[1].format_map(flags))
     if user is not None and password_file is not None:
         out.update(Credentials.from_file(user, password_file).overrides())
-    if (tls_cert is None) != (tls_key is None):
-        raise ValueError("--tls-cert and --tls-key go together")
-    if tls_cert is not None and tls_ca is None:
-        raise ValueError("--tls-cert needs --tls-ca (the CA of the router's certificate)")
     for flag, path in (("--tls-ca", tls_ca), ("--tls-cert", tls_cert), ("--tls-key", tls_key)):
         if path is not None and not Path(path).is_file():
             raise ValueError(f"{flag} {path}: no such file")
@@ -142,6 +143,23 @@ def client_overrides(user: str | None, password_file: str | os.PathLike[str] | N
         out["transport/link/tls/connect_private_key"] = str(Path(tls_key).resolve())
         out["transport/link/tls/enable_mtls"] = True
     return out
+
+
+def credential_problem(user: object, password_file: object, tls_ca: object = None,
+                       tls_cert: object = None, tls_key: object = None
+                       ) -> tuple[str, str] | None:
+    """The first rule a client's credential options break, as (the option at fault, why), or
+    None. ``why`` names the options as ``{user}``, ``{password_file}``, ``{tls_ca}``,
+    ``{tls_cert}`` and ``{tls_key}``, for the caller to spell (flags, or run config keys)."""
+    if (user is None) != (password_file is None):
+        return ("password_file" if user is not None else "user",
+                "{user} and {password_file} go together")
+    if (tls_cert is None) != (tls_key is None):
+        return ("tls_key" if tls_cert is not None else "tls_cert",
+                "{tls_cert} and {tls_key} go together")
+    if tls_cert is not None and tls_ca is None:
+        return "tls_ca", "{tls_cert} needs {tls_ca} (the CA of the router's certificate)"
+    return None
 
 
 @dataclass(frozen=True)
@@ -195,10 +213,10 @@ class RouterConfig:
         if isinstance(listen, str):
             listen = [listen]
         if not isinstance(listen, list) or not listen or not all(
-                isinstance(e, str) and _ENDPOINT_RE.match(e) for e in listen):
+                isinstance(e, str) and ENDPOINT_RE.fullmatch(e) for e in listen):
             raise bad(f"listen = {listen!r}: a list of endpoints such as \"tcp/0.0.0.0:7447\"")
         rig = doc.get("rig", "*")
-        if not isinstance(rig, str) or not _RIG_RE.match(rig):
+        if not isinstance(rig, str) or not _RIG_RE.fullmatch(rig):
             raise bad(f"rig = {rig!r}: a rig name or \"*\"")
         insecure = doc.get("insecure", False)
         if not isinstance(insecure, bool):
@@ -214,7 +232,7 @@ class RouterConfig:
             if extra:
                 raise bad(f"users[{i}]: unknown key {extra[0]!r}")
             name, role = u.get("name"), u.get("role")
-            if not isinstance(name, str) or not _NAME_RE.match(name):
+            if not isinstance(name, str) or not NAME_RE.fullmatch(name):
                 raise bad(f"users[{i}].name = {name!r}: 1-64 letters, digits, '_', '.' or '-'")
             if role not in ROLES:
                 raise bad(f"user {name!r}: role {role!r} is not one of {', '.join(ROLES)}")

@@ -36,7 +36,8 @@ from positioner.datasets.reader import Recording
 from positioner.pipelines import events
 from positioner.pipelines import launcher as launcher_mod
 from positioner.pipelines.bus import LIVELINESS_PUT
-from positioner.pipelines.launcher import LaunchOptions, LaunchResult, launch
+from positioner.pipelines.config import NetworkSettings, RunConfig
+from positioner.pipelines.launcher import LaunchResult, launch
 from positioner.pipelines.runner import RunSpec, run_in_process
 from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
 
@@ -52,13 +53,18 @@ def topic(channel: ch.Channel) -> str:
     return ch.key(RIG, channel)
 
 
-def lockstep(tmp: Path, target: str, duration: float, seed: int = 0, name: str = "run",
-             **kw: object) -> LaunchResult:
+def launch_on_loopback(spec: RunSpec, log_dir: Path) -> LaunchResult:
+    """``spec`` launched over Zenoh, its router on a free loopback port."""
+    cfg = RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}"))
+    return launch(cfg, log_dir=log_dir)
+
+
+def lockstep(tmp: Path, target: str, duration: float, seed: int = 0,
+             name: str = "run") -> LaunchResult:
     """A lockstep launch over Zenoh on a free loopback port; asserts the MCAP was finalised."""
     spec = RunSpec(target, seed=seed, duration_s=duration, out=tmp / f"{name}.mcap",
                    mode="lockstep")
-    res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}", log_dir=tmp,
-                               **kw))  # type: ignore[arg-type]
+    res = launch_on_loopback(spec, tmp)
     assert not res.problems, f"launch problems: {res.problems}"
     assert res.path == tmp / f"{name}.mcap" and res.path.exists(), res.path
     assert not Path(f"{res.path}.part").exists()
@@ -67,7 +73,7 @@ def lockstep(tmp: Path, target: str, duration: float, seed: int = 0, name: str =
 
 def require_no_misses(*runs: LaunchResult) -> None:
     """Lockstep is deterministic only while no sample times out (lockstep timeout in
-    nodes.SourceOptions: 50 ms until 765788e, 500 ms since); with 50 ms a stalled controller
+    nodes.LOCKSTEP_TIMEOUT_MS: 50 ms until 765788e, 500 ms since); with 50 ms a stalled controller
     on this shared 2-core machine cost a miss about one run in four. Should one still happen,
     the run cannot be compared: xfail it rather than report a false difference."""
     missed = [r.loop.get("misses") for r in runs]
@@ -450,15 +456,15 @@ def test_launcher_accepts_nodes_finishing_before_the_source(tmp_path: Path,
     """
     real = launcher_mod._node_cmd
 
-    def slow_source(name: str, endpoint: str, rig: str, extra: list[str]) -> list[str]:
-        cmd = real(name, endpoint, rig, extra)
+    def slow_source(name: str, config: Path) -> list[str]:
+        cmd = real(name, config)
         if name != "source":
             return cmd
         return ["/bin/sh", "-c", '"$@"; rc=$?; sleep 1; exit $rc', "sh", *cmd]
 
     monkeypatch.setattr(launcher_mod, "_node_cmd", slow_source)
     spec = RunSpec("hold", duration_s=0.3, out=tmp_path / "race.mcap", mode="lockstep")
-    res = launch(LaunchOptions(spec, listen=f"tcp/127.0.0.1:{free_port()}", log_dir=tmp_path))
+    res = launch_on_loopback(spec, tmp_path)
     assert res.ok, res.problems
 
 
