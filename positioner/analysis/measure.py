@@ -472,6 +472,49 @@ def measure_experiment(seg: Segment, chans: Channels, events: list[dict[str, Any
     return exp
 
 
+@dataclass(frozen=True)
+class Account:
+    """One channel's messages along the way (DESIGN.md section 8: a loss anywhere is
+    visible): put by its node, received by the logger, in the file. None: not reported."""
+
+    published: int | None
+    received: int | None
+    recorded: int
+
+    @property
+    def lost(self) -> int | None:
+        """Published but not in the file (None when the publisher did not count)."""
+        return None if self.published is None else self.published - self.recorded
+
+
+def accounting(rig: str, counts: dict[str, int], stats: dict[str, dict[str, Any]],
+               events: list[dict[str, Any]]) -> dict[str, Account]:
+    """Per channel suffix: what the nodes said they published (the source's ``run_end`` and
+    the others' ``node_counts`` events), what the logger received (``logger_stats``), and what
+    the file holds."""
+    published: dict[str, int] = {}
+    for e in events:
+        if e.get("type") in ("run_end", "node_counts"):
+            got = (e.get("detail") or {}).get("published") or {}
+            if isinstance(got, dict):
+                for k, n in got.items():
+                    if isinstance(n, int) and not isinstance(n, bool):
+                        published[str(k)] = published.get(str(k), 0) + n
+    out: dict[str, Account] = {}
+    for topic in sorted(set(counts) | {ch.key(rig, k) for k in published}):
+        try:
+            r, suffix = ch.split_key(topic)
+        except ValueError:
+            continue
+        if r != rig:
+            continue
+        received = stats.get(topic, {}).get("count")
+        out[suffix] = Account(published.get(suffix),
+                              int(received) if isinstance(received, int) else None,
+                              counts.get(topic, 0))
+    return out
+
+
 @dataclass
 class Measured:
     """The experiments of a recording and what the whole file holds."""
@@ -484,6 +527,7 @@ class Measured:
     logger_stats: dict[str, dict[str, Any]]
     run_end: dict[str, Any] | None
     events: list[dict[str, Any]]
+    accounts: dict[str, Account] = field(default_factory=dict)
 
 
 def measure(rec: Recording, rig: str | None = None) -> Measured:
@@ -512,11 +556,13 @@ def measure(rec: Recording, rig: str | None = None) -> Measured:
         except ValueError:
             continue
     ends = [e for e in events if e.get("type") == "run_end"]
-    return Measured(rig, decoder, exps, segs, rec.counts(), stats,
-                    ends[-1] if ends else None, events)
+    counts = rec.counts()
+    return Measured(rig, decoder, exps, segs, counts, stats, ends[-1] if ends else None,
+                    events, accounting(rig, counts, stats, events))
 
 
 __all__ = [
+    "Account",
     "ChannelCount",
     "Channels",
     "Experiment",
@@ -525,6 +571,7 @@ __all__ = [
     "Motion",
     "Staircase",
     "StepSet",
+    "accounting",
     "calibration_in_use",
     "count_channel",
     "experiments_of",

@@ -228,6 +228,9 @@ class Report:
                                                if t in m.logger_stats else {})}
                          for t, n in sorted(m.counts.items())},
             "run_end": m.run_end,
+            "accounting": {k: {"published": a.published, "received": a.received,
+                               "recorded": a.recorded, "lost": a.lost}
+                           for k, a in m.accounts.items()},
             "rows": [r.to_json() for r in self.rows],
             "model": [r.to_json() for r in self.model_rows],
             "passed": sum(r.ok is True for r in self.rows),
@@ -238,7 +241,8 @@ class Report:
         """Rich renderables: the experiments, the paper table, the model's loop design."""
         from rich.console import Group
 
-        return Group(*experiment_tables(self), paper_rich(self), model_rich(self))
+        return Group(*experiment_tables(self), accounting_rich(self), paper_rich(self),
+                     model_rich(self))
 
 
 # -- rendering ----------------------------------------------------------------------------
@@ -271,8 +275,9 @@ def experiment_lines(e: Experiment) -> list[tuple[str, str]]:
                     (f"steps {sizes} {u}; plateau noise {m['sigma'] * k:.2f} {u}; "
                     f"{'every' if m['significant'] else 'not every'} step > 3 SE")))
     for src, per in e.noise.items():
-        parts = [f"{a} {n.rms * unit(a)[0]:.2f}" for a, n in per.items()]
-        out.append((f"hold noise rms ({src})", ", ".join(parts) + " um / urad"))
+        parts = [f"{a} {n.rms * unit(a)[0]:.2f} {unit(a)[1]}" for a, n in per.items()]
+        label = {"platen": "platen (truth)", "decoder_error": "decoder error"}.get(src, src)
+        out.append((f"hold noise rms, {label}", ", ".join(parts)))
     for mo in e.motions:
         r, units = motion_units(mo.axis)
         v = 1.0 if mo.axis in LINEAR else math.degrees(1.0)
@@ -329,6 +334,28 @@ def experiment_tables(report: Report) -> list[Any]:
             t.add_row(what, text)
         tables.append(t)
     return tables
+
+
+def accounting_rich(report: Report) -> Any:
+    """Messages per channel: published by their node, received by the logger, recorded."""
+    from rich.table import Table
+
+    t = Table(title="Messages per channel (published by its node, received by the logger, "
+                    "in the file)", title_justify="left")
+    for col in ("channel", "published", "received", "recorded", "lost", "seq gaps"):
+        t.add_column(col, justify="left" if col == "channel" else "right")
+
+    def cell(v: int | None) -> str:
+        return "-" if v is None else str(v)
+
+    for suffix, a in report.measured.accounts.items():
+        topic = f"positioner/{report.rig}/{suffix}"
+        gaps = report.measured.logger_stats.get(topic, {}).get("gaps")
+        lost = a.lost
+        t.add_row(suffix, cell(a.published), cell(a.received), str(a.recorded),
+                  "-" if lost is None else f"[red]{lost}[/]" if lost else "0",
+                  cell(gaps if isinstance(gaps, int) else None))
+    return t
 
 
 def _rows_table(title: str, rows: list[Row], notes: bool = False) -> Any:

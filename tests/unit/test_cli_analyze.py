@@ -42,8 +42,8 @@ def test_json_output_keeps_its_keys_and_adds_nothing_unasked() -> None:
     # the documented schema (docs/report-schema.md), versioned
     assert doc["schema"] == "positioner.report/1"
     assert set(doc) == {"schema", "recording", "rig", "decoder", "truncated", "undecodable",
-                        "experiments", "channels", "run_end", "rows", "model", "passed",
-                        "failed"}
+                        "experiments", "channels", "run_end", "accounting", "rows", "model",
+                        "passed", "failed"}
     assert doc["rig"] == "golden" and doc["truncated"] is False and res.stderr == ""
 
 

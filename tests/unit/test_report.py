@@ -168,3 +168,29 @@ def test_moves_get_range_speed_and_end_overshoot(tmp_path: Path) -> None:
     assert mo.velocity.overshoot_pct[0] == pytest.approx(0.0, abs=1e-9)
     assert mo.scan_speed == pytest.approx(0.04, rel=1e-3)
     assert mo.ramp_accel == pytest.approx(0.5, rel=0.05)
+
+
+def test_accounting_shows_a_loss_between_publisher_logger_and_file(tmp_path: Path) -> None:
+    """Issue 11, part 5: published (the nodes' own counts), received (the logger's), recorded
+    (the file's) per channel, so a loss anywhere is visible."""
+    run = Run(tmp_path / "acc.mcap")
+    n = 300
+    run.samples(0, np.zeros((n, 6)), np.zeros((n, 6)), skip={5, 6})
+    run.event(n * MS, "node_counts", {"node": "controller",
+                                      "published": {"estimate/pose": n},
+                                      "received": {"sensors/hall": n}}, node="controller")
+    run.event(n * MS, "run_end", {"published": {"setpoint/pose": n, "sensors/hall": n}})
+    run.w.metadata("logger_stats", {
+        ch.key(RIG, ch.ESTIMATE): json.dumps({"count": n - 2, "gaps": 1}),
+        ch.key(RIG, ch.SETPOINT): json.dumps({"count": n, "gaps": 0})})
+    rep = report(run.close())
+    acc = rep.measured.accounts
+    assert acc["estimate/pose"].published == n and acc["estimate/pose"].received == n - 2
+    assert acc["estimate/pose"].recorded == n - 2 and acc["estimate/pose"].lost == 2
+    assert acc["setpoint/pose"].lost == 0
+    # published but never recorded: the whole channel lost
+    assert acc["sensors/hall"].recorded == 0 and acc["sensors/hall"].lost == n
+    assert acc["events"].published is None and acc["events"].lost is None
+    doc = rep.to_json()["accounting"]
+    assert doc["estimate/pose"] == {"published": n, "received": n - 2, "recorded": n - 2,
+                                    "lost": 2}
