@@ -170,6 +170,7 @@ class Channels:
         self.rec, self.rig = rec, rig
         self.topics = rec.topics()
         self._cache: dict[str, dict[str, np.ndarray] | None] = {}
+        self._stamps: dict[str, dict[str, np.ndarray] | None] = {}
 
     def read(self, c: ch.Channel) -> dict[str, np.ndarray] | None:
         k = ch.key(self.rig, c)
@@ -187,6 +188,26 @@ class Channels:
         if data is None:
             return None
         out = slice_channel(data, s)
+        return out if out["stamp_ns"].size else None
+
+    def stamps(self, c: ch.Channel, s: Segment) -> dict[str, np.ndarray] | None:
+        """``stamp_ns`` and ``seq`` of a channel's messages in an experiment: from the columns
+        already read, else from ``Recording.stamps`` (the other fields left undecoded)."""
+        k = ch.key(self.rig, c)
+        if k not in self._cache:
+            if k not in self._stamps:
+                got = self.rec.stamps(k) if k in self.topics else None
+                if got is not None and got["stamp_ns"].size:
+                    order = np.argsort(got["stamp_ns"], kind="stable")
+                    if (np.diff(order) != 1).any():
+                        got = {f: np.asarray(v)[order] for f, v in got.items()}
+                self._stamps[k] = got if got is not None and got["stamp_ns"].size else None
+            data = self._stamps[k]
+        else:
+            data = self._cache[k]
+        if data is None:
+            return None
+        out = slice_channel({f: data[f] for f in ("stamp_ns", "seq")}, s)
         return out if out["stamp_ns"].size else None
 
     def events(self) -> list[dict[str, Any]]:
@@ -373,7 +394,7 @@ def measure_latency(loop: dict[str, np.ndarray] | None) -> Latency | None:
     n = float(np.median(per)) if per.size and np.median(per) > 0 else 100.0
     mx = np.asarray(loop["latency_max_ns"], dtype=float)
     q = 0.999 ** n
-    p999 = float(np.quantile(mx, q)) if mx.size >= 10 else math.nan
+    p999 = _quantile(mx, q) if mx.size >= 10 else math.nan
     return Latency(
         windows=int(samples.size),
         samples=int(samples[-1] - samples[0] + (per[0] if per.size else 0)),
@@ -466,7 +487,7 @@ def measure_experiment(seg: Segment, chans: Channels, events: list[dict[str, Any
     for c in ch.CHANNELS:
         if c.message.startswith("json:") or ch.key(chans.rig, c) not in chans.topics:
             continue
-        exp.channels[c.suffix] = count_channel(chans.seg(c, seg))
+        exp.channels[c.suffix] = count_channel(chans.stamps(c, seg))
     exp.calibration = calibration_in_use(seg, events, records, initial, decoder)
     exp.faults = faults_in(seg, events)
     return exp
@@ -561,6 +582,16 @@ def measure(rec: Recording, rig: str | None = None) -> Measured:
                     events, accounting(rig, counts, stats, events))
 
 
+def _quantile(a: np.ndarray, q: float) -> float:
+    """np.quantile(a, q) (linear), without its first call's cost (numpy 2.4 imports numpy.ma
+    there, ~20 ms)."""
+    s = np.sort(np.ravel(a).astype(float))
+    h = (s.size - 1) * q
+    lo = int(math.floor(h))
+    hi = min(lo + 1, s.size - 1)
+    return float(s[lo] + (h - lo) * (s[hi] - s[lo]))
+
+
 __all__ = [
     "Account",
     "ChannelCount",
@@ -583,3 +614,4 @@ __all__ = [
     "measure_staircase",
     "measure_steps",
 ]
+

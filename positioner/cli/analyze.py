@@ -18,12 +18,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .errors import user_errors
 
 if TYPE_CHECKING:
+    from rich.progress import Progress
+
     from positioner.datasets.reader import Recording
 
 LARGE_BYTES = 32 * 1024 * 1024  # a progress bar from this size on (smaller files take < 1 s)
@@ -41,6 +41,9 @@ class Stages:
         self._bar: Progress | None = None
         self._current = ""
         if show:
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
             self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                                  TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(),
                                  console=Console(stderr=True), transient=True)
@@ -82,7 +85,11 @@ def show_progress(path: Path) -> bool:
         large = path.stat().st_size >= LARGE_BYTES
     except OSError:
         return False
-    return large and Console(stderr=True).is_terminal
+    if not large:
+        return False
+    from rich.console import Console
+
+    return Console(stderr=True).is_terminal
 
 
 def check_input(path: Path) -> None:
@@ -188,6 +195,8 @@ def analyze(
             doc["outputs"] = outputs
         print(json.dumps(doc, indent=2))
     else:
+        from rich.console import Console
+
         Console(width=None if sys.stdout.isatty() else 120).print(table.render())
     for line in lines:
         print(f"positioner: {line}", file=sys.stderr)

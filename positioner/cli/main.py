@@ -1,41 +1,75 @@
 """The ``positioner`` console script (typer). Commands are thin: they parse, call library
-functions, and turn the errors a user can cause into one line on stderr and exit code 2."""
+functions, and turn the errors a user can cause into one line on stderr and exit code 2.
+
+A command's module is imported only when it is needed: ``positioner analyze ...`` builds an
+app holding ``analyze`` alone (its module, not those of ``run``, ``monitor``, ...), so a short
+command does not pay for the others' imports; ``positioner``, ``--help`` or anything else that
+is not a command name builds the whole app, as does ``from positioner.cli.main import app``.
+"""
 
 from __future__ import annotations
 
+import importlib
+import sys
+from collections.abc import Iterable
+from typing import Any
+
 import typer
 
-from . import analyze as _analyze
-from . import calibrate as _calibrate
-from . import monitor as _monitor
-from . import node as _node
-from . import recover as _recover
-from . import replay as _replay
-from . import router as _router
-from . import run as _run
+# command name -> (module in positioner.cli, function)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("run", "run"),
+    "experiments": ("run", "experiments"),
+    "calibrate": ("calibrate", "calibrate"),
+    "analyze": ("analyze", "analyze"),
+    "node": ("node", "node"),
+    "router": ("router", "router"),
+    "monitor": ("monitor", "monitor"),
+    "replay": ("replay", "replay"),
+    "recover": ("recover", "recover"),
+}
+HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
+        "record, analyse.")
 
-app = typer.Typer(
-    name="positioner",
-    help="Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
-         "record, analyse.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    rich_markup_mode=None,  # plain click errors: a bad option is one "Error:" line, no box
-)
-app.command("run")(_run.run)
-app.command("experiments")(_run.experiments)
-app.command("calibrate")(_calibrate.calibrate)
-app.command("analyze")(_analyze.analyze)
-app.command("node")(_node.node)
-app.command("router")(_router.router)
-app.command("monitor")(_monitor.monitor)
-app.command("replay")(_replay.replay)
-app.command("recover")(_recover.recover)
+
+def build(names: Iterable[str] | None = None) -> typer.Typer:
+    """The app with the given commands (default: all), in the order of ``COMMANDS``."""
+    wanted = set(COMMANDS) if names is None else set(names)
+    app = typer.Typer(
+        name="positioner",
+        help=HELP,
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        rich_markup_mode=None,  # plain click errors: a bad option is one "Error:" line, no box
+    )
+    for name, (module, function) in COMMANDS.items():
+        if name in wanted:
+            mod = importlib.import_module(f"positioner.cli.{module}")
+            app.command(name)(getattr(mod, function))
+    if len(wanted) == 1:
+        # typer runs a lone command as the app itself (no command name on the command line);
+        # a callback keeps it a group, so `positioner analyze FILE` parses as with every
+        # command registered
+        app.callback()(_group)
+    return app
+
+
+def _group() -> None:
+    pass
+
+
+def __getattr__(name: str) -> Any:
+    if name == "app":  # every command (tests' CliRunner, and anyone importing it)
+        app = build()
+        globals()["app"] = app
+        return app
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def main() -> None:  # pragma: no cover - console entry point
-    app()
+    args = sys.argv[1:]
+    build([args[0]] if args and args[0] in COMMANDS else None)()
 
 
 if __name__ == "__main__":  # python -m positioner.cli.main (how the launcher starts nodes)

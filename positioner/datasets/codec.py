@@ -20,9 +20,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-from google.protobuf.message import DecodeError
 
-from positioner.datasets.proto import message_class
 from positioner.datasets.schema import PACKAGE, SPECS, Field, MessageSpec
 
 # kind -> (protobuf wire type, struct code, numpy dtype)
@@ -185,6 +183,11 @@ class Codec:
         return dict(zip(self._names, self.values(data)))
 
     def _decode_generic(self, data: bytes) -> dict[str, Any]:
+        # here: protobuf is only needed for payloads off the fixed layout (~30 ms to import)
+        from google.protobuf.message import DecodeError
+
+        from positioner.datasets.proto import message_class
+
         try:
             msg = message_class(self.name).FromString(bytes(data))
         except DecodeError as e:

@@ -123,6 +123,9 @@ def slice_channel(data: dict[str, np.ndarray], seg: Segment) -> dict[str, np.nda
     """The rows of a channel (``Recording.read`` columns) with ``seg.t0_ns <= stamp_ns <
     seg.t1_ns``."""
     stamp = np.asarray(data["stamp_ns"])
+    if stamp.size < 2 or bool((stamp[1:] >= stamp[:-1]).all()):  # sorted: a slice, no copy
+        a, b = np.searchsorted(stamp, [seg.t0_ns, seg.t1_ns], side="left")
+        return {k: np.asarray(v)[a:b] for k, v in data.items()}
     sel = (stamp >= seg.t0_ns) & (stamp < seg.t1_ns)
     return {k: np.asarray(v)[sel] for k, v in data.items()}
 

@@ -135,6 +135,62 @@ def test_no_gain_puts_eq_13_within_10_percent_of_the_x_margin() -> None:
     assert m.crossover_hz == pytest.approx(22.4, rel=0.10)
 
 
+
+def _direct_margins(d: LeadLagDesign, p: AxisPlant, period: float, delay: float
+                    ) -> tuple[float, float]:
+    """The margins computed the long way: scipy's expm of the ZOH matrices and a 2 x 2 solve
+    at every frequency, scipy's brentq on |L| = 1 over the last crossing of the same grid."""
+    from scipy.linalg import expm
+    from scipy.optimize import brentq
+
+    def zoh(t: float) -> tuple[np.ndarray, np.ndarray]:
+        a = np.array([[0.0, 1.0, 0.0], [-p.stiffness / p.inertia, -p.damping / p.inertia,
+                                        p.gain / p.inertia], [0.0, 0.0, 0.0]])
+        e = expm(a * t)
+        return e[:2, :2], e[:2, 2]
+
+    def loop(f: float) -> complex:
+        phi, _ = zoh(period)
+        _, ga = zoh(delay)
+        pb, gb = zoh(period - delay)
+        z = np.exp(2j * np.pi * f * period)
+        x = np.linalg.solve(z * np.eye(2) - phi, gb + pb @ ga / z)[0]
+        return complex(d.response(z) * x)
+
+    grid = np.geomspace(1.0, 450.0, 400)
+    mags = np.array([abs(loop(f)) for f in grid])
+    i = np.where(np.diff(np.sign(mags - 1.0)) != 0)[0][-1]
+    fc = brentq(lambda f: abs(loop(f)) - 1.0, grid[i], grid[i + 1])
+    return fc, 180.0 + float(np.degrees(np.angle(loop(fc))))
+
+
+@pytest.mark.parametrize(("design", "plant", "delay"), [
+    (XY, PLANT_XY, 1e-9),
+    (XY, AxisPlant(inertia=1.52, damping=2.0), 0.2e-3),
+    (PAPER_DESIGNS[2], AxisPlant(inertia=1.52, stiffness=2.0e3, damping=30.0), 0.3e-3),
+    (PAPER_DESIGNS[3], AxisPlant(inertia=0.01, damping=0.05, gain=2.0), 0.5e-3),
+])
+def test_margins_fast_path_matches_the_direct_computation(design: LeadLagDesign,
+                                                          plant: AxisPlant,
+                                                          delay: float) -> None:
+    fc, pm = _direct_margins(design, plant, 1e-3, delay)
+    m = margins(design, plant, period=1e-3, delay=delay)
+    assert m.crossover_hz == pytest.approx(fc, rel=1e-9)
+    assert m.phase_margin_deg == pytest.approx(pm, rel=1e-9)
+
+
+def test_zoh_matrix_exponential_matches_scipy() -> None:
+    from scipy.linalg import expm
+
+    from positioner.control.loops import _expm
+
+    rng = np.random.default_rng(1)
+    for scale in (1e-6, 1e-3, 0.3, 1.0, 7.0, 60.0):
+        a = rng.normal(size=(3, 3)) * scale
+        want = expm(a)
+        assert np.allclose(_expm(a), want, rtol=1e-12, atol=1e-14 * np.abs(want).max())
+
+
 # --- allocation, eq. 9 ----------------------------------------------------------------------
 
 # eq. 9's maps, written out here as the reference the compiled allocation must invert

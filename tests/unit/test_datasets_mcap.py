@@ -344,3 +344,147 @@ def test_a_torn_last_chunk_of_a_part_file_is_dropped_not_fatal(tmp_path: Path) -
     torn.write_bytes(bytes(blob))
     with Recording(torn) as rec:
         assert rec.truncated and rec.counts() == {HALL: 10}
+
+
+def test_stamps_are_the_stamp_seq_and_log_time_columns_of_read(tmp_path: Path) -> None:
+    """``stamps`` gives the rows ``read`` gives (same order, same skipped payloads), from
+    indexed chunks, a walked (unindexed) last chunk and payloads off the fixed layout."""
+    from positioner.datasets.proto import message_class
+
+    path = tmp_path / "run.mcap"
+    w = RunWriter(path, fsync=False, flush_interval_s=3600)
+    h, e = w.channel(HALL, "HallSample"), w.channel(EST, "EstimatePose")
+    w.write(w.channel(EVENTS, "json:event"), b"{}", 0)
+    for i in range(300):
+        w.write(h, _hall(i), 1_000_000 * i + 10, sequence=i)
+        w.write(e, _est(i), 1_000_000 * i + 20, sequence=i)
+        if i == 100:  # a stock serializer's encoding (zero stamp omitted), and two bad ones
+            w.write(h, message_class("HallSample")(stamp_ns=0, seq=7, volts=[1.0] * 6)
+                    .SerializeToString(), 5)
+            w.write(h, b"OPERATOR-SETPOINT", 6)
+            w.write(h, b"\xff" * len(_hall(0)), 7)
+        if i == 120:  # a chunk ending in a payload shorter than the layout
+            w.write(h, b"short", 8)
+        if i in (120, 250):
+            w.flush()
+    snapshot = tmp_path / "snapshot.mcap.part"  # the last 49 samples are not on disk yet
+    shutil.copy(w.part_path, snapshot)
+    w.close()
+    for p in (path, snapshot):
+        with Recording(p) as rec:
+            for topic in (HALL, EST):
+                got = rec.stamps(topic)
+                full = rec.read(topic)
+                assert set(got) == {"stamp_ns", "seq", "log_ns"}
+                assert got["stamp_ns"].dtype == np.int64 and got["seq"].dtype == np.uint64
+                assert got["log_ns"].dtype == np.uint64
+                np.testing.assert_array_equal(got["stamp_ns"], full["stamp_ns"])
+                np.testing.assert_array_equal(got["seq"], full["seq"])
+                np.testing.assert_array_equal(got["log_ns"], full["log_time_ns"])
+            n = 300 if p == path else 251
+            assert rec.stamps(HALL)["seq"].tolist() == [*range(101), 7, *range(101, n)]
+            assert rec.stamps(HALL)["stamp_ns"][101] == 0
+            assert rec.undecodable == 3  # each bad payload counted once, however often read
+            with pytest.raises(ValueError, match="not fixed-layout samples; use json"):
+                rec.stamps(EVENTS)
+
+
+def test_stamps_of_an_empty_channel_and_of_a_corrupt_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with RunWriter(path, fsync=False) as w:
+        w.channel(HALL, "HallSample")
+    with Recording(path) as rec:
+        got = rec.stamps(HALL)
+        assert {k: v.size for k, v in got.items()} == {"stamp_ns": 0, "seq": 0, "log_ns": 0}
+    _write_run(path, n=100, compression="")
+    blob = bytearray(path.read_bytes())
+    blob[blob.index(_hall(50)) + 30] ^= 0xFF
+    path.write_bytes(bytes(blob))
+    with Recording(path) as rec:
+        for _ in range(2):  # a failed check is not remembered as a pass
+            with pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
+                rec.stamps(HALL)
+
+
+@pytest.mark.parametrize("cache_bytes", [0, 10_000, 1 << 30])
+def test_chunks_are_decompressed_once_across_channel_reads(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           cache_bytes: int) -> None:
+    """Every chunk holds every channel: reading a second channel (or its stamps) takes the
+    chunks the first read decompressed, within ``cache_bytes``; the values never change."""
+    path = tmp_path / "run.mcap"
+    _write_run(path, n=500)  # two chunks of ~45 kB each
+    calls: list[int] = []
+    crc_calls: list[int] = []
+    real = Recording._decompress
+    import zlib as _zlib
+
+    from positioner.datasets import reader as reader_mod
+
+    def counting(self: Recording, c: Any) -> bytes:
+        calls.append(c.offset)
+        return real(self, c)
+
+    class _Zlib:
+        @staticmethod
+        def crc32(data: bytes) -> int:
+            crc_calls.append(len(data))
+            return _zlib.crc32(data)
+
+    monkeypatch.setattr(Recording, "_decompress", counting)
+    monkeypatch.setattr(reader_mod, "zlib", _Zlib)
+    with Recording(path, cache_bytes=cache_bytes) as rec:
+        chunks = len(list(rec._chunks()))
+        first = rec.read(HALL)
+        rec.read(EST)
+        rec.stamps(HALL)
+        again = rec.read(HALL)
+        for k, v in first.items():
+            np.testing.assert_array_equal(again[k], v)
+        assert chunks == 2
+        assert len(crc_calls) == chunks  # each chunk's CRC checked once
+        # 10 kB is smaller than a chunk: nothing kept, every read decompresses again
+        assert len(calls) == (chunks if cache_bytes > 10_000 else 4 * chunks)
+    assert rec._cache == {}  # closed: released
+
+
+@pytest.mark.parametrize("corrupt", [None, 0, 1, 4])
+def test_chunks_decompressed_ahead_in_a_thread_read_the_same(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch,
+                                                             corrupt: int | None) -> None:
+    """A first read decompresses every other chunk in a helper thread: the same columns as
+    without it, a corrupt chunk (the caller's or the helper's) is the same one-line error, and
+    no thread outlives the read."""
+    import threading
+
+    from positioner.datasets import reader as reader_mod
+
+    path = tmp_path / "run.mcap"
+    with RunWriter(path, fsync=False, compression="") as w:
+        h, e = w.channel(HALL, "HallSample"), w.channel(EST, "EstimatePose")
+        for i in range(600):
+            w.write(h, _hall(i), 1_000_000 * i + 10, sequence=i)
+            w.write(e, _est(i), 1_000_000 * i + 20, sequence=i)
+            if i % 100 == 99:
+                w.flush()  # six chunks
+    if corrupt is not None:
+        blob = bytearray(path.read_bytes())
+        blob[blob.index(_hall(100 * corrupt + 50)) + 30] ^= 0xFF
+        path.write_bytes(bytes(blob))
+    got = {}
+    for ahead in (0, 3):
+        monkeypatch.setattr(reader_mod, "PREFETCH_CHUNKS", ahead)
+        with Recording(path) as rec:
+            assert len(list(rec._chunks())) == 6
+            if corrupt is None:
+                got[ahead] = (rec.read(HALL), rec.stamps(EST))
+            else:
+                with pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
+                    rec.read(HALL)
+        assert not [t for t in threading.enumerate() if t.name == "positioner-decompress"]
+    if corrupt is None:
+        for k, v in got[0][0].items():
+            np.testing.assert_array_equal(got[3][0][k], v)
+        for k, v in got[0][1].items():
+            np.testing.assert_array_equal(got[3][1][k], v)
+        assert got[3][0]["seq"].tolist() == list(range(600))
