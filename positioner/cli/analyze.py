@@ -135,8 +135,8 @@ def analyze(
         "--parquet", help="write one Parquet file per sample channel into this directory "
                           "(sensors-hall.parquet, estimate-pose.parquet, ...)")] = None,
 ) -> None:
-    """Paper-vs-measured figures of one recording; optionally its figures, a Rerun file and
-    Parquet tables."""
+    """The report of one recording: what each experiment shows, each channel's messages, the
+    paper-vs-measured table; optionally its figures, a Rerun file and Parquet tables."""
     from positioner.analysis.paper import paper_table
     from positioner.datasets.reader import Recording
 

@@ -32,8 +32,22 @@ HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, 
         "record, analyse.")
 
 
+def _usage_error_in_one_line(self: Any, file: Any = None) -> None:
+    """click's usage errors (an unknown option, a value that does not parse) as the one line
+    every other refusal is (DESIGN.md section 8), naming the command's help, instead of the
+    usage block, a hint line and the error."""
+    hint = f" (see `{self.ctx.command_path} --help`)" if self.ctx is not None else ""
+    print(f"positioner: error: {self.format_message()}{hint}", file=file or sys.stderr)
+
+
 def build(names: Iterable[str] | None = None) -> typer.Typer:
     """The app with the given commands (default: all), in the order of ``COMMANDS``."""
+    try:  # typer 0.29 runs its own copy of click; without it, click's three lines stay
+        from typer._click.exceptions import UsageError
+    except ImportError:  # pragma: no cover
+        pass
+    else:
+        UsageError.show = _usage_error_in_one_line  # type: ignore[method-assign]
     wanted = set(COMMANDS) if names is None else set(names)
     app = typer.Typer(
         name="positioner",

@@ -247,3 +247,108 @@ def test_a_calibration_record_is_read_or_refused_in_one_line(doc: dict[str, Any]
 def test_the_datasheet_record_round_trips_through_its_document() -> None:
     rec = from_dict(_record_doc(), "sim0")
     assert rec.name == "datasheet"
+
+
+# -- command-line arguments -------------------------------------------------------------------
+# a bad value of each option of `positioner run` (the options are a public contract)
+BAD_RUN_OPTIONS: dict[str, list[str]] = {
+    "--seed": ["-1", "x", "1e3", "99999999999999999999999"],
+    "--stage-seed": ["-2", "nan", ""],
+    "--decoder": ["kalman", "", "PAPER"],
+    "--duration": ["0", "-1", "nan", "inf", "1e9", "abc"],
+    "--rig": ["a b", "sim0/x", "", "x" * 65],
+    "--truth": ["yes", "1", ""],
+    "--mode": ["fast", "", "realtime-ish"],
+    "--watchdog-ms": ["0", "-5", "nan", "1e12", "ms"],
+    "--tilt-gain": ["0", "3", "nan", "-1"],
+    "--listen": ["127.0.0.1", "udp/", "tcp/"],
+    "--calibration": ["/nonexistent/cal.toml"],
+    "--out": ["/nonexistent-dir/x.mcap", "run.txt"],
+}
+GOOD_RUN_OPTIONS: dict[str, str] = {"--seed": "3", "--decoder": "paper", "--duration": "0.5",
+                                    "--truth": "off", "--watchdog-ms": "25"}
+
+
+@SETTINGS
+@given(bad=st.lists(st.sampled_from(sorted(BAD_RUN_OPTIONS)), min_size=1, max_size=3,
+                    unique=True),
+       good=st.lists(st.sampled_from(sorted(GOOD_RUN_OPTIONS)), max_size=3, unique=True),
+       pick=st.integers(0, 10**6), in_process=st.booleans())
+def test_a_run_with_a_bad_option_is_refused_in_one_line_before_anything_starts(
+        bad: list[str], good: list[str], pick: int, in_process: bool,
+        tmp_path_factory: pytest.TempPathFactory) -> None:
+    """DESIGN.md section 8: a bad option is one line (exit 2) and changes nothing: no
+    recording, no runs/ or calibrations/ directory, no process."""
+    from typer.testing import CliRunner
+
+    from positioner.cli.main import app
+
+    args = ["run", "hold"] + (["--in-process"] if in_process else [])
+    for opt in good:
+        if opt not in bad:
+            args += [opt, GOOD_RUN_OPTIONS[opt]]
+    for opt in bad:
+        values = BAD_RUN_OPTIONS[opt]
+        args += [opt, values[pick % len(values)]]
+    cwd = tmp_path_factory.mktemp("cli")
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        res = CliRunner().invoke(app, args)
+    finally:
+        os.chdir(old)
+    assert res.exit_code == 2, (args, res.exit_code, res.output)
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, (args, res.output)
+    assert list(cwd.iterdir()) == [], (args, list(cwd.iterdir()))
+
+
+# -- sensor payloads into the controller ------------------------------------------------------
+@pytest.fixture(scope="module")
+def controller_logic() -> Any:
+    from positioner.calibration.record import datasheet_record
+    from positioner.control.controller import ControllerConfig
+    from positioner.control.trajectory import Trajectory
+    from positioner.pipelines.control_node import ControllerLogic
+
+    cal = datasheet_record("sim0", NOMINAL).params("quadrature")
+    traj = Trajectory(start=np.zeros(6), profiles={})
+    return ControllerLogic(NOMINAL, cal, traj, ControllerConfig(), np.zeros(6))
+
+
+volts = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["values", "short", "long", "junk"]),
+       v=st.lists(volts, min_size=6, max_size=6), d=st.lists(volts, min_size=3, max_size=3),
+       junk=st.binary(max_size=200), seq=st.integers(0, 2**40))
+def test_any_sensor_payload_gives_a_command_or_a_fault_that_says_why(
+        controller_logic: Any, kind: str, v: list[float], d: list[float], junk: bytes,
+        seq: int) -> None:
+    """DESIGN.md section 8: "NaN or out-of-range sensor values" -- and payloads of the wrong
+    length or no layout at all: the controller answers a sample with its command, or with a
+    fault event naming the reason; it never raises."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.codec import codec, decode_json
+
+    hall, laser = codec("HallSample").pack(seq, seq, v), codec("LaserSample").pack(seq, seq, d)
+    if kind == "short":
+        hall = hall[:-3]
+    elif kind == "long":
+        hall = hall + b"\x00" * 9
+    elif kind == "junk":
+        hall = junk
+    out = controller_logic.on_sensor(ch.key("sim0", ch.LASER), laser)
+    out += controller_logic.on_sensor(ch.key("sim0", ch.HALL), hall)
+    finite = all(math.isfinite(x) for x in v + d)
+    for c, payload in out:
+        if c == ch.EVENTS:
+            e = decode_json(payload)
+            assert e["type"] == "fault" and e["detail"]["reason"], e
+        else:  # a command: only for a whole, finite sample
+            assert kind == "values" and finite, (kind, v, d)
+            assert c in (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH)
+    if kind != "values" or not finite:
+        assert not any(c == ch.CURRENTS for c, _ in out), "a command from a bad sample"
