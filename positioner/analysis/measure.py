@@ -384,25 +384,37 @@ def measure_motion(seg: Segment, est: dict[str, np.ndarray], sp: dict[str, np.nd
 
 
 # -- loop, channels, calibration, faults --------------------------------------------------
-def measure_latency(loop: dict[str, np.ndarray] | None) -> Latency | None:
-    """From the ``status/loop`` windows of an experiment (cumulative samples and misses)."""
+def measure_latency(loop: dict[str, np.ndarray] | None, before: tuple[int, int] = (0, 0)
+                    ) -> Latency | None:
+    """From the ``status/loop`` windows of an experiment; their samples and misses count
+    from the run's start, ``before`` is (samples, misses) as the last window before the
+    experiment left them (0, 0 at the start of a run)."""
     if loop is None or loop["stamp_ns"].size == 0:
         return None
     samples = np.asarray(loop["samples"], dtype=np.int64)
     misses = np.asarray(loop["misses"], dtype=np.int64)
-    per = np.diff(samples)
+    per = np.diff(np.concatenate([[before[0]], samples]))
     n = float(np.median(per)) if per.size and np.median(per) > 0 else 100.0
     mx = np.asarray(loop["latency_max_ns"], dtype=float)
     q = 0.999 ** n
     p999 = _quantile(mx, q) if mx.size >= 10 else math.nan
     return Latency(
         windows=int(samples.size),
-        samples=int(samples[-1] - samples[0] + (per[0] if per.size else 0)),
-        misses=int(misses[-1] - misses[0]) if misses.size > 1 else int(misses[-1]),
+        samples=int(samples[-1] - before[0]),
+        misses=int(misses[-1] - before[1]),
         p50_s=float(np.median(loop["latency_p50_ns"])) * 1e-9,
         p99_s=float(np.max(loop["latency_p99_ns"])) * 1e-9,
         p999_s=p999 * 1e-9,
         max_s=float(mx.max()) * 1e-9)
+
+
+def _loop_before(chans: Channels, seg: Segment) -> tuple[int, int]:
+    """(samples, misses) of the last ``status/loop`` window before the experiment began."""
+    loop = chans.read(ch.LOOP)
+    if loop is None:
+        return 0, 0
+    k = int(np.searchsorted(loop["stamp_ns"], seg.t0_ns, side="left"))
+    return (int(loop["samples"][k - 1]), int(loop["misses"][k - 1])) if k else (0, 0)
 
 
 def count_channel(data: dict[str, np.ndarray] | None) -> ChannelCount:
@@ -483,7 +495,7 @@ def measure_experiment(seg: Segment, chans: Channels, events: list[dict[str, Any
                 exp.motions.append(measure_motion(seg, est, sp, truth, axis))
     elif sp is None:
         exp.noise = measure_hold(seg, est, truth)
-    exp.latency = measure_latency(chans.seg(ch.LOOP, seg))
+    exp.latency = measure_latency(chans.seg(ch.LOOP, seg), _loop_before(chans, seg))
     for c in ch.CHANNELS:
         if c.message.startswith("json:") or ch.key(chans.rig, c) not in chans.topics:
             continue

@@ -194,3 +194,20 @@ def test_accounting_shows_a_loss_between_publisher_logger_and_file(tmp_path: Pat
     doc = rep.to_json()["accounting"]
     assert doc["estimate/pose"] == {"published": n, "received": n - 2, "recorded": n - 2,
                                     "lost": 2}
+
+
+def test_each_experiment_counts_its_own_misses(tmp_path: Path) -> None:
+    """status/loop counts samples and misses from the run's start: an experiment's are what
+    its windows added to the last window before it."""
+    run = Run(tmp_path / "two.mcap")
+    n = 1000
+    for i, name in enumerate(("a", "b")):
+        t0 = i * n * MS
+        run.event(t0, "experiment_start", {"name": name, "index": i, "figures": []})
+        run.samples(t0, np.zeros((n, 6)), np.zeros((n, 6)))
+        run.event(t0 + n * MS, "experiment_end", {"name": name, "index": i})
+    for w in range(20):  # 3 misses in the first window of each experiment
+        run.loop((w * 100 + 99) * MS, w, (w + 1) * 100, 3 * (1 + (w >= 10)), 1, 2, 3)
+    a, b = report(run.close()).measured.experiments
+    assert (a.latency.samples, a.latency.misses) == (1000, 3)
+    assert (b.latency.samples, b.latency.misses) == (1000, 3)
