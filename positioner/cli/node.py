@@ -159,7 +159,7 @@ def node(
             if "transport/auth/usrpwd/user" in auth else None
         bus = ZenohBus(cfg.run.rig, connect=[net.endpoint], config_overrides=auth)
     try:
-        with user_errors(BusError):
+        with user_errors(BusError, n.RecordingError):
             if name == "source":
                 result = n.run_source(bus, cfg, creds)
                 print(json.dumps({"loop": result}), flush=True)

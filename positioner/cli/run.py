@@ -144,6 +144,8 @@ def run(
                 raise typer.Exit(1)
             console.print(f"recorded {path} ({res.sim_s:.1f} s simulated in {res.wall_s:.1f} s:"
                           f" {res.speed:.1f}x real time, {mode} over Zenoh)")
+            for w in res.warnings:
+                console.print(f"[yellow]warning: {w}[/yellow]")
             if res.loop:
                 console.print(_loop_line(res.loop))
             for line in calibration_lines(res.calibrations):

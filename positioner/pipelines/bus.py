@@ -150,6 +150,10 @@ class Bus(Protocol):
 
     def query(self, channel: Channel, timeout: float = 1.0) -> bytes | None: ...
 
+    def connected(self) -> bool:
+        """Whether this session reaches its router now (a client that lost it: False)."""
+        ...
+
     def close(self) -> None: ...
 
     def __enter__(self) -> Self: ...
@@ -379,6 +383,9 @@ class MemoryBus(SessionBase):
                 if answer is not None:
                     return bytes(answer)
         return None
+
+    def connected(self) -> bool:
+        return not self._closed
 
     # -- lifetime
     def close(self) -> None:

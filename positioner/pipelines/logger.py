@@ -33,6 +33,7 @@ class LoggerLogic:
         self._ids: dict[str, tuple[int, bool]] = {}
         self.received = 0
         self.skipped = 0
+        self.last_stamp_ns = 0  # the newest source stamp written
 
     def on_message(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
         entry = self._ids.get(key)
@@ -54,6 +55,7 @@ class LoggerLogic:
             stamp = int.from_bytes(payload[1:9], "little", signed=True)
             seq = int.from_bytes(payload[10:18], "little")
         self.received += 1
+        self.last_stamp_ns = max(self.last_stamp_ns, stamp)
         recv = time.time_ns() if recv_ns is None else recv_ns
         self.writer.write(cid, payload, self.epoch_ns + stamp, recv, seq)
 

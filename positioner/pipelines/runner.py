@@ -162,6 +162,47 @@ class _Recorder(threading.Thread):
         self._messages(b.out)
 
 
+class _Accounts:
+    """What each node of the in-process run published and received per channel, as the
+    Zenoh nodes count theirs (``events.Counts``)."""
+
+    def __init__(self, truth: bool) -> None:
+        self.truth = truth
+        self.src_pub, self.src_rx = events.Counts(), events.Counts()
+        self.ctl_pub, self.ctl_rx = events.Counts(), events.Counts()
+        self.cal_pub, self.cal_rx = events.Counts(), events.Counts()
+
+    def source(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
+        self.src_pub.out(out)
+        return out
+
+    def controller(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
+        self.ctl_pub.out(out)
+        return out
+
+    def calibrator(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
+        self.cal_pub.out(out)
+        return out
+
+    def block(self, b: Block, scan: bool) -> None:
+        """A block's samples (to the controller, and to the calibrator during a scan), the
+        controller's answers and faults, and the source's events and status."""
+        n = len(b.seq)
+        ok = b.status == COMMAND
+        answered = int(ok.sum())
+        for c in (ch.HALL, ch.LASER, *((ch.TRUTH,) if self.truth else ())):
+            self.src_pub.add(c.suffix, n)
+        for c in (ch.HALL, ch.LASER):
+            self.ctl_rx.add(c.suffix, n)
+            if scan:
+                self.cal_rx.add(c.suffix, n)
+        for c in (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH):
+            self.ctl_pub.add(c.suffix, answered)
+        self.ctl_pub.add(ch.EVENTS.suffix, int((~ok & (b.status != HALTED)).sum()))
+        self.src_rx.add(ch.CURRENTS.suffix, answered)
+        self.src_pub.out(b.out)
+
+
 def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                    calibration: CalibrationRecord | None = None,
                    record_out: Path | None = None, records_dir: Path | None = None,
@@ -174,7 +215,11 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     The simulator runs the rig as built for ``spec.stage_seed``; the controller and the
     calibrator know only ``design`` and the calibration record (the datasheet record unless
     one is given). A calibration scan in the run is fitted when it ends, and the experiments
-    after it run on the fit (written to ``record_out``, or into ``records_dir``)."""
+    after it run on the fit (written to ``record_out``, or into ``records_dir``).
+
+    The recording's accounting is a Zenoh run's: the source's ``run_end`` says what it
+    published and received per channel, then the controller's and the calibrator's
+    ``node_counts``."""
     name, exps = spec.experiments()
     record = calibration or datasheet_record(spec.rig, design)
     path = spec.output_path(name)
@@ -194,27 +239,30 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     source = SimSource(built_rig(spec.stage_seed), SourceConfig(seed=spec.seed,
                                                                 truth=spec.truth),
                        np.asarray(exps[0].start))
-    log.put([(ch.CALIBRATION, calibrator.record_payload())])
+    counts = _Accounts(spec.truth)
+    log.put(counts.calibrator([(ch.CALIBRATION, calibrator.record_payload())]))
     config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
     try:
         for slot in schedule.slots:
             begin = source.begin(slot)
-            log.put(begin)
+            log.put(counts.source(begin))
             scan = is_scan(slot.experiment)
             if scan:
+                counts.cal_rx.add(ch.EVENTS.suffix)
                 calibrator.on_message(events_key, begin[0][1])
             if calibrator.record is not record:  # a scan was fitted: decode with its record
                 record = calibrator.record
-                log.put([(ch.EVENTS, events.event(
+                log.put(counts.controller([(ch.EVENTS, events.event(
                     slot.t0_ns, "controller", events.CALIBRATION_LOADED,
-                    {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))])
+                    {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))]))
             ctl = PositionController(design, record.params(spec.decoder),
                                      slot.experiment.trajectory(), config,
                                      np.asarray(slot.experiment.start), t0_s=slot.t0_ns * 1e-9)
             for k0 in range(0, slot.samples, BLOCK_SAMPLES):
                 n = min(BLOCK_SAMPLES, slot.samples - k0)
                 block = source.run_block(ctl, n)
+                counts.block(block, scan)
                 log.put(block)
                 if scan:
                     calibrator.add_columns(
@@ -224,11 +272,17 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                 if progress is not None:
                     progress(done + (k0 + n) * 1e-3, total)
             end = source.end(slot)
-            log.put(end)
+            log.put(counts.source(end))
             if scan:  # fits the scan that just ended
-                log.put(calibrator.on_message(events_key, end[0][1]))
+                counts.cal_rx.add(ch.EVENTS.suffix)
+                log.put(counts.calibrator(calibrator.on_message(events_key, end[0][1])))
             done += slot.experiment.duration_s
-        log.put(source.finish())
+        log.put(counts.source(source.finish(counts.src_pub, counts.src_rx)))
+        t_end = source.sim.t_ns
+        log.put([(ch.EVENTS, events.node_counts(t_end, "controller", counts.ctl_pub,
+                                                counts.ctl_rx)),
+                 (ch.EVENTS, events.node_counts(t_end, "calibrator", counts.cal_pub,
+                                                counts.cal_rx))])
     finally:
         try:
             log.close()

@@ -148,17 +148,41 @@ class SimSource:
         return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.EXPERIMENT_END,
                                          experiment_detail(slot)))]
 
-    def finish(self) -> Out:
-        """The last message of a run: loop timing over the whole run."""
+    def finish(self, published: events.Counts | None = None,
+               received: events.Counts | None = None) -> Out:
+        """The last message of a run: loop timing over the whole run, and what the source
+        ``published`` per channel (this event included) and ``received`` (commands)."""
         lat = self.timing.all
         lat = lat if lat.size else np.zeros(1, dtype=np.int64)
-        detail = {"samples": self.timing.samples, "misses": self.timing.misses,
-                  "late_applied": self.late,
-                  "latency_p50_ns": int(np.percentile(lat, 50)),
-                  "latency_p99_ns": int(np.percentile(lat, 99)),
-                  "latency_p999_ns": int(np.percentile(lat, 99.9)),
-                  "latency_max_ns": int(lat.max())}
+        detail: dict[str, object] = {
+            "samples": self.timing.samples, "misses": self.timing.misses,
+            "late_applied": self.late,
+            "latency_p50_ns": int(np.percentile(lat, 50)),
+            "latency_p99_ns": int(np.percentile(lat, 99)),
+            "latency_p999_ns": int(np.percentile(lat, 99.9)),
+            "latency_max_ns": int(lat.max())}
+        if published is not None:
+            detail["published"] = published.snapshot(plus_event=True)
+        if received is not None:
+            detail["received"] = received.snapshot()
         return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.RUN_END, detail))]
+
+    def stop(self, reason: str) -> Out:
+        """The run stops before its end (a signal, the launcher or the router gone): the
+        currents drop to zero (safe state, unless the watchdog got there first) and the
+        events say why."""
+        out: Out = []
+        if not self.safe:
+            last = int(self.sim.si[LAST_COMMAND])
+            self.sim.safe_state()
+            self.sim.si[SAFE] = 1
+            out.append((ch.EVENTS, events.event(
+                self.sim.t_ns, self.name, events.SAFE_STATE,
+                {"reason": "stopped", "last_command_ns": last if last >= 0 else None,
+                 "seq": self.k})))
+        out.append((ch.EVENTS, events.event(self.sim.t_ns, self.name, events.STOPPED,
+                                            {"reason": reason, "seq": self.k})))
+        return out
 
     def sample(self) -> Out:
         """Take sample k: the sensor readings at t_k, as payloads. They were read already

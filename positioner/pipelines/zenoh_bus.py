@@ -84,15 +84,23 @@ _MODES = ("client", "peer", "router")
 _PR_SET_TIMERSLACK = 29
 
 
-def tune_process() -> None:
+def tune_process(runtime: bool = True) -> None:
     """Latency tuning for a node process; call it first thing, before any session opens.
 
-    Sets ``ZENOH_RUNTIME`` (unless the user set it) so zenoh's rx/tx/acceptor/net work runs on
-    the app runtime (fewer cross-CPU wake-ups: ping-pong 90-100 µs instead of 190-330 µs),
-    shortens the GIL switch interval so a busy Python thread cannot hold a receiver for 5 ms,
-    and on Linux lowers the timer slack so the ``recv(timeout)`` poll sleeps ~60 µs, not ~110.
+    Sets ``ZENOH_RUNTIME`` (unless the user set it, or ``runtime`` is False) so zenoh's
+    rx/tx/acceptor/net work runs on the app runtime (fewer cross-CPU wake-ups: ping-pong
+    90-100 µs instead of 190-330 µs), shortens the GIL switch interval so a busy Python thread
+    cannot hold a receiver for 5 ms, and on Linux lowers the timer slack so the
+    ``recv(timeout)`` poll sleeps ~60 µs, not ~110.
+
+    Not for a process that runs a router with zenoh's queued transport (the launcher's):
+    there a receive task blocked pushing into a full queue (BLOCK) holds one of the app
+    runtime's few threads, the task that would empty that queue gets none, and after 5 s
+    zenoh closes the link of the subscriber that was waiting (seen: a logger that stopped
+    receiving when the source was killed mid-run).
     """
-    os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_TUNING)
+    if runtime:
+        os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_TUNING)
     sys.setswitchinterval(0.0002)
     if sys.platform.startswith("linux"):
         try:
@@ -348,6 +356,7 @@ class ZenohBus(SessionBase):
         self._pubs: list[ZenohPublisher] = []
         self._lock = threading.Lock()
         self._closed = False
+        self._client = mode == "client"
 
     # -- pub/sub
     def publisher(self, channel: Channel, *, block: bool = True) -> ZenohPublisher:
@@ -480,6 +489,18 @@ class ZenohBus(SessionBase):
             raise BusError(f"query {key(self.rig, channel)}: {_clean(e)}") from None
         return None
 
+    def connected(self) -> bool:
+        """A client reaches its router (zenoh reconnects by itself when one comes back, and
+        re-declares the session's subscribers and tokens); peers and routers: True."""
+        if self._closed:
+            return False
+        if not self._client:
+            return True
+        try:
+            return bool(self._session.info.routers_zid())
+        except zenoh.ZError:
+            return False
+
     # -- lifetime
     def close(self) -> None:
         """Undeclare everything, then close the session; idempotent and bounded in time."""
@@ -535,7 +556,8 @@ class Router(Closing):
                 config.check_exposure()
             except ValueError as e:
                 raise BusError(str(e)) from None
-            self._secrets = Path(tempfile.mkdtemp(prefix="positioner-router-"))
+            if any(u.password_file for u in config.users):  # a user/password dictionary
+                self._secrets = Path(tempfile.mkdtemp(prefix="positioner-router-"))
             overrides.update(config.overrides(self._secrets))
         overrides.update(config_overrides or {})
         secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides)

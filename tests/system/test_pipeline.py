@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -23,11 +22,8 @@ import pytest
 from conftest import (
     CliResult,
     assert_one_line_error,
-    find_node,
     run_cli,
-    start_run,
     tagged_processes,
-    wait_for_data,
 )
 
 from positioner.datasets import channels as ch
@@ -200,53 +196,9 @@ def test_zenoh_lockstep_matches_in_process(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------- kill -9
-
-
-def _error_lines(stderr: str) -> list[str]:
-    return [ln for ln in stderr.splitlines() if ln.startswith("positioner: error:")]
-
-
-def _kill_controller_run(tmp: Path, tag: str) -> tuple[int, str, Path]:
-    p, out = start_run(tmp, "killctl")
-    try:
-        pid = find_node(tag, "controller")
-        wait_for_data(out, p, 1.0)
-        os.kill(pid, signal.SIGKILL)
-        _, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    return p.returncode, err, out
-
-
-def test_kill_controller_launcher_reports(tmp_path: Path, no_leftovers: str) -> None:
-    rc, err, out = _kill_controller_run(tmp_path, no_leftovers)
-    assert rc != 0
-    errs = _error_lines(err)
-    assert len(errs) == 1, err
-    assert "controller" in errs[0] and "SIGKILL" in errs[0], err
-    # the node logs of a failed run are kept beside its recording, and the error names them
-    logs = out.with_name("killctl.logs")
-    assert f"node logs: {logs}" in errs[0] and (logs / "source.log").is_file(), err
-    path = out if out.exists() else Path(f"{out}.part")
-    with Recording(path) as r:
-        assert r.counts()[topic(ch.CURRENTS)] > 0
-
-
-def test_kill_controller_safe_state_recorded_by_launched_run(tmp_path: Path,
-                                                             no_leftovers: str) -> None:
-    """The launched run keeps the source going long enough for its watchdog: the safe_state
-    event is in the MCAP within 50 ms (source clock) of the last command (was a strict xfail:
-    the launcher stopped the source first; fixed in 765788e)."""
-    _, _, out = _kill_controller_run(tmp_path, no_leftovers)
-    path = out if out.exists() else Path(f"{out}.part")
-    with Recording(path) as r:
-        evs = event_list(r)
-        last_cmd = int(r.read(topic(ch.CURRENTS))["stamp_ns"][-1])
-    safe = [e for e in evs if e["type"] == events.SAFE_STATE and e["stamp_ns"] > 0]
-    assert safe, f"no safe_state event; events: {[e['type'] for e in evs]}"
-    assert 0 < safe[-1]["stamp_ns"] - last_cmd <= 50_000_000
+# The launched runs' faults (kill -9 of each node, SIGSTOP, the router, a full disk, a stalled
+# subscriber, the calibrator during a scan) are in test_faults_zenoh.py; here the nodes are
+# started by hand.
 
 
 def _node(name: str, endpoint: str, *args: str) -> subprocess.Popen[bytes]:
@@ -322,32 +274,6 @@ def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
         rec = [e for e in event_list(r) if e["type"] == events.SAFE_STATE]
     assert rec, "safe_state event not in the MCAP"
     assert 0 < rec[-1]["stamp_ns"] - last_cmd <= 50_000_000, (rec[-1], last_cmd)
-
-
-def test_kill_logger(tmp_path: Path, no_leftovers: str) -> None:
-    p, out = start_run(tmp_path, "killlog")
-    try:
-        pid = find_node(no_leftovers, "logger")
-        wait_for_data(out, p, 2.5)
-        os.kill(pid, signal.SIGKILL)
-        killed_ns = time.time_ns()
-        _, err = p.communicate(timeout=30)
-    finally:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-    assert p.returncode != 0
-    errs = _error_lines(err)
-    assert len(errs) == 1 and "logger" in errs[0] and "SIGKILL" in errs[0], err
-    part = Path(f"{out}.part")
-    assert part.exists() and not out.exists()
-    with Recording(part) as r:
-        assert r.truncated
-        hall = r.read(topic(ch.HALL))
-        assert len(hall["seq"]) > 0 and (np.diff(hall["seq"].astype(np.int64)) == 1).all()
-        last_rx = max(pub for _, _, _, pub, _ in r.records([topic(ch.HALL)]))
-    lost_s = (killed_ns - last_rx) * 1e-9
-    assert lost_s <= 1.5, f"the partial file ends {lost_s:.2f} s before the kill"
 
 
 # ------------------------------------------------------------------ logger gap counting

@@ -1,0 +1,652 @@
+"""Fault injection (issue 11): real runs over loopback Zenoh, one fault each, and what was kept.
+
+Each case starts ``positioner run`` (a launcher, its router, four node processes), injects one
+fault mid-run and then asserts, from the recording and from the run's events:
+
+- the stage ends in a safe state (the source's ``safe_state``: the currents dropped; or the
+  controller's ``sensor_timeout``: it stopped commanding; or the run finished under control);
+- the ``events`` channel says what happened (``node_lost``, ``safe_state``, ``stopped``,
+  ``router_outage``, ...; where the logger is the node that failed, the events on the bus);
+- the MCAP stays readable (finalised, or a ``.part`` readable up to its last complete chunk);
+- the samples lost are counted and bounded: what a node said it published (``run_end`` /
+  ``node_counts``) or received, less what the file holds.
+
+Each case adds a row to the table of the README's Reliability section; with
+``POSITIONER_FAULT_TABLE=FILE`` the rows are written there (``-s`` prints them too).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import POSITIONER, find_node, wait_for_data
+
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import decode_json
+from positioner.datasets.reader import Recording
+from positioner.pipelines import events
+from positioner.pipelines.nodes import FLUSH_INTERVAL_S
+from positioner.pipelines.zenoh_bus import ZenohBus, free_port
+
+pytestmark = pytest.mark.slow
+
+RIG = "sim0"
+HALL = ch.HALL.suffix
+ROWS: list[str] = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fault_table() -> Iterator[None]:
+    """The README table's rows, as this run of the suite measured them."""
+    yield
+    if ROWS:
+        text = "\n".join(ROWS) + "\n"
+        if os.environ.get("POSITIONER_FAULT_TABLE"):
+            Path(os.environ["POSITIONER_FAULT_TABLE"]).write_text(text)
+        print("\n" + text)
+
+
+def row(case: str, seen: str, safe: str, kept: str, lost: str) -> None:
+    ROWS.append(f"| {case} | {seen} | {safe} | {kept} | {lost} |")
+
+
+# ------------------------------------------------------------------------------ helpers
+
+
+def start(tmp: Path, name: str, *args: str, connect: str | None = None,
+          cwd: Path | None = None, out: Path | None = None
+          ) -> tuple[subprocess.Popen[str], Path, str]:
+    """``positioner run ARGS`` in the background (default ``hold --duration 20``): its
+    process, recording and router endpoint (a free loopback port, or ``connect``)."""
+    out = out or tmp / f"{name}.mcap"
+    endpoint = connect or f"tcp/127.0.0.1:{free_port()}"
+    net = ["--connect", endpoint] if connect else ["--listen", endpoint]
+    p = subprocess.Popen([POSITIONER, "run", *(args or ("hold", "--duration", "20")),
+                          "--out", str(out), *net],
+                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=cwd)
+    return p, out, endpoint
+
+
+def finish(p: subprocess.Popen[str], timeout: float = 40.0) -> str:
+    """The run's stderr once it has ended (killed if it outlives ``timeout``)."""
+    try:
+        _, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return err
+
+
+def error_lines(stderr: str) -> list[str]:
+    return [" ".join(ln.split()) for ln in stderr.splitlines()
+            if ln.startswith("positioner: error:")]
+
+
+class BusEvents(threading.Thread):
+    """The run's events as they cross its router (for the cases where the logger is the node
+    that failed, so the file cannot hold them), with the wall time each arrived."""
+
+    def __init__(self, endpoint: str) -> None:
+        super().__init__(daemon=True, name="test-events")
+        self.bus = ZenohBus(RIG, connect=[endpoint])
+        self.sub = self.bus.subscribe(ch.EVENTS, capacity=4096)
+        self.got: list[tuple[int, dict[str, Any]]] = []
+        self.done = False
+        self.start()
+
+    def run(self) -> None:
+        while not self.done:
+            m = self.sub.recv(timeout=0.05)
+            if m is not None:
+                self.got.append((time.time_ns(), decode_json(m.payload)))
+
+    def types(self) -> list[str]:
+        return [e["type"] for _, e in self.got]
+
+    def close(self) -> None:
+        self.done = True
+        self.join(2.0)
+        self.bus.close()
+
+
+@dataclass
+class Kept:
+    """What a recording holds: events (with the wall time the logger received each), the
+    per-channel counts, and the accounting the nodes put in it."""
+
+    path: Path
+    truncated: bool
+    counts: dict[str, int]
+    events: list[dict[str, Any]]
+    events_rx_ns: list[int]
+    hall_seq: np.ndarray
+    hall_rx_ns: np.ndarray
+    stats: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def of(self, kind: str, node: str | None = None) -> list[dict[str, Any]]:
+        return [e for e in self.events if e["type"] == kind and node in (None, e["node"])]
+
+    def rx_ns(self, e: dict[str, Any]) -> int:
+        return self.events_rx_ns[self.events.index(e)]
+
+    def published(self, node: str | None = None) -> dict[str, int]:
+        """What the nodes (or one) said they published per channel."""
+        out: dict[str, int] = {}
+        for e in self.events:
+            if e["type"] in (events.RUN_END, events.NODE_COUNTS) and node in (None, e["node"]):
+                for k, n in (e["detail"].get("published") or {}).items():
+                    out[k] = out.get(k, 0) + n
+        return out
+
+    def received(self, node: str) -> dict[str, int]:
+        got = [e for e in self.events if e["type"] in (events.RUN_END, events.NODE_COUNTS)
+               and e["node"] == node]
+        return dict(got[-1]["detail"].get("received") or {}) if got else {}
+
+    def recorded(self, suffix: str) -> int:
+        return self.counts.get(ch.key(RIG, suffix), 0)
+
+    def lost(self, node: str | None = None) -> dict[str, int]:
+        """Per channel the nodes (or ``node``, the ``events`` it shares with the others left
+        out) published: published less recorded."""
+        return {k: n - self.recorded(k) for k, n in self.published(node).items()
+                if node is None or k != ch.EVENTS.suffix}
+
+    def nothing_lost(self, *nodes: str) -> bool:
+        """Every message ``nodes`` put on their own channels is in the file."""
+        return all(n == 0 for node in nodes for n in self.lost(node).values())
+
+
+def kept(out: Path) -> Kept:
+    """The recording of a run: finalised, or else its ``.part``; readable either way."""
+    path = out if out.exists() else Path(f"{out}.part")
+    with Recording(path) as r:
+        topic = ch.key(RIG, ch.EVENTS)
+        evs, rx = [], []
+        for _, _, _, pub, payload in r.records([topic]):
+            evs.append(json.loads(payload))
+            rx.append(int(pub))
+        hall = r.read(ch.key(RIG, ch.HALL))
+        hall_rx = np.array([pub for _, _, _, pub, _ in r.records([ch.key(RIG, ch.HALL)])],
+                           dtype=np.int64)
+        stats = {ch.split_key(t)[1]: json.loads(s)
+                 for t, s in r.metadata().get("logger_stats", {}).items()}
+        return Kept(path, r.truncated, r.counts(), evs, rx, hall["seq"].astype(np.int64),
+                    hall_rx, stats)
+
+
+def contiguous(seq: np.ndarray) -> bool:
+    return len(seq) > 0 and seq[0] == 0 and bool((np.diff(seq) == 1).all())
+
+
+def event_types(k: Kept, *skip: str) -> str:
+    """The run's event types in order, the routine ones left out, repeats collapsed."""
+    routine = {events.EXPERIMENT_START, events.EXPERIMENT_END, events.CALIBRATION_LOADED,
+               events.REALTIME, *skip}
+    out: list[str] = []
+    for e in k.events:
+        t = e["type"] if e["type"] != events.NODE_COUNTS else f"node_counts({e['node']})"
+        if t not in routine and (not out or out[-1] != t):
+            out.append(t)
+    return ", ".join(out)
+
+
+def summary_lost(k: Kept) -> str:
+    lost = {c: n for c, n in k.lost().items() if n}
+    return ", ".join(f"{c} {n}" for c, n in lost.items()) or "0"
+
+
+# ------------------------------------------------------------------------ accounting
+
+
+def _balanced(k: Kept) -> dict[str, tuple[int, int | None, int]]:
+    """Per channel: published (the nodes' own counts), received (the logger), recorded."""
+    return {c: (n, k.stats.get(c, {}).get("count"), k.recorded(c))
+            for c, n in k.published().items()}
+
+
+def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
+        tmp_path: Path) -> None:
+    """Issue 11, part 5: the source's ``run_end`` and the other nodes' ``node_counts`` say
+    what each put on every channel; in a clean run that is what the logger received and
+    what the file holds, channel by channel, in process as over Zenoh."""
+    from positioner.pipelines.runner import RunSpec, run_in_process
+
+    ip = run_in_process(RunSpec("hold", duration_s=1.0, out=tmp_path / "ip.mcap"))
+    p, out, _ = start(tmp_path, "zenoh", "hold", "--duration", "1")
+    err = finish(p)
+    assert p.returncode == 0, err
+    for path in (ip.path, out):
+        k = kept(path)
+        counts = [i for i, e in enumerate(k.events) if e["type"] == events.NODE_COUNTS]
+        assert sorted(k.events[i]["node"] for i in counts) == ["calibrator", "controller"]
+        ends = [i for i, e in enumerate(k.events) if e["type"] == events.RUN_END]
+        assert len(ends) == 1 and ends[0] < min(counts)  # the nodes count at the run's end
+        table = _balanced(k)
+        assert set(table) == {ch.key(RIG, c).split("/", 2)[2] for c in
+                              (ch.HALL, ch.LASER, ch.TRUTH, ch.ESTIMATE, ch.SETPOINT,
+                               ch.WRENCH, ch.CURRENTS, ch.LOOP, ch.CALIBRATION, ch.EVENTS)}
+        for c, (published, received, recorded) in table.items():
+            assert published == received == recorded, (path.name, c, table[c])
+        assert table[HALL][0] == 1000
+        assert k.received("controller")[HALL] == 1000
+        assert k.received("source")[ch.CURRENTS.suffix] == 1000
+
+
+# --------------------------------------------------------------------------- kill -9
+
+
+def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
+                                                     no_leftovers: str) -> None:
+    p, out, _ = start(tmp_path, "killsrc")
+    pid = find_node(no_leftovers, "source")
+    wait_for_data(out, p, 1.0)
+    os.kill(pid, signal.SIGKILL)
+    err = finish(p)
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
+    k = kept(out)
+    assert out.exists() and not k.truncated  # the logger was stopped last: finalised
+    lost = k.of(events.NODE_LOST)
+    assert lost and lost[0]["detail"]["node"] == "source", k.events
+    timeout = k.of(events.SENSOR_TIMEOUT, "controller")
+    assert timeout, f"the controller did not stop commanding: {event_types(k)}"
+    # the controller answered the samples it got and nothing after them
+    got = k.received("controller")[HALL]
+    assert k.recorded(ch.CURRENTS.suffix) <= got
+    delay_ms = (k.rx_ns(timeout[0]) - int(k.hall_rx_ns.max())) / 1e6
+    assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
+    assert contiguous(k.hall_seq) and k.stats[HALL]["gaps"] == 0
+    # the source's own count went with it: the controller's count of samples is the bound
+    assert 0 <= got - k.recorded(HALL) <= 50, (got, k.recorded(HALL))
+    assert k.nothing_lost("controller"), k.lost("controller")
+    row("kill -9 source", event_types(k),
+        f"controller: `sensor_timeout`, stopped commanding {delay_ms:.0f} ms (wall) after "
+        "the last sample",
+        f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
+        f"{got - k.recorded(HALL)} samples the controller got and the logger did not (the "
+        "source's own count died with it); controller's channels 0")
+
+
+def _kill_controller(tmp: Path, tag: str) -> tuple[subprocess.Popen[str], str, Path]:
+    p, out, _ = start(tmp, "killctl")
+    pid = find_node(tag, "controller")
+    wait_for_data(out, p, 1.0)
+    os.kill(pid, signal.SIGKILL)
+    return p, finish(p), out
+
+
+def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
+                                                                no_leftovers: str) -> None:
+    """The launched run keeps the source going long enough for its watchdog: safe_state is
+    in the MCAP within 50 ms (source clock) of the last command; the error is one line naming
+    the node and the kept logs."""
+    p, err, out = _kill_controller(tmp_path, no_leftovers)
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1, err
+    assert "node controller was killed by SIGKILL" in errs[0], err
+    logs = out.with_name("killctl.logs")
+    assert f"node logs: {logs}" in errs[0] and (logs / "source.log").is_file(), err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    with Recording(k.path) as r:
+        last_cmd = int(r.read(ch.key(RIG, ch.CURRENTS))["stamp_ns"][-1])
+    safe = [e for e in k.of(events.SAFE_STATE, "source") if e["stamp_ns"] > 0]
+    assert safe, f"no safe_state event; events: {event_types(k)}"
+    delay_ms = (safe[0]["stamp_ns"] - last_cmd) / 1e6
+    assert 0 < delay_ms <= 50, delay_ms
+    assert safe[0]["detail"]["reason"] == "no command"
+    assert [e["detail"]["node"] for e in k.of(events.NODE_LOST)] == ["controller"]
+    assert k.of(events.STOPPED, "source") and k.of(events.NODE_COUNTS, "source")
+    assert k.nothing_lost("source"), k.lost("source")
+    assert contiguous(k.hall_seq)
+    got = k.received("source")[ch.CURRENTS.suffix]  # commands the source took
+    extra = got - k.recorded(ch.CURRENTS.suffix)
+    assert 0 <= extra <= 5, (got, k.recorded(ch.CURRENTS.suffix))
+    row("kill -9 controller", event_types(k),
+        f"source watchdog: `safe_state` {delay_ms:.1f} ms (source clock) after the last "
+        "command",
+        f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
+        f"source's channels 0; {extra} command(s) the source took that the logger did not "
+        "(the controller's own count died with it)")
+
+
+def test_kill_calibrator_mid_run_stops_the_run_safely(tmp_path: Path,
+                                                      no_leftovers: str) -> None:
+    p, out, _ = start(tmp_path, "killcal")
+    pid = find_node(no_leftovers, "calibrator")
+    wait_for_data(out, p, 1.0)
+    os.kill(pid, signal.SIGKILL)
+    killed_ns = time.time_ns()
+    err = finish(p)
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1 and "node calibrator was killed by SIGKILL at " in errs[0], err
+    assert " of hold" in errs[0], err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    assert [e["detail"]["node"] for e in k.of(events.NODE_LOST)] == ["calibrator"]
+    safe = k.of(events.SAFE_STATE, "source")
+    assert safe and safe[0]["detail"]["reason"] == "stopped", event_types(k)
+    after_ms = (k.rx_ns(safe[0]) - killed_ns) / 1e6
+    assert after_ms < 5000, after_ms
+    assert k.nothing_lost("source", "controller"), k.lost()
+    # the calibrator had put no event; the launcher counts its node_lost
+    assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
+    assert contiguous(k.hall_seq)
+    row("kill -9 calibrator", event_types(k),
+        f"run stopped, source dropped the currents (`safe_state` stopped) {after_ms:.0f} ms "
+        "(wall) after the kill",
+        f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
+        "0 on every channel of the source and the controller")
+
+
+def test_kill_logger_loses_at_most_its_flush_window(tmp_path: Path, no_leftovers: str) -> None:
+    p, out, endpoint = start(tmp_path, "killlog")
+    pid = find_node(no_leftovers, "logger")
+    wait_for_data(out, p, 2.5)
+    bus = BusEvents(endpoint)
+    try:
+        time.sleep(0.2)
+        os.kill(pid, signal.SIGKILL)
+        killed_ns = time.time_ns()
+        err = finish(p)
+    finally:
+        bus.close()
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1 and "node logger was killed by SIGKILL" in errs[0], err
+    part = Path(f"{out}.part")
+    assert part.exists() and not out.exists()
+    k = kept(out)
+    assert k.truncated and contiguous(k.hall_seq)
+    # at the kill: what the logger had received and not yet written, its flush window
+    window_s = (killed_ns - int(k.hall_rx_ns.max())) * 1e-9
+    assert window_s <= FLUSH_INTERVAL_S + 0.5, window_s
+    rate = (len(k.hall_rx_ns) - 1) / ((k.hall_rx_ns[-1] - k.hall_rx_ns[0]) * 1e-9)
+    at_kill = round(window_s * rate)
+    # the run's events after the kill are on the bus only
+    for t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED):
+        assert t in bus.types(), bus.types()
+    counts = [e for _, e in bus.got if e["type"] == events.NODE_COUNTS and e["node"] == "source"]
+    assert counts, bus.types()
+    published = counts[-1]["detail"]["published"][HALL]
+    total = published - k.recorded(HALL)
+    assert at_kill <= total
+    seen = ", ".join(dict.fromkeys(
+        t for t in bus.types() if t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED,
+                                        events.NODE_COUNTS)))
+    row("kill -9 logger", f"on the bus (the file cannot hold them): {seen}",
+        "run stopped, source dropped the currents (`safe_state` stopped)",
+        f"`.part` readable up to its last chunk: {k.recorded(HALL)} samples, seq contiguous",
+        f"{at_kill} samples at the kill ({window_s:.2f} s of {rate:.0f}/s, flush window "
+        f"{FLUSH_INTERVAL_S:g} s); {total} in all, with the run's tail until it stopped")
+
+
+# ------------------------------------------------------------------------- SIGSTOP
+
+
+def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
+        tmp_path: Path, no_leftovers: str) -> None:
+    """Realtime (lockstep would just wait for the command: the stage would not notice): the
+    watchdog drops the currents 20 ms after the last command, the controller comes back,
+    catches up on the samples it missed, and the source is driven again."""
+    p, out, _ = start(tmp_path, "stopctl", "hold", "--duration", "6", "--mode", "realtime")
+    pid = find_node(no_leftovers, "controller")
+    wait_for_data(out, p, 1.0)
+    stop_ns = time.time_ns()
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(0.2)
+    os.kill(pid, signal.SIGCONT)
+    cont_ns = time.time_ns()
+    err = finish(p, timeout=60)
+    assert p.returncode == 0, err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    safe = [e for e in k.of(events.SAFE_STATE, "source") if k.rx_ns(e) > stop_ns]
+    assert safe, f"no safe_state after the SIGSTOP: {event_types(k)}"
+    s = safe[0]
+    delay_ms = (s["stamp_ns"] - s["detail"]["last_command_ns"]) / 1e6
+    assert 0 < delay_ms <= 25, delay_ms
+    resumed = [e for e in k.of("resumed", "source") if e["stamp_ns"] > s["stamp_ns"]]
+    assert resumed, event_types(k)
+    back_ms = (k.rx_ns(resumed[0]) - cont_ns) / 1e6
+    before = [e for e in k.of(events.SAFE_STATE) if k.rx_ns(e) < stop_ns]
+    end = k.of(events.RUN_END)[0]["detail"]
+    assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
+    assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
+    row("SIGSTOP controller 200 ms, SIGCONT (realtime)", event_types(k),
+        f"source watchdog: `safe_state` {delay_ms:.1f} ms after the last command; `resumed` "
+        f"{back_ms:.0f} ms (wall) after SIGCONT"
+        + (f" ({len(before)} safe state(s) before the stop: realtime on this VM)"
+           if before else ""),
+        f"finalised MCAP, {k.recorded(HALL)} samples; {end['misses']} deadline misses in the "
+        "run",
+        "0 on every channel")
+
+
+# ----------------------------------------------------------------------------- router
+
+
+def _router(endpoint: str) -> subprocess.Popen[str]:
+    r = subprocess.Popen([POSITIONER, "router", "--listen", endpoint], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert r.stdout is not None
+    line = r.stdout.readline()
+    assert "listening on" in line, line
+    return r
+
+
+def test_router_killed_and_restarted_the_run_holds_and_goes_on(tmp_path: Path,
+                                                                no_leftovers: str) -> None:
+    """The run's nodes on a router of their own (``--connect``), which is killed (-9) and
+    started again 0.5 s later on the same endpoint. The loop goes on over its direct link,
+    lockstep holds while the router is away, zenoh reconnects by itself, the run finishes."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = _router(endpoint)
+    try:
+        p, out, _ = start(tmp_path, "router", "hold", "--duration", "6", connect=endpoint)
+        find_node(no_leftovers, "source")
+        wait_for_data(out, p, 1.0)
+        router.kill()
+        router.wait()
+        killed_ns = time.time_ns()
+        time.sleep(0.5)
+        router = _router(endpoint)
+        err = finish(p, timeout=60)
+    finally:
+        router.terminate()
+        router.wait(10)
+    assert p.returncode == 0, err
+    text = " ".join(err.split())
+    assert f"warning: the router at {endpoint} was away for " in text, err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    outage = k.of(events.ROUTER_OUTAGE, "logger")
+    assert outage, event_types(k)
+    down_ms = outage[0]["detail"]["down_ms"]
+    assert 400 <= down_ms <= 8000, down_ms  # zenoh retries after 1 s, then 2 s more
+    assert not k.of(events.SAFE_STATE) and not k.of(events.SENSOR_TIMEOUT), event_types(k)
+    end = k.of(events.RUN_END)[0]["detail"]
+    assert end["misses"] == 0, end
+    lost = k.lost("source")[HALL]
+    missing = k.stats[HALL]["missing"]
+    assert lost == missing and 0 <= lost <= 300, (lost, missing)  # in flight at the kill
+    assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
+    assert k.published("controller")[ch.CURRENTS.suffix] == end["samples"]
+    back_ms = (k.rx_ns(outage[0]) - killed_ns) / 1e6
+    row("router killed (-9), restarted 0.5 s later", event_types(k),
+        "the loop ran on over its direct link, lockstep held while the router was away: 0 "
+        "misses, no safe state needed",
+        f"finalised MCAP, {k.recorded(HALL)} of {end['samples']} samples; the logger was "
+        f"without a router {down_ms} ms, recording again {back_ms:.0f} ms after the kill",
+        f"{lost} samples of sensors/hall ({k.stats[HALL]['gaps']} seq gap: in flight at the "
+        f"kill); the same on every 1 kHz channel ({summary_lost(k)})")
+
+
+# ---------------------------------------------------------------------------- disk full
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 1 MiB tmpfs (root may mount one; elsewhere the case is skipped)."""
+    mnt = tmp_path / "small-disk"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs for the full-disk case needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,mode=0700", "tmpfs", str(mnt)],
+                       capture_output=True, text=True, check=False)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        if subprocess.run(["umount", str(mnt)], capture_output=True, check=False).returncode:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True, check=False)
+
+
+def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
+        tmp_path: Path, small_disk: Path, no_leftovers: str) -> None:
+    out = small_disk / "full.mcap"
+    p, _, endpoint = start(tmp_path, "full", out=out)
+    find_node(no_leftovers, "logger")
+    part = Path(f"{out}.part")
+    deadline = time.monotonic() + 25
+    while not part.exists():
+        assert time.monotonic() < deadline and p.poll() is None, "no recording started"
+        time.sleep(0.05)
+    bus = BusEvents(endpoint)
+    try:
+        err = finish(p)
+    finally:
+        bus.close()
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1, err
+    assert "node logger exited with code 2 at " in errs[0], err
+    assert f"positioner: error: logger: cannot write {part}: No space left on device" \
+        in errs[0], err
+    assert "Traceback" not in err
+    # the node logs could not go beside the recording on the full disk: they stay in the
+    # run's scratch directory, which the error names (removed here, as a user would)
+    logs = Path(errs[0].split("(node logs: ", 1)[1].split(")", 1)[0])
+    assert (logs / "logger.log").is_file(), errs[0]
+    assert "Traceback" not in (logs / "logger.log").read_text()
+    if logs.parent != small_disk:
+        shutil.rmtree(logs)
+    k = kept(out)
+    assert k.truncated and contiguous(k.hall_seq)
+    fault = [e for _, e in bus.got if e["type"] == events.FAULT and e["node"] == "logger"]
+    assert fault and "No space left on device" in fault[0]["detail"]["reason"], bus.types()
+    received = fault[0]["detail"]["received"][HALL]
+    at_fault = received - k.recorded(HALL)
+    rate = (len(k.hall_rx_ns) - 1) / ((k.hall_rx_ns[-1] - k.hall_rx_ns[0]) * 1e-9)
+    assert 0 <= at_fault <= rate * (FLUSH_INTERVAL_S + 0.5), (at_fault, rate)
+    for t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED):
+        assert t in bus.types(), bus.types()
+    seen = ", ".join(dict.fromkeys(
+        t if t != events.FAULT else "fault(logger: no space left on device)"
+        for t in bus.types() if t in (events.FAULT, events.NODE_LOST, events.SAFE_STATE,
+                                      events.STOPPED)))
+    row("logger's disk full (1 MiB tmpfs)", f"on the bus: {seen}",
+        "run stopped, source dropped the currents (`safe_state` stopped)",
+        f"`.part` readable up to its last complete chunk: {k.recorded(HALL)} samples, seq "
+        "contiguous; one error line naming the file",
+        f"{at_fault} samples the logger had received and could not write (flush window "
+        f"{FLUSH_INTERVAL_S:g} s at {rate:.0f}/s), then the run's tail")
+
+
+# --------------------------------------------------------------------- stalled subscriber
+
+_STALLED = textwrap.dedent("""
+    import sys, time, zenoh
+    from positioner.pipelines.zenoh_bus import zenoh_config
+    s = zenoh.open(zenoh_config("client", [sys.argv[1]]))
+    # a FIFO of 8 that nobody reads: zenoh's receive thread in this process blocks on it
+    sub = s.declare_subscriber("positioner/**", zenoh.handlers.FifoChannel(8))
+    print("subscribed", flush=True)
+    time.sleep(120)
+""")
+
+
+def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers: str) -> None:
+    """A subscriber on the run's router that never reads: the router forwards over the
+    network with DROP and to its nodes (unix socket) with BLOCK, so nothing waits for it.
+    (Before: the router's lowlatency transport blocked on it, the logger starved after ~4 s
+    and the run ended in 'did not finish' errors with half the samples.)"""
+    p, out, endpoint = start(tmp_path, "stalled", "hold", "--duration", "6")
+    find_node(no_leftovers, "source")
+    wait_for_data(out, p, 0.3)
+    stalled = subprocess.Popen([sys.executable, "-c", _STALLED, endpoint],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+    try:
+        assert stalled.stdout is not None and stalled.stdout.readline().strip() == "subscribed"
+        t0 = time.monotonic()
+        err = finish(p, timeout=60)
+        wall = time.monotonic() - t0
+    finally:
+        stalled.kill()
+        stalled.wait()
+    assert p.returncode == 0, err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    end = k.of(events.RUN_END)[0]["detail"]
+    assert end["misses"] == 0 and not k.of(events.SAFE_STATE), event_types(k)
+    assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
+    assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
+    speed = " ".join(err.split()).split("real time", 1)[0].rsplit(": ", 1)[-1].strip()
+    row("a subscriber that never reads, on the run's router", event_types(k) or "none",
+        "run finished under control: 0 misses, no safe state needed",
+        f"finalised MCAP, all {k.recorded(HALL)} samples (the run at {speed} real time, "
+        f"{wall:.1f} s wall after the subscriber came)",
+        "0 on every channel")
+
+
+# ----------------------------------------------------------- calibrator during a scan
+
+
+def test_calibrator_dies_during_a_calibration_scan(tmp_path: Path, no_leftovers: str) -> None:
+    p, out, _ = start(tmp_path, "scan", "calibration-scan", "--duration", "10", cwd=tmp_path)
+    pid = find_node(no_leftovers, "calibrator")
+    wait_for_data(out, p, 1.5)
+    os.kill(pid, signal.SIGKILL)
+    err = finish(p)
+    assert p.returncode != 0
+    errs = error_lines(err)
+    assert len(errs) == 1, err
+    assert "node calibrator was killed by SIGKILL at " in errs[0], err
+    assert " of calibration-scan" in errs[0], err
+    k = kept(out)
+    assert out.exists() and not k.truncated
+    lost = k.of(events.NODE_LOST)
+    assert [e["detail"]["node"] for e in lost] == ["calibrator"], event_types(k)
+    assert lost[0]["detail"]["experiment"] == "calibration-scan"
+    assert not k.of(events.CALIBRATION_FITTED)
+    assert not (tmp_path / "calibrations").exists() or \
+        not any((tmp_path / "calibrations").iterdir()), "a record was written"
+    safe = k.of(events.SAFE_STATE, "source")
+    assert safe and safe[0]["detail"]["reason"] == "stopped", event_types(k)
+    assert k.nothing_lost("source", "controller"), k.lost()
+    row("calibrator killed (-9) during the calibration scan", event_types(k),
+        "run stopped mid-scan, source dropped the currents (`safe_state` stopped)",
+        f"finalised MCAP, {k.recorded(HALL)} samples of the scan; no record fitted or "
+        "written, the run fails in one line naming the scan",
+        "0 on every channel of the source and the controller")
