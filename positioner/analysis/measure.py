@@ -62,7 +62,8 @@ LINEAR = nz.LINEAR
 HOLD_SKIP_S = nz.HOLD_SKIP_S  # the first 200 ms of a hold may still carry a transient
 STAIR_SETTLE_FRACTION = 0.5  # a plateau is read from half its dwell on (past the settling)
 ACCEL_WINDOW_S = 0.021  # Savitzky-Golay window of the acceleration, as velocity_metrics
-FAULT_EVENTS = ("fault", "safe_state", "sensor_timeout", "node_lost", "calibration_failed")
+FAULT_EVENTS = ("fault", "safe_state", "sensor_timeout", "node_lost", "calibration_failed",
+                "stopped", "router_outage")
 
 
 @dataclass(frozen=True)

@@ -4,20 +4,21 @@ The plant of each axis is m q'' = u - k q - c q' (eqs. 10-12), sampled at T with
 reaching it d after the sample (DESIGN.md section 4): x_k+1 = Phi(T) x_k + Phi(T-d) Gam(d)
 u_k-1 + Gam(T-d) u_k. Its transfer function in z times the controller is the loop gain.
 
-Numpy only: the zero-order-hold matrices are discretised once per call (not per frequency),
-the frequency response of the 2-state model is the closed-form inverse of a 2 x 2 matrix over
-the whole grid at once, and the crossover is refined by Brent's method (a transcription of
-scipy.optimize.brentq, same tolerances), so ``positioner analyze`` needs neither scipy.linalg
-nor scipy.optimize: those imports cost more than the whole analysis of a short recording.
+Numpy only: the plant is discretised once per call with the simulator's zero-order hold
+(``stage.zoh``, uncompiled here), the frequency response of the 2-state model is the
+closed-form inverse of a 2 x 2 matrix over the whole grid at once, and the crossover is
+refined by bisection, so ``positioner analyze`` imports neither numba nor scipy.linalg nor
+scipy.optimize: those imports cost more than the whole analysis of a short recording.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from positioner.stage.zoh import zoh_terms
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -33,31 +34,11 @@ class AxisPlant:
     gain: float = 1.0  # actuator gain (1 when the allocation inverts the motor exactly)
 
 
-def _expm(a: np.ndarray) -> np.ndarray:
-    """exp(a) of a small matrix: scaling and squaring of a Taylor series summed to machine
-    precision (the scaled matrix has 1-norm <= 1/2, where 30 terms are far more than enough:
-    0.5**30 / 30! ~ 1e-42)."""
-    norm = float(np.abs(a).sum(axis=0).max())
-    s = max(0, math.ceil(math.log2(norm / 0.5))) if norm > 0.5 else 0
-    b = a / 2.0 ** s
-    out = np.eye(a.shape[0])
-    term = np.eye(a.shape[0])
-    for k in range(1, 30):
-        term = term @ b / k
-        out = out + term
-        if not np.abs(term).max() > np.finfo(float).eps * np.abs(out).max():
-            break
-    for _ in range(s):
-        out = out @ out
-    return out
-
-
 def _discrete(p: AxisPlant, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """Phi(t) (2 x 2) and Gam(t) (2,) of the zero-order hold over t."""
-    a = np.array([[0.0, 1.0, 0.0], [-p.stiffness / p.inertia, -p.damping / p.inertia,
-                                    p.gain / p.inertia], [0.0, 0.0, 0.0]])
-    e = _expm(a * t)
-    return e[:2, :2], e[:2, 2]
+    """Phi(t) (2 x 2) and Gam(t) (2,) of the zero-order hold over t (``stage.zoh``; the
+    actuator gain scales the input)."""
+    p00, p01, p10, p11, g0, g1 = zoh_terms(p.inertia, p.stiffness, p.damping, t)
+    return np.array([[p00, p01], [p10, p11]]), p.gain * np.array([g0, g1])
 
 
 @dataclass(frozen=True)
@@ -111,50 +92,22 @@ def margins(design: LeadLagDesign, plant: AxisPlant, period: float = 1e-3,
     if len(idx) == 0:
         raise ValueError("loop gain never crosses 1 in the searched band")
     i = idx[-1]
-    fc = _brentq(lambda f: float(abs(loop(np.array([f]))[0])) - 1.0,
+    fc = _bisect(lambda f: float(abs(loop(np.array([f]))[0])) - 1.0,
                  float(grid[i]), float(grid[i + 1]))
     return Margins(fc, 180.0 + float(np.degrees(np.angle(loop(np.array([fc]))[0]))))
 
 
-def _brentq(f: Callable[[float], float], xa: float, xb: float, xtol: float = 2e-12,
-            rtol: float = 4 * np.finfo(float).eps, maxiter: int = 100) -> float:
-    """A root of f in [xa, xb] (a sign change): scipy.optimize.brentq's algorithm, step for
-    step (scipy/optimize/Zeros/brentq.c), with its default tolerances."""
-    xpre, xcur = xa, xb
-    xblk = fblk = spre = scur = 0.0
-    fpre, fcur = f(xpre), f(xcur)
-    if fpre == 0.0:
-        return xpre
-    if fcur == 0.0:
-        return xcur
-    if math.copysign(1.0, fpre) == math.copysign(1.0, fcur):
-        raise ValueError("f(a) and f(b) must have different signs")
-    for _ in range(maxiter):
-        if fpre != 0.0 and fcur != 0.0 and \
-                math.copysign(1.0, fpre) != math.copysign(1.0, fcur):
-            xblk, fblk = xpre, fpre
-            spre = scur = xcur - xpre
-        if abs(fblk) < abs(fcur):
-            xpre, xcur, xblk = xcur, xblk, xcur
-            fpre, fcur, fblk = fcur, fblk, fcur
-        delta = (xtol + rtol * abs(xcur)) / 2.0
-        sbis = (xblk - xcur) / 2.0
-        if fcur == 0.0 or abs(sbis) < delta:
-            return xcur
-        if abs(spre) > delta and abs(fcur) < abs(fpre):
-            if xpre == xblk:  # interpolate
-                stry = -fcur * (xcur - xpre) / (fcur - fpre)
-            else:  # extrapolate (inverse quadratic)
-                dpre = (fpre - fcur) / (xpre - xcur)
-                dblk = (fblk - fcur) / (xblk - xcur)
-                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
-            if 2.0 * abs(stry) < min(abs(spre), 3.0 * abs(sbis) - delta):
-                spre, scur = scur, stry  # a good short step
-            else:
-                spre = scur = sbis  # bisect
+def _bisect(f: Callable[[float], float], lo: float, hi: float) -> float:
+    """The root of f in [lo, hi], where f changes sign, by bisection to 1e-12 relative (the
+    grid's bracket is 1.6 % wide: about 40 halvings)."""
+    f_lo = f(lo)
+    while hi - lo > 1e-12 * hi:
+        mid = 0.5 * (lo + hi)
+        f_mid = f(mid)
+        if f_mid == 0.0:
+            return mid
+        if (f_mid > 0.0) == (f_lo > 0.0):
+            lo, f_lo = mid, f_mid
         else:
-            spre = scur = sbis  # bisect
-        xpre, fpre = xcur, fcur
-        xcur += scur if abs(scur) > delta else (delta if sbis > 0 else -delta)
-        fcur = f(xcur)
-    raise ValueError(f"crossover search did not converge in {maxiter} iterations")
+            hi = mid
+    return 0.5 * (lo + hi)

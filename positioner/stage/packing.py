@@ -17,6 +17,7 @@ from typing import cast
 import numpy as np
 from numba import njit, types
 from numba.core import cgutils
+from numba.core import config as numba_config
 from numba.extending import intrinsic
 
 
@@ -58,7 +59,15 @@ def _borrowed(typingctx, arr):  # type: ignore[no-untyped-def]
     return arr(arr), codegen
 
 
-borrowed = cast("Callable[[np.ndarray], np.ndarray]", _borrowed)  # as the kernels call it
+def _same(arr: np.ndarray) -> np.ndarray:
+    return arr
+
+
+# as the kernels call it; with numba's JIT off (NUMBA_DISABLE_JIT=1: the kernels run as plain
+# Python, benchmarks/_interpreted.py) an intrinsic cannot run, and there is no reference
+# counting to save either
+borrowed = cast("Callable[[np.ndarray], np.ndarray]",
+                _same if numba_config.DISABLE_JIT else _borrowed)  # type: ignore[attr-defined]
 
 
 @njit(cache=True, error_model="numpy")

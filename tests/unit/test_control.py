@@ -179,16 +179,21 @@ def test_margins_fast_path_matches_the_direct_computation(design: LeadLagDesign,
     assert m.phase_margin_deg == pytest.approx(pm, rel=1e-9)
 
 
-def test_zoh_matrix_exponential_matches_scipy() -> None:
+def test_the_uncompiled_zoh_is_the_matrix_exponential() -> None:
+    """stage.zoh.zoh_terms, as the loop analysis runs it (plain numpy), is e^(A dt) of
+    A = [[0, 1, 0], [-k/m, -c/m, 1/m], [0, 0, 0]] (scipy's expm as the reference), over the
+    axes of eqs. 10-12 and steps from 1 us to 1 s."""
     from scipy.linalg import expm
 
-    from positioner.control.loops import _expm
+    from positioner.stage.zoh import zoh_terms
 
-    rng = np.random.default_rng(1)
-    for scale in (1e-6, 1e-3, 0.3, 1.0, 7.0, 60.0):
-        a = rng.normal(size=(3, 3)) * scale
-        want = expm(a)
-        assert np.allclose(_expm(a), want, rtol=1e-12, atol=1e-14 * np.abs(want).max())
+    for m, k, c in ((1.52, 0.0, 0.0), (1.52, 0.0, 2.0), (1.52, 3.2e4, 14.0), (0.02, 85.0, 0.1)):
+        for dt in (1e-6, 2e-4, 8e-4, 1e-3, 0.1, 1.0):
+            a = np.array([[0.0, 1.0, 0.0], [-k / m, -c / m, 1.0 / m], [0.0, 0.0, 0.0]]) * dt
+            e = expm(a)
+            want = (e[0, 0], e[0, 1], e[1, 0], e[1, 1], e[0, 2], e[1, 2])
+            np.testing.assert_allclose(zoh_terms(m, k, c, dt), want, rtol=1e-11,
+                                       atol=1e-14 * np.abs(e).max())
 
 
 # --- allocation, eq. 9 ----------------------------------------------------------------------
