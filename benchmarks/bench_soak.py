@@ -44,7 +44,7 @@ from positioner.datasets.reader import Recording
 from positioner.pipelines.zenoh_bus import free_port
 
 BIN = Path(sys.executable).parent / "positioner"
-WARMUP_S = 60.0  # memory readings from here on: imports, compiles and buffers are done
+WARMUP_S = 60.0  # a process's memory from a minute after its start: imports and buffers done
 
 
 def rss_kib(pid: int) -> int | None:
@@ -164,15 +164,25 @@ def main() -> None:
     print(f"{'minute':>6} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'misses':>7}")
     for m, p50, p99, mx, miss in latency_by_minute(loop):
         print(f"{m:>6} {p50:>8.0f} {p99:>8.0f} {mx:>8.0f} {miss:>7}")
-    print("\nmemory per process (VmRSS, MiB): after the first minute, at the end, growth")
+    print("\nmemory per process (VmRSS, MiB), from each process's own start: a minute in, at "
+          "the end, and the growth after that first minute")
+    by_minute: dict[str, dict[int, float]] = {}
     for name, rs in sorted(readings.items()):
-        arr = np.array([(t, k) for t, k in rs if t >= WARMUP_S], dtype=float)
-        if arr.shape[0] < 2:
-            arr = np.array(rs, dtype=float)
-        slope = float(np.polyfit(arr[:, 0] / 60, arr[:, 1] / 1024, 1)[0]) \
-            if arr.shape[0] >= 2 else float("nan")
-        print(f"  {name:<18} {arr[0, 1] / 1024:7.1f} {arr[-1, 1] / 1024:7.1f}  "
+        t_start = rs[0][0]
+        arr = np.array([(t - t_start, k) for t, k in rs], dtype=float)
+        by_minute[name] = {int(t // 60): k / 1024 for t, k in arr}
+        late = arr[arr[:, 0] >= WARMUP_S]
+        if late.shape[0] < 2:
+            late = arr
+        slope = float(np.polyfit(late[:, 0] / 60, late[:, 1] / 1024, 1)[0]) \
+            if late.shape[0] >= 2 else float("nan")
+        print(f"  {name:<18} {late[0, 1] / 1024:7.1f} {late[-1, 1] / 1024:7.1f}  "
               f"{slope:+.2f} MiB/min")
+    minutes = sorted({m for v in by_minute.values() for m in v})
+    print("  minute " + " ".join(f"{n.removeprefix('node '):>10}" for n in by_minute))
+    for m in minutes:
+        print(f"  {m:>6} " + " ".join(f"{v[m]:>10.1f}" if m in v else f"{'-':>10}"
+                                      for v in by_minute.values()))
     published: dict[str, int] = {}
     for e in evs:
         if e.get("type") in ("run_end", "node_counts"):
