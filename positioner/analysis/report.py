@@ -11,12 +11,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from positioner.atomic import write_text
 
 from .measure import Experiment, Measured, Motion, Staircase, StepSet
 from .steps import Spread
@@ -405,17 +406,7 @@ def write_json(report: Report, path: str | os.PathLike[str] | None = None) -> Pa
     target = Path(path) if path is not None else report.path
     out = target if target.suffix == ".json" else json_path(target)
     text = json.dumps(report.to_json(), indent=2, sort_keys=False, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    return write_text(out, text)
 
 
 def summary_text(report: Report) -> str:

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from positioner.atomic import write_text
 from positioner.stage.params import NOMINAL, RigParams
 
 from .record import CalibrationRecord, datasheet_record, load_record
@@ -37,18 +37,7 @@ def write_record(record: CalibrationRecord, path: str | os.PathLike[str]) -> Pat
         raise ValueError(f"{out}: a calibration record is a .toml file")
     out.parent.mkdir(parents=True, exist_ok=True)
     text = record.to_toml()
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        os.fchmod(fd, 0o644)  # a record is for everyone in the lab to read
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    return write_text(out, text, 0o644)  # a record is for everyone in the lab to read
 
 
 def stage_seed_of(record: CalibrationRecord) -> int | None:

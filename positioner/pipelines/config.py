@@ -59,13 +59,13 @@ import math
 import numbers
 import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from positioner.atomic import write_text
 from positioner.calibration.record import dumps_toml
 from positioner.control.controller import DECODERS, TILT_GAIN_RANGE
 from positioner.datasets import channels as ch
@@ -466,18 +466,7 @@ class RunConfig:
         doc = {name: {k: v for k, v in values.items() if v is not None}
                for name, values in self.to_mapping().items()}
         text = dumps_toml(doc)
-        fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-        try:
-            os.fchmod(fd, 0o644)
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, out)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return out
+        return write_text(out, text, 0o644)
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> RunConfig:
