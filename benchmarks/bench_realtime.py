@@ -19,6 +19,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _wakeup import line as wakeup_line
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
@@ -34,6 +35,7 @@ def main() -> None:
     ap.add_argument("--experiment", default="hold")
     ap.add_argument("--no-pin", action="store_true", help="do not pin the processes to CPUs")
     args = ap.parse_args()
+    floor = wakeup_line()  # before the run, on a quiet machine
     with tempfile.TemporaryDirectory() as tmp:
         spec = RunSpec(args.experiment, duration_s=args.seconds, out=Path(tmp) / "rt.mcap",
                        mode="realtime")
@@ -47,6 +49,7 @@ def main() -> None:
                 kinds = Counter(e["type"] for e in r.json(ch.key(spec.rig, ch.EVENTS)))
     print(f"bench_realtime  {dt.datetime.now().isoformat(timespec='seconds')}  "
           f"cpus={os.cpu_count()}  pinned={not args.no_pin}")
+    print(floor)
     if res.problems:
         print(f"launch problems: {res.problems}")
     lp = res.loop

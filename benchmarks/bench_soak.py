@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _wakeup import line as wakeup_line
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
@@ -107,6 +108,7 @@ def main() -> None:
     ap.add_argument("--sample-s", type=float, default=5.0, help="memory reading period, s")
     ap.add_argument("--keep", type=Path, help="keep the recording in this directory")
     args = ap.parse_args()
+    floor = wakeup_line()  # before the run, on a quiet machine
     seconds = args.minutes * 60.0
     tmp = Path(tempfile.mkdtemp(prefix="positioner-soak-"))
     out = tmp / "soak.mcap"
@@ -148,6 +150,7 @@ def main() -> None:
                 monitor.kill()
     print(f"bench_soak  {dt.datetime.now().isoformat(timespec='seconds')}  cpus={os.cpu_count()}"
           f"  hold --mode realtime for {args.minutes:g} min, logger and monitor running")
+    print(floor)
     if run.returncode:
         print(f"the run failed ({run.returncode}): {stderr.strip().splitlines()[-1:]}")
     path = out if out.exists() else Path(f"{out}.part")
@@ -164,6 +167,16 @@ def main() -> None:
     print(f"{'minute':>6} {'p50 us':>8} {'p99 us':>8} {'max us':>8} {'misses':>7}")
     for m, p50, p99, mx, miss in latency_by_minute(loop):
         print(f"{m:>6} {p50:>8.0f} {p99:>8.0f} {mx:>8.0f} {miss:>7}")
+    faults = [e for e in evs if e.get("type") in ("fault", "safe_state", "resumed")]
+    commands = counts.get(ch.key(rig, ch.CURRENTS), 0)
+    print(f"\ncommands recorded: {commands} of {counts.get(ch.key(rig, ch.HALL), 0)} samples; "
+          f"faults, safe states and resumptions: {len(faults)}")
+    for e in faults[:10]:
+        d = e.get("detail") or {}
+        print(f"  {e.get('stamp_ns', 0) / 1e9:9.3f} s  {e.get('node')}: {e.get('type')}"
+              f"  {d.get('reason', '')}")
+    if len(faults) > 10:
+        print(f"  ... {len(faults) - 10} more")
     print("\nmemory per process (VmRSS, MiB), from each process's own start: a minute in, at "
           "the end, and the growth after that first minute")
     by_minute: dict[str, dict[int, float]] = {}

@@ -25,6 +25,7 @@ FLAGS = {
     "run.stage_seed": "--stage-seed", "run.truth": "--truth", "run.mode": "--mode",
     "run.decoder": "--decoder", "run.rig": "--rig", "run.out": "--out",
     "source.watchdog_ms": "--watchdog-ms", "source.wait_for": "--wait-for",
+    "controller.wait_for": "--wait-for",
     "controller.tilt_gain": "--tilt-gain", "calibration.record": "--calibration",
     "calibration.out": "--out", "calibration.records_dir": "--records-dir",
     "logger.epoch_ns": "--epoch-ns", "logger.metadata": "--metadata",
@@ -63,7 +64,8 @@ def node(
         "--watchdog-ms", help="no command for this long -> safe state (source; default "
                               "20)")] = None,
     wait_for: Annotated[str | None, typer.Option(
-        "--wait-for", help="comma-separated nodes the source waits for before sample 0")] = None,
+        "--wait-for", help="comma-separated nodes this node waits for: the source before sample "
+                           "0, the controller before its first event")] = None,
     decoder: Annotated[str | None, typer.Option(
         "--decoder", help="paper or quadrature (controller; default quadrature)")] = None,
     tilt_gain: Annotated[float | None, typer.Option(
@@ -124,15 +126,17 @@ def node(
             raise fail("--out names the logger's recording or the calibrator's record")
         if recording is not None and name != "calibrator":
             raise fail("--recording applies to the calibrator")
+        waits = None if wait_for is None else [w for w in wait_for.split(",") if w]
         cfg = build({
             "run": {"target": experiment, "duration_s": duration, "seed": seed,
                     "stage_seed": stage_seed, "calibrate_first": calibrate_first,
                     "truth": on_off("--truth", truth), "mode": mode or "lockstep",
                     "decoder": decoder, "rig": rig,
                     "out": out if name == "logger" else recording},
-            "source": {"watchdog_ms": watchdog_ms, "wait_for": None if wait_for is None else
-                       [w for w in wait_for.split(",") if w]},
-            "controller": {"tilt_gain": tilt_gain},
+            "source": {"watchdog_ms": watchdog_ms, "wait_for": waits if name == "source"
+                       else None},
+            "controller": {"tilt_gain": tilt_gain, "wait_for": waits if name == "controller"
+                           else None},
             "calibration": {"record": calibration, "records_dir": records_dir,
                             "out": out if name == "calibrator" else None},
             "logger": {"epoch_ns": epoch_ns, "metadata": metadata},

@@ -30,6 +30,7 @@ The file (every key optional; a missing key takes its default)::
     wait_for = ["logger"]        # nodes the source waits for before sample 0
     [controller]
     tilt_gain = 1.0              # default: 1, or 0.3 in realtime
+    wait_for = ["logger"]        # nodes the controller waits for before its first event
     [calibration]
     record = "calibrations/x.toml"  # the record to decode with (default: datasheet)
     records_dir = "calibrations"    # where fitted records go ...
@@ -328,6 +329,9 @@ class ControllerSettings(_Section):
     # None: 1 (the paper's eqs. 15-16) in lockstep, REALTIME_TILT_GAIN in realtime
     tilt_gain: float | None = field(default=None, metadata=checked(
         _optional(_number(*TILT_GAIN_RANGE))))
+    # the nodes the controller waits for before its first event (the logger: an event put
+    # before the logger subscribed would be in no recording)
+    wait_for: tuple[str, ...] = field(default=(), metadata=checked(_names))
 
 
 @dataclass(frozen=True)

@@ -137,7 +137,7 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
     return cfg.updated({
         "run": {"out": recording},
         "source": {"wait_for": ["calibrator", "logger", "controller"]},
-        "controller": {"tilt_gain": cfg.tilt_gain},
+        "controller": {"tilt_gain": cfg.tilt_gain, "wait_for": ["logger"]},
         "logger": {"epoch_ns": start_ns, "metadata": metadata},
         "network": network,
         "launch": {"parent": "launcher"},

@@ -506,6 +506,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
     slot = schedule.slots[0]
     logic: ControllerLogic | None = ControllerLogic.for_slot(rig, calibration, slot, config)
     _warm_up(rig, calibration, slot, config)
+    wait_for_nodes(bus, cfg.controller.wait_for, 30.0)  # then its first event is recorded
     if realtime:
         rt.freeze_gc()
         box.put([(ch.EVENTS, events.event(0, "controller", events.REALTIME,
@@ -840,7 +841,11 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
                             recording=str(cfg.run.out) if cfg.run.out else "",
                             stage_seed=cfg.run.stage_seed, out=cfg.calibration.out,
                             records_dir=cfg.calibration.records_dir)
-    inbox = bus.subscribe("sensors/*", capacity=1 << 16)
+    # the samples only where the run has a scan to fit: elsewhere they would cost the router
+    # and this process 2 kHz of messages for nothing
+    _, exps = cfg.run.experiments()
+    inbox = bus.subscribe("sensors/*", capacity=1 << 16) \
+        if any(is_scan(e) for e in exps) else None
     evs = bus.subscribe(ch.EVENTS, capacity=4096)
     serving = bus.serve(ch.CALIBRATION, logic.record_payload)
     box = Outbox(bus, (ch.CALIBRATION, ch.EVENTS))
@@ -852,17 +857,22 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
     ended = False
     try:
         while not stop.flag and not sup.lost() and not ended:
-            for m in evs.drain():  # events first: a scan's start opens its collection
+            got = evs.drain()
+            if inbox is None and not got:  # no samples to wait on: wait on the events
+                m = evs.recv(timeout=0.05)
+                got = [m] if m is not None else []
+            for m in got:  # events first: a scan's start opens its collection
                 received.add(ch.EVENTS.suffix)
                 box.put(logic.on_message(m.key, m.payload))
                 kind, _, at = _kind(m)
                 stamp = max(stamp, at)
                 # the end: a scan of the run was fitted before it (the source waits for it)
                 ended = ended or kind == events.RUN_END
-            m = inbox.recv(timeout=0.05)
-            for x in ([m] if m is not None else []) + inbox.drain():
-                received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
-                box.put(logic.on_message(x.key, x.payload))
+            if inbox is not None:
+                m = inbox.recv(timeout=0.05)
+                for x in ([m] if m is not None else []) + inbox.drain():
+                    received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
+                    box.put(logic.on_message(x.key, x.payload))
             box.put(logic.tick())
             for w in watch.drain():  # those already there first (history)
                 if w.encoding == LIVELINESS_PUT and w.key.endswith(("/logger", "/monitor")):

@@ -421,6 +421,25 @@ def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
     assert p.returncode == 0, err
     k = kept(out)
     assert out.exists() and not k.truncated
+    early = [e for e in k.of(events.FAULT, "controller") if k.rx_ns(e) < stop_ns]
+    if early:
+        # The loop did not hold 1 kHz on this machine (a VM whose own sleeps overshoot by
+        # milliseconds): the controller faulted before the stop. What such a run must keep is
+        # checked; the SIGSTOP, which found a controller already silent, cannot be.
+        f = early[0]
+        after = [e for e in k.of(events.SAFE_STATE, "source")
+                 if e["stamp_ns"] >= f["stamp_ns"]]
+        assert after, f"no safe_state after the controller's fault: {event_types(k)}"
+        gap_ms = (after[0]["stamp_ns"] - after[0]["detail"]["last_command_ns"]) / 1e6
+        assert 0 < gap_ms <= 25, gap_ms
+        assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
+        end = k.of(events.RUN_END)[0]["detail"]
+        pytest.skip(
+            f"realtime did not hold 1 kHz here: the controller faulted "
+            f"{f['stamp_ns'] / 1e6:.0f} ms into the run, before the SIGSTOP "
+            f"({f['detail'].get('reason')}; {end['misses']} of {end['samples']} deadlines "
+            f"missed); its safe state {gap_ms:.1f} ms after the last command was checked, the "
+            "SIGSTOP's could not be")
     safe = [e for e in k.of(events.SAFE_STATE, "source") if k.rx_ns(e) > stop_ns]
     assert safe, f"no safe_state after the SIGSTOP: {event_types(k)}"
     s = safe[0]

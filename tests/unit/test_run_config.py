@@ -274,7 +274,9 @@ def valid_configs(draw: st.DrawFn) -> dict[str, dict[str, Any]]:
                    "wait_for": draw(st.lists(st.sampled_from(["calibrator", "logger",
                                                               "controller"]), unique=True))},
         "controller": {"tilt_gain": draw(opt() | st.floats(*TILT_GAIN_RANGE))
-                       if pipeline else None},
+                       if pipeline else None,
+                       "wait_for": draw(st.lists(st.sampled_from(["calibrator", "logger"]),
+                                                 unique=True))},
         "calibration": {"record": draw(opt() | _path(".toml")),
                         "records_dir": draw(opt() | _path()), "out": draw(opt() | _path(".toml"))},
         "logger": {"epoch_ns": draw(st.integers(0, 2**63 - 1)),
@@ -344,7 +346,7 @@ def test_property_integers_out_of_range_or_not_integers_are_refused(key: str,
 def test_property_containers_are_refused_where_a_scalar_belongs(where: tuple[str, str],
                                                                 value: Any) -> None:
     section, name = where
-    assume(where != ("source", "wait_for"))
+    assume(name != "wait_for")
     text = refusal({section: {name: value}})
     assert f"{section}.{name}" in text, text
 
