@@ -8,7 +8,9 @@ started. The producer floods ``sensors/hall`` HallSample messages (pre-packed, s
 the MCAP. A rate is sustained when the producer kept up (>= 98 % of the offered rate: the
 logger's back-pressure did not slow it down), the logger wrote every message and its per-channel
 seq accounting shows zero gaps. The logger's own rate is measured from the file (receive times of
-the first and last message).
+the first and last message). Whatever the search reached, 100x the nominal load is then offered
+and what the logger held of it is printed, beside the rate its recording code takes when fed
+from memory (no bus).
 
     .venv/bin/python benchmarks/bench_logger.py [--seconds 2] [--rates 7000,70000,...]
 """
@@ -26,8 +28,10 @@ import time
 from pathlib import Path
 
 from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec
 from positioner.datasets.reader import Recording
 from positioner.pipelines.bus import LIVELINESS_PUT
+from positioner.pipelines.logger import LoggerLogic
 from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router, tune_process
 
 NOMINAL = 7_000
@@ -63,6 +67,7 @@ with ZenohBus("bench", connect=[endpoint]) as bus:
     wall = time.perf_counter() - t0
     bus.put(ch.EVENTS, events.event(n * 1000, "bench", events.RUN_END, {}))
     print(json.dumps({"sent": n, "wall": wall}), flush=True)
+    time.sleep(3.0)  # a put is queued, not sent: closing now would drop the queue's tail
 """
 
 
@@ -135,6 +140,7 @@ def main() -> None:
     print(f"{'offered/s':>10} {'achieved/s':>11} {'sent':>8} {'written':>8} {'gaps':>5} "
           f"{'logger/s':>10}  sustained  logger finished on")
     best = 0.0
+    done: set[float] = set()
     with tempfile.TemporaryDirectory() as tmp, start_router([endpoint]), \
             ZenohBus("bench", connect=[endpoint]) as bus:
         for rate in (float(x) for x in args.rates.split(",")):
@@ -142,12 +148,41 @@ def main() -> None:
             print(f"{r['offered']:>10,.0f} {r['achieved']:>11,.0f} {r['sent']:>8} "
                   f"{r['written']:>8} {r['gaps']:>5} {r['logger_rate']:>10,.0f}  "
                   f"{'yes' if r['ok'] else 'no':>9}  {r['finish']}", flush=True)
+            done.add(rate)
             if r["ok"]:
                 best = max(best, rate)
             else:
                 break
+        # the issue's stress: 100x the nominal load offered, whatever the search reached
+        stress = 100.0 * NOMINAL
+        r = one_rate(endpoint, bus, stress, args.seconds, Path(tmp)) if stress not in done \
+            else r
     print(f"highest sustained rate with zero drops: {best:,.0f} messages/s = "
           f"{best / NOMINAL:.0f}x nominal ({NOMINAL:,}/s; aim >= 100x)")
+    print(f"at 100x nominal ({stress:,.0f}/s offered): the producer got {r['achieved']:,.0f}/s "
+          f"onto the bus; the logger held {r['written']:,} of {r['sent']:,} sent, "
+          f"{r['gaps']} seq gaps, written at {r['logger_rate']:,.0f}/s")
+    n, rate_own = write_path(200_000)
+    print(f"the logger's own write path (LoggerLogic.on_message -> MCAP, no bus, {n:,} "
+          f"HallSample): {rate_own:,.0f} messages/s = {rate_own / NOMINAL:.0f}x nominal")
+
+
+def write_path(n: int) -> tuple[int, float]:
+    """Messages per second the logger's recording code takes, fed from memory: the ceiling
+    under the bus's."""
+    pack = codec("HallSample").pack
+    volts = [0.07, -0.02, 0.05, 0.01, -0.06, 0.03]
+    payloads = [pack(k * 1000, k, volts) for k in range(n)]
+    key = ch.key("bench", ch.HALL)
+    with tempfile.TemporaryDirectory() as tmp:
+        logic = LoggerLogic(Path(tmp) / "w.mcap", 0, {})
+        on = logic.on_message
+        t0 = time.perf_counter()
+        for p in payloads:
+            on(key, p)
+        logic.close()
+        wall = time.perf_counter() - t0
+    return n, n / wall
 
 
 if __name__ == "__main__":

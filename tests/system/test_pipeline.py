@@ -163,10 +163,13 @@ def test_lockstep_is_deterministic_with_a_stalled_controller(
 
 
 def test_lockstep_is_deterministic(tmp_path: Path) -> None:
+    """DESIGN.md section 4: "the same seed and config give byte-identical message payloads".
+    A Zenoh run equals the in-process run of its seed (so any two Zenoh runs of one seed equal
+    each other), and another seed gives other payloads."""
     a = lockstep(tmp_path, "hold", 0.5, seed=0, name="a")
-    b = lockstep(tmp_path, "hold", 0.5, seed=0, name="b")
-    c = lockstep(tmp_path, "hold", 0.5, seed=1, name="c")
-    require_no_misses(a, b, c)
+    require_no_misses(a)
+    b = run_in_process(RunSpec("hold", seed=0, duration_s=0.5, out=tmp_path / "b.mcap"))
+    c = run_in_process(RunSpec("hold", seed=1, duration_s=0.5, out=tmp_path / "c.mcap"))
     for channel in (ch.HALL, ch.CURRENTS):
         pa, pb, pc = (payloads(x.path, channel) for x in (a, b, c))
         assert len(pa) == 500
