@@ -119,7 +119,8 @@ class Latency:
     """The loop's timing over an experiment from ``status/loop`` (windows of ~100 samples):
     p50 is the median of the windows' p50, p99 the largest window p99, max the largest
     sample. p99.9 is estimated from the windows' maxima: with n samples per window,
-    P(window max <= x) = F(x)**n, so the 0.999**n quantile of the maxima is F's 99.9 %."""
+    P(window max <= x) = F(x)**n, so the 0.999**n quantile of the maxima is F's 99.9 %.
+    Windows with no answered sample are left out of the percentiles (NaN if every one)."""
 
     windows: int
     samples: int
@@ -396,17 +397,21 @@ def measure_latency(loop: dict[str, np.ndarray] | None, before: tuple[int, int] 
     misses = np.asarray(loop["misses"], dtype=np.int64)
     per = np.diff(np.concatenate([[before[0]], samples]))
     n = float(np.median(per)) if per.size and np.median(per) > 0 else 100.0
-    mx = np.asarray(loop["latency_max_ns"], dtype=float)
+    # a window in which no sample was answered (a controller that stopped) has no latency:
+    # its zeros are not figures
+    answered = per - np.diff(np.concatenate([[before[1]], misses])) > 0
+    mx = np.asarray(loop["latency_max_ns"], dtype=float)[answered]
     q = 0.999 ** n
     p999 = _quantile(mx, q) if mx.size >= 10 else math.nan
+    got = answered.any()
     return Latency(
         windows=int(samples.size),
         samples=int(samples[-1] - before[0]),
         misses=int(misses[-1] - before[1]),
-        p50_s=float(np.median(loop["latency_p50_ns"])) * 1e-9,
-        p99_s=float(np.max(loop["latency_p99_ns"])) * 1e-9,
+        p50_s=float(np.median(loop["latency_p50_ns"][answered])) * 1e-9 if got else math.nan,
+        p99_s=float(np.max(loop["latency_p99_ns"][answered])) * 1e-9 if got else math.nan,
         p999_s=p999 * 1e-9,
-        max_s=float(mx.max()) * 1e-9)
+        max_s=float(mx.max()) * 1e-9 if got else math.nan)
 
 
 def _loop_before(chans: Channels, seg: Segment) -> tuple[int, int]:
@@ -562,6 +567,9 @@ class Measured:
     run_end: dict[str, Any] | None
     events: list[dict[str, Any]]
     accounts: dict[str, Account] = field(default_factory=dict)
+    # realtime: what the source was granted and its CPU's wake-up latency before sample 0
+    # (its ``realtime`` event), the floor under the run's loop latency
+    realtime: dict[str, Any] | None = None
 
 
 def measure(rec: Recording, rig: str | None = None) -> Measured:
@@ -591,8 +599,10 @@ def measure(rec: Recording, rig: str | None = None) -> Measured:
             continue
     ends = [e for e in events if e.get("type") == "run_end"]
     counts = rec.counts()
+    rt = [e.get("detail") for e in events if e.get("type") == "realtime"
+          and e.get("node") == "source" and isinstance(e.get("detail"), dict)]
     return Measured(rig, decoder, exps, segs, counts, stats, ends[-1] if ends else None,
-                    events, accounting(rig, counts, stats, events))
+                    events, accounting(rig, counts, stats, events), rt[0] if rt else None)
 
 
 def _quantile(a: np.ndarray, q: float) -> float:

@@ -229,6 +229,7 @@ class Report:
                                                if t in m.logger_stats else {})}
                          for t, n in sorted(m.counts.items())},
             "run_end": m.run_end,
+            "realtime": m.realtime,
             "accounting": {k: {"published": a.published, "received": a.received,
                                "recorded": a.recorded, "lost": a.lost}
                            for k, a in m.accounts.items()},
@@ -256,8 +257,10 @@ def _pm(value: float, s: Spread, digits: int = 1) -> str:
     return text
 
 
-def experiment_lines(e: Experiment) -> list[tuple[str, str]]:
-    """(what, figures) lines describing an experiment."""
+def experiment_lines(e: Experiment, realtime: dict[str, Any] | None = None
+                     ) -> list[tuple[str, str]]:
+    """(what, figures) lines describing an experiment; ``realtime``: the run's source's
+    ``realtime`` event detail, whose wake-up figures go beside the loop latency."""
     out: list[tuple[str, str]] = []
     for s in e.steps:
         k, u = unit(s.axis)
@@ -297,6 +300,14 @@ def experiment_lines(e: Experiment) -> list[tuple[str, str]]:
         out.append(("loop latency", (f"p50 {lat.p50_s * 1e3:.3f} ms, p99 {lat.p99_s * 1e3:.3f}"
                     f" ms, p99.9 ~{lat.p999_s * 1e3:.3f} ms, max {lat.max_s * 1e3:.3f} ms; "
                     f"{lat.misses} misses in {lat.samples} samples")))
+        wake = [realtime.get(k) for k in ("wakeup_p50_ns", "wakeup_p99_ns",
+                                          "wakeup_max_ns")] if realtime else []
+        if wake and all(isinstance(v, int | float) for v in wake):  # older runs: none
+            p50, p99, mx = (float(v) for v in wake)
+            out.append(("machine wake-up", (
+                f"p50 {p50 * 1e-3:.0f} us, p99 {p99 * 1e-3:.0f} us, max {mx * 1e-6:.2f} ms over "
+                f"{realtime.get('wakeup_sleeps')} sleeps of the source before sample 0 "
+                f"({realtime.get('granted')}): the floor under the loop latency")))
     gaps = {k: c.seq_gaps for k, c in e.channels.items() if c.seq_gaps}
     n = sum(c.messages for c in e.channels.values())
     out.append(("messages", f"{n} on {len(e.channels)} channels; "
@@ -331,7 +342,7 @@ def experiment_tables(report: Report) -> list[Any]:
         t = Table(title=title, show_header=False, title_justify="left")
         t.add_column("what", style="bold")
         t.add_column("figures")
-        for what, text in experiment_lines(e):
+        for what, text in experiment_lines(e, report.measured.realtime):
             t.add_row(what, text)
         tables.append(t)
     return tables

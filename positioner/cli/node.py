@@ -25,7 +25,7 @@ FLAGS = {
     "run.stage_seed": "--stage-seed", "run.truth": "--truth", "run.mode": "--mode",
     "run.decoder": "--decoder", "run.rig": "--rig", "run.out": "--out",
     "source.watchdog_ms": "--watchdog-ms", "source.wait_for": "--wait-for",
-    "controller.wait_for": "--wait-for",
+    "controller.wait_for": "--wait-for", "calibration.wait_for": "--wait-for",
     "controller.tilt_gain": "--tilt-gain", "calibration.record": "--calibration",
     "calibration.out": "--out", "calibration.records_dir": "--records-dir",
     "logger.epoch_ns": "--epoch-ns", "logger.metadata": "--metadata",
@@ -65,7 +65,7 @@ def node(
                               "20)")] = None,
     wait_for: Annotated[str | None, typer.Option(
         "--wait-for", help="comma-separated nodes this node waits for: the source before sample "
-                           "0, the controller before its first event")] = None,
+                           "0, the controller and the calibrator before their first put")] = None,
     decoder: Annotated[str | None, typer.Option(
         "--decoder", help="paper or quadrature (controller; default quadrature)")] = None,
     tilt_gain: Annotated[float | None, typer.Option(
@@ -137,7 +137,8 @@ def node(
                        else None},
             "controller": {"tilt_gain": tilt_gain, "wait_for": waits if name == "controller"
                            else None},
-            "calibration": {"record": calibration, "records_dir": records_dir,
+            "calibration": {"wait_for": waits if name == "calibrator" else None,
+                            "record": calibration, "records_dir": records_dir,
                             "out": out if name == "calibrator" else None},
             "logger": {"epoch_ns": epoch_ns, "metadata": metadata},
             "network": {"connect": connect or DEFAULT_CONNECT, "loop": loop, "user": user,

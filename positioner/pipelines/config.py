@@ -35,6 +35,7 @@ The file (every key optional; a missing key takes its default)::
     record = "calibrations/x.toml"  # the record to decode with (default: datasheet)
     records_dir = "calibrations"    # where fitted records go ...
     out = "fit.toml"                # ... or this one file
+    wait_for = ["logger"]           # nodes the calibrator waits for before its first put
     [logger]
     epoch_ns = 0                 # wall time of stamp 0 (0: the logger's start)
     metadata = "metadata.json"   # run metadata records for the MCAP
@@ -342,6 +343,9 @@ class CalibrationSettings(_Section):
     # where the calibrator writes the records it fits ... or this one file
     records_dir: Path | None = field(default=None, metadata=checked(_SOME_PATH))
     out: Path | None = field(default=None, metadata=checked(_optional(_path(".toml"))))
+    # the nodes the calibrator waits for before it puts its record (the logger: a record put
+    # for a monitor that came first would be in no recording)
+    wait_for: tuple[str, ...] = field(default=(), metadata=checked(_names))
 
 
 @dataclass(frozen=True)

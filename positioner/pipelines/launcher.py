@@ -43,10 +43,10 @@ from positioner.datasets.codec import codec, decode_json
 from positioner.stage.params import NOMINAL
 
 from . import events
+from . import realtime as rt
 from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, BusError
 from .config import RunConfig
 from .nodes import ROUTER_WAIT_S
-from .realtime import OTHER_CPU
 from .runner import run_metadata
 from .schedule import Schedule
 from .security import Credentials, RouterConfig
@@ -138,6 +138,7 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
         "run": {"out": recording},
         "source": {"wait_for": ["calibrator", "logger", "controller"]},
         "controller": {"tilt_gain": cfg.tilt_gain, "wait_for": ["logger"]},
+        "calibration": {"wait_for": ["logger"]},
         "logger": {"epoch_ns": start_ns, "metadata": metadata},
         "network": network,
         "launch": {"parent": "launcher"},
@@ -175,7 +176,7 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
     realtime = spec.mode == "realtime"
     if cfg.launch.pin and realtime and hasattr(os, "sched_setaffinity"):
         try:  # before the router starts: its threads inherit the CPU, and so do the nodes
-            os.sched_setaffinity(0, {OTHER_CPU})
+            os.sched_setaffinity(0, {rt.OTHER_CPU})
         except OSError:
             pass
     net = cfg.network
@@ -261,6 +262,9 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
                 clock.on_event(e)
                 if on_event is not None:
                     on_event(e)
+                if e.get("type") == events.REALTIME and isinstance(e.get("detail"), dict) \
+                        and (slow := rt.wakeup_warning(e["detail"])) is not None:
+                    warnings.append(slow)  # beside the run's misses, which it explains
                 if e.get("type") in ("calibration_fitted", "calibration_failed"):
                     calibrations.append(e)
                 if e.get("type") == "experiment_end":

@@ -269,9 +269,8 @@ def run_source(bus: Bus, cfg: RunConfig,
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
     received = events.Counts()  # commands
     realtime = spec.mode == "realtime"
-    if realtime:
-        box.put([(ch.EVENTS, events.event(0, "source", events.REALTIME,
-                                          {"granted": realtime_setup(rt.SOURCE_PRIORITY)}))])
+    if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
+        granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
     spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
     evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
         is_scan(s.experiment) for s in schedule.slots) else None
@@ -280,6 +279,8 @@ def run_source(bus: Bus, cfg: RunConfig,
     serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
     sup = Supervision(bus, cfg.launch.parent)
     wait_for_nodes(bus, cfg.source.wait_for, 30.0)
+    if realtime:
+        box.put([(ch.EVENTS, events.event(0, "source", events.REALTIME, granted))])
     # the loop's two channels: over the direct link when there is one (the controller
     # listens; it is up now), else through the router
     loop = LoopLink(bus, cfg.network.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
@@ -853,6 +854,9 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
     token = bus.token("calibrator")
     sup = Supervision(bus, cfg.launch.parent)
     received = events.Counts()
+    # serving the record meanwhile (the controller's query); its first put once the logger
+    # is there, so that every put is in the recording
+    wait_for_nodes(bus, cfg.calibration.wait_for, 30.0)
     stamp = 0  # the source clock, as far as the run's events tell
     ended = False
     try:

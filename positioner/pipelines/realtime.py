@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import gc
 import os
+import time
 
 LOOP_CPU = 0  # source and controller
 OTHER_CPU = 1  # router, logger, calibrator
@@ -46,6 +47,41 @@ def setup(priority: int, cpu: int = LOOP_CPU, fifo: bool = True) -> str:
     except (OSError, AttributeError):
         got.append("memory not locked (no mlockall)")
     return ", ".join(got)
+
+
+# the machine's own wake-up latency, measured by the source before sample 0
+WAKEUP_SLEEPS = 400
+WAKEUP_SLEEP_NS = 500_000
+# a p99 above this leaves the 1 kHz loop no room: a sample wakes at least four threads (the
+# receive thread and the node's, on each side) and the aim is p99 < 0.5 ms in all
+WAKEUP_WARN_NS = 250_000
+
+
+def wakeup_overshoot(n: int = WAKEUP_SLEEPS, sleep_ns: int = WAKEUP_SLEEP_NS
+                     ) -> dict[str, int]:
+    """How late this thread wakes from ``n`` sleeps of ``sleep_ns`` (as it is scheduled now:
+    call it after ``setup``): the overshoot's p50, p99 and max in ns. The floor under any
+    realtime figure: on a VM whose host deschedules the virtual CPU it can pass 1 ms."""
+    late = []
+    for _ in range(n):
+        t = time.monotonic_ns()
+        time.sleep(sleep_ns * 1e-9)
+        late.append(time.monotonic_ns() - t - sleep_ns)
+    late.sort()
+    return {"wakeup_p50_ns": max(0, late[len(late) // 2]),
+            "wakeup_p99_ns": max(0, late[min(len(late) - 1, (99 * len(late)) // 100)]),
+            "wakeup_max_ns": max(0, late[-1]), "wakeup_sleeps": n}
+
+
+def wakeup_warning(detail: dict[str, object]) -> str | None:
+    """One line when a node's ``realtime`` event says its CPU wakes too late for 1 kHz."""
+    p99, mx = detail.get("wakeup_p99_ns"), detail.get("wakeup_max_ns")
+    if not isinstance(p99, int) or not isinstance(mx, int) or p99 <= WAKEUP_WARN_NS:
+        return None
+    return (f"this machine wakes the loop's threads {p99 / 1e3:.0f} us late at p99 (max "
+            f"{mx / 1e6:.1f} ms; {detail.get('wakeup_sleeps')} sleeps on the loop CPU before "
+            f"sample 0): the 1 kHz loop will miss deadlines, and may fault; the realtime aims "
+            f"need a host with a bounded timer latency")
 
 
 def fifo() -> bool:

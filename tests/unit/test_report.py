@@ -211,3 +211,46 @@ def test_each_experiment_counts_its_own_misses(tmp_path: Path) -> None:
     a, b = report(run.close()).measured.experiments
     assert (a.latency.samples, a.latency.misses) == (1000, 3)
     assert (b.latency.samples, b.latency.misses) == (1000, 3)
+
+
+def test_a_realtime_run_shows_the_machines_wake_up_beside_the_loop_latency(
+        tmp_path: Path) -> None:
+    """The source's ``realtime`` event says how late its CPU woke before sample 0
+    (pipelines/realtime.wakeup_overshoot): the report carries it, in JSON and beside the loop
+    latency, so misses can be told from the machine; a lockstep run has none."""
+    run = Run(tmp_path / "rt.mcap")
+    floor = {"granted": "pinned to CPU 0, SCHED_FIFO priority 60", "wakeup_p50_ns": 31_000,
+             "wakeup_p99_ns": 1_762_000, "wakeup_max_ns": 3_984_000, "wakeup_sleeps": 400}
+    run.event(0, "realtime", {"granted": "pinned to CPU 0"}, node="controller")
+    run.event(0, "realtime", floor)
+    run.samples(0, np.zeros((500, 6)), np.zeros((500, 6)))
+    for w in range(5):
+        run.loop((w * 100 + 99) * MS, w, (w + 1) * 100, 7 * w, 400_000, 900_000, 999_000)
+    rep = report(run.close())
+    assert rep.measured.realtime == floor  # the source's, not the controller's
+    assert rep.to_json()["realtime"] == floor
+    lines = dict(experiment_lines(rep.measured.experiments[0], rep.measured.realtime))
+    assert lines["machine wake-up"].startswith("p50 31 us, p99 1762 us, max 3.98 ms over 400")
+    plain = Run(tmp_path / "lockstep.mcap")
+    plain.samples(0, np.zeros((200, 6)), np.zeros((200, 6)))
+    plain.loop(99 * MS, 0, 100, 0, 200_000, 200_000, 200_000)
+    rep = report(plain.close())
+    assert rep.measured.realtime is None and rep.to_json()["realtime"] is None
+    lines = dict(experiment_lines(rep.measured.experiments[0], rep.measured.realtime))
+    assert "loop latency" in lines and "machine wake-up" not in lines
+
+
+def test_windows_without_an_answered_sample_are_not_latency_figures(tmp_path: Path) -> None:
+    """A controller that stopped leaves status/loop windows of misses only, whose latency
+    fields are 0: they count as misses, not as a p50 of 0."""
+    run = Run(tmp_path / "stopped.mcap")
+    run.samples(0, np.zeros((1000, 6)), np.zeros((1000, 6)))
+    for w in range(10):  # answered for 3 windows (p50 400 us), then every sample missed
+        answered = w < 3
+        run.loop((w * 100 + 99) * MS, w, (w + 1) * 100, 2 * min(w + 1, 3) + 100 * max(0, w - 2),
+                 400_000 if answered else 0, 900_000 if answered else 0,
+                 950_000 if answered else 0)
+    lat = report(run.close()).measured.experiments[0].latency
+    assert lat.misses == 6 + 700 and lat.samples == 1000
+    assert lat.p50_s == pytest.approx(400e-6) and lat.p99_s == pytest.approx(900e-6)
+    assert lat.max_s == pytest.approx(950e-6)
