@@ -43,7 +43,7 @@ def test_json_output_keeps_its_keys_and_adds_nothing_unasked() -> None:
     assert doc["schema"] == "positioner.report/1"
     assert set(doc) == {"schema", "recording", "rig", "decoder", "truncated", "undecodable",
                         "experiments", "channels", "run_end", "accounting", "rows", "model",
-                        "passed", "failed"}
+                        "passed", "failed", "realtime"}
     assert doc["rig"] == "golden" and doc["truncated"] is False and res.stderr == ""
 
 
