@@ -37,14 +37,23 @@ class SourceConfig:
     status_every: int = 100  # samples between status/loop messages (10 Hz at 1 kHz)
 
 
+# the run's latencies, as a histogram: constant memory over any run length (a list of every
+# sample's grew the source by ~9 MiB a minute in realtime); 1 us bins up to 20 ms, longer
+# ones in the last bin, the maximum kept exactly
+LATENCY_BIN_NS = 1_000
+LATENCY_BINS = 20_000
+
+
 class LoopTiming:
-    """Sample-to-command latency and deadline misses; windowed percentiles."""
+    """Sample-to-command latency and deadline misses; windowed percentiles, and the whole
+    run's from a histogram of 1 us bins."""
 
     def __init__(self) -> None:
         self.samples = 0
         self.misses = 0
         self.window: list[int] = []
-        self._all: list[np.ndarray] = []  # answered latencies, in blocks
+        self._hist = np.zeros(LATENCY_BINS, dtype=np.int64)  # answered latencies
+        self.max_ns = 0
 
     def record(self, latency_ns: int | None) -> None:
         self.samples += 1
@@ -52,7 +61,8 @@ class LoopTiming:
             self.misses += 1
         else:
             self.window.append(latency_ns)
-            self._all.append(np.array([latency_ns], dtype=np.int64))
+            self._hist[min(max(latency_ns, 0) // LATENCY_BIN_NS, LATENCY_BINS - 1)] += 1
+            self.max_ns = max(self.max_ns, latency_ns)
 
     def record_block(self, latencies: np.ndarray, every: int) -> list[tuple[int, int, int, int,
                                                                            int, int]]:
@@ -69,15 +79,24 @@ class LoopTiming:
             self.samples += part.size
             self.misses += int(part.size - got.size)
             self.window.extend(got.tolist())
-            self._all.append(got)
+            if got.size:
+                self._hist += np.bincount(np.minimum(got // LATENCY_BIN_NS, LATENCY_BINS - 1),
+                                          minlength=LATENCY_BINS)
+                self.max_ns = max(self.max_ns, int(got.max()))
             if self.samples % every == 0:
                 out.append((stop - 1, self.samples, self.misses, *self.take_window()))
             start = stop
         return out
 
-    @property
-    def all(self) -> np.ndarray:
-        return np.concatenate(self._all) if self._all else np.zeros(0, dtype=np.int64)
+    def percentile_ns(self, q: float) -> int:
+        """The run's q-th percentile of the answered latencies, to the bin (its lower edge,
+        never above the maximum); 0 when none was answered."""
+        cum = np.cumsum(self._hist)
+        n = int(cum[-1])
+        if n == 0:
+            return 0
+        rank = max(1, math.ceil(q / 100.0 * n))
+        return min(int(np.searchsorted(cum, rank)) * LATENCY_BIN_NS, self.max_ns)
 
     def take_window(self) -> tuple[int, int, int]:
         w = np.array(self.window or [0], dtype=np.int64)
@@ -152,15 +171,11 @@ class SimSource:
                received: events.Counts | None = None) -> Out:
         """The last message of a run: loop timing over the whole run, and what the source
         ``published`` per channel (this event included) and ``received`` (commands)."""
-        lat = self.timing.all
-        lat = lat if lat.size else np.zeros(1, dtype=np.int64)
+        t = self.timing
         detail: dict[str, object] = {
-            "samples": self.timing.samples, "misses": self.timing.misses,
-            "late_applied": self.late,
-            "latency_p50_ns": int(np.percentile(lat, 50)),
-            "latency_p99_ns": int(np.percentile(lat, 99)),
-            "latency_p999_ns": int(np.percentile(lat, 99.9)),
-            "latency_max_ns": int(lat.max())}
+            "samples": t.samples, "misses": t.misses, "late_applied": self.late,
+            "latency_p50_ns": t.percentile_ns(50), "latency_p99_ns": t.percentile_ns(99),
+            "latency_p999_ns": t.percentile_ns(99.9), "latency_max_ns": t.max_ns}
         if published is not None:
             detail["published"] = published.snapshot(plus_event=True)
         if received is not None:
