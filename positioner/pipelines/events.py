@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterable
 from typing import Any
 
 from positioner.datasets import channels as ch
@@ -50,10 +49,11 @@ class Counts:
             with self._lock:
                 self._n[suffix] = self._n.get(suffix, 0) + n
 
-    def out(self, out: Iterable[tuple[ch.Channel, bytes]]) -> None:
-        """Count a node's output, ``[(channel, payload), ...]``."""
+    def out(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
+        """Count a node's output, ``[(channel, payload), ...]``, and pass it on."""
         for channel, _ in out:
             self.add(channel.suffix)
+        return out
 
     def snapshot(self, plus_event: bool = False) -> dict[str, int]:
         """The counts; ``plus_event``: with one more event, the one that carries them (the

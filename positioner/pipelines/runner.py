@@ -172,18 +172,6 @@ class _Accounts:
         self.ctl_pub, self.ctl_rx = events.Counts(), events.Counts()
         self.cal_pub, self.cal_rx = events.Counts(), events.Counts()
 
-    def source(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
-        self.src_pub.out(out)
-        return out
-
-    def controller(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
-        self.ctl_pub.out(out)
-        return out
-
-    def calibrator(self, out: list[tuple[ch.Channel, bytes]]) -> list[tuple[ch.Channel, bytes]]:
-        self.cal_pub.out(out)
-        return out
-
     def block(self, b: Block, scan: bool) -> None:
         """A block's samples (to the controller, and to the calibrator during a scan), the
         controller's answers and faults, and the source's events and status."""
@@ -240,20 +228,20 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                                                                 truth=spec.truth),
                        np.asarray(exps[0].start))
     counts = _Accounts(spec.truth)
-    log.put(counts.calibrator([(ch.CALIBRATION, calibrator.record_payload())]))
+    log.put(counts.cal_pub.out([(ch.CALIBRATION, calibrator.record_payload())]))
     config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
     try:
         for slot in schedule.slots:
             begin = source.begin(slot)
-            log.put(counts.source(begin))
+            log.put(counts.src_pub.out(begin))
             scan = is_scan(slot.experiment)
             if scan:
                 counts.cal_rx.add(ch.EVENTS.suffix)
                 calibrator.on_message(events_key, begin[0][1])
             if calibrator.record is not record:  # a scan was fitted: decode with its record
                 record = calibrator.record
-                log.put(counts.controller([(ch.EVENTS, events.event(
+                log.put(counts.ctl_pub.out([(ch.EVENTS, events.event(
                     slot.t0_ns, "controller", events.CALIBRATION_LOADED,
                     {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))]))
             ctl = PositionController(design, record.params(spec.decoder),
@@ -272,12 +260,12 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                 if progress is not None:
                     progress(done + (k0 + n) * 1e-3, total)
             end = source.end(slot)
-            log.put(counts.source(end))
+            log.put(counts.src_pub.out(end))
             if scan:  # fits the scan that just ended
                 counts.cal_rx.add(ch.EVENTS.suffix)
-                log.put(counts.calibrator(calibrator.on_message(events_key, end[0][1])))
+                log.put(counts.cal_pub.out(calibrator.on_message(events_key, end[0][1])))
             done += slot.experiment.duration_s
-        log.put(counts.source(source.finish(counts.src_pub, counts.src_rx)))
+        log.put(counts.src_pub.out(source.finish(counts.src_pub, counts.src_rx)))
         t_end = source.sim.t_ns
         log.put([(ch.EVENTS, events.node_counts(t_end, "controller", counts.ctl_pub,
                                                 counts.ctl_rx)),

@@ -71,6 +71,11 @@ class LoopTiming:
         index in the block, the samples and misses so far and its p50, p99 and max."""
         out = []
         lat = np.asarray(latencies, dtype=np.int64)
+        answered = lat[lat >= 0]
+        if answered.size:  # the run's histogram, once for the whole block
+            self._hist += np.bincount(np.minimum(answered // LATENCY_BIN_NS, LATENCY_BINS - 1),
+                                      minlength=LATENCY_BINS)
+            self.max_ns = max(self.max_ns, int(answered.max()))
         start = 0
         while start < lat.size:
             stop = min(lat.size, start + every - self.samples % every)
@@ -79,10 +84,6 @@ class LoopTiming:
             self.samples += part.size
             self.misses += int(part.size - got.size)
             self.window.extend(got.tolist())
-            if got.size:
-                self._hist += np.bincount(np.minimum(got // LATENCY_BIN_NS, LATENCY_BINS - 1),
-                                          minlength=LATENCY_BINS)
-                self.max_ns = max(self.max_ns, int(got.max()))
             if self.samples % every == 0:
                 out.append((stop - 1, self.samples, self.misses, *self.take_window()))
             start = stop

@@ -252,13 +252,23 @@ def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
 # --------------------------------------------------------------------------- kill -9
 
 
+def _kill_mid_run(tmp: Path, tag: str, node: str, name: str, *args: str,
+                  data_s: float = 1.0, cwd: Path | None = None
+                  ) -> tuple[subprocess.Popen[str], str, Path, int]:
+    """``positioner run ARGS`` (default ``hold --duration 20``), ``node`` killed (-9) once
+    ``data_s`` of samples are recorded: the run, its stderr, its recording and the wall time
+    of the kill."""
+    p, out, _ = start(tmp, name, *args, cwd=cwd)
+    pid = find_node(tag, node)
+    wait_for_data(out, p, data_s)
+    os.kill(pid, signal.SIGKILL)
+    killed_ns = time.time_ns()
+    return p, finish(p), out, killed_ns
+
+
 def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
                                                      no_leftovers: str) -> None:
-    p, out, _ = start(tmp_path, "killsrc")
-    pid = find_node(no_leftovers, "source")
-    wait_for_data(out, p, 1.0)
-    os.kill(pid, signal.SIGKILL)
-    err = finish(p)
+    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "source", "killsrc")
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
@@ -285,12 +295,6 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
         "source's own count died with it); controller's channels 0")
 
 
-def _kill_controller(tmp: Path, tag: str) -> tuple[subprocess.Popen[str], str, Path]:
-    p, out, _ = start(tmp, "killctl")
-    pid = find_node(tag, "controller")
-    wait_for_data(out, p, 1.0)
-    os.kill(pid, signal.SIGKILL)
-    return p, finish(p), out
 
 
 def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
@@ -298,7 +302,7 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     """The launched run keeps the source going long enough for its watchdog: safe_state is
     in the MCAP within 50 ms (source clock) of the last command; the error is one line naming
     the node and the kept logs."""
-    p, err, out = _kill_controller(tmp_path, no_leftovers)
+    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "controller", "killctl")
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1, err
@@ -331,12 +335,7 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
 
 def test_kill_calibrator_mid_run_stops_the_run_safely(tmp_path: Path,
                                                       no_leftovers: str) -> None:
-    p, out, _ = start(tmp_path, "killcal")
-    pid = find_node(no_leftovers, "calibrator")
-    wait_for_data(out, p, 1.0)
-    os.kill(pid, signal.SIGKILL)
-    killed_ns = time.time_ns()
-    err = finish(p)
+    p, err, out, killed_ns = _kill_mid_run(tmp_path, no_leftovers, "calibrator", "killcal")
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1 and "node calibrator was killed by SIGKILL at " in errs[0], err
@@ -643,11 +642,9 @@ def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers:
 
 
 def test_calibrator_dies_during_a_calibration_scan(tmp_path: Path, no_leftovers: str) -> None:
-    p, out, _ = start(tmp_path, "scan", "calibration-scan", "--duration", "10", cwd=tmp_path)
-    pid = find_node(no_leftovers, "calibrator")
-    wait_for_data(out, p, 1.5)
-    os.kill(pid, signal.SIGKILL)
-    err = finish(p)
+    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "calibrator", "scan",
+                                   "calibration-scan", "--duration", "10", data_s=1.5,
+                                   cwd=tmp_path)
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1, err
