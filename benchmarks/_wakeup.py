@@ -1,7 +1,7 @@
 """How late this machine wakes a sleeping thread: the floor under any realtime figure.
 
 A child process pinned to the loop CPU under SCHED_FIFO, as the realtime source runs
-(``pipelines.realtime.setup``), sleeps 500 us ``n`` times (``realtime.wakeup_overshoot``, the
+(``nodes.realtime.setup``), sleeps 500 us ``n`` times (``realtime.wakeup_overshoot``, the
 measurement the source makes before sample 0); the overshoot past each 500 us is the wake-up
 latency the 1 kHz loop pays on every hop. On a VM whose host deschedules the virtual CPU, its
 p99 alone can exceed the loop's whole period.
@@ -17,7 +17,7 @@ import sys
 
 _CHILD = r"""
 import json, sys
-from positioner.pipelines import realtime as rt
+from positioner.nodes import realtime as rt
 how = rt.setup(rt.SOURCE_PRIORITY, rt.LOOP_CPU)
 print(json.dumps({**rt.wakeup_overshoot(int(sys.argv[1])), "how": how}))
 """

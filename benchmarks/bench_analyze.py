@@ -68,7 +68,8 @@ def _best(fn: Callable[[], object], repeat: int) -> float:
 
 
 def _write_hold(tmp: Path, seconds: float) -> tuple[Path, float]:
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
 
     res = run_in_process(RunSpec("hold", duration_s=seconds, out=tmp / f"hold-{seconds:g}s.mcap"))
     return res.path, res.wall_s
@@ -152,11 +153,9 @@ def main() -> None:
         if args.file:
             files = [(p.name, p) for p in args.file]
         else:
-            from positioner.pipelines import warm
+            from positioner.launch import warm
 
-            if not warm.warmed():
-                print("compiling the kernels first (once after an install) ...", flush=True)
-                warm.warm()
+            warm.ensure(lambda text: print(text, "...", flush=True))
             files = []
             for seconds in (60.0, args.minutes * 60.0):
                 path, wall = _write_hold(Path(tmp), seconds)

@@ -26,12 +26,13 @@ import numpy as np
 from _interpreted import interpreted
 
 from positioner.calibration.record import datasheet_record
-from positioner.control.controller import COMMAND, ControllerConfig
+from positioner.control.controller import COMMAND
+from positioner.control.settings import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
-from positioner.pipelines.control_node import ControllerLogic
-from positioner.pipelines.schedule import Schedule, Slot, load_run
-from positioner.pipelines.source import SimSource, SourceConfig
+from positioner.nodes.controller_logic import ControllerLogic
+from positioner.nodes.source_logic import SimSource, SourceConfig
+from positioner.run.schedule import Schedule, Slot, load_run
 from positioner.sensing.decoder import DECODERS
 from positioner.stage.params import NOMINAL
 

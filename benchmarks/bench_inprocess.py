@@ -23,7 +23,8 @@ from _interpreted import interpreted
 
 from positioner.calibration.record import CalibrationRecord, load_record
 from positioner.datasets.reader import Recording
-from positioner.pipelines.runner import RunResult, RunSpec, run_in_process
+from positioner.launch.inprocess import RunResult, run_in_process
+from positioner.run.config import RunSpec
 
 
 def _run(experiment: str, seconds: float | None, tmp: Path,

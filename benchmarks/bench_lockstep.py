@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from positioner.pipelines.config import NetworkSettings, RunConfig
-from positioner.pipelines.launcher import launch
-from positioner.pipelines.runner import RunSpec
-from positioner.pipelines.zenoh_bus import free_port
+from positioner.bus.zenoh_session import free_port
+from positioner.launch.launcher import launch
+from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 
 
 def main() -> None:

@@ -27,22 +27,22 @@ import tempfile
 import time
 from pathlib import Path
 
+from positioner.bus.protocol import LIVELINESS_PUT
+from positioner.bus.zenoh_session import ZenohBus, free_port, start_router, tune_process
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.datasets.reader import Recording
-from positioner.pipelines.bus import LIVELINESS_PUT
-from positioner.pipelines.logger import LoggerLogic
-from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router, tune_process
+from positioner.nodes.logger_logic import LoggerLogic
 
 NOMINAL = 7_000
 PRODUCER = r"""
 import json, sys, time
-from positioner.pipelines.zenoh_bus import tune_process
+from positioner.bus.zenoh_session import tune_process
 tune_process()
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
-from positioner.pipelines import events
-from positioner.pipelines.zenoh_bus import ZenohBus
+from positioner.datasets import events
+from positioner.bus.zenoh_session import ZenohBus
 endpoint, rate, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 n = int(rate * seconds)
 pack = codec("HallSample").pack
@@ -65,7 +65,7 @@ with ZenohBus("bench", connect=[endpoint]) as bus:
         if left > 0:
             time.sleep(left)
     wall = time.perf_counter() - t0
-    bus.put(ch.EVENTS, events.event(n * 1000, "bench", events.RUN_END, {}))
+    bus.put(ch.EVENTS, events.event(n * 1000, "bench", events.Kind.RUN_END, {}))
     print(json.dumps({"sent": n, "wall": wall}), flush=True)
     time.sleep(3.0)  # a put is queued, not sent: closing now would drop the queue's tail
 """

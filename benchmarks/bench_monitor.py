@@ -23,10 +23,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from positioner.pipelines.config import NetworkSettings, RunConfig
-from positioner.pipelines.launcher import LaunchResult, launch
-from positioner.pipelines.runner import RunSpec
-from positioner.pipelines.zenoh_bus import free_port
+from positioner.bus.zenoh_session import free_port
+from positioner.launch.launcher import LaunchResult, launch
+from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 
 POSITIONER = str(Path(sys.executable).parent / "positioner")
 

@@ -21,12 +21,11 @@ from pathlib import Path
 import numpy as np
 from _wakeup import line as wakeup_line
 
+from positioner.bus.zenoh_session import free_port
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
-from positioner.pipelines.config import LaunchSettings, NetworkSettings, RunConfig
-from positioner.pipelines.launcher import launch
-from positioner.pipelines.runner import RunSpec
-from positioner.pipelines.zenoh_bus import free_port
+from positioner.launch.launcher import launch
+from positioner.run.config import LaunchSettings, NetworkSettings, RunConfig, RunSpec
 
 
 def main() -> None:

@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from positioner.bus.zenoh_session import ZenohBus, free_port, tune_process
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import decode_json
-from positioner.pipelines import events
-from positioner.pipelines.zenoh_bus import ZenohBus, free_port, tune_process
 
 RIG = "sim0"
 POSITIONER = str(Path(sys.executable).parent / "positioner")
@@ -37,7 +37,7 @@ POSITIONER = str(Path(sys.executable).parent / "positioner")
 # (tuned like a node). No replay can keep intervals better than its scheduler wakes it.
 SLEEPER = r"""
 import sys, time
-from positioner.pipelines.zenoh_bus import tune_process
+from positioner.bus.zenoh_session import tune_process
 tune_process()
 end = time.monotonic_ns() + int(float(sys.argv[1]) * 1e9)
 t, late = time.monotonic_ns(), []
@@ -53,7 +53,8 @@ print(late[len(late) // 2] // 1000, late[int(len(late) * 0.99)] // 1000)
 
 
 def record(seconds: float, out: Path) -> None:
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
 
     run_in_process(RunSpec("hold", duration_s=seconds, out=out))
 
@@ -111,7 +112,7 @@ def replay_once(path: Path, *args: str) -> tuple[list[int], list[int], int, str]
                     arrivals.append(now)
                     stamps.append(int.from_bytes(m.payload[1:9], "little", signed=True))
                 elif m.key.endswith("/events") and \
-                        decode_json(m.payload).get("type") == events.RUN_END:
+                        decode_json(m.payload).get("type") == events.Kind.RUN_END:
                     break
             done.set()
             token.close()

@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 from _wakeup import line as wakeup_line
 
+from positioner.bus.zenoh_session import free_port
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
-from positioner.pipelines.zenoh_bus import free_port
 
 BIN = Path(sys.executable).parent / "positioner"
 WARMUP_S = 60.0  # a process's memory from a minute after its start: imports and buffers done

@@ -24,10 +24,10 @@ import os, sys
 cpu, endpoint, style, topo = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
 if cpu >= 0:
     os.sched_setaffinity(0, {cpu})
-from positioner.pipelines.zenoh_bus import tune_process
+from positioner.bus.zenoh_session import tune_process
 tune_process()
 from positioner.datasets import channels as ch
-from positioner.pipelines.zenoh_bus import ZenohBus
+from positioner.bus.zenoh_session import ZenohBus
 mode = "client" if topo == "router" else "peer"
 with ZenohBus("bench", mode=mode, connect=[endpoint]) as bus:
     inbox = bus.subscribe(ch.HALL)
@@ -45,13 +45,13 @@ def worker(n: int, rate: float, pinned: bool, style: str, topo: str) -> None:
     cpu = min(os.sched_getaffinity(0)) if pinned else -1
     if pinned:
         os.sched_setaffinity(0, {cpu})
-    from positioner.pipelines.zenoh_bus import tune_process
+    from positioner.bus.zenoh_session import tune_process
 
     tune_process()
     import numpy as np
 
+    from positioner.bus.zenoh_session import ZenohBus, free_port, start_router
     from positioner.datasets import channels as ch
-    from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     if topo == "router":  # ping -> router -> pong -> router -> ping, router in this process

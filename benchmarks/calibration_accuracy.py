@@ -28,7 +28,8 @@ DECODERS = ("quadrature", "paper")
 def _one(stage_seed: int) -> dict[str, Any]:
     from positioner.analysis.paper import paper_table
     from positioner.calibration.record import datasheet_record, load_record
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
     from positioner.stage.params import NOMINAL
 
     t0 = time.perf_counter()

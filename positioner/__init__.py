@@ -16,9 +16,9 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 # own source file only (path, mtime and size), not against the files of the functions it
 # calls, so a cache is kept per version of all the compiled sources: their contents, and the
 # stamp numba itself checks, name the cache directory. A fresh checkout or a reinstall thus
-# gets a fresh directory, and ``pipelines.warm`` compiles into it once, instead of every node
+# gets a fresh directory, and ``launch.warm`` compiles into it once, instead of every node
 # finding its kernels stale at start-up. (Set NUMBA_CACHE_DIR to choose another place.)
-_COMPILED = ("stage", "sensing", "control", "pipelines/lockstep.py")
+_COMPILED = ("stage", "sensing", "control", "nodes/lockstep.py")
 
 
 def _numba_cache_dir() -> Path:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from positioner.sensing.params import DecoderParams, datasheet
-from positioner.stage.field import harmonic_amplitudes
+from positioner.stage.harmonics import harmonic_amplitudes
 from positioner.stage.params import RigParams
 
 

@@ -41,7 +41,8 @@ from positioner.sensing.decoder import PaperDecoder, QuadratureDecoder
 from positioner.sensing.paper import section_angles
 from positioner.sensing.params import DecoderParams, datasheet
 from positioner.sensing.quadrature import gauss_newton_many
-from positioner.stage.field import harmonic_amplitudes, sensor_field_many
+from positioner.stage.field import sensor_field_many
+from positioner.stage.harmonics import harmonic_amplitudes
 from positioner.stage.params import PITCH_M, RigParams
 from positioner.stage.sensors import HALL_CHANNELS
 

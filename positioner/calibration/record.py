@@ -30,7 +30,7 @@ from positioner.stage.params import RigParams
 
 RECORD_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-MODELS = ("quadrature", "paper")  # one parameter set per decoder (control.controller.DECODERS)
+MODELS = ("quadrature", "paper")  # one parameter set per decoder (control.settings.DECODER_NAMES)
 _FIELDS = {f.name: f for f in dataclasses.fields(DecoderParams) if f.name != "meta"}
 _TOP = {"version", "rig", "name", "package_version", "created", "fit_model", "provenance",
         "models", "fit", "stamp_ns"}

@@ -15,7 +15,7 @@ from .run import calibration_lines
 from .run_config import build, on_off
 
 if TYPE_CHECKING:
-    from positioner.pipelines.config import RunConfig
+    from positioner.run.config import RunConfig
 
 # config key -> option of `positioner calibrate`, for errors
 FLAGS = {
@@ -88,8 +88,8 @@ def _progress(console: Console) -> Progress:
 def _scan(cfg: RunConfig, console: Console) -> tuple[Path, Path]:
     from positioner.calibration.record import datasheet_record
     from positioner.calibration.store import RECORDS_DIR
-    from positioner.pipelines.runner import run_in_process
-    from positioner.pipelines.schedule import is_scan
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.schedule import is_scan
     from positioner.stage.params import NOMINAL
 
     spec = cfg.run
@@ -110,10 +110,9 @@ def _scan(cfg: RunConfig, console: Console) -> tuple[Path, Path]:
         def status(text: str) -> None:
             bar.update(task, description=text)
 
-        from positioner.pipelines import warm
-        if not warm.warmed():
-            status("compiling the 1 kHz kernels (first run after an install, about a minute)")
-            warm.warm()
+        from positioner.launch import warm
+        with user_errors(warm.WarmError):
+            warm.ensure(status)
         if spec.mode == "in-process":
             with user_errors():
                 res = run_in_process(spec, calibration=datasheet_record(rig, NOMINAL),
@@ -125,7 +124,7 @@ def _scan(cfg: RunConfig, console: Console) -> tuple[Path, Path]:
                            f"`positioner calibrate --from {path}`")
             record_path = fitted[-1]
         else:
-            from positioner.pipelines.launcher import LaunchError, launch
+            from positioner.launch.launcher import LaunchError, launch
 
             from .run import _progress_events
             with user_errors(LaunchError):
@@ -168,10 +167,11 @@ def _refit(src: Path, out: Path | None, rig: str, console: Console) -> tuple[Pat
 
 
 def _publish(record_path: Path, rig: str, endpoint: str, console: Console) -> None:
+    from positioner.bus.protocol import BusError
+    from positioner.bus.zenoh_session import ZenohBus
     from positioner.calibration.record import load_record
     from positioner.datasets import channels as ch
     from positioner.datasets.codec import encode_json
-    from positioner.pipelines.zenoh_bus import BusError, ZenohBus
 
     with user_errors(BusError):
         record = load_record(record_path, rig)

@@ -1,5 +1,5 @@
 """``positioner monitor``: a read-only live view of a run, from any machine that reaches the
-router (``pipelines/monitor.py``)."""
+router (``nodes/monitor.py``)."""
 
 from __future__ import annotations
 
@@ -48,9 +48,10 @@ def monitor(
     """Watch a run: nodes alive, the experiment, pose, setpoint and tracking error per axis,
     loop latency and misses, recent events, the calibration in use. Read-only: it only
     subscribes and queries, and never slows the loop (it keeps the newest samples)."""
-    from positioner.pipelines.monitor import Monitor
-    from positioner.pipelines.security import client_overrides
-    from positioner.pipelines.zenoh_bus import BusError, ZenohBus
+    from positioner.bus.protocol import BusError
+    from positioner.bus.security import client_overrides
+    from positioner.bus.zenoh_session import ZenohBus
+    from positioner.nodes.monitor import Monitor
 
     if rerun and rerun_save is not None:
         raise fail("give --rerun (a viewer) or --rerun-save FILE.rrd, not both")
@@ -155,7 +156,7 @@ def _render(snap: dict[str, Any], connect: str) -> Any:
     from rich.table import Table
     from rich.text import Text
 
-    from positioner.pipelines.monitor import AXES, UNITS
+    from positioner.nodes.monitor import AXES, UNITS
 
     head = Text()
     head.append(f"positioner monitor  rig {snap['rig']} at {connect}\n", style="bold")

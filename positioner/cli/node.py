@@ -1,7 +1,7 @@
 """``positioner node NAME``: one node as its own process.
 
 The launcher starts every node with ``--config FILE``, the run's config it wrote once
-(``pipelines.config.RunConfig``). Started by hand (a rig PC, a logging box), a node takes its
+(``run.config.RunConfig``). Started by hand (a rig PC, a logging box), a node takes its
 settings as options instead; they build the same config, checked in the same place."""
 
 from __future__ import annotations
@@ -100,9 +100,10 @@ def node(
         "--parent", help="exit when this node's liveliness token goes away")] = None,
 ) -> None:
     """Run one node of the pipeline in this process."""
-    from positioner.pipelines import nodes as n
-    from positioner.pipelines.config import ConfigError, RunConfig
-    from positioner.pipelines.zenoh_bus import BusError, ZenohBus, tune_process
+
+    from positioner.bus.protocol import BusError
+    from positioner.bus.zenoh_session import ZenohBus, tune_process
+    from positioner.run.config import ConfigError, RunConfig
 
     options = {"--rig": rig, "--connect": connect, "--experiment": experiment,
                "--duration": duration, "--seed": seed, "--stage-seed": stage_seed,
@@ -151,7 +152,11 @@ def node(
     except ConfigError as e:
         raise (refused(e, flags) if config is None
                else fail(str(e.at(f"run config {config}")))) from None
-    from positioner.pipelines.security import Credentials, client_overrides
+    from positioner.bus.security import Credentials, client_overrides
+    from positioner.nodes.calibrator import run_calibrator
+    from positioner.nodes.controller import run_controller
+    from positioner.nodes.logger import RecordingError, run_logger
+    from positioner.nodes.source import run_source
 
     tune_process()
     net = cfg.network
@@ -164,17 +169,17 @@ def node(
             if "transport/auth/usrpwd/user" in auth else None
         bus = ZenohBus(cfg.run.rig, connect=[net.endpoint], config_overrides=auth)
     try:
-        with user_errors(BusError, n.RecordingError):
+        with user_errors(BusError, RecordingError):
             if name == "source":
-                result = n.run_source(bus, cfg, creds)
+                result = run_source(bus, cfg, creds)
                 print(json.dumps({"loop": result}), flush=True)
             elif name == "controller":
-                result = n.run_controller(bus, cfg, creds)
+                result = run_controller(bus, cfg, creds)
                 print(json.dumps({"controller": result}), flush=True)
             elif name == "logger":
-                print(json.dumps({"logger": n.run_logger(bus, cfg)}), flush=True)
+                print(json.dumps({"logger": run_logger(bus, cfg)}), flush=True)
             else:
-                print(json.dumps({"calibrator": n.run_calibrator(bus, cfg)}), flush=True)
+                print(json.dumps({"calibrator": run_calibrator(bus, cfg)}), flush=True)
     finally:
         bus.close()
     sys.exit(0)

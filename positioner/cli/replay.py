@@ -15,7 +15,7 @@ from .errors import fail, user_errors
 
 if TYPE_CHECKING:  # the command imports them when it runs (a fast --help)
     from positioner.datasets.reader import Recording
-    from positioner.pipelines.replay import ReplayOptions, Selection
+    from positioner.nodes.replay import ReplayOptions, Selection
 
 DEFAULT_LINGER_S = 10.0
 
@@ -64,10 +64,10 @@ def replay(
     """Publish a recording's channels on their keys at the recorded timing x --speed (or as
     fast as possible with --max), so a controller, calibrator, monitor or logger runs on
     recorded data. command/* is not replayed unless --allow-commands."""
+    from positioner.bus.security import client_overrides
     from positioner.datasets.channels import check_rig
     from positioner.datasets.reader import Recording
-    from positioner.pipelines.replay import ReplayOptions, select
-    from positioner.pipelines.security import client_overrides
+    from positioner.nodes.replay import ReplayOptions, select
 
     if speed is not None and as_fast:
         raise fail("give --speed or --max, not both")
@@ -100,14 +100,9 @@ def replay(
 def _run(rec: Recording, sel: Selection, rig: str, opt: ReplayOptions, listen: str | None,
          connect: str | None, overrides: dict[str, Any]) -> None:
     """The replay on Zenoh, once the input is known good: router, session, bar, summary."""
-    from positioner.pipelines.replay import run_replay
-    from positioner.pipelines.zenoh_bus import (
-        DEFAULT_ENDPOINT,
-        BusError,
-        ZenohBus,
-        start_router,
-        tune_process,
-    )
+    from positioner.bus.protocol import BusError
+    from positioner.bus.zenoh_session import DEFAULT_ENDPOINT, ZenohBus, start_router, tune_process
+    from positioner.nodes.replay import run_replay
 
     console = Console(stderr=True)
     stopped = {"flag": False}

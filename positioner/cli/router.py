@@ -1,5 +1,5 @@
 """``positioner router``: a Zenoh router in this process, for nodes on several machines, with
-authentication and access control from a config file (``pipelines/security.py``)."""
+authentication and access control from a config file (``bus/security.py``)."""
 
 from __future__ import annotations
 
@@ -30,8 +30,9 @@ def router(
     read-only and only nodes may command the stage."""
     import dataclasses
 
-    from positioner.pipelines.security import RouterConfig
-    from positioner.pipelines.zenoh_bus import BusError, start_router, tune_process
+    from positioner.bus.protocol import BusError
+    from positioner.bus.security import RouterConfig
+    from positioner.bus.zenoh_session import start_router, tune_process
 
     tune_process()
     with user_errors(BusError, ValueError):

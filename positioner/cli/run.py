@@ -71,7 +71,7 @@ def run(
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
     Every node runs as its own process over Zenoh unless --in-process is given."""
-    from positioner.pipelines.runner import run_in_process
+    from positioner.launch.inprocess import run_in_process
 
     console = Console(stderr=True)
     if in_process and mode != "lockstep":
@@ -88,10 +88,10 @@ def run(
     }, FLAGS)
     with user_errors():
         from positioner.calibration.store import RECORDS_DIR, choose_record
-        from positioner.pipelines.schedule import asks_to_calibrate
+        from positioner.run.schedule import asks_to_calibrate
 
         if not in_process:  # the router config and the nodes' login, before anything starts
-            from positioner.pipelines.launcher import login
+            from positioner.launch.launcher import login
             login(cfg)
         choice = choose_record(rig, cfg.calibration.record, stage_seed=stage_seed)
         first = choice.record.is_datasheet and asks_to_calibrate(experiment)
@@ -112,11 +112,9 @@ def run(
             bar.update(task, description=text)
 
         if in_process:
-            from positioner.pipelines import warm
-            if not warm.warmed():
-                status("compiling the 1 kHz kernels (first run after an install, about a "
-                       "minute)")
-                warm.warm()
+            from positioner.launch import warm
+            with user_errors(warm.WarmError):
+                warm.ensure(status)
             with user_errors():
                 result = run_in_process(spec, progress=progress, calibration=choice.record,
                                         records_dir=RECORDS_DIR, status=status)
@@ -126,7 +124,7 @@ def run(
                 console.print(f"calibration record written to {f}")
             path, stats = result.path, result.stats
         else:
-            from positioner.pipelines.launcher import LaunchError, launch
+            from positioner.launch.launcher import LaunchError, launch
             with user_errors(LaunchError):
                 res = launch(cfg, progress=progress, on_event=_progress_events(status),
                              status=status)
@@ -233,7 +231,7 @@ def report(path: Path, stats: dict[str, dict[str, int]], console: Console) -> No
 
 def experiments() -> None:
     """List the shipped experiments and suites."""
-    from positioner.pipelines.experiments import Suite, list_experiments, load_experiment
+    from positioner.run.experiments import Suite, list_experiments, load_experiment
 
     table = Table("name", "kind", "paper", "duration", "description")
     for name in list_experiments():

@@ -1,4 +1,4 @@
-"""Command-line options into the run config (``pipelines.config.RunConfig``), where every
+"""Command-line options into the run config (``run.config.RunConfig``), where every
 value is checked; a refused one is reported under the option's name, in one line."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import typer
 from .errors import fail
 
 if TYPE_CHECKING:
-    from positioner.pipelines.config import ConfigError, RunConfig
+    from positioner.run.config import ConfigError, RunConfig
 
 
 def on_off(flag: str, text: str | None) -> bool | None:
@@ -31,7 +31,7 @@ def given(section: Mapping[str, Any]) -> dict[str, Any]:
 def build(mapping: Mapping[str, Mapping[str, Any]], flags: Mapping[str, str]) -> RunConfig:
     """The run config of ``mapping``; a refused value exits with one line that names the
     option (``flags``: config key -> option)."""
-    from positioner.pipelines.config import ConfigError, RunConfig
+    from positioner.run.config import ConfigError, RunConfig
 
     try:
         return RunConfig.from_mapping({k: given(v) for k, v in mapping.items()})

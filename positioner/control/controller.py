@@ -10,7 +10,7 @@ packed terms and state for callers that hold arrays.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
@@ -39,16 +39,13 @@ from positioner.stage.packing import borrowed, member, pack, scalar
 from positioner.stage.params import RigParams
 
 from .allocation import allocate
-from .leadlag import PAPER_DESIGNS, LeadLagDesign, bank_coefficients, bank_step
+from .leadlag import bank_coefficients, bank_step
 from .observer import STATE as OBS_STATE
 from .observer import ObserverTuning, observer_predict, observer_update, planar_terms
-from .trajectory import Trajectory, reference
+from .reference import reference
+from .settings import ControllerConfig
+from .trajectory import Trajectory
 
-DECODERS = ("paper", "quadrature")
-# allowed scale of the tilt loops' gains (ControllerConfig.tilt_gain, the run config's
-# controller.tilt_gain); assumed bounds: far from 1 the loops are no longer the paper's design
-TILT_GAIN_RANGE = (0.05, 2.0)
-ESTIMATORS = ("none", "kalman")
 DECODER_MEMBERS = len(DecoderTerms._fields)
 
 # Beyond these the estimate cannot be the platen: the travel of Section V plus 10 mm, and a
@@ -78,36 +75,6 @@ CONTROL_STATE = C_WORK + 24
 # currents 9, clipped 1
 O_DEC, O_EST, O_SET, O_WRENCH, O_CUR, O_CLIP = 0, 11, 17, 23, 29, 38
 CONTROL_OUT = 39
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    decoder: str = "quadrature"
-    # "auto": the paper's system has no estimator; the better decoder runs with the filter
-    estimator: str = "auto"
-    feedforward: bool = False  # M * a_ref on x, y (not in the paper)
-    designs: tuple[LeadLagDesign, ...] = PAPER_DESIGNS
-    # scale of the tilt loops' gains (eqs. 15-16). 1 is the paper. On the stated inertias
-    # eq. 16 has 9 deg of phase margin at the modelled 0.2 ms delay and none beyond ~0.45 ms
-    tilt_gain: float = 1.0
-    # observer tuning (m, m, rad noise; N, N, N m force walk per sample)
-    meas_sigma: tuple[float, float, float] = (4e-6, 4e-6, 8e-5)
-    force_walk: tuple[float, float, float] = (2e-3, 2e-3, 2e-5)
-
-    def __post_init__(self) -> None:
-        if self.decoder not in DECODERS:
-            raise ValueError(f"decoder {self.decoder!r}: choose one of {', '.join(DECODERS)}")
-        if self.estimator not in (*ESTIMATORS, "auto"):
-            raise ValueError(f"estimator {self.estimator!r}: choose one of none, kalman, auto")
-        lo, hi = TILT_GAIN_RANGE
-        if not lo <= self.tilt_gain <= hi:
-            raise ValueError(f"tilt gain {self.tilt_gain:g}: allowed {lo:g} to {hi:g}")
-
-    @property
-    def uses_observer(self) -> bool:
-        if self.estimator == "auto":
-            return self.decoder == "quadrature"
-        return self.estimator == "kalman"
 
 
 class ControllerTerms(NamedTuple):

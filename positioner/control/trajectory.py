@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numba import njit
 
 from positioner.stage.limits import AXES
 
@@ -241,26 +240,6 @@ class Trapezoid(_SegmentsMixin):
         return Segments.build(rows, before=0.0)
 
 
-@njit(cache=True, error_model="numpy")
-def reference(t: float, knots: np.ndarray, table: np.ndarray, pos: np.ndarray,
-              vel: np.ndarray, acc: np.ndarray) -> None:
-    """A trajectory's (pos, vel, acc) at time t: the segment that holds t (right-continuous
-    at each start), then one quadratic per axis; before the first change, at rest."""
-    k = np.searchsorted(knots, t, side="right") - 1
-    if k <= 0:
-        pos[:] = table[0, 0:6]
-        vel[:] = 0.0
-        acc[:] = 0.0
-        return
-    tau = t - knots[k]
-    h = 0.5 * tau * tau
-    for i in range(6):
-        p, v, a = table[k, i], table[k, 6 + i], table[k, 12 + i]
-        pos[i] = p + v * tau + h * a
-        vel[i] = v + a * tau
-        acc[i] = a
-
-
 @dataclass(frozen=True)
 class Extrema:
     """Per-axis bounds of a trajectory over a time window (arrays of 6, SI)."""
@@ -320,10 +299,10 @@ class Trajectory:
         return self._p[k] + v * tau + 0.5 * a * tau * tau, v + a * tau, a
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(pos[6], vel[6], acc[6]) at one time (``reference``)."""
-        p, v, a = np.empty(6), np.empty(6), np.empty(6)
-        reference(float(t), self._knots, self.table, p, v, a)
-        return p, v, a
+        """(pos[6], vel[6], acc[6]) at one time (the loop's own is the compiled
+        ``control.reference.reference`` over ``knots`` and ``table``)."""
+        p, v, a = self.sample(np.array([float(t)]))
+        return p[0], v[0], a[0]
 
     def extrema(self, t_end: float, t_start: float = 0.0) -> Extrema:
         """Exact bounds of position, |velocity| and |acceleration| over [t_start, t_end].

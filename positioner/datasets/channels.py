@@ -2,7 +2,7 @@
 
 This is the one module that knows the keys. The bus builds Zenoh key expressions from it, the
 logger uses the key as the MCAP topic, and analysis finds channels in a recording by it.
-It lives in ``datasets`` (not ``pipelines``) because analysis and calibration read recordings
+It lives in ``datasets`` (not ``nodes``) because analysis and calibration read recordings
 and may not import the bus layer.
 """
 
@@ -88,3 +88,7 @@ def split_key(full_key: str) -> tuple[str, str]:
 def channel_of(full_key: str) -> Channel | None:
     """The channel a full key names, or None for keys outside the table (e.g. nodes/*)."""
     return BY_SUFFIX.get(split_key(full_key)[1])
+
+
+# what a node's step returns: messages to publish, in order
+Out = list[tuple[Channel, bytes]]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from positioner.stage.field import harmonic_amplitudes, harmonic_ratios
+from positioner.stage.harmonics import harmonic_amplitudes, harmonic_ratios
 from positioner.stage.params import RigParams
 
 DATASHEET = "datasheet"

@@ -25,24 +25,6 @@ from numba import njit
 from .geometry import lever
 
 
-def harmonic_amplitudes(mu0_ms_t: float, harmonics: tuple[int, ...] = (1, 5, 9)) -> np.ndarray:
-    """Surface amplitudes bn (T) of the listed odd harmonics n = 1, 5, 9, ... (n = 4k+1)."""
-    out = []
-    for n in harmonics:
-        if n % 4 != 1:
-            raise ValueError(f"harmonic {n}: the matrix field has only n = 1, 5, 9, ...")
-        sign = 1.0 if (n // 4) % 2 == 0 else -1.0
-        out.append(sign * mu0_ms_t * (2.0 * math.sqrt(2.0) / math.pi) / n
-                   * (1.0 - math.exp(-n * math.pi / 2.0)))
-    return np.array(out)
-
-
-def harmonic_ratios(harmonics: tuple[int, ...]) -> np.ndarray:
-    """bn / b1 at the magnet surface (independent of the remanence); 1 for n = 1."""
-    bn = harmonic_amplitudes(1.0, harmonics)
-    return bn / bn[0]
-
-
 @njit(cache=True, error_model="numpy")
 def sensor_field(x: float, y: float, psi: float, gaps: np.ndarray, points: np.ndarray,
                  rotations: np.ndarray, ratios: np.ndarray, orders: np.ndarray, gamma1: float,

@@ -14,8 +14,9 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .field import harmonic_amplitudes, harmonic_ratios, sensor_field
+from .field import sensor_field
 from .geometry import lever, lift
+from .harmonics import harmonic_amplitudes, harmonic_ratios
 from .noise import NoiseSource, convert, to_grid
 from .packing import member, scalar
 from .params import RigParams

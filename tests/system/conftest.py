@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from positioner.pipelines.zenoh_bus import free_port
+from positioner.bus.zenoh_session import free_port
 
 if TYPE_CHECKING:
     from positioner.calibration.record import CalibrationRecord
@@ -184,7 +184,8 @@ def fitted_record(tmp_path_factory: pytest.TempPathFactory) -> CalibrationRecord
     """The calibration of the simulated rig (stage seed 0) from the shipped scan, fitted
     in-process: the paper's rig was calibrated before its experiments (DESIGN.md section 6)."""
     from positioner.calibration.record import load_record
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
 
     tmp = tmp_path_factory.mktemp("calibration")
     out = tmp / "sim0-fitted.toml"

@@ -29,7 +29,8 @@ from mcap.records import Schema
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from scipy import signal
 
-from positioner.pipelines.runner import RunSpec, run_in_process
+from positioner.launch.inprocess import run_in_process
+from positioner.run.config import RunSpec
 
 pytestmark = pytest.mark.slow
 

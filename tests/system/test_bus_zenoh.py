@@ -16,18 +16,18 @@ from collections.abc import Iterator
 
 import pytest
 
+from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError, encoding_of
+from positioner.bus.zenoh_session import Router, ZenohBus, free_port, start_router
 from positioner.datasets import channels as ch
-from positioner.pipelines.bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, encoding_of
-from positioner.pipelines.zenoh_bus import BusError, Router, ZenohBus, free_port, start_router
 
 pytestmark = pytest.mark.slow
 
 CHILD = r"""
 import json, sys
-from positioner.pipelines.zenoh_bus import tune_process
+from positioner.bus.zenoh_session import tune_process
 tune_process()
 from positioner.datasets import channels as ch
-from positioner.pipelines.zenoh_bus import ZenohBus
+from positioner.bus.zenoh_session import ZenohBus
 
 with ZenohBus("sim0", connect=[sys.argv[1]]) as bus:
     inbox = bus.subscribe(ch.HALL)

@@ -35,12 +35,12 @@ import numpy as np
 import pytest
 from conftest import POSITIONER, find_node, wait_for_data
 
+from positioner.bus.zenoh_session import ZenohBus, free_port
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import decode_json
 from positioner.datasets.reader import Recording
-from positioner.pipelines import events
-from positioner.pipelines.nodes import FLUSH_INTERVAL_S
-from positioner.pipelines.zenoh_bus import ZenohBus, free_port
+from positioner.nodes.logger import FLUSH_INTERVAL_S
 
 pytestmark = pytest.mark.slow
 
@@ -149,13 +149,13 @@ class Kept:
         """What the nodes (or one) said they published per channel."""
         out: dict[str, int] = {}
         for e in self.events:
-            if e["type"] in (events.RUN_END, events.NODE_COUNTS) and node in (None, e["node"]):
+            if e["type"] in (events.Kind.RUN_END, events.Kind.NODE_COUNTS) and node in (None, e["node"]):
                 for k, n in (e["detail"].get("published") or {}).items():
                     out[k] = out.get(k, 0) + n
         return out
 
     def received(self, node: str) -> dict[str, int]:
-        got = [e for e in self.events if e["type"] in (events.RUN_END, events.NODE_COUNTS)
+        got = [e for e in self.events if e["type"] in (events.Kind.RUN_END, events.Kind.NODE_COUNTS)
                and e["node"] == node]
         return dict(got[-1]["detail"].get("received") or {}) if got else {}
 
@@ -197,11 +197,11 @@ def contiguous(seq: np.ndarray) -> bool:
 
 def event_types(k: Kept, *skip: str) -> str:
     """The run's event types in order, the routine ones left out, repeats collapsed."""
-    routine = {events.EXPERIMENT_START, events.EXPERIMENT_END, events.CALIBRATION_LOADED,
-               events.REALTIME, *skip}
+    routine = {events.Kind.EXPERIMENT_START, events.Kind.EXPERIMENT_END, events.Kind.CALIBRATION_LOADED,
+               events.Kind.REALTIME, *skip}
     out: list[str] = []
     for e in k.events:
-        t = e["type"] if e["type"] != events.NODE_COUNTS else f"node_counts({e['node']})"
+        t = e["type"] if e["type"] != events.Kind.NODE_COUNTS else f"node_counts({e['node']})"
         if t not in routine and (not out or out[-1] != t):
             out.append(t)
     return ", ".join(out)
@@ -226,7 +226,8 @@ def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
     """Issue 11, part 5: the source's ``run_end`` and the other nodes' ``node_counts`` say
     what each put on every channel; in a clean run that is what the logger received and
     what the file holds, channel by channel, in process as over Zenoh."""
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
 
     ip = run_in_process(RunSpec("hold", duration_s=1.0, out=tmp_path / "ip.mcap"))
     p, out, _ = start(tmp_path, "zenoh", "hold", "--duration", "1")
@@ -234,9 +235,9 @@ def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
     assert p.returncode == 0, err
     for path in (ip.path, out):
         k = kept(path)
-        counts = [i for i, e in enumerate(k.events) if e["type"] == events.NODE_COUNTS]
+        counts = [i for i, e in enumerate(k.events) if e["type"] == events.Kind.NODE_COUNTS]
         assert sorted(k.events[i]["node"] for i in counts) == ["calibrator", "controller"]
-        ends = [i for i, e in enumerate(k.events) if e["type"] == events.RUN_END]
+        ends = [i for i, e in enumerate(k.events) if e["type"] == events.Kind.RUN_END]
         assert len(ends) == 1 and ends[0] < min(counts)  # the nodes count at the run's end
         table = _balanced(k)
         assert set(table) == {ch.key(RIG, c).split("/", 2)[2] for c in
@@ -274,9 +275,9 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
     assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
     k = kept(out)
     assert out.exists() and not k.truncated  # the logger was stopped last: finalised
-    lost = k.of(events.NODE_LOST)
+    lost = k.of(events.Kind.NODE_LOST)
     assert lost and lost[0]["detail"]["node"] == "source", k.events
-    timeout = k.of(events.SENSOR_TIMEOUT, "controller")
+    timeout = k.of(events.Kind.SENSOR_TIMEOUT, "controller")
     assert timeout, f"the controller did not stop commanding: {event_types(k)}"
     # the controller answered the samples it got and nothing after them
     got = k.received("controller")[HALL]
@@ -313,13 +314,13 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     assert out.exists() and not k.truncated
     with Recording(k.path) as r:
         last_cmd = int(r.read(ch.key(RIG, ch.CURRENTS))["stamp_ns"][-1])
-    safe = [e for e in k.of(events.SAFE_STATE, "source") if e["stamp_ns"] > 0]
+    safe = [e for e in k.of(events.Kind.SAFE_STATE, "source") if e["stamp_ns"] > 0]
     assert safe, f"no safe_state event; events: {event_types(k)}"
     delay_ms = (safe[0]["stamp_ns"] - last_cmd) / 1e6
     assert 0 < delay_ms <= 50, delay_ms
     assert safe[0]["detail"]["reason"] == "no command"
-    assert [e["detail"]["node"] for e in k.of(events.NODE_LOST)] == ["controller"]
-    assert k.of(events.STOPPED, "source") and k.of(events.NODE_COUNTS, "source")
+    assert [e["detail"]["node"] for e in k.of(events.Kind.NODE_LOST)] == ["controller"]
+    assert k.of(events.Kind.STOPPED, "source") and k.of(events.Kind.NODE_COUNTS, "source")
     assert k.nothing_lost("source"), k.lost("source")
     assert contiguous(k.hall_seq)
     got = k.received("source")[ch.CURRENTS.suffix]  # commands the source took
@@ -342,8 +343,8 @@ def test_kill_calibrator_mid_run_stops_the_run_safely(tmp_path: Path,
     assert " of hold" in errs[0], err
     k = kept(out)
     assert out.exists() and not k.truncated
-    assert [e["detail"]["node"] for e in k.of(events.NODE_LOST)] == ["calibrator"]
-    safe = k.of(events.SAFE_STATE, "source")
+    assert [e["detail"]["node"] for e in k.of(events.Kind.NODE_LOST)] == ["calibrator"]
+    safe = k.of(events.Kind.SAFE_STATE, "source")
     assert safe and safe[0]["detail"]["reason"] == "stopped", event_types(k)
     after_ms = (k.rx_ns(safe[0]) - killed_ns) / 1e6
     assert after_ms < 5000, after_ms
@@ -383,16 +384,16 @@ def test_kill_logger_loses_at_most_its_flush_window(tmp_path: Path, no_leftovers
     rate = (len(k.hall_rx_ns) - 1) / ((k.hall_rx_ns[-1] - k.hall_rx_ns[0]) * 1e-9)
     at_kill = round(window_s * rate)
     # the run's events after the kill are on the bus only
-    for t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED):
+    for t in (events.Kind.NODE_LOST, events.Kind.SAFE_STATE, events.Kind.STOPPED):
         assert t in bus.types(), bus.types()
-    counts = [e for _, e in bus.got if e["type"] == events.NODE_COUNTS and e["node"] == "source"]
+    counts = [e for _, e in bus.got if e["type"] == events.Kind.NODE_COUNTS and e["node"] == "source"]
     assert counts, bus.types()
     published = counts[-1]["detail"]["published"][HALL]
     total = published - k.recorded(HALL)
     assert at_kill <= total
     seen = ", ".join(dict.fromkeys(
-        t for t in bus.types() if t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED,
-                                        events.NODE_COUNTS)))
+        t for t in bus.types() if t in (events.Kind.NODE_LOST, events.Kind.SAFE_STATE, events.Kind.STOPPED,
+                                        events.Kind.NODE_COUNTS)))
     row("kill -9 logger", f"on the bus (the file cannot hold them): {seen}",
         "run stopped, source dropped the currents (`safe_state` stopped)",
         f"`.part` readable up to its last chunk: {k.recorded(HALL)} samples, seq contiguous",
@@ -420,26 +421,26 @@ def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
     assert p.returncode == 0, err
     k = kept(out)
     assert out.exists() and not k.truncated
-    early = [e for e in k.of(events.FAULT, "controller") if k.rx_ns(e) < stop_ns]
+    early = [e for e in k.of(events.Kind.FAULT, "controller") if k.rx_ns(e) < stop_ns]
     if early:
         # The loop did not hold 1 kHz on this machine (a VM whose own sleeps overshoot by
         # milliseconds): the controller faulted before the stop. What such a run must keep is
         # checked; the SIGSTOP, which found a controller already silent, cannot be.
         f = early[0]
-        after = [e for e in k.of(events.SAFE_STATE, "source")
+        after = [e for e in k.of(events.Kind.SAFE_STATE, "source")
                  if e["stamp_ns"] >= f["stamp_ns"]]
         assert after, f"no safe_state after the controller's fault: {event_types(k)}"
         gap_ms = (after[0]["stamp_ns"] - after[0]["detail"]["last_command_ns"]) / 1e6
         assert 0 < gap_ms <= 25, gap_ms
         assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
-        end = k.of(events.RUN_END)[0]["detail"]
+        end = k.of(events.Kind.RUN_END)[0]["detail"]
         pytest.skip(
             f"realtime did not hold 1 kHz here: the controller faulted "
             f"{f['stamp_ns'] / 1e6:.0f} ms into the run, before the SIGSTOP "
             f"({f['detail'].get('reason')}; {end['misses']} of {end['samples']} deadlines "
             f"missed); its safe state {gap_ms:.1f} ms after the last command was checked, the "
             "SIGSTOP's could not be")
-    safe = [e for e in k.of(events.SAFE_STATE, "source") if k.rx_ns(e) > stop_ns]
+    safe = [e for e in k.of(events.Kind.SAFE_STATE, "source") if k.rx_ns(e) > stop_ns]
     assert safe, f"no safe_state after the SIGSTOP: {event_types(k)}"
     s = safe[0]
     delay_ms = (s["stamp_ns"] - s["detail"]["last_command_ns"]) / 1e6
@@ -447,8 +448,8 @@ def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
     resumed = [e for e in k.of("resumed", "source") if e["stamp_ns"] > s["stamp_ns"]]
     assert resumed, event_types(k)
     back_ms = (k.rx_ns(resumed[0]) - cont_ns) / 1e6
-    before = [e for e in k.of(events.SAFE_STATE) if k.rx_ns(e) < stop_ns]
-    end = k.of(events.RUN_END)[0]["detail"]
+    before = [e for e in k.of(events.Kind.SAFE_STATE) if k.rx_ns(e) < stop_ns]
+    end = k.of(events.Kind.RUN_END)[0]["detail"]
     assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
     assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
     row("SIGSTOP controller 200 ms, SIGCONT (realtime)", event_types(k),
@@ -498,12 +499,12 @@ def test_router_killed_and_restarted_the_run_holds_and_goes_on(tmp_path: Path,
     assert f"warning: the router at {endpoint} was away for " in text, err
     k = kept(out)
     assert out.exists() and not k.truncated
-    outage = k.of(events.ROUTER_OUTAGE, "logger")
+    outage = k.of(events.Kind.ROUTER_OUTAGE, "logger")
     assert outage, event_types(k)
     down_ms = outage[0]["detail"]["down_ms"]
     assert 400 <= down_ms <= 8000, down_ms  # zenoh retries after 1 s, then 2 s more
-    assert not k.of(events.SAFE_STATE) and not k.of(events.SENSOR_TIMEOUT), event_types(k)
-    end = k.of(events.RUN_END)[0]["detail"]
+    assert not k.of(events.Kind.SAFE_STATE) and not k.of(events.Kind.SENSOR_TIMEOUT), event_types(k)
+    end = k.of(events.Kind.RUN_END)[0]["detail"]
     assert end["misses"] == 0, end
     lost = k.lost("source")[HALL]
     missing = k.stats[HALL]["missing"]
@@ -572,18 +573,18 @@ def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
         shutil.rmtree(logs)
     k = kept(out)
     assert k.truncated and contiguous(k.hall_seq)
-    fault = [e for _, e in bus.got if e["type"] == events.FAULT and e["node"] == "logger"]
+    fault = [e for _, e in bus.got if e["type"] == events.Kind.FAULT and e["node"] == "logger"]
     assert fault and "No space left on device" in fault[0]["detail"]["reason"], bus.types()
     received = fault[0]["detail"]["received"][HALL]
     at_fault = received - k.recorded(HALL)
     rate = (len(k.hall_rx_ns) - 1) / ((k.hall_rx_ns[-1] - k.hall_rx_ns[0]) * 1e-9)
     assert 0 <= at_fault <= rate * (FLUSH_INTERVAL_S + 0.5), (at_fault, rate)
-    for t in (events.NODE_LOST, events.SAFE_STATE, events.STOPPED):
+    for t in (events.Kind.NODE_LOST, events.Kind.SAFE_STATE, events.Kind.STOPPED):
         assert t in bus.types(), bus.types()
     seen = ", ".join(dict.fromkeys(
-        t if t != events.FAULT else "fault(logger: no space left on device)"
-        for t in bus.types() if t in (events.FAULT, events.NODE_LOST, events.SAFE_STATE,
-                                      events.STOPPED)))
+        t if t != events.Kind.FAULT else "fault(logger: no space left on device)"
+        for t in bus.types() if t in (events.Kind.FAULT, events.Kind.NODE_LOST, events.Kind.SAFE_STATE,
+                                      events.Kind.STOPPED)))
     row("logger's disk full (1 MiB tmpfs)", f"on the bus: {seen}",
         "run stopped, source dropped the currents (`safe_state` stopped)",
         f"`.part` readable up to its last complete chunk: {k.recorded(HALL)} samples, seq "
@@ -596,7 +597,7 @@ def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
 
 _STALLED = textwrap.dedent("""
     import sys, time, zenoh
-    from positioner.pipelines.zenoh_bus import zenoh_config
+    from positioner.bus.zenoh_session import zenoh_config
     s = zenoh.open(zenoh_config("client", [sys.argv[1]]))
     # a FIFO of 8 that nobody reads: zenoh's receive thread in this process blocks on it
     sub = s.declare_subscriber("positioner/**", zenoh.handlers.FifoChannel(8))
@@ -626,8 +627,8 @@ def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers:
     assert p.returncode == 0, err
     k = kept(out)
     assert out.exists() and not k.truncated
-    end = k.of(events.RUN_END)[0]["detail"]
-    assert end["misses"] == 0 and not k.of(events.SAFE_STATE), event_types(k)
+    end = k.of(events.Kind.RUN_END)[0]["detail"]
+    assert end["misses"] == 0 and not k.of(events.Kind.SAFE_STATE), event_types(k)
     assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
     assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
     speed = " ".join(err.split()).split("real time", 1)[0].rsplit(": ", 1)[-1].strip()
@@ -652,13 +653,13 @@ def test_calibrator_dies_during_a_calibration_scan(tmp_path: Path, no_leftovers:
     assert " of calibration-scan" in errs[0], err
     k = kept(out)
     assert out.exists() and not k.truncated
-    lost = k.of(events.NODE_LOST)
+    lost = k.of(events.Kind.NODE_LOST)
     assert [e["detail"]["node"] for e in lost] == ["calibrator"], event_types(k)
     assert lost[0]["detail"]["experiment"] == "calibration-scan"
-    assert not k.of(events.CALIBRATION_FITTED)
+    assert not k.of(events.Kind.CALIBRATION_FITTED)
     assert not (tmp_path / "calibrations").exists() or \
         not any((tmp_path / "calibrations").iterdir()), "a record was written"
-    safe = k.of(events.SAFE_STATE, "source")
+    safe = k.of(events.Kind.SAFE_STATE, "source")
     assert safe and safe[0]["detail"]["reason"] == "stopped", event_types(k)
     assert k.nothing_lost("source", "controller"), k.lost()
     row("calibrator killed (-9) during the calibration scan", event_types(k),

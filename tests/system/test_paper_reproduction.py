@@ -19,7 +19,8 @@ from conftest import assert_one_line_error, run_cli
 from positioner.analysis.paper import PaperTable, paper_table
 from positioner.calibration.record import CalibrationRecord
 from positioner.datasets.reader import Recording
-from positioner.pipelines.runner import RunSpec, run_in_process
+from positioner.launch.inprocess import run_in_process
+from positioner.run.config import RunSpec
 
 pytestmark = pytest.mark.slow
 

@@ -1,6 +1,6 @@
 """The whole pipeline as real processes over loopback Zenoh (issue #3).
 
-Runs go through :func:`positioner.pipelines.launcher.launch` (the router in this process, every
+Runs go through :func:`positioner.launch.launcher.launch` (the router in this process, every
 node its own interpreter) or through the real ``positioner`` console script; a few tests start
 ``positioner node`` processes themselves around a router of their own. Every endpoint is a
 free loopback port; ``conftest.no_leftovers`` fails a test that leaves a process behind.
@@ -26,16 +26,16 @@ from conftest import (
     tagged_processes,
 )
 
+from positioner.bus.protocol import LIVELINESS_PUT
+from positioner.bus.zenoh_session import ZenohBus, free_port, start_router
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
 from positioner.datasets.reader import Recording
-from positioner.pipelines import events
-from positioner.pipelines import launcher as launcher_mod
-from positioner.pipelines.bus import LIVELINESS_PUT
-from positioner.pipelines.config import NetworkSettings, RunConfig
-from positioner.pipelines.launcher import LaunchResult, launch
-from positioner.pipelines.runner import RunSpec, run_in_process
-from positioner.pipelines.zenoh_bus import ZenohBus, free_port, start_router
+from positioner.launch import launcher as launcher_mod
+from positioner.launch.inprocess import run_in_process
+from positioner.launch.launcher import LaunchResult, launch
+from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 
 pytestmark = pytest.mark.slow
 
@@ -118,10 +118,10 @@ def test_full_lockstep_run(tmp_path: Path) -> None:
         assert (np.diff(loop["stamp_ns"]) == 100_000_000).all()  # 10 Hz on the source clock
         assert loop["samples"][-1] == 1000
         types = [e["type"] for e in event_list(r)]
-        for t in (events.EXPERIMENT_START, events.EXPERIMENT_END, events.RUN_END):
+        for t in (events.Kind.EXPERIMENT_START, events.Kind.EXPERIMENT_END, events.Kind.RUN_END):
             assert t in types, types
-        assert types.index(events.EXPERIMENT_START) < types.index(events.EXPERIMENT_END) \
-            < types.index(events.RUN_END)
+        assert types.index(events.Kind.EXPERIMENT_START) < types.index(events.Kind.EXPERIMENT_END) \
+            < types.index(events.Kind.RUN_END)
     assert res.loop.get("samples") == 1000
 
 
@@ -132,7 +132,7 @@ _STALL_CONTROLLER = textwrap.dedent("""
     argv = getattr(sys, "orig_argv", [])
     if "node" in argv and "controller" in argv:
         import time
-        from positioner.pipelines import control_node
+        from positioner.nodes import controller_logic as control_node
         real = control_node.ControllerLogic.on_sensor
         state = {"stalled": False}
         def on_sensor(self, *a, **k):
@@ -267,14 +267,14 @@ def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
             deadline = time.monotonic() + 15
             while safe is None and time.monotonic() < deadline:
                 m = evs.recv(timeout=0.2)
-                if m is not None and decode_json(m.payload).get("type") == events.SAFE_STATE:
+                if m is not None and decode_json(m.payload).get("type") == events.Kind.SAFE_STATE:
                     safe = decode_json(m.payload)
             assert safe is not None, "the source never entered safe state"
         finally:
             _stop(procs, ["source", "controller", "calibrator", "logger"])
     with Recording(out) as r:
         last_cmd = int(r.read(topic(ch.CURRENTS))["stamp_ns"][-1])
-        rec = [e for e in event_list(r) if e["type"] == events.SAFE_STATE]
+        rec = [e for e in event_list(r) if e["type"] == events.Kind.SAFE_STATE]
     assert rec, "safe_state event not in the MCAP"
     assert 0 < rec[-1]["stamp_ns"] - last_cmd <= 50_000_000, (rec[-1], last_cmd)
 
@@ -295,7 +295,7 @@ def test_logger_counts_gaps(tmp_path: Path, endpoint: str) -> None:
             for k in range(100):
                 if k not in skipped:
                     pub.put(pack(k * 1_000_000, k, [0.1] * 6))
-            bus.put(ch.EVENTS, events.event(100_000_000, "test", events.RUN_END, {}))
+            bus.put(ch.EVENTS, events.event(100_000_000, "test", events.Kind.RUN_END, {}))
             stdout, _ = logger.communicate(timeout=20)
         finally:
             if logger.poll() is None:

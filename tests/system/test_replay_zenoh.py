@@ -21,12 +21,13 @@ import numpy as np
 import pytest
 from conftest import POSITIONER, assert_one_line_error, run_cli
 
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import decode_json
 from positioner.datasets.reader import Recording
-from positioner.pipelines import events
-from positioner.pipelines.runner import RunSpec, run_in_process
-from positioner.pipelines.zenoh_bus import ZenohBus
+from positioner.launch.inprocess import run_in_process
+from positioner.run.config import RunSpec
 
 pytestmark = pytest.mark.slow
 
@@ -185,7 +186,7 @@ def test_speed_one_keeps_the_recorded_intervals(original: Path, endpoint: str,
             if m.key.endswith("/sensors/hall"):
                 arrivals.append(now)
                 stamps.append(int.from_bytes(m.payload[1:9], "little", signed=True))
-            elif m.key.endswith("/events") and decode_json(m.payload)["type"] == events.RUN_END:
+            elif m.key.endswith("/events") and decode_json(m.payload)["type"] == events.Kind.RUN_END:
                 break
         baseline.done.set()
         token.close()
@@ -250,7 +251,7 @@ def test_as_source_drives_a_live_controller(original: Path, endpoint: str,
     assert len(currents) == result["commands"]
     recorded = by_channel(original)[topic(ch.CURRENTS)]
     assert currents == recorded[:len(currents)], "the live controller's commands differ"
-    loaded = [e for e in seen if e["type"] == events.CALIBRATION_LOADED]
+    loaded = [e for e in seen if e["type"] == events.Kind.CALIBRATION_LOADED]
     assert loaded and loaded[0]["detail"]["from"] == "bus", loaded  # the recorded record
     assert "sensors/hall 1000" in stdout and "command" not in stdout.split("(")[1]
 

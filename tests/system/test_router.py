@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 from conftest import POSITIONER, assert_one_line_error, run_cli
 
+from positioner.bus.zenoh_session import free_port
 from positioner.datasets.reader import Recording
-from positioner.pipelines.zenoh_bus import free_port
 
 pytestmark = pytest.mark.slow
 

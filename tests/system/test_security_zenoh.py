@@ -16,9 +16,10 @@ from pathlib import Path
 import pytest
 from conftest import POSITIONER, assert_one_line_error, run_cli
 
+from positioner.bus.protocol import BusError
+from positioner.bus.zenoh_session import ZenohBus, free_port
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
-from positioner.pipelines.zenoh_bus import BusError, ZenohBus, free_port
 
 pytestmark = pytest.mark.slow
 
@@ -213,7 +214,7 @@ def test_a_monitor_on_another_host_sees_the_run_and_strangers_are_kept_out(
         # a monitor-role client in the laptop namespace puts where only nodes may
         script = (
             "import sys, time\n"
-            "from positioner.pipelines.zenoh_bus import ZenohBus\n"
+            "from positioner.bus.zenoh_session import ZenohBus\n"
             "from positioner.datasets import channels as ch\n"
             f"b = ZenohBus('sim0', connect=['{ep}'], config_overrides={{"
             "'transport/auth/usrpwd/user': 'alice', "
@@ -252,8 +253,8 @@ def test_a_bad_router_config_is_one_line(tmp_path: Path) -> None:
 def test_bus_error_names_refused_credentials(tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = write_config(tmp_path, ep)
-    from positioner.pipelines.security import RouterConfig
-    from positioner.pipelines.zenoh_bus import start_router
+    from positioner.bus.security import RouterConfig
+    from positioner.bus.zenoh_session import start_router
     with start_router(config=RouterConfig.load(cfg)):
         with pytest.raises(BusError, match="refused these credentials"):
             login(tmp_path, "wrong", ep).close()

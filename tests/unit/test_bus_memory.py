@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from positioner.datasets import channels as ch
-from positioner.pipelines.bus import (
+from positioner.bus.protocol import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     Bus,
@@ -18,6 +17,7 @@ from positioner.pipelines.bus import (
     key_expr,
     matches,
 )
+from positioner.datasets import channels as ch
 
 
 @pytest.fixture

@@ -276,9 +276,9 @@ def test_calibrator_logic_fits_the_scan_it_collected_in_any_arrival_order() -> N
     come after its first samples and its end event before its last (different publishers);
     it still fits exactly the scan's samples, so the live record equals an offline fit."""
     from positioner.datasets import channels as ch
+    from positioner.datasets import events
     from positioner.datasets.codec import codec, decode_json
-    from positioner.pipelines import events
-    from positioner.pipelines.calibrator import CalibratorLogic
+    from positioner.nodes.calibrator_logic import CalibratorLogic
 
     scan = synthetic_scan(built_rig(9), per_leg=4000)
     n = scan.seq.size
@@ -297,10 +297,10 @@ def test_calibrator_logic_fits_the_scan_it_collected_in_any_arrival_order() -> N
 
     for i in range(5):  # before the start event arrives
         feed(i)
-    logic.on_message(key + "events", events.event(0, "source", events.EXPERIMENT_START, detail))
+    logic.on_message(key + "events", events.event(0, "source", events.Kind.EXPERIMENT_START, detail))
     for i in range(5, n - 20):
         feed(i)
-    end = events.event(int(scan.stamp_ns[-1]) + 1_000_000, "source", events.EXPERIMENT_END,
+    end = events.event(int(scan.stamp_ns[-1]) + 1_000_000, "source", events.Kind.EXPERIMENT_END,
                        detail)
     assert logic.on_message(key + "events", end) == []  # 20 samples still on their way
     for i in range(n - 20, n):
@@ -308,7 +308,7 @@ def test_calibrator_logic_fits_the_scan_it_collected_in_any_arrival_order() -> N
     kinds = {c.suffix: p for c, p in out}
     assert set(kinds) == {ch.CALIBRATION.suffix, ch.EVENTS.suffix}
     fitted = decode_json(kinds[ch.EVENTS.suffix])
-    assert fitted["type"] == events.CALIBRATION_FITTED
+    assert fitted["type"] == events.Kind.CALIBRATION_FITTED
     live = from_dict(decode_json(kinds[ch.CALIBRATION.suffix]), "sim0")
     offline = calibrate(scan, NOMINAL, live.name)
     assert live.provenance["sha256"] == scan.digest() and live.provenance["samples"] == n

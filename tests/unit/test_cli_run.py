@@ -6,8 +6,8 @@ from pathlib import Path
 
 from positioner.cli.run import _alarms, _loop_line
 from positioner.datasets import channels as ch
-from positioner.pipelines import events
-from positioner.pipelines.logger import LoggerLogic
+from positioner.datasets import events
+from positioner.nodes.logger_logic import LoggerLogic
 
 
 def test_loop_line_says_when_no_command_arrived_in_time() -> None:
@@ -30,10 +30,10 @@ def test_alarms_lists_faults_and_safe_states_of_the_recording(tmp_path: Path) ->
     path = tmp_path / "run.mcap"
     log = LoggerLogic(path, 0, {})
     key = ch.key("sim0", ch.EVENTS)
-    log.on_message(key, events.event(1_000_000, "source", events.EXPERIMENT_START, {}))
-    log.on_message(key, events.event(269_000_000, "controller", events.FAULT,
+    log.on_message(key, events.event(1_000_000, "source", events.Kind.EXPERIMENT_START, {}))
+    log.on_message(key, events.event(269_000_000, "controller", events.Kind.FAULT,
                                      {"reason": "estimate out of range"}))
-    log.on_message(key, events.event(292_000_000, "source", events.SAFE_STATE,
+    log.on_message(key, events.event(292_000_000, "source", events.Kind.SAFE_STATE,
                                      {"reason": "no command"}))
     log.close()
     assert _alarms(path) == [

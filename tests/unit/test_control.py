@@ -12,10 +12,11 @@ from scipy import signal
 from support import exact_params
 
 from positioner.control.allocation import Allocator
-from positioner.control.controller import ControllerConfig, PositionController
+from positioner.control.controller import PositionController
 from positioner.control.leadlag import PAPER_DESIGNS, XY, ControllerBank, LeadLagDesign
 from positioner.control.loops import AxisPlant, margins, plant_response
 from positioner.control.observer import AxisObserver, ObserverTuning
+from positioner.control.settings import ControllerConfig
 from positioner.control.trajectory import Step, Trajectory
 from positioner.stage.dynamics import RigidBody
 from positioner.stage.motor import ArmatureGeometry
@@ -459,7 +460,7 @@ def test_controller_logic_pairs_by_seq_and_emits_the_controllers_values() -> Non
     sends are the controller's values, packed."""
     from positioner.datasets import channels as ch
     from positioner.datasets.codec import codec, decode_json
-    from positioner.pipelines.control_node import ControllerLogic
+    from positioner.nodes.controller_logic import ControllerLogic
 
     rig = NOMINAL
     cal = exact_params(rig)

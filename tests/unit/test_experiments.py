@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from positioner.control.trajectory import Staircase, Trapezoid
-from positioner.pipelines.experiments import (
+from positioner.run.experiments import (
     Experiment,
     ExperimentError,
     Suite,
@@ -74,7 +74,7 @@ def test_calibration_scan_sweeps_two_pitches_at_8_mm_s_and_turns_psi() -> None:
 
 
 def test_paper_suite_begins_with_the_scan_when_uncalibrated() -> None:
-    from positioner.pipelines.schedule import asks_to_calibrate, load_run
+    from positioner.run.schedule import asks_to_calibrate, load_run
 
     assert asks_to_calibrate("paper") and not asks_to_calibrate("step-x")
     assert [e.name for e in load_run("paper")[1]] == SHIPPED

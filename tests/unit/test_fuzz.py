@@ -24,7 +24,7 @@ from positioner.analysis.paper import report
 from positioner.calibration.record import datasheet_record, from_dict
 from positioner.datasets.reader import Recording
 from positioner.datasets.recover import recover
-from positioner.pipelines.experiments import ExperimentError, load_experiment
+from positioner.run.experiments import ExperimentError, load_experiment
 from positioner.stage.params import NOMINAL
 
 DATA = Path(__file__).parents[1] / "data"
@@ -307,9 +307,9 @@ def test_a_run_with_a_bad_option_is_refused_in_one_line_before_anything_starts(
 @pytest.fixture(scope="module")
 def controller_logic() -> Any:
     from positioner.calibration.record import datasheet_record
-    from positioner.control.controller import ControllerConfig
+    from positioner.control.settings import ControllerConfig
     from positioner.control.trajectory import Trajectory
-    from positioner.pipelines.control_node import ControllerLogic
+    from positioner.nodes.controller_logic import ControllerLogic
 
     cal = datasheet_record("sim0", NOMINAL).params("quadrature")
     traj = Trajectory(start=np.zeros(6), profiles={})

@@ -19,10 +19,12 @@ def test_import_linter_contracts_are_kept() -> None:
 
 
 def test_no_forbidden_top_level_packages() -> None:
-    # DESIGN.md section 2: no top-level modules named pipelines, datasets, calibration, cli
+    # DESIGN.md section 2: no top-level modules named pipelines, datasets, calibration, cli (nor
+    # the other generic names of the package's folders)
     import positioner
 
     pkg = Path(positioner.__file__).parent
-    assert (pkg / "pipelines").is_dir() and (pkg / "datasets").is_dir()
-    for name in ("pipelines", "datasets", "calibration", "cli"):
+    assert (pkg / "nodes").is_dir() and (pkg / "datasets").is_dir()
+    assert not (pkg / "pipelines").exists()  # the layout of issue 15: bus/, nodes/, run/, launch/
+    for name in ("pipelines", "datasets", "calibration", "cli", "bus", "nodes", "run", "launch"):
         assert not (ROOT / f"{name}.py").exists() and not (ROOT / name).exists()

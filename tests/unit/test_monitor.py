@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, MemoryBus, MemoryHub
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec, encode_json
-from positioner.pipelines import events
-from positioner.pipelines.bus import LIVELINESS_DELETE, LIVELINESS_PUT, MemoryBus, MemoryHub
-from positioner.pipelines.monitor import SCHEMA, Monitor, MonitorState
+from positioner.nodes.monitor import SCHEMA, Monitor, MonitorState
 
 
 def _pose(name: str, stamp: int, seq: int, pose: list[float]) -> bytes:
@@ -45,16 +45,16 @@ def test_without_truth_the_pose_is_the_estimate_and_bad_payloads_are_counted() -
 
 def test_events_set_the_experiment_and_the_calibration_in_use() -> None:
     st = MonitorState("sim0")
-    st.feed("events", events.event(0, "source", events.EXPERIMENT_START,
+    st.feed("events", events.event(0, "source", events.Kind.EXPERIMENT_START,
                                    {"name": "step-x", "duration_s": 8.0}))
-    st.feed("events", events.event(0, "controller", events.CALIBRATION_LOADED,
+    st.feed("events", events.event(0, "controller", events.Kind.CALIBRATION_LOADED,
                                    {"name": "sim0-20261216", "decoder": "quadrature"}))
     snap = st.snapshot()
     assert snap["experiment"]["name"] == "step-x" and snap["experiment"]["state"] == "running"
     assert snap["calibration"] == {"name": "sim0-20261216", "decoder": "quadrature",
                                    "in_use": True}
     st.feed("calibration", encode_json({"name": "sim0-newer", "rig": "sim0"}))
-    st.feed("events", events.event(8, "source", events.EXPERIMENT_END, {"name": "step-x"}))
+    st.feed("events", events.event(8, "source", events.Kind.EXPERIMENT_END, {"name": "step-x"}))
     snap = st.snapshot()
     assert snap["calibration"]["published"] == "sim0-newer"  # taken at the next experiment
     assert snap["experiment"]["state"] == "ended" and len(snap["events"]) == 3
@@ -77,7 +77,7 @@ def test_monitor_on_a_bus_asks_a_late_joiner_what_it_missed() -> None:
     hub = MemoryHub()
     with MemoryBus("sim0", hub) as node, MemoryBus("sim0", hub) as watcher:
         node.serve(ch.CALIBRATION, lambda: encode_json({"name": "fit-1", "rig": "sim0"}))
-        node.serve(ch.EXPERIMENT, lambda: events.event(0, "source", events.EXPERIMENT_START,
+        node.serve(ch.EXPERIMENT, lambda: events.event(0, "source", events.Kind.EXPERIMENT_START,
                                                        {"name": "hold"}))
         node.token("source")
         mon = Monitor(watcher, ring=8).start()

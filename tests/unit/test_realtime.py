@@ -1,10 +1,10 @@
-"""What a realtime node measures of its machine before sample 0 (pipelines/realtime.py)."""
+"""What a realtime node measures of its machine before sample 0 (nodes/realtime.py)."""
 
 from __future__ import annotations
 
 import time
 
-from positioner.pipelines import realtime as rt
+from positioner.nodes import realtime as rt
 
 
 def test_wakeup_overshoot_is_ordered_and_each_sleep_is_at_least_asked_for() -> None:

@@ -1,5 +1,5 @@
 """Replay on the in-memory bus: order, selection, the command refusal, truncated files, and
-the pacing on a fake clock (``positioner.pipelines.replay``)."""
+the pacing on a fake clock (``positioner.nodes.replay``)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from positioner.datasets import channels as ch
-from positioner.datasets.codec import codec, encode_json
-from positioner.datasets.mcap_io import RunWriter
-from positioner.datasets.reader import Recording
-from positioner.pipelines import events
-from positioner.pipelines.bus import (
+from positioner.bus.protocol import (
     BusError,
     MemoryBus,
     MemoryHub,
@@ -24,7 +19,12 @@ from positioner.pipelines.bus import (
     Subscription,
     _MemoryPublisher,
 )
-from positioner.pipelines.replay import (
+from positioner.datasets import channels as ch
+from positioner.datasets import events
+from positioner.datasets.codec import codec, encode_json
+from positioner.datasets.mcap_io import RunWriter
+from positioner.datasets.reader import Recording
+from positioner.nodes.replay import (
     ReplayError,
     ReplayOptions,
     TimingErrors,
@@ -78,8 +78,8 @@ def write_run(path: Path, n: int = 300, block: int = 50, chunk_size: int = 4000,
         w.metadata("run", {"experiment": "hold"})
         w.metadata("config", {"duration_s": str(n / 1000), "decoder": "quadrature"})
         put(ch.CALIBRATION, 0, _record(0))
-        put(ch.EVENTS, 0, events.event(0, "source", events.EXPERIMENT_START, {"name": "hold"}))
-        put(ch.EVENTS, 0, events.event(0, "controller", events.CALIBRATION_LOADED, {}))
+        put(ch.EVENTS, 0, events.event(0, "source", events.Kind.EXPERIMENT_START, {"name": "hold"}))
+        put(ch.EVENTS, 0, events.event(0, "controller", events.Kind.CALIBRATION_LOADED, {}))
         for k0 in range(0, n, block):
             ks = range(k0, min(n, k0 + block))
             for k in ks:
@@ -88,7 +88,7 @@ def write_run(path: Path, n: int = 300, block: int = 50, chunk_size: int = 4000,
                 put(ch.LASER, k * MS, _laser(k), k)
             for k in ks:
                 put(ch.CURRENTS, k * MS + MS // 5, _currents(k), k)
-        put(ch.EVENTS, n * MS, events.event(n * MS, "source", events.RUN_END, {}))
+        put(ch.EVENTS, n * MS, events.event(n * MS, "source", events.Kind.RUN_END, {}))
     written.sort(key=lambda r: (r[0], r[1]))
     return [(t, log, data) for log, _, t, data in written]
 
@@ -254,7 +254,7 @@ def test_as_source_leaves_out_the_other_nodes_events(run: Run) -> None:
                        as_source=True, clock=clock.now, sleep=clock.sleep)
         evs = [json.loads(m.payload) for m in received(sub)]
     assert [(e["node"], e["type"]) for e in evs] == [
-        ("source", events.EXPERIMENT_START), ("source", events.RUN_END)]
+        ("source", events.Kind.EXPERIMENT_START), ("source", events.Kind.RUN_END)]
     assert stats.filtered == 1 and stats.counts["events"] == 2
 
 

@@ -216,7 +216,7 @@ def test_each_experiment_counts_its_own_misses(tmp_path: Path) -> None:
 def test_a_realtime_run_shows_the_machines_wake_up_beside_the_loop_latency(
         tmp_path: Path) -> None:
     """The source's ``realtime`` event says how late its CPU woke before sample 0
-    (pipelines/realtime.wakeup_overshoot): the report carries it, in JSON and beside the loop
+    (nodes/realtime.wakeup_overshoot): the report carries it, in JSON and beside the loop
     latency, so misses can be told from the machine; a lockstep run has none."""
     run = Run(tmp_path / "rt.mcap")
     floor = {"granted": "pinned to CPU 0, SCHED_FIFO priority 60", "wakeup_p50_ns": 31_000,

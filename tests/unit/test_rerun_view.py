@@ -336,7 +336,8 @@ def test_export_of_a_bad_file_is_a_clear_error_and_writes_nothing(tmp_path: Path
 
 def test_export_of_a_real_in_process_run_matches_the_recording(tmp_path: Path) -> None:
     from positioner.datasets.reader import Recording
-    from positioner.pipelines.runner import RunSpec, run_in_process
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
 
     mcap = tmp_path / "hold.mcap"
     run_in_process(RunSpec("hold", duration_s=0.3, out=mcap))

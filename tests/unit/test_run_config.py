@@ -14,8 +14,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from positioner.control.controller import DECODERS, TILT_GAIN_RANGE
-from positioner.pipelines.config import (
+from positioner.control.settings import DECODER_NAMES, TILT_GAIN_RANGE
+from positioner.launch.launcher import login, node_config
+from positioner.run.config import (
     MODES,
     SECTIONS,
     ConfigError,
@@ -24,7 +25,6 @@ from positioner.pipelines.config import (
     RunSpec,
     SourceSettings,
 )
-from positioner.pipelines.launcher import login, node_config
 
 FIELDS = [(name, f.name) for name, kind in SECTIONS.items()
           for f in dataclasses.fields(kind)]  # type: ignore[arg-type]
@@ -264,7 +264,7 @@ def valid_configs(draw: st.DrawFn) -> dict[str, dict[str, Any]]:
     opt = st.none
     doc: dict[str, dict[str, Any]] = {
         "run": {"target": draw(PRINTABLE), "seed": draw(st.integers(0, 2**63 - 1)),
-                "decoder": draw(st.sampled_from(DECODERS)),
+                "decoder": draw(st.sampled_from(DECODER_NAMES)),
                 "duration_s": draw(opt() | st.floats(1e-6, 3600.0)),
                 "rig": draw(st.from_regex(r"[A-Za-z0-9_\-]{1,64}", fullmatch=True)),
                 "out": draw(opt() | _path(".mcap")), "truth": draw(st.booleans()),

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from positioner.pipelines.security import (
+from positioner.bus.security import (
     Credentials,
     RouterConfig,
     acl_config,
@@ -79,14 +79,14 @@ def test_insecure_allows_an_open_listener_and_says_so(tmp_path: Path) -> None:
 def test_monitors_put_nothing_and_operators_only_setpoints() -> None:
     """DESIGN.md section 8 / issue 9: ``monitor`` subscribes, queries and takes liveliness and
     puts nothing; ``operator`` may also put on ``setpoint/**``; ``node`` everything of its rig."""
-    from positioner.pipelines.security import User
+    from positioner.bus.security import User
     acl = acl_config("sim0", [User("n", "node", Path("x")), User("m", "monitor", Path("x")),
                               User("o", "operator", Path("x"))])
     rules = {r["id"]: r for r in acl["rules"]}
     grants = {p["subjects"][0].split("-")[0]: p["rules"] for p in acl["policies"]}
 
     def may(role: str, message: str, key: str, flow: str = "ingress") -> bool:
-        from positioner.pipelines.bus import matches
+        from positioner.bus.protocol import matches
         return any(message in rules[r]["messages"] and flow in rules[r]["flows"]
                    and any(matches(k, key) for k in rules[r]["key_exprs"])
                    for r in grants[role])

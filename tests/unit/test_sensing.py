@@ -256,7 +256,7 @@ def test_paper_decoder_switching_sensors_does_not_jump() -> None:
 
 def _rotate_psi_path(step: int = 2) -> np.ndarray:
     """The reference poses of the shipped rotate-psi experiment (Fig. 6(a)), every ``step`` ms."""
-    from positioner.pipelines.experiments import load_experiment
+    from positioner.run.experiments import load_experiment
 
     exp = load_experiment("rotate-psi")
     t = np.arange(0.0, exp.duration_s, step * 1e-3)

@@ -12,7 +12,8 @@ import pytest
 from positioner.stage import params as P
 from positioner.stage.build import built_rig
 from positioner.stage.dynamics import RigidBody, axis_coefficients
-from positioner.stage.field import harmonic_amplitudes, harmonic_ratios, sensor_field
+from positioner.stage.field import sensor_field
+from positioner.stage.harmonics import harmonic_amplitudes, harmonic_ratios
 from positioner.stage.noise import NoiseSource, quantize
 from positioner.stage.params import NOMINAL, RigParams
 from positioner.stage.sensors import HallModel, HallSensors, LaserModel

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from positioner.control.reference import reference
 from positioner.control.trajectory import (
     Hold,
     Scan,
@@ -108,7 +109,7 @@ def test_staircase_levels_up_and_down() -> None:
     assert st_.end_time == pytest.approx(0.2 + 0.3 * 7)
 
 
-def test_trajectory_adds_profiles_to_start_and_at_matches_sample() -> None:
+def test_trajectory_adds_profiles_to_start_and_the_compiled_reference_matches_sample() -> None:
     start = np.array([0.01, -0.02, 1e-4, 0.0, 0.0, 0.05])
     traj = Trajectory(
         start,
@@ -124,8 +125,9 @@ def test_trajectory_adds_profiles_to_start_and_at_matches_sample() -> None:
     t = np.linspace(-0.5, 2.0, 2501)
     pos, vel, acc = traj.sample(t)
     assert pos.shape == vel.shape == acc.shape == (t.size, 6)
-    for i in range(0, t.size, 37):
-        p1, v1, a1 = traj.at(float(t[i]))
+    p1, v1, a1 = np.empty(6), np.empty(6), np.empty(6)
+    for i in range(0, t.size, 37):  # the loop's compiled lookup against the vectorised one
+        reference(float(t[i]), traj.knots, traj.table, p1, v1, a1)
         assert np.allclose(p1, pos[i], atol=1e-15)
         assert np.allclose(v1, vel[i], atol=1e-15)
         assert np.allclose(a1, acc[i], atol=1e-15)

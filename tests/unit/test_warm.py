@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import positioner
-from positioner.pipelines import warm
+from positioner.launch import warm
 
 
 def test_cache_directory_follows_the_stamp_numba_checks(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""The launcher's router, in a process of its own: ``python -m positioner.pipelines.run_router
+"""The launcher's router, in a process of its own: ``python -m positioner.bus.router
 SPEC`` (SPEC: JSON ``{"listen": [...], "config": PATH or null, "overrides": {...}}``).
 
 A process of its own, so that zenoh's runtime in it is never a latency-tuned one (a node's,
@@ -22,8 +22,9 @@ READY = "ready"
 
 def main(argv: list[str]) -> int:
     os.environ.pop("ZENOH_RUNTIME", None)  # zenoh reads it when the first session opens
-    from .security import RouterConfig
-    from .zenoh_bus import BusError, start_router, tune_process
+    from positioner.bus.protocol import BusError
+    from positioner.bus.security import RouterConfig
+    from positioner.bus.zenoh_session import start_router, tune_process
 
     tune_process(runtime=False)
     spec = json.loads(argv[0])

@@ -68,15 +68,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from positioner.atomic import write_text
+from positioner.bus.security import ENDPOINT_RE, NAME_RE, credential_problem
 from positioner.calibration.record import dumps_toml
-from positioner.control.controller import DECODERS, TILT_GAIN_RANGE
+from positioner.control.settings import DECODER_NAMES, TILT_GAIN_RANGE
 from positioner.datasets import channels as ch
-
-from .experiments import MAX_DURATION_S
-from .security import ENDPOINT_RE, NAME_RE, credential_problem
+from positioner.run.experiments import MAX_DURATION_S
 
 if TYPE_CHECKING:
-    from .experiments import Experiment
+    from positioner.run.experiments import Experiment
 
 __all__ = ["MODES", "NODES", "PIPELINE_MODES", "REALTIME_TILT_GAIN", "SECTIONS",
            "CalibrationSettings", "ConfigError", "ControllerSettings", "LaunchSettings",
@@ -291,7 +290,7 @@ class RunSpec(_Section):
     # experiment or suite name, or a TOML path
     target: str = field(default="paper", metadata=checked(_text))
     seed: int = field(default=0, metadata=checked(_integer(0, MAX_SEED)))
-    decoder: str = field(default="quadrature", metadata=checked(_choice(DECODERS)))
+    decoder: str = field(default="quadrature", metadata=checked(_choice(DECODER_NAMES)))
     duration_s: float | None = field(default=None, metadata=checked(
         _optional(_number(0.0, MAX_DURATION_S, open_low=True))))
     rig: str = field(default=ch.DEFAULT_RIG, metadata=checked(_rig))
@@ -304,7 +303,7 @@ class RunSpec(_Section):
     calibrate_first: bool = field(default=False, metadata=checked(_flag))
 
     def experiments(self) -> tuple[str, list[Experiment]]:
-        from .schedule import load_run
+        from positioner.run.schedule import load_run
 
         return load_run(self.target, self.duration_s, self.calibrate_first)
 

@@ -40,10 +40,9 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
-
-from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
 
 COMMAND_GROUP = "command/"
 # what the source node publishes, with the calibrator's record: a live controller needs these

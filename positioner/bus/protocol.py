@@ -1,7 +1,7 @@
 """The bus: one small transport protocol, two backends (DESIGN.md sections 3 and 9).
 
 Nodes talk only to :class:`Bus`. :class:`MemoryBus` (here) is the soft backend for unit tests
-and ``--in-process`` runs; :class:`positioner.pipelines.zenoh_bus.ZenohBus` is the real one.
+and ``--in-process`` runs; :class:`positioner.bus.zenoh_session.ZenohBus` is the real one.
 Both deliver the same :class:`Message` objects, so a node cannot tell them apart, and this
 module never imports zenoh (an in-process run does not load it at all).
 

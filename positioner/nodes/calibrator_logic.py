@@ -24,12 +24,10 @@ from positioner.calibration.record import CalibrationRecord
 from positioner.calibration.scans import is_scan, make_record
 from positioner.calibration.store import record_name, write_record
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json, encode_json
 from positioner.stage.params import NOMINAL, RigParams
 
-from . import events
-
-Out = list[tuple[ch.Channel, bytes]]
 PRE_SCAN = 2000  # payloads per channel kept while no scan runs (its start may come late)
 COMPLETE_WAIT_S = 5.0  # after the scan's end: wait this long at most for its last samples
 
@@ -55,7 +53,7 @@ class CalibratorLogic:
     def record_payload(self) -> bytes:
         return encode_json(self.record.to_dict() | {"stamp_ns": self._stamp})
 
-    def on_message(self, key: str, payload: bytes) -> Out:
+    def on_message(self, key: str, payload: bytes) -> ch.Out:
         if key.endswith("/sensors/hall"):
             self._payloads["hall"].append(payload)
         elif key.endswith("/sensors/laser"):
@@ -72,24 +70,24 @@ class CalibratorLogic:
         self._columns_in["hall"].append(hall)
         self._columns_in["laser"].append(laser)
 
-    def _on_event(self, payload: bytes) -> Out:
+    def _on_event(self, payload: bytes) -> ch.Out:
         try:
             e = decode_json(payload)
         except ValueError:
             return []
         detail = e.get("detail") if isinstance(e.get("detail"), dict) else {}
         kind = e.get("type")
-        if kind == events.EXPERIMENT_START and is_scan(detail):
+        if kind == events.Kind.EXPERIMENT_START and is_scan(detail):
             self._scan = detail
             for k, q in self._payloads.items():
                 self._payloads[k] = list(q)  # keep everything from here to the end
-        elif kind == events.EXPERIMENT_END and self._scan is not None \
+        elif kind == events.Kind.EXPERIMENT_END and self._scan is not None \
                 and detail.get("index") == self._scan.get("index"):
             self._ended = (int(e.get("stamp_ns", 0)), self._scan, time.monotonic())
             return self.tick()
         return []
 
-    def tick(self) -> Out:
+    def tick(self) -> ch.Out:
         """Fit a scan that has ended once all its samples are in (or the wait ran out)."""
         if self._ended is None:
             return []
@@ -114,7 +112,7 @@ class CalibratorLogic:
         return {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
 
     def _fit(self, cols: dict[str, dict[str, np.ndarray]], t0: int, t1: int,
-             detail: dict[str, Any]) -> Out:
+             detail: dict[str, Any]) -> ch.Out:
         self._stamp = t1
         name = record_name(self.rig)
         if name == self.record.name:
@@ -125,7 +123,7 @@ class CalibratorLogic:
                                       source=self.recording or "bus")
             cal = calibrate(scan, self.design, name, self.progress)
         except CalibrationError as e:
-            return [(ch.EVENTS, events.event(t1, self.name, events.CALIBRATION_FAILED,
+            return [(ch.EVENTS, events.event(t1, self.name, events.Kind.CALIBRATION_FAILED,
                                              {"reason": str(e), "scan": detail.get("name")}))]
         rec = make_record(cal, self.rig, name, recording=self.recording,
                           stage_seed=self.stage_seed, fitted="live")
@@ -137,4 +135,4 @@ class CalibratorLogic:
         info = {"name": name, "file": str(path) if path else "", "samples": cal.rich.samples,
                 "noise_uv": cal.rich.noise_v * 1e6, "scan": detail.get("name")}
         return [(ch.CALIBRATION, self.record_payload()),
-                (ch.EVENTS, events.event(t1, self.name, events.CALIBRATION_FITTED, info))]
+                (ch.EVENTS, events.event(t1, self.name, events.Kind.CALIBRATION_FITTED, info))]

@@ -1,4 +1,4 @@
-"""The Zenoh backend of :class:`positioner.pipelines.bus.Bus`, and an in-process router.
+"""The Zenoh backend of :class:`positioner.bus.protocol.Bus`, and an in-process router.
 
 Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python 1.10.2):
 
@@ -47,8 +47,7 @@ from typing import Any
 
 import zenoh
 
-from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
-from positioner.pipelines.bus import (
+from positioner.bus.protocol import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     BusError,
@@ -57,7 +56,8 @@ from positioner.pipelines.bus import (
     SessionBase,
     key_expr,
 )
-from positioner.pipelines.security import RouterConfig, is_local
+from positioner.bus.security import RouterConfig, is_local
+from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -533,7 +533,7 @@ class ZenohBus(SessionBase):
 class Router(Closing):
     """A zenoh router running inside this process (no separate zenohd needed).
 
-    With a :class:`~positioner.pipelines.security.RouterConfig` it authenticates its clients
+    With a :class:`~positioner.bus.security.RouterConfig` it authenticates its clients
     and enforces the roles; listening beyond loopback is refused unless the config (or
     ``config_overrides``) brings credentials (``transport/auth/...``, TLS) or says
     ``insecure`` (DESIGN.md section 8).

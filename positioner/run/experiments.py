@@ -116,7 +116,7 @@ class Suite:
 
 
 def _shipped_dir() -> Path:
-    return Path(str(resources.files("positioner.pipelines") / "experiments"))
+    return Path(str(resources.files("positioner.run") / "experiments"))
 
 
 def list_experiments() -> list[str]:

@@ -12,8 +12,7 @@ from bisect import bisect_right
 from dataclasses import dataclass
 
 from positioner.datasets.segments import CALIBRATION_FIGURE
-
-from .experiments import CALIBRATION_SCAN, Experiment, Suite, load_experiment
+from positioner.run.experiments import CALIBRATION_SCAN, Experiment, Suite, load_experiment
 
 GAP_NS = 100_000_000  # source-clock pause between two experiments of a suite
 

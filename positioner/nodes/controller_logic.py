@@ -29,14 +29,11 @@ from positioner.control.controller import (
 )
 from positioner.control.trajectory import Trajectory
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec
+from positioner.run.schedule import Slot
 from positioner.sensing.params import DecoderParams
 from positioner.stage.params import RigParams
-
-from . import events
-from .schedule import Slot
-
-Out = list[tuple[ch.Channel, bytes]]
 
 
 class ControllerLogic:
@@ -72,26 +69,26 @@ class ControllerLogic:
         return cls(model, calibration, slot.experiment.trajectory(), config,
                    np.asarray(slot.experiment.start), t0_ns=slot.t0_ns)
 
-    def on_sensor(self, key: str, payload: bytes) -> Out:
+    def on_sensor(self, key: str, payload: bytes) -> ch.Out:
         """A message of ``sensors/*``: route by the key's last chunk."""
         if key.endswith("/hall"):
             return self._on(0, self._hall, payload)
         return self._on(1, self._laser, payload)
 
-    def on_hall(self, payload: bytes) -> Out:
+    def on_hall(self, payload: bytes) -> ch.Out:
         return self._on(0, self._hall, payload)
 
-    def on_laser(self, payload: bytes) -> Out:
+    def on_laser(self, payload: bytes) -> ch.Out:
         return self._on(1, self._laser, payload)
 
-    def _on(self, kind: int, values: Callable[[bytes], tuple[Any, ...]], payload: bytes) -> Out:
+    def _on(self, kind: int, values: Callable[[bytes], tuple[Any, ...]], payload: bytes) -> ch.Out:
         """Pair the sample's Hall (kind 0) and laser (kind 1) messages by seq; step on the
         second to arrive."""
         try:
             msg = values(payload)
         except ValueError as e:
             self.faults += 1
-            return [(ch.EVENTS, events.event(self.last_stamp_ns, self.name, events.FAULT,
+            return [(ch.EVENTS, events.event(self.last_stamp_ns, self.name, events.Kind.FAULT,
                                              {"reason": str(e)}))]
         seq = int(msg[1])
         pending = self._pending
@@ -110,7 +107,7 @@ class ControllerLogic:
                 del pending[old]
         return self._step(hall, laser)
 
-    def _step(self, hall: tuple[Any, ...], laser: tuple[Any, ...]) -> Out:
+    def _step(self, hall: tuple[Any, ...], laser: tuple[Any, ...]) -> ch.Out:
         """One sample from the field values of its HallSample and LaserSample."""
         stamp, seq = int(hall[0]), int(hall[1])
         self.last_stamp_ns = stamp
@@ -144,4 +141,4 @@ def fault_event(status: int, stamp: int, seq: int, estimate: np.ndarray) -> byte
     if status == FAULT_RANGE:
         detail["reason"] = f"estimate out of range: {out_of_range(estimate)}"
         detail["action"] = "stopped commanding"
-    return events.event(stamp, ControllerLogic.name, events.FAULT, detail)
+    return events.event(stamp, ControllerLogic.name, events.Kind.FAULT, detail)

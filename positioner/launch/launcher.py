@@ -37,19 +37,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from positioner.bus.liveliness import ROUTER_WAIT_S
+from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, BusError
+from positioner.bus.security import Credentials, RouterConfig
 from positioner.calibration.record import datasheet_record, load_record
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
+from positioner.launch import warm
+from positioner.launch.metadata import run_metadata
+from positioner.nodes import realtime as rt
+from positioner.run.config import RunConfig
+from positioner.run.schedule import Schedule
 from positioner.stage.params import NOMINAL
-
-from . import events
-from . import realtime as rt
-from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, BusError
-from .config import RunConfig
-from .nodes import ROUTER_WAIT_S
-from .runner import run_metadata
-from .schedule import Schedule
-from .security import Credentials, RouterConfig
 
 START_TIMEOUT_S = 30.0
 GRACE_S = 5.0
@@ -153,17 +153,17 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
     a process of its own reading the one config this writes into the run's scratch directory.
     The node logs go to ``log_dir`` (default: the scratch directory, kept beside the recording
     after a failure)."""
-    from . import warm
-    from .zenoh_bus import BusError, ZenohBus, free_port, tune_process
+    from positioner.bus.protocol import BusError
+    from positioner.bus.zenoh_session import ZenohBus, free_port, tune_process
 
     cfg.require_pipeline()
     rcfg, user, password_file = login(cfg)  # a bad router config: one line, nothing started
     creds = Credentials.from_file(user, password_file) \
         if user is not None and password_file is not None else None
-    if not warm.warmed():  # the first run after an install: compile once, not in every node
-        if status is not None:
-            status("compiling the 1 kHz kernels (first run after an install, about a minute)")
-        warm.warm()
+    try:  # the first run after an install: compile once, not in every node
+        warm.ensure(status)
+    except warm.WarmError as e:
+        raise LaunchError(str(e)) from None
     tune_process(runtime=False)  # it may run the router: see tune_process
     spec = cfg.run
     name, exps = spec.experiments()
@@ -262,7 +262,7 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
                 clock.on_event(e)
                 if on_event is not None:
                     on_event(e)
-                if e.get("type") == events.REALTIME and isinstance(e.get("detail"), dict) \
+                if e.get("type") == events.Kind.REALTIME and isinstance(e.get("detail"), dict) \
                         and (slow := rt.wakeup_warning(e["detail"])) is not None:
                     warnings.append(slow)  # beside the run's misses, which it explains
                 if e.get("type") in ("calibration_fitted", "calibration_failed"):
@@ -330,10 +330,10 @@ class _RunClock:
 
     def on_event(self, e: dict[str, Any]) -> None:
         self.stamp_ns = max(self.stamp_ns, int(e.get("stamp_ns", 0) or 0))
-        if e.get("type") == events.EXPERIMENT_START:
+        if e.get("type") == events.Kind.EXPERIMENT_START:
             d = e.get("detail")
             self.experiment = str(d.get("name", "")) if isinstance(d, dict) else ""
-        elif e.get("type") == events.EXPERIMENT_END:
+        elif e.get("type") == events.Kind.EXPERIMENT_END:
             self.experiment = ""
 
     def on_status(self, payload: bytes) -> None:
@@ -377,7 +377,7 @@ def _node_lost(bus: Any, clock: _RunClock, node: str, what: str) -> None:
               "action": "stopping the run"}
     published = events.Counts()
     with contextlib.suppress(BusError):  # best effort: the run is being stopped anyway
-        bus.put(ch.EVENTS, events.event(clock.stamp_ns, "launcher", events.NODE_LOST, detail))
+        bus.put(ch.EVENTS, events.event(clock.stamp_ns, "launcher", events.Kind.NODE_LOST, detail))
         published.add(ch.EVENTS.suffix)
         bus.put(ch.EVENTS, events.node_counts(clock.stamp_ns, "launcher", published,
                                               events.Counts()))
@@ -400,7 +400,7 @@ def _start_router(listen: list[str], config: Path | None, log: Path) -> subproce
             "overrides": {"qos/network": _NETWORK_EGRESS_DROP}}
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     with open(log, "wb") as fh:
-        p = subprocess.Popen([sys.executable, "-m", "positioner.pipelines.run_router",
+        p = subprocess.Popen([sys.executable, "-m", "positioner.bus.router",
                               json.dumps(spec)], stdin=subprocess.DEVNULL, stdout=fh,
                              stderr=subprocess.STDOUT, env=env, start_new_session=True)
     deadline = time.monotonic() + START_TIMEOUT_S

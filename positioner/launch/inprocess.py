@@ -9,21 +9,14 @@ simulation places it) and the controller is started afresh.
 
 from __future__ import annotations
 
-import datetime as _dt
-import json
-import platform
 import queue
-import socket
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from positioner import __version__
 from positioner.calibration.record import CalibrationRecord, datasheet_record
 from positioner.control.controller import (
     COMMAND,
@@ -36,54 +29,18 @@ from positioner.control.controller import (
     PositionController,
 )
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec
+from positioner.launch.metadata import RunResult, run_metadata
+from positioner.nodes.calibrator_logic import CalibratorLogic
+from positioner.nodes.controller_logic import fault_event
+from positioner.nodes.logger_logic import LoggerLogic
+from positioner.nodes.source_logic import Block, SimSource, SourceConfig
+from positioner.run.config import RunSpec
+from positioner.run.schedule import Schedule, is_scan
 from positioner.stage.build import built_rig
 from positioner.stage.limits import AXES
 from positioner.stage.params import NOMINAL, RigParams
-
-from . import events
-from .calibrator import CalibratorLogic
-from .config import RunSpec
-from .control_node import fault_event
-from .experiments import Experiment
-from .logger import LoggerLogic
-from .schedule import Schedule, is_scan
-from .source import Block, SimSource, SourceConfig
-
-
-@dataclass
-class RunResult:
-    path: Path
-    name: str
-    experiments: list[str]
-    sim_s: float
-    wall_s: float
-    stats: dict[str, Any] = field(default_factory=dict)
-    fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
-
-    @property
-    def speed(self) -> float:
-        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
-
-
-def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
-                 calibration: CalibrationRecord, nodes: list[str],
-                 start_ns: int) -> dict[str, dict[str, str]]:
-    config = {"seed": str(spec.seed), "decoder": spec.decoder, "mode": spec.mode,
-              "rig": spec.rig, "truth": str(spec.truth).lower(),
-              "stage_seed": str(spec.stage_seed),
-              "duration_s": "" if spec.duration_s is None else str(spec.duration_s)}
-    return {
-        "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),
-                "package_version": __version__, "host": socket.gethostname(),
-                "python": platform.python_version(),
-                "start_time": _dt.datetime.fromtimestamp(start_ns / 1e9, _dt.UTC)
-                .isoformat(), "start_ns": str(start_ns), "nodes": json.dumps(nodes)},
-        "config": config,
-        "calibration": {"name": calibration.name,
-                        "record": json.dumps(calibration.to_dict())},
-    }
-
 
 BLOCK_SAMPLES = 2000  # samples per compiled call of the in-process loop (2 s simulated)
 
@@ -242,7 +199,7 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
             if calibrator.record is not record:  # a scan was fitted: decode with its record
                 record = calibrator.record
                 log.put(counts.ctl_pub.out([(ch.EVENTS, events.event(
-                    slot.t0_ns, "controller", events.CALIBRATION_LOADED,
+                    slot.t0_ns, "controller", events.Kind.CALIBRATION_LOADED,
                     {"name": record.name, "decoder": spec.decoder, "from": "calibrator"}))]))
             ctl = PositionController(design, record.params(spec.decoder),
                                      slot.experiment.trajectory(), config,

@@ -25,11 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
-
-from . import events
-from .bus import LIVELINESS_DELETE, LIVELINESS_PUT, Bus
 
 SCHEMA = "positioner.monitor/1"
 AXES = ("x", "y", "z", "theta", "phi", "psi")
@@ -103,15 +102,15 @@ class MonitorState:
         kind, detail = str(e.get("type", "")), e.get("detail") or {}
         self.events.append({"stamp_ns": int(e.get("stamp_ns", 0)), "node": e.get("node"),
                             "type": kind, "detail": detail})
-        if kind == events.EXPERIMENT_START:
+        if kind == events.Kind.EXPERIMENT_START:
             self.experiment = {"name": detail.get("name"), "state": "running",
                                "start_ns": int(e.get("stamp_ns", 0)),
                                "duration_s": detail.get("duration_s")}
-        elif kind == events.EXPERIMENT_END and self.experiment is not None:
+        elif kind == events.Kind.EXPERIMENT_END and self.experiment is not None:
             self.experiment = {**self.experiment, "state": "ended"}
-        elif kind == events.RUN_END:
+        elif kind == events.Kind.RUN_END:
             self.experiment = {**(self.experiment or {}), "state": "run ended"}
-        elif kind == events.CALIBRATION_LOADED:
+        elif kind == events.Kind.CALIBRATION_LOADED:
             self.calibration = {**(self.calibration or {}), "name": detail.get("name"),
                                 "decoder": detail.get("decoder"), "in_use": True}
 
@@ -136,7 +135,7 @@ class MonitorState:
         except ValueError:
             self.bad += 1
             return
-        if e.get("type") == events.EXPERIMENT_START:
+        if e.get("type") == events.Kind.EXPERIMENT_START:
             d = e.get("detail") or {}
             self.experiment = {"name": d.get("name"), "state": "running",
                                "start_ns": int(e.get("stamp_ns", 0)),

@@ -18,15 +18,12 @@ import numpy as np
 
 from positioner.control.controller import COMMAND, CONTROL_OUT, PositionController
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.codec import codec
+from positioner.nodes.lockstep import BAD_COMMAND, RESUMED, SAFE_ENTERED, closed_loop
+from positioner.run.schedule import Slot
 from positioner.stage.params import RigParams
 from positioner.stage.simulator import LAST_COMMAND, SAFE, Sample, StageSimulator, sim_advance
-
-from . import events
-from .lockstep import BAD_COMMAND, RESUMED, SAFE_ENTERED, closed_loop
-from .schedule import Slot
-
-Out = list[tuple[ch.Channel, bytes]]
 
 
 @dataclass(frozen=True)
@@ -122,7 +119,7 @@ class Block:
     ctl: np.ndarray
     status: np.ndarray
     flags: np.ndarray
-    out: Out
+    out: ch.Out
 
 
 class SimSource:
@@ -149,7 +146,7 @@ class SimSource:
         self._status_seq = 0
         self._next: Sample | None = None  # readings at the next t_k, taken after advance()
 
-    def begin(self, slot: Slot) -> Out:
+    def begin(self, slot: Slot) -> ch.Out:
         """Start an experiment of the schedule: re-home the simulated stage to its start
         pose at the slot's first stamp (the rig would drive there; the simulation places
         it) and announce it."""
@@ -161,15 +158,15 @@ class SimSource:
             sim.dq = np.zeros(6)
             sim.si[LAST_COMMAND] = -1
             self._next = None
-        return [(ch.EVENTS, events.event(slot.t0_ns, self.name, events.EXPERIMENT_START,
+        return [(ch.EVENTS, events.event(slot.t0_ns, self.name, events.Kind.EXPERIMENT_START,
                                          experiment_detail(slot)))]
 
-    def end(self, slot: Slot) -> Out:
-        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.EXPERIMENT_END,
+    def end(self, slot: Slot) -> ch.Out:
+        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.Kind.EXPERIMENT_END,
                                          experiment_detail(slot)))]
 
     def finish(self, published: events.Counts | None = None,
-               received: events.Counts | None = None) -> Out:
+               received: events.Counts | None = None) -> ch.Out:
         """The last message of a run: loop timing over the whole run, and what the source
         ``published`` per channel (this event included) and ``received`` (commands)."""
         t = self.timing
@@ -181,26 +178,26 @@ class SimSource:
             detail["published"] = published.snapshot(plus_event=True)
         if received is not None:
             detail["received"] = received.snapshot()
-        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.RUN_END, detail))]
+        return [(ch.EVENTS, events.event(self.sim.t_ns, self.name, events.Kind.RUN_END, detail))]
 
-    def stop(self, reason: str) -> Out:
+    def stop(self, reason: str) -> ch.Out:
         """The run stops before its end (a signal, the launcher or the router gone): the
         currents drop to zero (safe state, unless the watchdog got there first) and the
         events say why."""
-        out: Out = []
+        out: ch.Out = []
         if not self.safe:
             last = int(self.sim.si[LAST_COMMAND])
             self.sim.safe_state()
             self.sim.si[SAFE] = 1
             out.append((ch.EVENTS, events.event(
-                self.sim.t_ns, self.name, events.SAFE_STATE,
+                self.sim.t_ns, self.name, events.Kind.SAFE_STATE,
                 {"reason": "stopped", "last_command_ns": last if last >= 0 else None,
                  "seq": self.k})))
-        out.append((ch.EVENTS, events.event(self.sim.t_ns, self.name, events.STOPPED,
+        out.append((ch.EVENTS, events.event(self.sim.t_ns, self.name, events.Kind.STOPPED,
                                             {"reason": reason, "seq": self.k})))
         return out
 
-    def sample(self) -> Out:
+    def sample(self) -> ch.Out:
         """Take sample k: the sensor readings at t_k, as payloads. They were read already
         at the end of the last ``advance`` (the state at t_k is final then), so in realtime
         the sample goes out at its tick without the simulator's compute time."""
@@ -211,7 +208,7 @@ class SimSource:
         self._latency = None
         s = self._next if self._next is not None else self.sim.sample()
         self._next = None
-        out: Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
+        out: ch.Out = [(ch.HALL, self._hall(self.t_k, self.k, s.hall_v)),
                     (ch.LASER, self._laser(self.t_k, self.k, s.laser_m))]
         if self.config.truth:
             p = s.pose.tolist() if type(s.pose) is np.ndarray else s.pose
@@ -224,7 +221,7 @@ class SimSource:
         """Whether the current sample has its command."""
         return self._answered
 
-    def command(self, payload: bytes, latency_ns: int | None = None) -> Out:
+    def command(self, payload: bytes, latency_ns: int | None = None) -> ch.Out:
         """A command/currents payload. ``latency_ns``: measured time from the answered
         sample to the command's arrival (realtime); None in lockstep, where it arrives at the
         modelled delay d.
@@ -240,13 +237,13 @@ class SimSource:
             return []  # older still, or a duplicate: superseded
         values = msg[2]  # floats, checked without numpy (per sample: numpy costs more here)
         if len(values) != 9 or not all(map(math.isfinite, values)):
-            return [(ch.EVENTS, events.event(self.t_k, self.name, events.FAULT,
+            return [(ch.EVENTS, events.event(self.t_k, self.name, events.Kind.FAULT,
                                              {"reason": "non-finite command", "seq": seq}))]
         cur = np.array(values, dtype=float)
-        out: Out = []
+        out: ch.Out = []
         if self.sim.si[SAFE]:
             self.sim.si[SAFE] = 0
-            out.append((ch.EVENTS, events.event(self.t_k, self.name, "resumed", {"seq": seq})))
+            out.append((ch.EVENTS, events.resumed(self.t_k, self.name, seq)))
         if late:
             assert latency_ns is not None
             self._late_applied = True
@@ -261,17 +258,17 @@ class SimSource:
         self.sim.command(cur, self.t_k + lat)
         return out
 
-    def advance(self) -> Out:
+    def advance(self) -> ch.Out:
         """Integrate to t_k+1 (``stage.simulator.advance``: the watchdog, the plant, the
         airflow); returns status and event payloads due at this sample."""
-        out: Out = []
+        out: ch.Out = []
         self.timing.record(self._latency if self._answered else None)
         sim = self.sim
         last = int(sim.si[LAST_COMMAND])
         if sim_advance(sim.sf, sim.si, sim.tf, sim.ti, self.t_k, self.period_ns,
                        self._answered, self.config.watchdog_ns, sim.noise.normal("airflow", 6)):
             out.append((ch.EVENTS, events.event(
-                self.t_k + self.period_ns, self.name, events.SAFE_STATE,
+                self.t_k + self.period_ns, self.name, events.Kind.SAFE_STATE,
                 {"reason": "no command", "last_command_ns": last if last >= 0 else None,
                  "timeout_ns": self.config.watchdog_ns, "seq": self.k})))
         self._next = sim.sample()
@@ -308,12 +305,12 @@ class SimSource:
         for i in np.flatnonzero(b.flags & (RESUMED | SAFE_ENTERED)):
             k, t = int(b.seq[i]), int(b.stamp[i])
             if b.flags[i] & RESUMED:
-                b.out.append((ch.EVENTS, events.event(t, self.name, "resumed", {"seq": k})))
+                b.out.append((ch.EVENTS, events.resumed(t, self.name, k)))
             if b.flags[i] & SAFE_ENTERED:
                 before = np.flatnonzero(answered[:i])
                 at = int(b.stamp[before[-1]]) + self.delay_ns if before.size else last
                 b.out.append((ch.EVENTS, events.event(
-                    t + self.period_ns, self.name, events.SAFE_STATE,
+                    t + self.period_ns, self.name, events.Kind.SAFE_STATE,
                     {"reason": "no command", "last_command_ns": at if at >= 0 else None,
                      "timeout_ns": self.config.watchdog_ns, "seq": k})))
         for i, samples, misses, p50, p99, pmax in self.timing.record_block(
@@ -337,14 +334,3 @@ def experiment_detail(slot: Slot) -> dict[str, object]:
     return {"name": e.name, "index": slot.index, "duration_s": e.duration_s,
             "figures": list(e.figures), "paper_ref": e.paper_ref, "description": e.description,
             "start": list(e.start), "t0_ns": slot.t0_ns, "samples": slot.samples}
-
-
-def warm_source() -> None:
-    """Load (or, after an install, compile) the simulator's kernels now: a throwaway stage
-    samples, takes a command and steps once."""
-    from positioner.stage.params import NOMINAL
-
-    sim = StageSimulator(NOMINAL, seed=0)
-    sim.sample()
-    sim.command(np.zeros(9), 200_000)
-    sim_advance(sim.sf, sim.si, sim.tf, sim.ti, 0, 1_000_000, True, 20_000_000, np.zeros(6))

@@ -98,7 +98,7 @@ class Credentials:
         return cls(user, _read_password(Path(password_file)))
 
     def overrides(self) -> dict[str, Any]:
-        """Config entries for :class:`positioner.pipelines.zenoh_bus.ZenohBus`."""
+        """Config entries for :class:`positioner.bus.zenoh_session.ZenohBus`."""
         return {"transport/auth/usrpwd/user": self.user,
                 "transport/auth/usrpwd/password": self.password}
 

@@ -1,0 +1,50 @@
+"""A run's metadata (the MCAP ``run``, ``config`` and ``calibration`` records) and its result."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import platform
+import socket
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from positioner import __version__
+from positioner.calibration.record import CalibrationRecord
+from positioner.run.config import RunSpec
+from positioner.run.experiments import Experiment
+
+
+@dataclass
+class RunResult:
+    path: Path
+    name: str
+    experiments: list[str]
+    sim_s: float
+    wall_s: float
+    stats: dict[str, Any] = field(default_factory=dict)
+    fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
+
+    @property
+    def speed(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
+                 calibration: CalibrationRecord, nodes: list[str],
+                 start_ns: int) -> dict[str, dict[str, str]]:
+    config = {"seed": str(spec.seed), "decoder": spec.decoder, "mode": spec.mode,
+              "rig": spec.rig, "truth": str(spec.truth).lower(),
+              "stage_seed": str(spec.stage_seed),
+              "duration_s": "" if spec.duration_s is None else str(spec.duration_s)}
+    return {
+        "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),
+                "package_version": __version__, "host": socket.gethostname(),
+                "python": platform.python_version(),
+                "start_time": _dt.datetime.fromtimestamp(start_ns / 1e9, _dt.UTC)
+                .isoformat(), "start_ns": str(start_ns), "nodes": json.dumps(nodes)},
+        "config": config,
+        "calibration": {"name": calibration.name,
+                        "record": json.dumps(calibration.to_dict())},
+    }

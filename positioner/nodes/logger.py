@@ -1,0 +1,106 @@
+"""The logger node: everything under the rig into the run's MCAP file."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from positioner.bus.liveliness import RouterOutage, Supervision
+from positioner.bus.protocol import Bus, BusError
+from positioner.datasets import channels as ch
+from positioner.datasets import events
+from positioner.nodes.logger_logic import LoggerLogic
+from positioner.nodes.shell import Stop, metadata_from_file
+from positioner.run.config import RunConfig
+
+FLUSH_INTERVAL_S = 1.0  # the logger's chunks reach the file at least this often
+QUIET_S = 0.3  # after run_end the logger closes once nothing arrived for this long ...
+COUNTED = ("controller", "calibrator")  # ... and these nodes, if there, sent node_counts,
+COUNTS_WAIT_S = 3.0  # ... for this long at most
+STOP_DRAIN_S = 3.0  # stopped, it takes what is still on its way for this long at most
+
+
+def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
+    """Records everything under the rig into ``run.out`` until the run ends (and the nodes
+    still there have said what they published). A stretch without the router is an event in
+    the recording when it is back; a file it cannot write (a full disk) ends the node with
+    a ``fault`` event on the bus and a :class:`RecordingError`, the ``.part`` left readable
+    up to its last complete chunk."""
+    cfg.require_node("logger")
+    assert cfg.run.out is not None
+    stop = Stop()
+    sub = bus.subscribe("**", capacity=1 << 16)
+    logic = LoggerLogic(cfg.run.out, cfg.logger.epoch_ns or time.time_ns(),
+                        metadata_from_file(cfg.logger.metadata), FLUSH_INTERVAL_S)
+    token = bus.token("logger")
+    sup = Supervision(bus, cfg.launch.parent)
+    outage = RouterOutage(bus)
+    published = events.Counts()  # the logger's own events (a router outage)
+    ended_at: float | None = None
+    stopping_at: float | None = None
+    last_rx = time.monotonic()
+    counted: set[str] = set()
+    try:
+        while True:
+            m = sub.recv(timeout=0.05)
+            now = time.monotonic()
+            if m is not None:
+                last_rx = now
+                for x in (m, *sub.drain()):  # take what is queued in one go
+                    logic.on_message(x.key, x.payload)
+                    if x.key.endswith("/events"):
+                        kind, node, _ = events.kind_of(x.payload)
+                        if kind == events.Kind.RUN_END:
+                            ended_at = now
+                        elif kind == events.Kind.NODE_COUNTS:
+                            counted.add(node)
+            else:
+                logic.tick()
+            back = outage.look(now, logic.last_stamp_ns)
+            if back is not None:  # reaches this session's own subscriber at once
+                bus.put(ch.EVENTS, back)
+                published.add(ch.EVENTS.suffix)
+            if (stop.flag or sup.lost()) and stopping_at is None:
+                # what is still on its way goes in too (the launcher stops the logger last:
+                # the others' last messages, their counts among them, are in flight)
+                stopping_at = now
+            if stopping_at is not None and (now - last_rx > QUIET_S
+                                            or now - stopping_at > STOP_DRAIN_S):
+                break
+            if m is None and ended_at is not None and now - ended_at > QUIET_S and (
+                    now - ended_at > COUNTS_WAIT_S or not (sup.alive & set(COUNTED)) - counted):
+                break
+        token.close()
+        if published.snapshot():  # what it put on the bus itself, written straight in
+            logic.on_message(ch.key(bus.rig, ch.EVENTS), events.node_counts(
+                logic.last_stamp_ns, "logger", published, events.Counts()))
+        return logic.close()
+    except OSError as e:  # the recording cannot be written (a full disk): it stops here
+        token.close()
+        raise _cannot_write(bus, logic, e) from None
+    except BaseException:
+        token.close()
+        logic.close()
+        raise
+
+
+class RecordingError(RuntimeError):
+    """The logger cannot write its recording; the message is one line."""
+
+
+def _cannot_write(bus: Bus, logic: LoggerLogic, e: OSError) -> RecordingError:
+    """The logger's end when its file cannot be written: the ``fault`` event (with what it had
+    received per channel) on the bus, and the error. The ``.part`` is left as it is."""
+    part = logic.writer.part_path
+    why = e.strerror or str(e)
+    received = {ch.split_key(t)[1]: s["count"] for t, s in logic.writer.stats().items()}
+    try:
+        bus.put(ch.EVENTS, events.event(logic.last_stamp_ns, "logger", events.Kind.FAULT, {
+            "reason": f"cannot write {part}: {why}", "action": "stopped recording",
+            "received": received}))
+    except BusError:
+        pass
+    return RecordingError(f"logger: cannot write {part}: {why}; recording stopped, the file "
+                          "is readable up to its last complete chunk")
+
+

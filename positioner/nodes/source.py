@@ -1,0 +1,257 @@
+"""The source node: the simulated stage (or a rig) on the bus, paced in lockstep or realtime."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from positioner.bus.liveliness import ROUTER_WAIT_S, Supervision, wait_for_nodes
+from positioner.bus.loop_link import LoopLink
+from positioner.bus.protocol import Bus, BusError
+from positioner.bus.security import Credentials
+from positioner.datasets import channels as ch
+from positioner.datasets import events
+from positioner.datasets.codec import decode_json
+from positioner.nodes import realtime as rt
+from positioner.nodes.shell import Outbox, Stop, realtime_setup
+from positioner.nodes.source_logic import SimSource, SourceConfig
+from positioner.nodes.warmup import warm_source
+from positioner.run.config import RunConfig
+from positioner.run.schedule import Schedule, is_scan
+from positioner.stage.build import built_rig
+
+# lockstep waits this long for a command before counting a miss; it does not wait at all once
+# the controller's liveliness token has gone
+LOCKSTEP_TIMEOUT_MS = 500.0
+
+# after a calibration scan the source waits this long at most for the controller to have the
+# new record (or for the calibrator to say the fit failed) before the next experiment
+CALIBRATION_WAIT_S = 120.0
+
+
+def run_source(bus: Bus, cfg: RunConfig,
+               credentials: Credentials | None = None) -> dict[str, Any]:
+    """The source node's loop (in realtime pinned to the loop CPU, SCHED_FIFO, mlockall).
+    Returns the loop-timing summary with what it published and received, or, when it stopped
+    before the end (the stage then in its safe state), why and those counts. ``credentials``:
+    what the node logged in with (a direct link beyond loopback asks for the same)."""
+    cfg.require_node("source")
+    stop = Stop()
+    spec = cfg.run
+    _, exps = spec.experiments()
+    rig = built_rig(spec.stage_seed)  # the simulated rig as built: its truth stays in here
+    warm_source()  # the compiled stage, loaded before sample 0 (not during it)
+    period = int(round(rig.sample_period_s * 1e9))
+    schedule = Schedule(exps, period)
+    src = SimSource(rig, SourceConfig(seed=spec.seed, truth=spec.truth,
+                                      watchdog_ns=int(cfg.source.watchdog_ms * 1e6)),
+                    np.asarray(exps[0].start))
+    box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
+    received = events.Counts()  # commands
+    realtime = spec.mode == "realtime"
+    if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
+        granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
+    spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
+    evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
+        is_scan(s.experiment) for s in schedule.slots) else None
+    token = bus.token("source")
+    running: list[bytes | None] = [None]  # the current experiment_start, for late monitors
+    serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
+    sup = Supervision(bus, cfg.launch.parent)
+    wait_for_nodes(bus, cfg.source.wait_for, 30.0)
+    if realtime:
+        box.put([(ch.EVENTS, events.event(0, "source", events.Kind.REALTIME, granted))])
+    # the loop's two channels: over the direct link when there is one (the controller
+    # listens; it is up now), else through the router
+    loop = LoopLink(bus, cfg.network.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
+                    credentials=credentials, counts=box.counts)
+    # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
+    # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
+    cmds = loop.inbox
+    alarm = _Alarm(loop.bus.publisher(ch.COMMAND_WAKE))
+    wait_ns = (period - 50_000) if realtime else int(LOCKSTEP_TIMEOUT_MS * 1e6)
+    if realtime:
+        rt.freeze_gc()
+    wall0 = time.monotonic_ns()
+    t_pub = wall0
+    first = True
+    try:
+        for slot in schedule.slots:
+            begun = src.begin(slot)
+            running[0] = begun[0][1]
+            box.put(begun)
+            if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
+                wall0 = time.monotonic_ns() - src.sim.t_ns  # paced anew after the fit's pause
+            for _ in range(slot.samples):
+                if stop.flag or sup.lost():
+                    raise KeyboardInterrupt
+                if not realtime and not bus.connected():
+                    _await_router(bus, sup, stop, cfg.source.wait_for)
+                if realtime and not first:
+                    _sleep_until(wall0 + src.sim.t_ns, spin)
+                t_prev, t_pub = t_pub, time.monotonic_ns()
+                out = src.sample()
+                loop.put(out)  # the controller's two messages first ...
+                log_out = out if loop.direct else out[2:]  # ... then the log's (and truth):
+                if not realtime:  # while the controller computes, or in realtime
+                    box.put(log_out)  # once the command is in (the CPU is shared then)
+                wait = wait_ns
+                if first:  # the first exchange sets up the routes: wait for it, then pace
+                    wait, first = int(LOCKSTEP_TIMEOUT_MS * 1e6), False
+                deadline = t_pub + (0 if sup.gone("controller") else wait)
+                ticket = alarm.set(min(deadline, t_pub + _CHECK_NS))
+                while not src.answered:
+                    if time.monotonic_ns() >= deadline:
+                        break
+                    m = cmds.recv(None)
+                    if m is None or m.key.endswith("/wake"):
+                        if not alarm.rang(ticket):
+                            continue  # a wake-up left over from an earlier wait
+                        now = time.monotonic_ns()
+                        if now >= deadline or sup.gone("controller"):
+                            break  # a miss; with the controller gone, no waiting at all
+                        ticket = alarm.set(min(deadline, now + _CHECK_NS))
+                        continue
+                    if not m.key.endswith("/currents"):
+                        continue
+                    received.add(ch.CURRENTS.suffix)
+                    lat = None
+                    if realtime:  # measured from the sample the command answers
+                        answered = int.from_bytes(m.payload[10:18], "little")
+                        lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
+                    box.put(src.command(m.payload, lat))
+                if src.k == 0:
+                    wall0 = time.monotonic_ns() - src.sim.t_ns  # the clock starts now
+                if realtime:
+                    box.put(log_out)
+                box.put(src.advance())
+            box.put(src.end(slot))
+            if evs is not None and is_scan(slot.experiment):
+                _await_calibration(evs, stop, sup)
+            if realtime:
+                rt.collect()  # between experiments, outside the loop
+        fin = src.finish(box.counts, received)
+        box.put(fin)
+        return dict(decode_json(fin[0][1])["detail"])
+    except KeyboardInterrupt:
+        why = stop.reason or sup.reason or "stopped"
+        box.put(src.stop(why))
+        box.put([(ch.EVENTS, events.node_counts(src.sim.t_ns, "source", box.counts, received))])
+        return {"stopped": why, "published": box.counts.snapshot(),
+                "received": received.snapshot()}
+    finally:
+        alarm.close()
+        loop.close()
+        serving.close()
+        token.close()
+
+
+_CHECK_NS = 20_000_000  # a long (lockstep) wait looks at the controller's token this often
+ROUTES_SETTLE_S = 0.1  # after the router came back: its routes to the nodes' subscribers
+
+
+def _await_router(bus: Bus, sup: Supervision, stop: Stop, nodes: Iterable[str]) -> None:
+    """Lockstep without its router: hold the run (the simulation clock stops, nothing is
+    published into the void) until the router is back and ``nodes`` (the logger, ...) are on
+    it again; longer than ``ROUTER_WAIT_S`` stops the run. In realtime the stage cannot wait:
+    the loop goes on over its direct link, and the recording has a gap."""
+    deadline = time.monotonic() + ROUTER_WAIT_S
+    want = set(nodes)
+    while time.monotonic() < deadline:
+        if stop.flag or sup.lost():
+            raise KeyboardInterrupt
+        sup.poll()
+        if bus.connected() and want <= sup.alive:
+            time.sleep(ROUTES_SETTLE_S)
+            return
+        time.sleep(0.01)
+    sup.give_up(f"no router, or not {', '.join(sorted(want - sup.alive))} on it, for "
+                f"{ROUTER_WAIT_S:g} s")
+    raise KeyboardInterrupt
+
+
+def _await_calibration(evs: Any, stop: Stop, sup: Supervision) -> None:
+    """After a calibration scan: hold the next experiment (or the run's end) until the
+    controller has the new record (``calibration_received``) or the calibrator says it has
+    none (``calibration_failed``), so every experiment after the scan runs on its fit and
+    the run's recording holds it."""
+    deadline = time.monotonic() + CALIBRATION_WAIT_S
+    while time.monotonic() < deadline:
+        if stop.flag or sup.lost():
+            raise KeyboardInterrupt
+        m = evs.recv(timeout=0.1)
+        if m is not None and (events.is_event(m.payload, events.Kind.CALIBRATION_RECEIVED)
+                              or events.is_event(m.payload, events.Kind.CALIBRATION_FAILED)):
+            return
+        if sup.gone("controller") or sup.gone("calibrator"):
+            return
+
+
+class _Alarm(threading.Thread):
+    """Wakes the source's blocking receive at a deadline: ``set`` arms it and returns a ticket,
+    ``rang(ticket)`` tells whether that arming has fired."""
+
+    def __init__(self, pub: Any) -> None:
+        super().__init__(daemon=True, name="source-alarm")
+        self.pub = pub
+        self.cv = threading.Condition()
+        self.deadline_ns = 0
+        self.ticket = 0
+        self.rung = 0
+        self.closed = False
+        self.start()
+
+    def set(self, deadline_ns: int) -> int:
+        with self.cv:
+            self.ticket += 1
+            self.deadline_ns = deadline_ns
+            self.cv.notify()
+            return self.ticket
+
+    def rang(self, ticket: int) -> bool:
+        return self.rung >= ticket
+
+    def close(self) -> None:
+        with self.cv:
+            self.closed = True
+            self.cv.notify()
+
+    def run(self) -> None:
+        while True:
+            with self.cv:
+                while not self.closed and self.rung >= self.ticket:
+                    self.cv.wait(0.1)
+                if self.closed:
+                    return
+                deadline, ticket = self.deadline_ns, self.ticket
+            left = deadline - time.monotonic_ns()
+            if left > 0:
+                time.sleep(left * 1e-9)
+            with self.cv:
+                if self.closed:  # the link (and this publisher) may be gone by now
+                    return
+                if self.ticket != ticket:  # re-armed meanwhile
+                    continue
+                self.rung = ticket
+            with contextlib.suppress(BusError):  # closed meanwhile
+                self.pub.put(b"{}")
+
+
+def _sleep_until(t_ns: int, spin: bool = True) -> None:
+    """Sleep to a wall-clock tick; with ``spin`` the last ~150 us are spun for a punctual
+    sample (not under SCHED_FIFO: the spin would keep the controller off its CPU)."""
+    while True:
+        left = t_ns - time.monotonic_ns()
+        if left <= 0:
+            return
+        if not spin:
+            time.sleep(left * 1e-9)
+        elif left > 300_000:
+            time.sleep((left - 150_000) * 1e-9)
+
+

@@ -1,0 +1,1 @@
+"""What to run: the run configuration (one validated object), experiments and their TOML, the schedule."""
