@@ -263,6 +263,21 @@ class Codec:
             out[k][i] = v
 
 
+# every sample message begins with stamp_ns (field 1, sfixed64) and seq (field 2, fixed64):
+# tag 0x09, 8 bytes, tag 0x11, 8 bytes (schema.py: _STAMP, _SEQ first in every sample type)
+_STAMP_SEQ = struct.Struct("<xqxQ")
+_STAMP_TAG, _SEQ_TAG = 0x09, 0x11
+
+
+def stamp_seq(payload: bytes) -> tuple[int, int]:
+    """(stamp_ns, seq) of a sample message of any type, without decoding the rest; a payload
+    of another layout is a ValueError."""
+    if len(payload) < _STAMP_SEQ.size or payload[0] != _STAMP_TAG or payload[9] != _SEQ_TAG:
+        raise ValueError("not a fixed-layout sample message (stamp_ns, seq first)")
+    stamp, seq = _STAMP_SEQ.unpack_from(payload)
+    return stamp, seq
+
+
 @cache
 def codec(name: str) -> Codec:
     """The codec of a message type, by short (``HallSample``) or full name."""

@@ -20,7 +20,7 @@ from positioner.calibration.record import (
 from positioner.control.settings import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import decode_json
+from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.nodes import realtime as rt
 from positioner.nodes.controller_logic import ControllerLogic
 from positioner.nodes.shell import Outbox, Stop, put_counts, realtime_setup
@@ -97,7 +97,10 @@ def run_controller(bus: Bus, cfg: RunConfig,
                 if x.key.endswith("/wake"):
                     continue
                 received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
-                stamp = int.from_bytes(x.payload[1:9], "little", signed=True)
+                try:
+                    stamp = stamp_seq(x.payload)[0]
+                except ValueError:  # the logic says why in a fault event; same experiment
+                    stamp = logic.last_stamp_ns if logic else 0
                 s = schedule.slot_at(stamp)
                 if s is not slot:
                     slot = s

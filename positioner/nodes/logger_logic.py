@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from positioner.datasets import channels as ch
+from positioner.datasets.codec import stamp_seq
 from positioner.datasets.mcap_io import RunWriter
 
 _I64 = 1 << 63
@@ -52,8 +53,10 @@ class LoggerLogic:
                 stamp = 0
             seq = 0
         else:
-            stamp = int.from_bytes(payload[1:9], "little", signed=True)
-            seq = int.from_bytes(payload[10:18], "little")
+            try:
+                stamp, seq = stamp_seq(payload)
+            except ValueError:  # recorded as it came (the reader decodes or skips it)
+                stamp, seq = 0, 0
         self.received += 1
         self.last_stamp_ns = max(self.last_stamp_ns, stamp)
         recv = time.time_ns() if recv_ns is None else recv_ns

@@ -16,7 +16,7 @@ from positioner.bus.protocol import Bus, BusError
 from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import decode_json
+from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.nodes import realtime as rt
 from positioner.nodes.shell import Outbox, Stop, realtime_setup
 from positioner.nodes.source_logic import SimSource, SourceConfig
@@ -122,7 +122,10 @@ def run_source(bus: Bus, cfg: RunConfig,
                     received.add(ch.CURRENTS.suffix)
                     lat = None
                     if realtime:  # measured from the sample the command answers
-                        answered = int.from_bytes(m.payload[10:18], "little")
+                        try:
+                            answered = stamp_seq(m.payload)[1]
+                        except ValueError:  # src.command refuses it in a fault event
+                            answered = -1
                         lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
                     box.put(src.command(m.payload, lat))
                 if src.k == 0:
