@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from positioner.bus.liveliness import Supervision, wait_for_nodes
-from positioner.bus.protocol import LIVELINESS_PUT, Bus
+from positioner.bus.liveliness import Liveliness, Supervision, wait_for_nodes
+from positioner.bus.protocol import Bus
 from positioner.calibration.record import (
     datasheet_record,
     load_record,
@@ -40,7 +40,7 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
     evs = bus.subscribe(ch.EVENTS, capacity=4096)
     serving = bus.serve(ch.CALIBRATION, logic.record_payload)
     box = Outbox(bus, (ch.CALIBRATION, ch.EVENTS))
-    watch = bus.watch_nodes()
+    joiners = Liveliness(bus)
     token = bus.token("calibrator")
     sup = Supervision(bus, cfg.launch.parent)
     received = events.Counts()
@@ -68,9 +68,8 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
                     received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
                     box.put(logic.on_message(x.key, x.payload))
             box.put(logic.tick())
-            for w in watch.drain():  # those already there first (history)
-                if w.encoding == LIVELINESS_PUT and w.key.endswith(("/logger", "/monitor")):
-                    # so that every recording holds the record in use
+            for node in joiners.poll():  # those already there first (history)
+                if node in ("logger", "monitor"):  # every recording holds the record in use
                     box.put([(ch.CALIBRATION, logic.record_payload())])
     finally:
         put_counts(box, "calibrator", stamp, received)

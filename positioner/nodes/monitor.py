@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus
+from positioner.bus.liveliness import Liveliness
+from positioner.bus.protocol import Bus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
@@ -69,11 +70,9 @@ class MonitorState:
         self._codecs = {c.suffix: codec(c.message) for c in (*POSE_CHANNELS, ch.LOOP)}
 
     # -- feeding
-    def node(self, name: str, kind: str) -> None:
-        if kind == LIVELINESS_PUT:
-            self.nodes.add(name)
-        elif kind == LIVELINESS_DELETE:
-            self.nodes.discard(name)
+    def node(self, alive: set[str]) -> None:
+        """The nodes whose liveliness token is alive now."""
+        self.nodes = set(alive)
 
     def feed(self, suffix: str, payload: bytes) -> None:
         """One message on ``positioner/<rig>/<suffix>``; undecodable ones are counted."""
@@ -215,7 +214,7 @@ class Monitor:
         # sparse channels: every message matters, and they are too rare to back anything up
         self._subs += [(c.suffix, bus.subscribe(c, capacity=1024, lossy=True))
                        for c in (ch.EVENTS, ch.CALIBRATION)]
-        self._nodes = bus.watch_nodes()
+        self._nodes = Liveliness(bus)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="monitor", daemon=True)
         # who watches; on a router with roles a monitor's token is dropped, which is harmless
@@ -243,9 +242,11 @@ class Monitor:
                     with self._lock:
                         for m in msgs:
                             self.state.feed(suffix, m.payload)
-            for m in self._nodes.drain():
+            before = set(self._nodes.alive)
+            self._nodes.poll()
+            if self._nodes.alive != before:
                 with self._lock:
-                    self.state.node(m.key.rsplit("/", 1)[-1], m.encoding)
+                    self.state.node(self._nodes.alive)
             if not got:
                 self._stop.wait(0.02)
 

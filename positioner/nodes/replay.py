@@ -40,7 +40,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError
+from positioner.bus.liveliness import Liveliness
+from positioner.bus.protocol import Bus
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 
@@ -363,61 +364,6 @@ def _node_of(event_payload: bytes) -> Any:
         return None
 
 
-class NodeWatch:
-    """The liveliness of the nodes a replay waits for: up before the first message, gone
-    (finished) after the last one. Here rather than ``nodes.wait_for_nodes`` because one
-    watch serves both waits, and ``nodes`` loads the simulator (seconds of start-up)."""
-
-    def __init__(self, bus: Bus) -> None:
-        self._watch = bus.watch_nodes()
-        self.alive: set[str] = set()
-        self.seen: set[str] = set()
-
-    def _take(self, m: Any) -> None:
-        node = m.key.rsplit("/", 1)[-1]
-        if m.encoding == LIVELINESS_PUT:
-            self.alive.add(node)
-            self.seen.add(node)
-        elif m.encoding == LIVELINESS_DELETE:
-            self.alive.discard(node)
-
-    def poll(self, timeout: float) -> None:
-        m = self._watch.recv(timeout=timeout)
-        if m is not None:
-            self._take(m)
-        for x in self._watch.drain():
-            self._take(x)
-
-    def wait_up(self, names: set[str], timeout_s: float,
-                clock: Callable[[], float] = time.monotonic,
-                stop: Callable[[], bool] | None = None) -> None:
-        """Until every one of ``names`` is alive; ``stop`` (a signal) raises KeyboardInterrupt."""
-        deadline = clock() + timeout_s
-        while not names <= self.alive:
-            if stop is not None and stop():
-                raise KeyboardInterrupt
-            if clock() >= deadline:
-                raise BusError(f"nodes {', '.join(sorted(names - self.alive))} did not come "
-                               f"up within {timeout_s:g} s (--wait-for)")
-            self.poll(0.1)
-
-    def wait_gone(self, names: set[str], timeout_s: float,
-                  clock: Callable[[], float] = time.monotonic,
-                  stop: Callable[[], bool] | None = None) -> bool:
-        """Until none of ``names`` is alive, ``timeout_s`` passed or ``stop``; whether they
-        all went."""
-        deadline = clock() + timeout_s
-        self.poll(0)
-        while names & self.alive:
-            if clock() >= deadline or (stop is not None and stop()):
-                return False
-            self.poll(0.1)
-        return True
-
-    def close(self) -> None:
-        self._watch.close()
-
-
 @dataclass(frozen=True)
 class ReplayOptions:
     """How ``run_replay`` goes about it (what it replays is the ``Selection``)."""
@@ -477,7 +423,7 @@ def run_replay(rec: Recording, bus: Bus, selection: Selection, opt: ReplayOption
     say = note or (lambda _text: None)
     token = bus.token("replay")
     serving = None
-    watch = NodeWatch(bus) if opt.wait_for else None
+    watch = Liveliness(bus) if opt.wait_for else None
     on_calibration: Callable[[bytes], None] | None = None
     try:
         if opt.as_source:
@@ -493,7 +439,7 @@ def run_replay(rec: Recording, bus: Bus, selection: Selection, opt: ReplayOption
                 serving = bus.serve(ch.CALIBRATION, held.get)
                 on_calibration = held.offer
         if watch is not None:
-            watch.wait_up(set(opt.wait_for), opt.wait_timeout_s, stop=stop)
+            watch.wait_up(set(opt.wait_for), opt.wait_timeout_s, stop=stop, what=" (--wait-for)")
             if opt.settle_s > 0:
                 time.sleep(opt.settle_s)
         stats = replay(rec, bus, selection, speed=opt.speed, as_source=opt.as_source,

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, MemoryBus, MemoryHub
+from positioner.bus.liveliness import Liveliness
+from positioner.bus.protocol import MemoryBus, MemoryHub
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, encode_json
@@ -63,9 +64,16 @@ def test_events_set_the_experiment_and_the_calibration_in_use() -> None:
 def test_loop_status_and_liveliness() -> None:
     st = MonitorState("sim0")
     st.feed("status/loop", codec("LoopStatus").pack(1, 1, 1000, 5, 300_000, 900_000, 1_200_000))
-    st.node("controller", LIVELINESS_PUT)
-    st.node("source", LIVELINESS_PUT)
-    st.node("source", LIVELINESS_DELETE)
+    hub = MemoryHub()
+    with MemoryBus("sim0", hub) as watcher, MemoryBus("sim0", hub) as nodes:
+        live = Liveliness(watcher)
+        nodes.token("controller")
+        source = nodes.token("source")
+        assert live.poll() == ["controller", "source"]
+        source.close()  # its token leaves
+        assert live.poll() == [] and live.seen == {"controller", "source"}
+        st.node(live.alive)
+        live.close()
     snap = st.snapshot()
     assert snap["nodes"] == ["controller"]
     assert snap["loop"]["latency_p99_us"] == 900.0 and snap["loop"]["miss_fraction"] == 0.005
