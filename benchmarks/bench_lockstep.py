@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from positioner.bus.zenoh_session import free_port
+from positioner.bus.zenoh_config import free_port
 from positioner.launch.launcher import launch
 from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 

@@ -28,7 +28,9 @@ import time
 from pathlib import Path
 
 from positioner.bus.protocol import LIVELINESS_PUT
-from positioner.bus.zenoh_session import ZenohBus, free_port, start_router, tune_process
+from positioner.bus.router import start_router
+from positioner.bus.zenoh_config import free_port, tune_process
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.datasets.reader import Recording
@@ -37,7 +39,7 @@ from positioner.nodes.logger_logic import LoggerLogic
 NOMINAL = 7_000
 PRODUCER = r"""
 import json, sys, time
-from positioner.bus.zenoh_session import tune_process
+from positioner.bus.zenoh_config import tune_process
 tune_process()
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from positioner.bus.zenoh_session import ZenohBus, free_port, tune_process
+from positioner.bus.zenoh_config import free_port, tune_process
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import decode_json
@@ -37,7 +38,7 @@ POSITIONER = str(Path(sys.executable).parent / "positioner")
 # (tuned like a node). No replay can keep intervals better than its scheduler wakes it.
 SLEEPER = r"""
 import sys, time
-from positioner.bus.zenoh_session import tune_process
+from positioner.bus.zenoh_config import tune_process
 tune_process()
 end = time.monotonic_ns() + int(float(sys.argv[1]) * 1e9)
 t, late = time.monotonic_ns(), []

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 from _wakeup import line as wakeup_line
 
-from positioner.bus.zenoh_session import free_port
+from positioner.bus.zenoh_config import free_port
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 

@@ -24,7 +24,7 @@ import os, sys
 cpu, endpoint, style, topo = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
 if cpu >= 0:
     os.sched_setaffinity(0, {cpu})
-from positioner.bus.zenoh_session import tune_process
+from positioner.bus.zenoh_config import tune_process
 tune_process()
 from positioner.datasets import channels as ch
 from positioner.bus.zenoh_session import ZenohBus
@@ -45,12 +45,14 @@ def worker(n: int, rate: float, pinned: bool, style: str, topo: str) -> None:
     cpu = min(os.sched_getaffinity(0)) if pinned else -1
     if pinned:
         os.sched_setaffinity(0, {cpu})
-    from positioner.bus.zenoh_session import tune_process
+    from positioner.bus.zenoh_config import tune_process
 
     tune_process()
     import numpy as np
 
-    from positioner.bus.zenoh_session import ZenohBus, free_port, start_router
+    from positioner.bus.router import start_router
+    from positioner.bus.zenoh_config import free_port
+    from positioner.bus.zenoh_session import ZenohBus
     from positioner.datasets import channels as ch
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

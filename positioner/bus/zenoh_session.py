@@ -1,4 +1,4 @@
-"""The Zenoh backend of :class:`positioner.bus.protocol.Bus`, and an in-process router.
+"""The Zenoh backend of :class:`positioner.bus.protocol.Bus` (the router: ``bus.router``).
 
 Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python 1.10.2):
 
@@ -29,20 +29,10 @@ Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python
 
 from __future__ import annotations
 
-import ctypes
-import dataclasses
-import json
 import logging
-import os
-import re
-import shutil
-import socket
-import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -51,147 +41,39 @@ from positioner.bus.protocol import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     BusError,
-    Closing,
     Message,
     SessionBase,
     key_expr,
 )
-from positioner.bus.security import RouterConfig, is_local
+from positioner.bus.zenoh_config import (
+    CLOSE_TIMEOUT_S,
+    DEFAULT_ENDPOINT,
+    RUNTIME_TUNING,
+    bounded,
+    clean_error,
+    free_port,
+    open_session,
+    quiet,
+    tune_process,
+    zenoh_config,
+)
 from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
+
+log = logging.getLogger(__name__)
+
+_POLL_FINE_S = 50e-6  # poll step while a wait is young (a 1 kHz loop waits < 1 ms)
+_POLL_FINE_FOR_S = 5e-3
+_POLL_COARSE_S = 1e-3
 
 __all__ = [
     "DEFAULT_ENDPOINT",
     "RUNTIME_TUNING",
     "BusError",
-    "Router",
     "ZenohBus",
     "free_port",
-    "start_router",
     "tune_process",
     "zenoh_config",
 ]
-
-log = logging.getLogger(__name__)
-
-RUNTIME_TUNING = "(rx:(handover:app),tx:(handover:app),acc:(handover:app),net:(handover:app))"
-DEFAULT_PORT = 7447
-DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
-CLOSE_TIMEOUT_S = 5.0
-_POLL_FINE_S = 50e-6  # poll step while a wait is young (a 1 kHz loop waits < 1 ms)
-_POLL_FINE_FOR_S = 5e-3
-_POLL_COARSE_S = 1e-3
-_MODES = ("client", "peer", "router")
-_PR_SET_TIMERSLACK = 29
-
-
-def tune_process(runtime: bool = True) -> None:
-    """Latency tuning for a node process; call it first thing, before any session opens.
-
-    Sets ``ZENOH_RUNTIME`` (unless the user set it, or ``runtime`` is False) so zenoh's
-    rx/tx/acceptor/net work runs on the app runtime (fewer cross-CPU wake-ups: ping-pong
-    90-100 µs instead of 190-330 µs), shortens the GIL switch interval so a busy Python thread
-    cannot hold a receiver for 5 ms, and on Linux lowers the timer slack so the
-    ``recv(timeout)`` poll sleeps ~60 µs, not ~110.
-
-    Not for a process that runs a router with zenoh's queued transport (the launcher's):
-    there a receive task blocked pushing into a full queue (BLOCK) holds one of the app
-    runtime's few threads, the task that would empty that queue gets none, and after 5 s
-    zenoh closes the link of the subscriber that was waiting (seen: a logger that stopped
-    receiving when the source was killed mid-run).
-    """
-    if runtime:
-        os.environ.setdefault("ZENOH_RUNTIME", RUNTIME_TUNING)
-    sys.setswitchinterval(0.0002)
-    if sys.platform.startswith("linux"):
-        try:
-            ctypes.CDLL(None).prctl(_PR_SET_TIMERSLACK, 1000, 0, 0, 0)
-        except (OSError, AttributeError):  # not fatal: only the poll granularity suffers
-            pass
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port free right now on ``host`` (for tests and the launcher; racy by nature)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def zenoh_config(
-    mode: str = "client",
-    connect: Iterable[str] = (),
-    listen: Iterable[str] = (),
-    *,
-    low_latency: bool = True,
-    connect_timeout: float = 2.0,
-    overrides: Mapping[str, Any] | None = None,
-) -> zenoh.Config:
-    """A zenoh config with every network-facing default made explicit and local.
-
-    Empty ``connect`` on a client means the router at :data:`DEFAULT_ENDPOINT`; empty
-    ``listen`` means that endpoint for a router, ``tcp/127.0.0.1:0`` for a peer, none for a
-    client. ``overrides`` maps config paths to JSON-able values, applied last.
-    """
-    if mode not in _MODES:
-        raise ValueError(f"zenoh mode {mode!r} is not one of {', '.join(_MODES)}")
-    connect = list(connect) or ([DEFAULT_ENDPOINT] if mode == "client" else [])
-    listen = list(listen)
-    if not listen:
-        listen = {"router": [DEFAULT_ENDPOINT], "peer": ["tcp/127.0.0.1:0"]}.get(mode, [])
-    cfg = zenoh.Config()
-    settings: dict[str, Any] = {
-        "mode": mode,
-        "connect/endpoints": connect,
-        "listen/endpoints": listen,
-        "scouting/multicast/enabled": False,
-        "scouting/gossip/enabled": False,
-        "scouting/delay": 0,  # peers/routers otherwise wait 500 ms at open for scouting
-    }
-    if connect:
-        settings["connect/timeout_ms"] = max(1, int(connect_timeout * 1000))
-        settings["connect/exit_on_failure"] = True
-    if low_latency:
-        settings["transport/unicast/lowlatency"] = True
-        settings["transport/unicast/qos/enabled"] = False  # required with lowlatency
-    settings.update(overrides or {})
-    for path, value in settings.items():
-        try:
-            cfg.insert_json5(path, json.dumps(value))
-        except zenoh.ZError as e:
-            raise BusError(f"zenoh config {path}={value!r}: {_clean(e)}") from None
-    return cfg
-
-
-def _clean(err: BaseException) -> str:
-    """Zenoh errors end with ``at /root/.cargo/...rs:NN.``; keep the part a user can read."""
-    text = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", str(err))
-    return " ".join(text.split()).rstrip(". ") or type(err).__name__
-
-
-def _open(cfg: zenoh.Config, what: str) -> zenoh.Session:
-    try:
-        return zenoh.open(cfg)
-    except zenoh.ZError as e:
-        raise BusError(f"cannot open {what}: {_clean(e)}") from None
-
-
-def _bounded(fn: Callable[[], object], timeout: float, what: str) -> None:
-    """Run ``fn`` in a daemon thread and stop waiting after ``timeout`` (close never hangs)."""
-    t = threading.Thread(target=_quiet(fn), name=f"close:{what}", daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        log.warning("%s did not finish within %.1f s; abandoning it", what, timeout)
-
-
-def _quiet(fn: Callable[[], object]) -> Callable[[], None]:
-    def run() -> None:
-        try:
-            fn()
-        except zenoh.ZError:  # already undeclared / session already closed
-            pass
-
-    return run
-
 
 def _zenoh_encoding(channel: Channel) -> zenoh.Encoding:
     if channel.message.startswith("json:"):
@@ -209,7 +91,7 @@ class _Handle:
     def close(self) -> None:
         undeclare, self._undeclare = self._undeclare, None
         if undeclare is not None:
-            _quiet(undeclare)()
+            quiet(undeclare)()
             if self._after is not None:
                 self._after()
 
@@ -225,10 +107,10 @@ class ZenohPublisher:
         try:
             self._pub.put(payload)
         except zenoh.ZError as e:
-            raise BusError(f"put on {self.key}: {_clean(e)}") from None
+            raise BusError(f"put on {self.key}: {clean_error(e)}") from None
 
     def close(self) -> None:
-        _quiet(self._pub.undeclare)()
+        quiet(self._pub.undeclare)()
 
 
 class ZenohSubscription:
@@ -300,7 +182,7 @@ class ZenohSubscription:
             return
         self._closed = True
         if self._sub is not None:
-            _quiet(self._sub.undeclare)()
+            quiet(self._sub.undeclare)()
         handler, self._handler = self._handler, None
         idle, give_up = 0, time.monotonic() + 1.0
         while idle < 2 and time.monotonic() < give_up:  # two empty looks 1 ms apart
@@ -341,7 +223,7 @@ class ZenohBus(SessionBase):
         if mode != "client":
             where += f", listen={cfg.get_json('listen/endpoints')}"
         try:
-            self._session = _open(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
+            self._session = open_session(cfg, f"zenoh {mode} session for rig {rig!r} ({where})")
         except BusError as e:
             if mode == "client" and "Unable to connect" in str(e):
                 authed = any(k.startswith(("transport/auth", "transport/link/tls/connect_"))
@@ -384,7 +266,7 @@ class ZenohBus(SessionBase):
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
         except zenoh.ZError as e:
-            raise BusError(f"put on {key(self.rig, channel)}: {_clean(e)}") from None
+            raise BusError(f"put on {key(self.rig, channel)}: {clean_error(e)}") from None
 
     def subscribe(
         self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False
@@ -401,7 +283,7 @@ class ZenohBus(SessionBase):
         try:
             sub = self._session.declare_subscriber(expr_s, handler)
         except zenoh.ZError as e:
-            raise ValueError(f"key expression {expr_s!r}: {_clean(e)}") from None
+            raise ValueError(f"key expression {expr_s!r}: {clean_error(e)}") from None
         s = ZenohSubscription(sub)
         self._subs.append(s)
         return s
@@ -468,10 +350,10 @@ class ZenohBus(SessionBase):
                     except Exception as e:  # a broken handler must not kill the server
                         log.exception("queryable %s handler failed", full_key)
                         text = f"{type(e).__name__}: {e}"  # e is unbound after the block
-                        _quiet(lambda q=query, t=text: q.reply_err(t))()
+                        quiet(lambda q=query, t=text: q.reply_err(t))()
                         continue
                     if payload is not None:
-                        _quiet(lambda q=query, p=payload: q.reply(full_key, p,
+                        quiet(lambda q=query, p=payload: q.reply(full_key, p,
                                                                   encoding=encoding))()
 
         thread = threading.Thread(target=pump, name=f"serve:{channel.suffix}", daemon=True)
@@ -486,7 +368,7 @@ class ZenohBus(SessionBase):
                 if reply.ok is not None:
                     return reply.ok.payload.to_bytes()
         except zenoh.ZError as e:
-            raise BusError(f"query {key(self.rig, channel)}: {_clean(e)}") from None
+            raise BusError(f"query {key(self.rig, channel)}: {clean_error(e)}") from None
         return None
 
     def connected(self) -> bool:
@@ -514,7 +396,7 @@ class ZenohBus(SessionBase):
             h.close()
         for p in self._pubs:
             p.close()
-        _bounded(self._session.close, CLOSE_TIMEOUT_S, f"zenoh session close (rig {self.rig})")
+        bounded(self._session.close, CLOSE_TIMEOUT_S, f"zenoh session close (rig {self.rig})")
 
     @property
     def closed(self) -> bool:
@@ -524,83 +406,3 @@ class ZenohBus(SessionBase):
     def session(self) -> zenoh.Session:
         """The underlying session, for diagnostics (tests, benchmarks); nodes use the API."""
         return self._session
-
-
-
-# --------------------------------------------------------------------------------- router
-
-
-class Router(Closing):
-    """A zenoh router running inside this process (no separate zenohd needed).
-
-    With a :class:`~positioner.bus.security.RouterConfig` it authenticates its clients
-    and enforces the roles; listening beyond loopback is refused unless the config (or
-    ``config_overrides``) brings credentials (``transport/auth/...``, TLS) or says
-    ``insecure`` (DESIGN.md section 8).
-    """
-
-    def __init__(
-        self,
-        listen: Iterable[str] = (DEFAULT_ENDPOINT,),
-        *,
-        low_latency: bool = True,
-        config_overrides: Mapping[str, Any] | None = None,
-        config: RouterConfig | None = None,
-    ) -> None:
-        self.endpoints = list(listen) or list(config.listen if config else [DEFAULT_ENDPOINT])
-        overrides: dict[str, Any] = {}
-        self._secrets: Path | None = None
-        if config is not None:
-            config = dataclasses.replace(config, listen=tuple(self.endpoints))
-            try:
-                config.check_exposure()
-            except ValueError as e:
-                raise BusError(str(e)) from None
-            if any(u.password_file for u in config.users):  # a user/password dictionary
-                self._secrets = Path(tempfile.mkdtemp(prefix="positioner-router-"))
-            overrides.update(config.overrides(self._secrets))
-        overrides.update(config_overrides or {})
-        secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides)
-        exposed = [e for e in self.endpoints if not is_local(e)]
-        if exposed and not secured and not (config is not None and config.insecure):
-            self._cleanup()
-            raise BusError(
-                f"router would listen beyond loopback on {', '.join(exposed)} without "
-                "credentials; configure users (user/password) or TLS, or --insecure"
-            )
-        cfg = zenoh_config("router", (), self.endpoints, low_latency=low_latency,
-                           overrides=overrides)
-        try:
-            self._session = _open(cfg, f"zenoh router on {', '.join(self.endpoints)}")
-        except BusError:
-            self._cleanup()
-            raise
-        self._closed = False
-
-    def _cleanup(self) -> None:
-        if self._secrets is not None:
-            shutil.rmtree(self._secrets, ignore_errors=True)
-            self._secrets = None
-
-    @property
-    def zid(self) -> str:
-        return str(self._session.zid())
-
-    def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            _bounded(self._session.close, CLOSE_TIMEOUT_S, "zenoh router close")
-            self._cleanup()
-
-
-def start_router(
-    listen: Iterable[str] | None = None,
-    *,
-    low_latency: bool = True,
-    config_overrides: Mapping[str, Any] | None = None,
-    config: RouterConfig | None = None,
-) -> Router:
-    """Start an in-process router on ``listen`` (default: the config's endpoints, else
-    ``tcp/127.0.0.1:7447``)."""
-    return Router(listen or (), low_latency=low_latency,
-                  config_overrides=config_overrides, config=config)

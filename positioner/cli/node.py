@@ -102,7 +102,8 @@ def node(
     """Run one node of the pipeline in this process."""
 
     from positioner.bus.protocol import BusError
-    from positioner.bus.zenoh_session import ZenohBus, tune_process
+    from positioner.bus.zenoh_config import tune_process
+    from positioner.bus.zenoh_session import ZenohBus
     from positioner.run.config import ConfigError, RunConfig
 
     options = {"--rig": rig, "--connect": connect, "--experiment": experiment,

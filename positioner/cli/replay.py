@@ -101,7 +101,9 @@ def _run(rec: Recording, sel: Selection, rig: str, opt: ReplayOptions, listen: s
          connect: str | None, overrides: dict[str, Any]) -> None:
     """The replay on Zenoh, once the input is known good: router, session, bar, summary."""
     from positioner.bus.protocol import BusError
-    from positioner.bus.zenoh_session import DEFAULT_ENDPOINT, ZenohBus, start_router, tune_process
+    from positioner.bus.router import start_router
+    from positioner.bus.zenoh_config import DEFAULT_ENDPOINT, tune_process
+    from positioner.bus.zenoh_session import ZenohBus
     from positioner.nodes.replay import run_replay
 
     console = Console(stderr=True)

@@ -31,8 +31,9 @@ def router(
     import dataclasses
 
     from positioner.bus.protocol import BusError
+    from positioner.bus.router import start_router
     from positioner.bus.security import RouterConfig
-    from positioner.bus.zenoh_session import start_router, tune_process
+    from positioner.bus.zenoh_config import tune_process
 
     tune_process()
     with user_errors(BusError, ValueError):

@@ -148,7 +148,7 @@ class _Plan:
 
 
 def _plan(cfg: RunConfig, status: Callable[[str], None] | None) -> _Plan:
-    from positioner.bus.zenoh_session import free_port, tune_process
+    from positioner.bus.zenoh_config import free_port, tune_process
 
     cfg.require_pipeline()
     rcfg, user, password_file = login(cfg)  # a bad router config: one line, nothing started

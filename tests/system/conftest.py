@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from positioner.bus.zenoh_session import free_port
+from positioner.bus.zenoh_config import free_port
 
 if TYPE_CHECKING:
     from positioner.calibration.record import CalibrationRecord

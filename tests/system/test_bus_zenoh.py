@@ -17,14 +17,16 @@ from collections.abc import Iterator
 import pytest
 
 from positioner.bus.protocol import LIVELINESS_DELETE, LIVELINESS_PUT, Bus, BusError, encoding_of
-from positioner.bus.zenoh_session import Router, ZenohBus, free_port, start_router
+from positioner.bus.router import Router, start_router
+from positioner.bus.zenoh_config import free_port
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 
 pytestmark = pytest.mark.slow
 
 CHILD = r"""
 import json, sys
-from positioner.bus.zenoh_session import tune_process
+from positioner.bus.zenoh_config import tune_process
 tune_process()
 from positioner.datasets import channels as ch
 from positioner.bus.zenoh_session import ZenohBus

@@ -35,7 +35,8 @@ import numpy as np
 import pytest
 from conftest import POSITIONER, find_node, wait_for_data
 
-from positioner.bus.zenoh_session import ZenohBus, free_port
+from positioner.bus.zenoh_config import free_port
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import decode_json
@@ -597,7 +598,7 @@ def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
 
 _STALLED = textwrap.dedent("""
     import sys, time, zenoh
-    from positioner.bus.zenoh_session import zenoh_config
+    from positioner.bus.zenoh_config import zenoh_config
     s = zenoh.open(zenoh_config("client", [sys.argv[1]]))
     # a FIFO of 8 that nobody reads: zenoh's receive thread in this process blocks on it
     sub = s.declare_subscriber("positioner/**", zenoh.handlers.FifoChannel(8))

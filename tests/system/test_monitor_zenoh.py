@@ -51,7 +51,7 @@ def test_monitor_writes_a_rerun_file_of_the_live_run(tmp_path: Path) -> None:
 
 
 def test_monitor_without_a_router_is_one_line(tmp_path: Path) -> None:
-    from positioner.bus.zenoh_session import free_port
+    from positioner.bus.zenoh_config import free_port
     t0 = time.monotonic()
     res = run_cli(["monitor", "--connect", f"tcp/127.0.0.1:{free_port()}", "--once", "--json"])
     assert_one_line_error(res, "no router there")

@@ -27,7 +27,9 @@ from conftest import (
 )
 
 from positioner.bus.protocol import LIVELINESS_PUT
-from positioner.bus.zenoh_session import ZenohBus, free_port, start_router
+from positioner.bus.router import start_router
+from positioner.bus.zenoh_config import free_port
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import POSITIONER, assert_one_line_error, run_cli
 
-from positioner.bus.zenoh_session import free_port
+from positioner.bus.zenoh_config import free_port
 from positioner.datasets.reader import Recording
 
 pytestmark = pytest.mark.slow

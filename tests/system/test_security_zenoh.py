@@ -17,7 +17,8 @@ import pytest
 from conftest import POSITIONER, assert_one_line_error, run_cli
 
 from positioner.bus.protocol import BusError
-from positioner.bus.zenoh_session import ZenohBus, free_port
+from positioner.bus.zenoh_config import free_port
+from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 
@@ -253,8 +254,8 @@ def test_a_bad_router_config_is_one_line(tmp_path: Path) -> None:
 def test_bus_error_names_refused_credentials(tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = write_config(tmp_path, ep)
+    from positioner.bus.router import start_router
     from positioner.bus.security import RouterConfig
-    from positioner.bus.zenoh_session import start_router
     with start_router(config=RouterConfig.load(cfg)):
         with pytest.raises(BusError, match="refused these credentials"):
             login(tmp_path, "wrong", ep).close()
