@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import pytest
 
+from positioner.bus.memory import MemoryBus, MemoryHub
 from positioner.bus.protocol import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
     Bus,
     BusError,
     BusOverflow,
-    MemoryBus,
-    MemoryHub,
     Message,
     encoding_of,
     key_expr,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from positioner.bus.liveliness import Liveliness
-from positioner.bus.protocol import MemoryBus, MemoryHub
+from positioner.bus.memory import MemoryBus, MemoryHub
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, encode_json

@@ -11,13 +11,11 @@ from pathlib import Path
 
 import pytest
 
+from positioner.bus.memory import MemoryBus, MemoryHub, _MemoryPublisher
 from positioner.bus.protocol import (
     BusError,
-    MemoryBus,
-    MemoryHub,
     Message,
     Subscription,
-    _MemoryPublisher,
 )
 from positioner.datasets import channels as ch
 from positioner.datasets import events
