@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
 
 from positioner.bus.protocol import Bus, BusError
 from positioner.bus.security import Credentials, is_local
@@ -38,7 +37,7 @@ class LoopLink:
         self.bus: Bus = bus
         self._secrets: Path | None = None
         if endpoint is not None:
-            overrides: dict[str, Any] = {}
+            overrides: dict[str, object] = {}
             if not is_local(endpoint):
                 if credentials is None:
                     raise BusError(f"the direct loop link on {endpoint} is beyond loopback: it "

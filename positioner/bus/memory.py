@@ -132,7 +132,7 @@ class _MemoryHandle:
             self.on_close()
 
 
-class MemoryBus(SessionBase):
+class MemoryBus(SessionBase["_MemoryHandle"]):
     """In-memory bus session; sessions built on one :class:`MemoryHub` see each other."""
 
     def __init__(self, rig: str = "sim0", hub: MemoryHub | None = None) -> None:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from types import TracebackType
-from typing import Any, Protocol, Self, TypeVar
+from typing import Generic, Protocol, Self, TypeVar
 
 from positioner.datasets.channels import (
     ROOT,
@@ -167,12 +167,12 @@ class Closing:
         self.close()
 
 
-class SessionBase(Closing):
+class SessionBase(Closing, Generic[H]):
     """What both backends' sessions share: context manager, open check, handle bookkeeping."""
 
     rig: str
     _closed: bool
-    _handles: list[Any]
+    _handles: list[H]
 
     def _check_open(self) -> None:
         if self._closed:

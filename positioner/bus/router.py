@@ -22,7 +22,6 @@ import tempfile
 import threading
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
 
 from positioner.bus.protocol import BusError, Closing
 from positioner.bus.security import RouterConfig, is_local
@@ -50,11 +49,11 @@ class Router(Closing):
         listen: Iterable[str] = (DEFAULT_ENDPOINT,),
         *,
         low_latency: bool = True,
-        config_overrides: Mapping[str, Any] | None = None,
+        config_overrides: Mapping[str, object] | None = None,
         config: RouterConfig | None = None,
     ) -> None:
         self.endpoints = list(listen) or list(config.listen if config else [DEFAULT_ENDPOINT])
-        overrides: dict[str, Any] = {}
+        overrides: dict[str, object] = {}
         self._secrets: Path | None = None
         if config is not None:
             config = dataclasses.replace(config, listen=tuple(self.endpoints))
@@ -103,7 +102,7 @@ def start_router(
     listen: Iterable[str] | None = None,
     *,
     low_latency: bool = True,
-    config_overrides: Mapping[str, Any] | None = None,
+    config_overrides: Mapping[str, object] | None = None,
     config: RouterConfig | None = None,
 ) -> Router:
     """Start an in-process router on ``listen`` (default: the config's endpoints, else

@@ -42,7 +42,6 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 __all__ = [
     "ROLES",
@@ -97,7 +96,7 @@ class Credentials:
             raise ValueError(f"user name {user!r}: 1-64 letters, digits, '_', '.' or '-'")
         return cls(user, _read_password(Path(password_file)))
 
-    def overrides(self) -> dict[str, Any]:
+    def overrides(self) -> dict[str, object]:
         """Config entries for :class:`positioner.bus.zenoh_session.ZenohBus`."""
         return {"transport/auth/usrpwd/user": self.user,
                 "transport/auth/usrpwd/password": self.password}
@@ -120,12 +119,12 @@ def _read_password(path: Path) -> str:
 def client_overrides(user: str | None, password_file: str | os.PathLike[str] | None,
                      tls_ca: str | os.PathLike[str] | None = None,
                      tls_cert: str | os.PathLike[str] | None = None,
-                     tls_key: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                     tls_key: str | os.PathLike[str] | None = None) -> dict[str, object]:
     """A client's credentials as ZenohBus ``config_overrides``: ``--user U --password-file F``
     (both or neither), and for ``tls/`` endpoints ``--tls-ca`` (the CA the router's certificate
     is checked against) with, where the router asks for client certificates,
     ``--tls-cert``/``--tls-key`` (both or neither)."""
-    out: dict[str, Any] = {}
+    out: dict[str, object] = {}
     flags = {"user": "--user", "password_file": "--password-file", "tls_ca": "--tls-ca",
              "tls_cert": "--tls-cert", "tls_key": "--tls-key"}
     problem = credential_problem(user, password_file, tls_ca, tls_cert, tls_key)
@@ -183,7 +182,7 @@ class RouterConfig:
     rig: str = "*"
     insecure: bool = False
     users: tuple[User, ...] = ()
-    tls: Mapping[str, Any] = field(default_factory=dict)
+    tls: Mapping[str, object] = field(default_factory=dict)
     source: Path | None = None
 
     @classmethod
@@ -199,7 +198,7 @@ class RouterConfig:
         return cls.from_dict(doc, base=path.parent, source=path)
 
     @classmethod
-    def from_dict(cls, doc: Mapping[str, Any], *, base: Path = Path("."),
+    def from_dict(cls, doc: Mapping[str, object], *, base: Path = Path("."),
                   source: Path | None = None) -> RouterConfig:
         where = f"router config {source}" if source else "router config"
 
@@ -261,7 +260,7 @@ class RouterConfig:
         extra = sorted(set(tls) - _TLS_KEYS)
         if extra:
             raise bad(f"tls: unknown key {extra[0]!r} (known: {', '.join(sorted(_TLS_KEYS))})")
-        tls_paths: dict[str, Any] = {}
+        tls_paths: dict[str, object] = {}
         for k, v in tls.items():
             if k == "client_auth":
                 if not isinstance(v, bool):
@@ -308,11 +307,11 @@ class RouterConfig:
                     "anyone who reaches it can read and move the stage")
         return None
 
-    def overrides(self, secrets_dir: Path | None = None) -> dict[str, Any]:
+    def overrides(self, secrets_dir: Path | None = None) -> dict[str, object]:
         """The zenoh config entries of this router. The user/password dictionary is written to
         ``secrets_dir`` (default: a new private temporary directory) as zenoh reads it from a
         file; the caller removes it when the router stops."""
-        out: dict[str, Any] = {}
+        out: dict[str, object] = {}
         pw_users = [u for u in self.users if u.password_file]
         if pw_users:
             d = secrets_dir or Path(tempfile.mkdtemp(prefix="positioner-router-"))
@@ -334,7 +333,7 @@ class RouterConfig:
         return out
 
 
-def acl_config(rig: str, users: Iterable[User]) -> dict[str, Any]:
+def acl_config(rig: str, users: Iterable[User]) -> dict[str, object]:
     """zenoh ``access_control`` for the three roles, default deny."""
     under = f"positioner/{rig}/**"
     setpoints = f"positioner/{rig}/setpoint/**"

@@ -13,7 +13,6 @@ import socket
 import sys
 import threading
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
 
 import zenoh
 
@@ -68,7 +67,7 @@ def zenoh_config(
     *,
     low_latency: bool = True,
     connect_timeout: float = 2.0,
-    overrides: Mapping[str, Any] | None = None,
+    overrides: Mapping[str, object] | None = None,
 ) -> zenoh.Config:
     """A zenoh config with every network-facing default made explicit and local.
 
@@ -83,7 +82,7 @@ def zenoh_config(
     if not listen:
         listen = {"router": [DEFAULT_ENDPOINT], "peer": ["tcp/127.0.0.1:0"]}.get(mode, [])
     cfg = zenoh.Config()
-    settings: dict[str, Any] = {
+    settings: dict[str, object] = {
         "mode": mode,
         "connect/endpoints": connect,
         "listen/endpoints": listen,

@@ -33,7 +33,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
+from functools import partial
 
 import zenoh
 
@@ -116,11 +116,12 @@ class ZenohPublisher:
 class ZenohSubscription:
     """A zenoh subscriber with a FIFO (or ring) handler, read in the caller's thread."""
 
-    def __init__(self, sub: zenoh.Subscriber[Any], *, liveliness: bool = False):
-        self._sub: zenoh.Subscriber[Any] | None = sub
+    def __init__(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]], *,
+                 liveliness: bool = False):
+        self._sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = sub
         # Read through the handler, not the Subscriber: a thread blocked in Subscriber.recv
         # holds a pyo3 borrow and a concurrent undeclare() fails with "Already borrowed".
-        self._handler: Any = sub.handler
+        self._handler: zenoh.handlers.Handler[zenoh.Sample] | None = sub.handler
         self._liveliness = liveliness
         self._closed = False
 
@@ -147,8 +148,11 @@ class ZenohSubscription:
         if self._closed or (timeout is not None and timeout <= 0):
             return None
         if timeout is None:
+            handler = self._handler
+            if handler is None:
+                return None
             try:
-                return self._message(self._handler.recv())
+                return self._message(handler.recv())
             except zenoh.ZError:  # closed while waiting
                 return None
         start = time.monotonic()
@@ -199,7 +203,7 @@ class ZenohSubscription:
         self._sub = None
 
 
-class ZenohBus(SessionBase):
+class ZenohBus(SessionBase[_Handle]):
     """A bus session over zenoh (client of a router by default). See the module docstring."""
 
     def __init__(
@@ -211,7 +215,7 @@ class ZenohBus(SessionBase):
         listen: Iterable[str] = (),
         low_latency: bool = True,
         connect_timeout: float = 2.0,
-        config_overrides: Mapping[str, Any] | None = None,
+        config_overrides: Mapping[str, object] | None = None,
     ) -> None:
         self.rig = check_rig(rig)
         connect, listen = list(connect), list(listen)
@@ -277,9 +281,10 @@ class ZenohBus(SessionBase):
         if capacity < 1:
             raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
         expr_s = key_expr(self.rig, expr)
-        handler: Any = (
-            zenoh.handlers.RingChannel(capacity) if lossy else zenoh.handlers.FifoChannel(capacity)
-        )
+        handler: zenoh.handlers.RingChannel[zenoh.Sample] | \
+            zenoh.handlers.FifoChannel[zenoh.Sample] = (
+                zenoh.handlers.RingChannel(capacity) if lossy
+                else zenoh.handlers.FifoChannel(capacity))
         try:
             sub = self._session.declare_subscriber(expr_s, handler)
         except zenoh.ZError as e:
@@ -350,11 +355,10 @@ class ZenohBus(SessionBase):
                     except Exception as e:  # a broken handler must not kill the server
                         log.exception("queryable %s handler failed", full_key)
                         text = f"{type(e).__name__}: {e}"  # e is unbound after the block
-                        quiet(lambda q=query, t=text: q.reply_err(t))()
+                        quiet(partial(query.reply_err, text))()
                         continue
                     if payload is not None:
-                        quiet(lambda q=query, p=payload: q.reply(full_key, p,
-                                                                  encoding=encoding))()
+                        quiet(partial(query.reply, full_key, payload, encoding=encoding))()
 
         thread = threading.Thread(target=pump, name=f"serve:{channel.suffix}", daemon=True)
         thread.start()

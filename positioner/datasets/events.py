@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 from enum import StrEnum
+from typing import Any
 
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import decode_json, encode_json
@@ -49,8 +50,10 @@ class Kind(StrEnum):
 FAULTS = (Kind.FAULT, Kind.SAFE_STATE, Kind.SENSOR_TIMEOUT, Kind.NODE_LOST,
           Kind.CALIBRATION_FAILED, Kind.STOPPED, Kind.ROUTER_OUTAGE)
 
-# JSON detail: what json.dumps takes (the payload's shape is each builder's to say)
+# an event's detail as built: what json.dumps takes (its shape is each builder's to say)
 Detail = Mapping[str, object]
+# an event or its detail as received: parsed JSON, each field checked by whoever takes it
+Json = dict[str, Any]  # Any: JSON's values are of any JSON type until a reader checks them
 
 
 def event(stamp_ns: int, node: str, kind: Kind, detail: Detail | None = None) -> bytes:
@@ -79,7 +82,7 @@ def fault(stamp_ns: int, node: str, reason: str, **detail: object) -> bytes:
     return event(stamp_ns, node, Kind.FAULT, {"reason": reason, **detail})
 
 
-def decode(payload: bytes) -> dict[str, object] | None:
+def decode(payload: bytes) -> Json | None:
     """An event's JSON object, or None where the payload is not one."""
     try:
         e = decode_json(payload)
@@ -94,7 +97,7 @@ def kind_of(payload: bytes) -> tuple[str, str, int]:
     if e is None:
         return "", "", 0
     try:
-        stamp = int(e.get("stamp_ns", 0))  # type: ignore[call-overload]  # JSON: checked here
+        stamp = int(e.get("stamp_ns", 0))
     except (ValueError, TypeError):
         return "", "", 0
     return str(e.get("type", "")), str(e.get("node", "")), stamp
@@ -104,7 +107,7 @@ def is_event(payload: bytes, kind: Kind) -> bool:
     return kind_of(payload)[0] == kind
 
 
-def detail_of(e: Mapping[str, object]) -> dict[str, object]:
+def detail_of(e: Mapping[str, object]) -> Json:
     """An event's detail, {} when it has none (or not an object)."""
     d = e.get("detail")
     return d if isinstance(d, dict) else {}

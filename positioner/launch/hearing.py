@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable
-from typing import Any
 
 from positioner.bus.liveliness import ROUTER_WAIT_S, RouterPresence
 from positioner.bus.protocol import Bus, BusError, Message
@@ -26,7 +25,7 @@ class RunClock:
         self.experiment = ""
         self._status = codec("LoopStatus").values
 
-    def on_event(self, e: dict[str, Any]) -> None:
+    def on_event(self, e: events.Json) -> None:
         self.stamp_ns = max(self.stamp_ns, int(e.get("stamp_ns", 0) or 0))
         if e.get("type") == events.Kind.EXPERIMENT_START:
             d = e.get("detail")
@@ -79,12 +78,12 @@ class Hearing:
     """What the launcher hears of the run on ``events`` and ``status/loop``: where it is
     (``clock``), the experiments done, the fits, the source's run_end, and what to warn of."""
 
-    def __init__(self, on_event: Callable[[dict[str, Any]], None] | None) -> None:
+    def __init__(self, on_event: Callable[[events.Json], None] | None) -> None:
         self.on_event = on_event
         self.clock = RunClock()
         self.sim_done = 0.0
-        self.loop: dict[str, Any] = {}  # the source's run_end detail
-        self.calibrations: list[dict[str, Any]] = []
+        self.loop: events.Json = {}  # the source's run_end detail
+        self.calibrations: list[events.Json] = []
         self.warnings: list[str] = []
 
     def take(self, msgs: list[Message]) -> None:
@@ -101,6 +100,6 @@ class Hearing:
             elif kind in (events.Kind.CALIBRATION_FITTED, events.Kind.CALIBRATION_FAILED):
                 self.calibrations.append(e)
             elif kind == events.Kind.EXPERIMENT_END:
-                self.sim_done += float(detail.get("duration_s", 0.0))  # type: ignore[arg-type]
+                self.sim_done += float(detail.get("duration_s", 0.0))
             elif kind == events.Kind.RUN_END:
                 self.loop = dict(detail)

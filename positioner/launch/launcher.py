@@ -40,6 +40,7 @@ from positioner.bus.protocol import Bus, BusError, Subscription
 from positioner.bus.security import Credentials, RouterConfig
 from positioner.calibration.record import CalibrationRecord, datasheet_record, load_record
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.launch import warm
 from positioner.launch.hearing import Hearing, RouterWatch, node_lost
 from positioner.launch.metadata import run_metadata
@@ -73,10 +74,10 @@ class LaunchResult:
     wall_s: float
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # the run finished, but lost something
-    loop: dict[str, Any] = field(default_factory=dict)
-    stats: dict[str, Any] = field(default_factory=dict)
+    loop: events.Json = field(default_factory=dict)
+    stats: dict[str, dict[str, Any]] = field(default_factory=dict)  # RunWriter.stats()
     # calibration_fitted / calibration_failed events of the run (the calibrator's fits)
-    calibrations: list[dict[str, Any]] = field(default_factory=list)
+    calibrations: list[events.Json] = field(default_factory=list)
 
     @property
     def speed(self) -> float:
@@ -113,7 +114,7 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
     tilt gain of the mode, the nodes' ``login``: a user and its password file, never the
     password)."""
     net = cfg.network
-    network: dict[str, Any] = {"connect": endpoint} if net.connect else {"listen": endpoint}
+    network: dict[str, object] = {"connect": endpoint} if net.connect else {"listen": endpoint}
     if login is not None:
         network |= {"user": login[0], "password_file": login[1]}
     if cfg.launch.direct and net.loop is None:
@@ -268,7 +269,7 @@ class _Unfinished(Exception):
 
 def launch(cfg: RunConfig, *, log_dir: Path | None = None,
            progress: Callable[[float, float], None] | None = None,
-           on_event: Callable[[dict[str, Any]], None] | None = None,
+           on_event: Callable[[events.Json], None] | None = None,
            status: Callable[[str], None] | None = None) -> LaunchResult:
     """Run ``cfg`` over Zenoh: its router (or the one at ``network.connect``), and every node
     a process of its own reading the one config this writes into the run's scratch directory.

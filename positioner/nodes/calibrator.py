@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from positioner.bus.liveliness import Liveliness, Supervision, wait_for_nodes
 from positioner.bus.protocol import Bus
 from positioner.calibration.record import (
@@ -19,7 +17,7 @@ from positioner.run.schedule import is_scan
 from positioner.stage.params import NOMINAL
 
 
-def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
+def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, object]:
     """Serves the current calibration record (put whenever a logger or a monitor joins, so
     each gets it once, and answered as a queryable), and fits every calibration scan of the
     run when it ends (the records name the run's recording and stage seed). Ends with the run

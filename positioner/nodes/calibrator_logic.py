@@ -15,7 +15,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -25,7 +24,7 @@ from positioner.calibration.scans import is_scan, make_record
 from positioner.calibration.store import record_name, write_record
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import codec, decode_json, encode_json
+from positioner.datasets.codec import codec, encode_json
 from positioner.stage.params import NOMINAL, RigParams
 
 PRE_SCAN = 2000  # payloads per channel kept while no scan runs (its start may come late)
@@ -45,8 +44,8 @@ class CalibratorLogic:
         self._payloads: dict[str, deque[bytes] | list[bytes]] = {
             "hall": deque(maxlen=PRE_SCAN), "laser": deque(maxlen=PRE_SCAN)}
         self._columns_in: dict[str, list[dict[str, np.ndarray]]] = {"hall": [], "laser": []}
-        self._scan: dict[str, Any] | None = None  # the running scan's start detail
-        self._ended: tuple[int, dict[str, Any], float] | None = None  # end stamp, detail, when
+        self._scan: events.Json | None = None  # the running scan's start detail
+        self._ended: tuple[int, events.Json, float] | None = None  # end stamp, detail, when
         self.fitted: list[tuple[CalibrationRecord, Path | None]] = []
         self._stamp = 0
 
@@ -71,11 +70,10 @@ class CalibratorLogic:
         self._columns_in["laser"].append(laser)
 
     def _on_event(self, payload: bytes) -> ch.Out:
-        try:
-            e = decode_json(payload)
-        except ValueError:
+        e = events.decode(payload)
+        if e is None:
             return []
-        detail = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+        detail = events.detail_of(e)
         kind = e.get("type")
         if kind == events.Kind.EXPERIMENT_START and is_scan(detail):
             self._scan = detail
@@ -112,7 +110,7 @@ class CalibratorLogic:
         return {f: np.concatenate([np.asarray(p[f]) for p in parts]) for f in parts[0]}
 
     def _fit(self, cols: dict[str, dict[str, np.ndarray]], t0: int, t1: int,
-             detail: dict[str, Any]) -> ch.Out:
+             detail: events.Json) -> ch.Out:
         self._stamp = t1
         name = record_name(self.rig)
         if name == self.record.name:

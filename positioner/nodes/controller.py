@@ -5,11 +5,10 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 from positioner.bus.liveliness import Supervision, wait_for_nodes
 from positioner.bus.loop_link import LoopLink
-from positioner.bus.protocol import Bus
+from positioner.bus.protocol import Bus, Publisher, Subscription
 from positioner.bus.security import Credentials
 from positioner.calibration.record import (
     CalibrationRecord,
@@ -43,7 +42,7 @@ def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[Calibration
 
 
 def run_controller(bus: Bus, cfg: RunConfig,
-                   credentials: Credentials | None = None) -> dict[str, Any]:
+                   credentials: Credentials | None = None) -> dict[str, object]:
     """The controller node's loop (in realtime pinned to the loop CPU, SCHED_FIFO, mlockall,
     the GC out of the loop). ``credentials``: see ``run_source``."""
     cfg.require_node("controller")
@@ -136,8 +135,8 @@ class _ControllerWatch(threading.Thread):
     the launcher goes away, and raises ``sensor_timeout`` once when samples stop (the
     controller then has nothing to answer, so it stops commanding)."""
 
-    def __init__(self, bus: Bus, evs: Any, sup: Supervision, stop: Stop,
-                 timeout_s: float, record: CalibrationRecord, wake: Any,
+    def __init__(self, bus: Bus, evs: Subscription, sup: Supervision, stop: Stop,
+                 timeout_s: float, record: CalibrationRecord, wake: Publisher,
                  published: events.Counts, received: events.Counts,
                  holds_without_router: bool) -> None:
         super().__init__(daemon=True, name="controller-watch")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from typing import Any
 
 from positioner.bus.liveliness import RouterOutage, Supervision
 from positioner.bus.protocol import Bus, BusError
@@ -20,7 +19,7 @@ COUNTS_WAIT_S = 3.0  # ... for this long at most
 STOP_DRAIN_S = 3.0  # stopped, it takes what is still on its way for this long at most
 
 
-def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, Any]:
+def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, object]:
     """Records everything under the rig into ``run.out`` until the run ends (and the nodes
     still there have said what they published). A stretch without the router is an event in
     the recording when it is back; a file it cannot write (a full disk) ends the node with

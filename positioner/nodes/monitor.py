@@ -21,7 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 
@@ -38,10 +38,11 @@ _SCALE = dict.fromkeys(AXES, 1e6)
 UNITS = {"x": "um", "y": "um", "z": "um", "theta": "urad", "phi": "urad", "psi": "urad"}
 POSE_CHANNELS = (ch.TRUTH, ch.ESTIMATE, ch.SETPOINT)
 RECENT_EVENTS = 12
+T = TypeVar("T")
 HISTORY = 2000  # samples of each pose channel kept for plots (2 s at 1 kHz)
 
 
-def _pose(values: dict[str, Any]) -> np.ndarray:
+def _pose(values: dict[str, np.ndarray]) -> np.ndarray:
     return np.array([float(values[a]) for a in AXES])
 
 
@@ -62,9 +63,9 @@ class MonitorState:
         self.history: dict[str, deque[tuple[int, np.ndarray]]] = {
             c.suffix: deque(maxlen=history) for c in POSE_CHANNELS}
         self.loop: dict[str, int] | None = None
-        self.events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
-        self.experiment: dict[str, Any] | None = None
-        self.calibration: dict[str, Any] | None = None
+        self.events: deque[events.Json] = deque(maxlen=RECENT_EVENTS)
+        self.experiment: events.Json | None = None
+        self.calibration: events.Json | None = None
         self.received: dict[str, int] = {}
         self.bad: int = 0
         self._codecs = {c.suffix: codec(c.message) for c in (*POSE_CHANNELS, ch.LOOP)}
@@ -97,7 +98,7 @@ class MonitorState:
         except (ValueError, KeyError, TypeError):
             self.bad += 1
 
-    def _event(self, e: dict[str, Any]) -> None:
+    def _event(self, e: events.Json) -> None:
         kind, detail = str(e.get("type", "")), e.get("detail") or {}
         self.events.append({"stamp_ns": int(e.get("stamp_ns", 0)), "node": e.get("node"),
                             "type": kind, "detail": detail})
@@ -113,7 +114,7 @@ class MonitorState:
             self.calibration = {**(self.calibration or {}), "name": detail.get("name"),
                                 "decoder": detail.get("decoder"), "in_use": True}
 
-    def _record(self, rec: dict[str, Any], *, in_use: bool) -> None:
+    def _record(self, rec: events.Json, *, in_use: bool) -> None:
         """A calibration record (the queryable's answer, or a put on ``calibration``)."""
         name = rec.get("name")
         resid = rec.get("residuals") or {}
@@ -154,7 +155,7 @@ class MonitorState:
                 return c.suffix
         return None
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> events.Json:
         """One JSON-able view (schema ``positioner.monitor/1``, documented in the README)."""
 
         def axes(p: np.ndarray) -> dict[str, float]:
@@ -162,7 +163,7 @@ class MonitorState:
                     for i, a in enumerate(AXES)}
 
         src = self.pose_source()
-        out: dict[str, Any] = {
+        out: events.Json = {
             "schema": SCHEMA, "rig": self.rig, "time_unix_s": round(time.time(), 3),
             "nodes": sorted(self.nodes), "experiment": self.experiment,
             "pose_from": src, "pose": None, "estimate": None, "setpoint": None,
@@ -250,15 +251,15 @@ class Monitor:
             if not got:
                 self._stop.wait(0.02)
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> events.Json:
         with self._lock:
             return self.state.snapshot()
 
-    def with_state(self, fn: Callable[[MonitorState], Any]) -> Any:
+    def with_state(self, fn: Callable[[MonitorState], T]) -> T:
         with self._lock:
             return fn(self.state)
 
-    def wait_for(self, ready: Callable[[dict[str, Any]], bool], timeout_s: float) -> bool:
+    def wait_for(self, ready: Callable[[events.Json], bool], timeout_s: float) -> bool:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             if ready(self.snapshot()):

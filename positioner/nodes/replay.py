@@ -32,17 +32,16 @@ from __future__ import annotations
 import dataclasses
 import fnmatch
 import gc
-import json
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
 
 from positioner.bus.liveliness import Liveliness
 from positioner.bus.protocol import Bus
 from positioner.datasets import channels as ch
+from positioner.datasets import events
 from positioner.datasets.reader import Recording
 
 COMMAND_GROUP = "command/"
@@ -298,12 +297,15 @@ def replay(rec: Recording, bus: Bus, selection: Selection, *, speed: float | Non
     return stats
 
 
+_Record = tuple[int, int, int, int, bytes]  # what Recording.records_by_time yields
+
+
 class _ReadAhead:
     """Records of an iterator read ahead in a daemon thread, in batches through a bounded
     queue; iterating re-raises the reader's error. ``close`` stops the reader."""
 
     def __init__(self, records: Iterator[tuple[int, int, int, int, bytes]]) -> None:
-        self._q: queue.Queue[list[Any] | BaseException | None] = queue.Queue(_READ_AHEAD)
+        self._q: queue.Queue[list[_Record] | BaseException | None] = queue.Queue(_READ_AHEAD)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._read, args=(records,), daemon=True,
                                         name="replay-read")
@@ -311,7 +313,7 @@ class _ReadAhead:
 
     def _read(self, records: Iterator[tuple[int, int, int, int, bytes]]) -> None:
         try:
-            batch: list[Any] = []
+            batch: list[_Record] = []
             for r in records:
                 batch.append(r)
                 if len(batch) >= _READ_BATCH:
@@ -324,7 +326,7 @@ class _ReadAhead:
         except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
             self._put(e)
 
-    def _put(self, item: list[Any] | BaseException | None) -> bool:
+    def _put(self, item: list[_Record] | BaseException | None) -> bool:
         while not self._stop.is_set():
             try:
                 self._q.put(item, timeout=0.1)
@@ -357,11 +359,9 @@ def _wait_until(target: int, now: int, clock: Callable[[], int],
         sleep(0)  # releases the GIL each turn: zenoh's Python-side threads may run
 
 
-def _node_of(event_payload: bytes) -> Any:
-    try:
-        return json.loads(event_payload).get("node")
-    except (ValueError, AttributeError):
-        return None
+def _node_of(event_payload: bytes) -> str | None:
+    node = events.kind_of(event_payload)[1]
+    return node or None
 
 
 @dataclass(frozen=True)
@@ -393,11 +393,10 @@ def first_calibration(rec: Recording, selection: Selection) -> bytes | None:
     return None
 
 
-def record_rig(payload: bytes) -> Any:
-    try:
-        return json.loads(payload).get("rig")
-    except (ValueError, AttributeError):
-        return None
+def record_rig(payload: bytes) -> object:
+    """The ``rig`` a calibration payload names (None: none, or no JSON object)."""
+    e = events.decode(payload)
+    return None if e is None else e.get("rig")
 
 
 class _NewestRecord:

@@ -7,9 +7,9 @@ import os
 import signal
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from types import FrameType
 
-from positioner.bus.protocol import Bus, BusError
+from positioner.bus.protocol import Bus, BusError, Publisher
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.nodes import realtime as rt
@@ -24,7 +24,7 @@ class Stop:
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, self._set)
 
-    def _set(self, signum: int, frame: Any) -> None:
+    def _set(self, signum: int, frame: FrameType | None) -> None:
         self.flag = True
         self.reason = f"stopped by {signal.Signals(signum).name}"
 
@@ -35,7 +35,7 @@ class Outbox:
 
     def __init__(self, bus: Bus, channels: Iterable[ch.Channel] = ()) -> None:
         self.bus = bus
-        self.pubs: dict[str, Any] = {c.suffix: bus.publisher(c) for c in channels}
+        self.pubs: dict[str, Publisher] = {c.suffix: bus.publisher(c) for c in channels}
         self.counts = events.Counts()  # what this node put on the router, per channel
 
     def put(self, out: ch.Out) -> None:

@@ -6,13 +6,12 @@ import contextlib
 import threading
 import time
 from collections.abc import Iterable
-from typing import Any
 
 import numpy as np
 
 from positioner.bus.liveliness import ROUTER_WAIT_S, Supervision, wait_for_nodes
 from positioner.bus.loop_link import LoopLink
-from positioner.bus.protocol import Bus, BusError
+from positioner.bus.protocol import Bus, BusError, Publisher, Subscription
 from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
@@ -35,7 +34,7 @@ CALIBRATION_WAIT_S = 120.0
 
 
 def run_source(bus: Bus, cfg: RunConfig,
-               credentials: Credentials | None = None) -> dict[str, Any]:
+               credentials: Credentials | None = None) -> dict[str, object]:
     """The source node's loop (in realtime pinned to the loop CPU, SCHED_FIFO, mlockall).
     Returns the loop-timing summary with what it published and received, or, when it stopped
     before the end (the stage then in its safe state), why and those counts. ``credentials``:
@@ -178,7 +177,7 @@ def _await_router(bus: Bus, sup: Supervision, stop: Stop, nodes: Iterable[str]) 
     raise KeyboardInterrupt
 
 
-def _await_calibration(evs: Any, stop: Stop, sup: Supervision) -> None:
+def _await_calibration(evs: Subscription, stop: Stop, sup: Supervision) -> None:
     """After a calibration scan: hold the next experiment (or the run's end) until the
     controller has the new record (``calibration_received``) or the calibrator says it has
     none (``calibration_failed``), so every experiment after the scan runs on its fit and
@@ -199,7 +198,7 @@ class _Alarm(threading.Thread):
     """Wakes the source's blocking receive at a deadline: ``set`` arms it and returns a ticket,
     ``rang(ticket)`` tells whether that arming has fired."""
 
-    def __init__(self, pub: Any) -> None:
+    def __init__(self, pub: Publisher) -> None:
         super().__init__(daemon=True, name="source-alarm")
         self.pub = pub
         self.cv = threading.Condition()
