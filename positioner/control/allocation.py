@@ -57,7 +57,7 @@ def _forces(pose: np.ndarray, wrench: np.ndarray, t: ArmatureTerms) -> tuple[
 
 
 @njit(cache=True, error_model="numpy")
-def armature_forces(pose: np.ndarray, wrench: np.ndarray, t: ArmatureTerms,
+def forces_for_wrench(pose: np.ndarray, wrench: np.ndarray, t: ArmatureTerms,
                     out: np.ndarray) -> bool:
     """[f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] that make ``wrench`` at ``pose``; False where the
     armatures cannot (a singular geometry)."""
@@ -103,9 +103,9 @@ class Allocator:
         self.terms = armature_terms(model)
         self.max_current = float(model.armature.max_current_a)
 
-    def armature_forces(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
+    def forces_for_wrench(self, pose: np.ndarray, wrench: np.ndarray) -> np.ndarray:
         out = np.empty(6)
-        if not armature_forces(np.asarray(pose, dtype=float), np.asarray(wrench, dtype=float),
+        if not forces_for_wrench(np.asarray(pose, dtype=float), np.asarray(wrench, dtype=float),
                                self.terms, out):
             raise np.linalg.LinAlgError("allocation: singular armature geometry")
         return out

@@ -93,7 +93,7 @@ def armature_force(pose: np.ndarray, c: float, s: float, currents: np.ndarray,
 
 
 @njit(cache=True, error_model="numpy")
-def armature_forces(pose: np.ndarray, currents: np.ndarray, t: ArmatureTerms,
+def forces_from_currents(pose: np.ndarray, currents: np.ndarray, t: ArmatureTerms,
                     out: np.ndarray) -> None:
     """Eq. 9 for each armature: out = [f_h1, f_z1, f_h2, f_z2, f_h3, f_z3] (N)."""
     c, s = math.cos(pose[5]), math.sin(pose[5])
@@ -136,9 +136,9 @@ class ArmatureGeometry:
         p = np.asarray(pose, dtype=float)
         return [armature(p, self.terms, j) for j in range(3)]
 
-    def armature_forces(self, pose: np.ndarray, currents: np.ndarray) -> np.ndarray:
+    def forces_from_currents(self, pose: np.ndarray, currents: np.ndarray) -> np.ndarray:
         out = np.empty(6)
-        armature_forces(np.asarray(pose, dtype=float), np.asarray(currents, dtype=float),
+        forces_from_currents(np.asarray(pose, dtype=float), np.asarray(currents, dtype=float),
                         self.terms, out)
         return out
 

@@ -235,7 +235,7 @@ def test_allocation_is_the_minimum_norm_inverse_of_eq_9() -> None:
         currents, _ = alloc.currents(pose, wrench)
         # the minimum-norm current lies in the row space of T: it sums to zero per armature
         np.testing.assert_allclose(currents.reshape(3, 3).sum(axis=1), 0.0, atol=1e-12)
-        forces = alloc.armature_forces(pose, wrench)
+        forces = alloc.forces_for_wrench(pose, wrench)
         arms = geom.armatures(pose)
         for j in range(3):  # the pseudo-inverse of eq. 9's 2x3 map, by numpy
             _, _, s, _, gain = arms[j]
@@ -251,7 +251,7 @@ def test_eq_9_force_for_a_known_current_set() -> None:
     # the y-armature at s = 0; nominal gap z0 = 2.3 mm (Table I)
     pose = np.array([-0.030, 0.0, 0.0, 0.0, 0.0, 0.0])
     i = np.array([2.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0])
-    f = geom.armature_forces(pose, i)
+    f = geom.forces_from_currents(pose, i)
     k = 0.5 * 0.71 * 3.5246e6 * 0.5 * 1.072e-5 * math.exp(-123.25 * 2.3e-3)  # eq. 9, Table I
     # armature 1: T i = [2/3*2 + 1/3 + 1/3, 0] = [2, 0]; R(0) = I
     np.testing.assert_allclose(f[0:2], [2.0 * k, 0.0], rtol=1e-4)
@@ -260,7 +260,7 @@ def test_eq_9_force_for_a_known_current_set() -> None:
     np.testing.assert_allclose(f[4:6], [0.0, 2.0 / math.sqrt(3) * k], rtol=1e-4, atol=1e-12)
     # a quarter pitch further the commutation angle is pi/2: R = [[0, 1], [-1, 0]]
     pose_q = pose + np.array([math.pi / 2 / GAMMA1, 0, 0, 0, 0, 0])
-    np.testing.assert_allclose(geom.armature_forces(pose_q, i)[0:2], [0.0, -2.0 * k],
+    np.testing.assert_allclose(geom.forces_from_currents(pose_q, i)[0:2], [0.0, -2.0 * k],
                                rtol=1e-4, atol=1e-9)
     # wrench: two equal x forces at +-58.45 mm cancel in Tz; Fx = 2 k, Ty = -h Fx
     w = geom.wrench(pose, np.concatenate([i[:3], i[:3], np.zeros(3)]))
