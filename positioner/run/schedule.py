@@ -12,7 +12,13 @@ from bisect import bisect_right
 from dataclasses import dataclass
 
 from positioner.datasets.segments import CALIBRATION_FIGURE
-from positioner.run.experiments import CALIBRATION_SCAN, Experiment, Suite, load_experiment
+from positioner.run.experiments import (
+    CALIBRATION_SCAN,
+    Experiment,
+    Suite,
+    SuiteDurationError,
+    load_experiment,
+)
 
 GAP_NS = 100_000_000  # source-clock pause between two experiments of a suite
 
@@ -55,19 +61,18 @@ def load_run(target: str, duration_s: float | None = None,
     """Experiments of a target (name or TOML path of an experiment or suite). With
     ``calibrate_first``, a suite that asks for it (``calibrate_first = true``) begins with the
     calibration scan."""
-    loaded = load_experiment(target)
+    try:
+        loaded = load_experiment(target, duration_s)
+    except SuiteDurationError:  # said in the words of the run's option
+        raise ValueError(f"--duration applies to one experiment, not the suite {target!r}"
+                         ) from None
     if isinstance(loaded, Suite):
-        if duration_s is not None:
-            raise ValueError(f"--duration applies to one experiment, not the suite {target!r}")
         exps = loaded.load()
         if calibrate_first and loaded.calibrate_first:
             scan = load_experiment(CALIBRATION_SCAN)
             assert not isinstance(scan, Suite)
             exps = [scan, *exps]
         return loaded.name, exps
-    if duration_s is not None:
-        loaded = load_experiment(target, duration_s=duration_s)
-        assert not isinstance(loaded, Suite)
     return loaded.name, [loaded]
 
 
