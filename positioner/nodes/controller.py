@@ -51,8 +51,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
     decoder = cfg.run.decoder
     granted = realtime_setup(rt.CONTROLLER_PRIORITY) if realtime else ""
     _, exps = cfg.run.experiments()
-    rig = NOMINAL  # the controller's model of the rig: the design, never the simulated build
-    schedule = Schedule(exps, int(round(rig.sample_period_s * 1e9)))
+    model = NOMINAL  # the controller's model of the rig: the design, never the simulated build
+    schedule = Schedule(exps, int(round(model.sample_period_s * 1e9)))
     record, where = load_calibration(bus, bus.rig, cfg.calibration.record)
     calibration = record.params(decoder)
     config = ControllerConfig(decoder=decoder, tilt_gain=cfg.tilt_gain)
@@ -65,8 +65,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
     # Ready before the token says so: the first experiment's logic is built and the code
     # path warmed on a throwaway instance, so sample 0 is answered in time (realtime).
     slot = schedule.slots[0]
-    logic: ControllerLogic | None = ControllerLogic.for_slot(rig, calibration, slot, config)
-    warm_controller(rig, calibration, slot, config)
+    logic: ControllerLogic | None = ControllerLogic.for_slot(model, calibration, slot, config)
+    warm_controller(model, calibration, slot, config)
     wait_for_nodes(bus, cfg.controller.wait_for, 30.0)  # then its first event is recorded
     if realtime:
         rt.freeze_gc()
@@ -111,7 +111,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
                         box.put([(ch.EVENTS, events.event(
                             s.t0_ns, "controller", events.Kind.CALIBRATION_LOADED,
                             {"name": record.name, "decoder": decoder, "from": "bus"}))])
-                    logic = ControllerLogic.for_slot(rig, calibration, s, config)
+                    logic = ControllerLogic.for_slot(model, calibration, s, config)
                 assert logic is not None
                 out = logic.on_sensor(x.key, x.payload)
                 loop.put(out)  # the command to the source first ...

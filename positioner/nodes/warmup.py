@@ -40,11 +40,11 @@ def warm_source() -> None:
     sim_advance(sim.sf, sim.si, sim.tf, sim.ti, 0, 1_000_000, True, 20_000_000, np.zeros(6))
 
 
-def warm_controller(rig: RigParams, calibration: DecoderParams, slot: Slot,
+def warm_controller(model: RigParams, calibration: DecoderParams, slot: Slot,
                     config: ControllerConfig) -> None:
     """Run a throwaway controller on a few simulated samples (first-call costs, caches)."""
-    src = SimSource(rig, SourceConfig(seed=1), np.asarray(slot.experiment.start))
-    logic = ControllerLogic.for_slot(rig, calibration, slot, config)
+    src = SimSource(model, SourceConfig(seed=1), np.asarray(slot.experiment.start))
+    logic = ControllerLogic.for_slot(model, calibration, slot, config)
     for _ in range(20):
         out = src.sample()
         for c, payload in logic.on_hall(out[0][1]) + logic.on_laser(out[1][1]):
