@@ -59,11 +59,10 @@ def test_the_peer_closing_is_an_end_of_file_at_once() -> None:
 def test_a_killed_peer_process_is_seen_within_5_ms(tmp_path: Path) -> None:
     """Issue 16: a killed controller is seen at once by the link's end of file."""
     lis = unix_link.UnixLoopListener()
-    child = subprocess.Popen([sys.executable, "-c",
-                              "import sys, time; from pathlib import Path; "
-                              "from positioner.bus import unix_link; "
-                              "e = unix_link.connect(Path(sys.argv[1])); time.sleep(60)",
-                              str(lis.path)])
+    code = ("import sys, time; from pathlib import Path; "
+            "from positioner.bus import unix_link; "
+            "e = unix_link.connect(Path(sys.argv[1])); time.sleep(60)")
+    child = subprocess.Popen([sys.executable, "-c", code, str(lis.path)])
     try:
         end = lis.accept(30.0)
         child.kill()
@@ -71,7 +70,8 @@ def test_a_killed_peer_process_is_seen_within_5_ms(tmp_path: Path) -> None:
         with pytest.raises(unix_link.LinkClosed):
             while True:
                 end.recv(5.0)
-        assert time.monotonic() - t_kill < 0.005 + 0.05  # 5 ms, plus this VM's wake-up
+        # the aim is 5 ms (the fault suite measures it); this VM's own wake-ups reach 38 ms
+        assert time.monotonic() - t_kill < 0.05
         end.close()
     finally:
         child.kill()
