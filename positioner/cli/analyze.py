@@ -15,10 +15,11 @@ import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from . import options as opts
 from .errors import user_errors
 
 if TYPE_CHECKING:
@@ -124,13 +125,9 @@ def writable_file(path: Path, what: str) -> Path:
 
 def analyze(
     log: Annotated[Path, typer.Argument(help="recording (.mcap, or a truncated .mcap.part)")],
-    as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] =
-        False,
-    plot: Annotated[Path | None, typer.Option(
-        "--plot", help="write the figures (PNG) into this directory")] = None,
-    rerun: Annotated[Path | None, typer.Option(
-        "--rerun", help="write the poses, their error and the events to this .rrd file "
-                        "(open with `rerun FILE.rrd`)")] = None,
+    as_json: opts.JsonAnalyze = False,
+    plot: opts.PlotAnalyze = None,
+    rerun: opts.RerunAnalyze = None,
     parquet: Annotated[Path | None, typer.Option(
         "--parquet", help="write one Parquet file per sample channel into this directory "
                           "(sensors-hall.parquet, estimate-pose.parquet, ...)")] = None,
@@ -154,7 +151,7 @@ def analyze(
     names = ["reading and measuring"] + (["figures"] if plot else []) + \
         (["Rerun export"] if rerun else []) + (["Parquet"] if parquet else [])
     lines: list[str] = []
-    outputs: dict[str, Any] = {}
+    outputs: dict[str, object] = {}
     with rec, Stages(names, show_progress(log)) as stages:
         if rec.truncated:
             # one line, before the work: the figures below are of what the file holds

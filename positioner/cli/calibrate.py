@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
+from . import options as opts
 from .errors import fail, user_errors
 from .run import calibration_lines
 from .run_config import build, on_off
@@ -29,31 +30,19 @@ def calibrate(
     from_: Annotated[Path | None, typer.Option(
         "--from", help="refit offline from this recording's calibration scan instead of "
                        "scanning")] = None,
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="record to write (default calibrations/<rig>-<UTC time>.toml)")] = None,
-    rig: Annotated[str, typer.Option("--rig", help="rig name in the key space")] = "sim0",
-    stage_seed: Annotated[int, typer.Option(
-        "--stage-seed", help="the simulated build to calibrate (tolerances drawn from this "
-                             "seed; 0: the build of every earlier run)")] = 0,
-    truth: Annotated[str, typer.Option(
-        "--truth", help="on|off: the simulator publishes truth/pose (used only to score the "
-                        "fit, never by it)")] = "on",
-    in_process: Annotated[bool, typer.Option(
-        "--in-process", help="run the scan in this process over the in-memory bus")] = False,
-    plot: Annotated[Path | None, typer.Option(
-        "--plot", help="write Lissajous and residual PNGs into this directory")] = None,
+    out: opts.OutCalibrate = None,
+    rig: opts.Rig = opts.DEFAULT_RIG,
+    stage_seed: opts.StageSeedCalibrate = 0,
+    truth: opts.TruthCalibrate = "on",
+    in_process: opts.InProcessCalibrate = False,
+    plot: opts.PlotCalibrate = None,
     scan: Annotated[str, typer.Option(
         "--scan", help="the scan experiment (name or TOML with figures = "
                        "[\"calibration\"])")] = "calibration-scan",
-    decoder: Annotated[str, typer.Option(
-        "--decoder", help="decoder that drives the scan on the datasheet record")] =
-        "quadrature",
-    seed: Annotated[int, typer.Option("--seed", help="noise seed of the simulated scan")] = 0,
-    recording: Annotated[Path | None, typer.Option(
-        "--recording", help="MCAP of the scan (default runs/<scan>-<UTC time>.mcap)")] = None,
-    connect: Annotated[str | None, typer.Option(
-        "--connect", help="scan over the router at this endpoint; with --from, publish the "
-                          "record there on `calibration`")] = None,
+    decoder: opts.DecoderCalibrate = "quadrature",
+    seed: opts.SeedCalibrate = 0,
+    recording: opts.RecordingCalibrate = None,
+    connect: opts.ConnectCalibrate = None,
 ) -> None:
     """Calibrate the Hall sensors without a reference: scan the platen (closed loop on the
     datasheet record), fit omega and offsets (eqs. 2-5), the section factors (eqs. 6-7) and

@@ -17,8 +17,9 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 @contextmanager
 def user_errors(*kinds: type[BaseException]) -> Iterator[None]:
     """Turn the errors a user can cause into one line on stderr and exit code 2."""
+    caught: tuple[type[BaseException], ...] = (ValueError, OSError, *kinds)
     try:
         yield
-    except (ValueError, OSError, *kinds) as e:
+    except caught as e:
         text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise fail(text) from None

@@ -12,9 +12,12 @@ from __future__ import annotations
 import importlib
 import sys
 from collections.abc import Iterable
-from typing import Any
+from typing import IO, TYPE_CHECKING
 
 import typer
+
+if TYPE_CHECKING:
+    from typer._click.exceptions import UsageError
 
 # command name -> (module in positioner.cli, function)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,7 +35,7 @@ HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, 
         "record, analyse.")
 
 
-def _usage_error_in_one_line(self: Any, file: Any = None) -> None:
+def _usage_error_in_one_line(self: UsageError, file: IO[str] | None = None) -> None:
     """click's usage errors (an unknown option, a value that does not parse) as the one line
     every other refusal is (DESIGN.md section 8), naming the command's help, instead of the
     usage block, a hint line and the error."""
@@ -73,7 +76,7 @@ def _group() -> None:
     pass
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> typer.Typer:
     if name == "app":  # every command (tests' CliRunner, and anyone importing it)
         app = build()
         globals()["app"] = app

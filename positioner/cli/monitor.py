@@ -9,35 +9,37 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from . import options as opts
 from .errors import fail, user_errors
+
+if TYPE_CHECKING:  # the command imports them when it runs (a fast --help)
+    import numpy as np
+    from rich.console import RenderableType
+
+    from positioner.analysis.rerun_view import RerunSink
+    from positioner.datasets.events import Json
+    from positioner.nodes.monitor import Monitor
 
 
 def monitor(
-    connect: Annotated[str, typer.Option(
-        "--connect", help="router endpoint, e.g. tcp/192.168.1.20:7447")] = "tcp/127.0.0.1:7447",
-    rig: Annotated[str, typer.Option("--rig", help="rig name in the key space")] = "sim0",
-    user: Annotated[str | None, typer.Option(
-        "--user", help="Zenoh user (a monitor or operator role on the router)")] = None,
-    password_file: Annotated[Path | None, typer.Option(
-        "--password-file", help="file whose first line is the password of --user")] = None,
-    tls_ca: Annotated[Path | None, typer.Option(
-        "--tls-ca", help="tls/ endpoints: the CA that signed the router's certificate")] = None,
-    tls_cert: Annotated[Path | None, typer.Option(
-        "--tls-cert", help="tls/ endpoints: this client's certificate (mTLS)")] = None,
-    tls_key: Annotated[Path | None, typer.Option(
-        "--tls-key", help="tls/ endpoints: the key of --tls-cert")] = None,
-    rerun: Annotated[bool, typer.Option(
-        "--rerun", help="stream to a spawned Rerun viewer as well")] = False,
+    connect: opts.ConnectMonitor = opts.DEFAULT_CONNECT,
+    rig: opts.Rig = opts.DEFAULT_RIG,
+    user: opts.UserMonitor = None,
+    password_file: opts.PasswordFile = None,
+    tls_ca: opts.TlsCa = None,
+    tls_cert: opts.TlsCertMonitor = None,
+    tls_key: opts.TlsKey = None,
+    rerun: opts.RerunMonitor = False,
     rerun_save: Annotated[Path | None, typer.Option(
         "--rerun-save", help="write the Rerun stream to FILE.rrd (no screen needed)")] = None,
     once: Annotated[bool, typer.Option(
         "--once", help="print one snapshot and exit (with --json: for scripts and tests)")] =
         False,
-    as_json: Annotated[bool, typer.Option("--json", help="print JSON, not a table")] = False,
+    as_json: opts.JsonMonitor = False,
     wait: Annotated[float, typer.Option(
         "--wait", help="--once: wait up to this long for a pose, s")] = 5.0,
     seconds: Annotated[float | None, typer.Option(
@@ -88,7 +90,7 @@ def monitor(
         bus.close()
 
 
-def _live(mon: Any, connect: str, rate: float, seconds: float | None, rerun: bool,
+def _live(mon: Monitor, connect: str, rate: float, seconds: float | None, rerun: bool,
           rerun_save: Path | None) -> None:
     from rich.console import Console
     from rich.live import Live
@@ -124,7 +126,7 @@ def _live(mon: Any, connect: str, rate: float, seconds: float | None, rerun: boo
                 print(f"wrote {rerun_save}", file=sys.stderr)
 
 
-def _to_rerun(mon: Any, sink: Any, snap: dict[str, Any], seen: int) -> int:
+def _to_rerun(mon: Monitor, sink: RerunSink, snap: Json, seen: int) -> int:
     """The samples buffered since the last refresh, per channel, and new events."""
     import numpy as np
 
@@ -132,7 +134,7 @@ def _to_rerun(mon: Any, sink: Any, snap: dict[str, Any], seen: int) -> int:
     src = "truth/pose" if len(hist["truth/pose"][0]) else "estimate/pose"
     t, pose = hist[src]
     if len(t):
-        def at(key: str) -> Any:
+        def at(key: str) -> np.ndarray | None:
             ts, ps = hist[key]
             if len(ts) == 0:
                 return None
@@ -147,11 +149,11 @@ def _to_rerun(mon: Any, sink: Any, snap: dict[str, Any], seen: int) -> int:
     return _count(snap)
 
 
-def _count(snap: dict[str, Any]) -> int:
+def _count(snap: Json) -> int:
     return int(snap["received"].get("events", 0))
 
 
-def _render(snap: dict[str, Any], connect: str) -> Any:
+def _render(snap: Json, connect: str) -> RenderableType:
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text

@@ -13,10 +13,9 @@ from typing import Annotated
 
 import typer
 
+from . import options as opts
 from .errors import fail, user_errors
 from .run_config import build, on_off, refused
-
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 # config key -> option, for errors (``run.out`` is the logger's --out, the calibrator's
 # --recording)
@@ -37,65 +36,42 @@ FLAGS = {
 
 
 def node(
+    ctx: typer.Context,
     name: Annotated[str, typer.Argument(help="source, controller, calibrator or logger")],
-    config: Annotated[Path | None, typer.Option(
-        "--config", help="the run's config (TOML, as the launcher writes it): every setting "
-                         "of the node; the options below are for a node started by "
-                         "hand")] = None,
-    rig: Annotated[str | None, typer.Option(
-        "--rig", help="rig name in the key space (default sim0)")] = None,
-    connect: Annotated[str | None, typer.Option(
-        "--connect", help=f"router endpoint (default {DEFAULT_CONNECT})")] = None,
+    config: opts.ConfigNode = None,
+    rig: opts.RigNode = None,
+    connect: opts.ConnectNode = None,
     experiment: Annotated[str | None, typer.Option(
         "--experiment", help="experiment or suite (source, controller; default paper)")] = None,
-    duration: Annotated[float | None, typer.Option("--duration", help="override, s")] = None,
-    seed: Annotated[int | None, typer.Option("--seed", help="noise seed (source)")] = None,
-    stage_seed: Annotated[int | None, typer.Option(
-        "--stage-seed", help="the simulated build: its tolerances drawn from this seed "
-                             "(source; calibrator: recorded in its records)")] = None,
+    duration: opts.DurationNode = None,
+    seed: opts.SeedNode = None,
+    stage_seed: opts.StageSeedNode = None,
     calibrate_first: Annotated[bool, typer.Option(
         "--calibrate-first", help="a suite that asks for it begins with the calibration scan "
                                   "(source, controller)")] = False,
-    truth: Annotated[str | None, typer.Option(
-        "--truth", help="on|off: publish truth/pose (source; a real rig cannot)")] = None,
-    mode: Annotated[str | None, typer.Option(
-        "--mode", help="lockstep (default) or realtime (source, controller)")] = None,
-    watchdog_ms: Annotated[float | None, typer.Option(
-        "--watchdog-ms", help="no command for this long -> safe state (source; default "
-                              "20)")] = None,
-    wait_for: Annotated[str | None, typer.Option(
-        "--wait-for", help="comma-separated nodes this node waits for: the source before sample "
-                           "0, the controller and the calibrator before their first put")] = None,
-    decoder: Annotated[str | None, typer.Option(
-        "--decoder", help="paper or quadrature (controller; default quadrature)")] = None,
-    tilt_gain: Annotated[float | None, typer.Option(
-        "--tilt-gain", help="scale of the tilt loops' gains, eqs. 15-16 (controller; default "
-                            "1, 0.3 in realtime)")] = None,
-    calibration: Annotated[Path | None, typer.Option(
-        "--calibration", help="calibration record TOML (controller, calibrator)")] = None,
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="MCAP file (logger); calibration record TOML (calibrator)")] = None,
+    truth: opts.TruthNode = None,
+    mode: opts.ModeNode = None,
+    watchdog_ms: opts.WatchdogNode = None,
+    wait_for: opts.WaitForNode = None,
+    decoder: opts.DecoderNode = None,
+    tilt_gain: opts.TiltGainNode = None,
+    calibration: opts.CalibrationNode = None,
+    out: opts.OutNode = None,
     loop: Annotated[str | None, typer.Option(
         "--loop", help="the direct source-controller link: the controller listens on this "
                        "endpoint, the source connects (default: through the router)")] = None,
     records_dir: Annotated[Path | None, typer.Option(
         "--records-dir", help="where the calibrator writes the records it fits")] = None,
-    recording: Annotated[Path | None, typer.Option(
-        "--recording", help="the run's recording, named in fitted records (calibrator)")] = None,
+    recording: opts.RecordingNode = None,
     epoch_ns: Annotated[int | None, typer.Option(
         "--epoch-ns", help="wall time of the run's stamp 0 (logger)")] = None,
     metadata: Annotated[Path | None, typer.Option(
         "--metadata", help="JSON file of run metadata records (logger)")] = None,
-    user: Annotated[str | None, typer.Option(
-        "--user", help="Zenoh user name, for a router that asks for credentials")] = None,
-    password_file: Annotated[Path | None, typer.Option(
-        "--password-file", help="file whose first line is the password of --user")] = None,
-    tls_ca: Annotated[Path | None, typer.Option(
-        "--tls-ca", help="tls/ endpoints: the CA that signed the router's certificate")] = None,
-    tls_cert: Annotated[Path | None, typer.Option(
-        "--tls-cert", help="tls/ endpoints: this node's certificate (mTLS)")] = None,
-    tls_key: Annotated[Path | None, typer.Option(
-        "--tls-key", help="tls/ endpoints: the key of --tls-cert")] = None,
+    user: opts.UserNode = None,
+    password_file: opts.PasswordFile = None,
+    tls_ca: opts.TlsCa = None,
+    tls_cert: opts.TlsCertNode = None,
+    tls_key: opts.TlsKey = None,
     parent: Annotated[str | None, typer.Option(
         "--parent", help="exit when this node's liveliness token goes away")] = None,
 ) -> None:
@@ -106,18 +82,9 @@ def node(
     from positioner.bus.zenoh_session import ZenohBus
     from positioner.run.config import ConfigError, RunConfig
 
-    options = {"--rig": rig, "--connect": connect, "--experiment": experiment,
-               "--duration": duration, "--seed": seed, "--stage-seed": stage_seed,
-               "--calibrate-first": calibrate_first or None, "--truth": truth, "--mode": mode,
-               "--watchdog-ms": watchdog_ms, "--wait-for": wait_for, "--decoder": decoder,
-               "--tilt-gain": tilt_gain, "--calibration": calibration, "--out": out,
-               "--loop": loop, "--records-dir": records_dir, "--recording": recording,
-               "--epoch-ns": epoch_ns, "--metadata": metadata, "--user": user,
-               "--password-file": password_file, "--tls-ca": tls_ca, "--tls-cert": tls_cert,
-               "--tls-key": tls_key, "--parent": parent}
     flags = FLAGS | ({"run.out": "--recording"} if name == "calibrator" else {})
     if config is not None:
-        extra = [k for k, v in options.items() if v is not None]
+        extra = _given_besides_config(ctx)
         if extra:
             raise fail(f"--config {config} holds every setting of the run: drop "
                        f"{', '.join(extra)}")
@@ -143,7 +110,7 @@ def node(
                             "record": calibration, "records_dir": records_dir,
                             "out": out if name == "calibrator" else None},
             "logger": {"epoch_ns": epoch_ns, "metadata": metadata},
-            "network": {"connect": connect or DEFAULT_CONNECT, "loop": loop, "user": user,
+            "network": {"connect": connect or opts.DEFAULT_CONNECT, "loop": loop, "user": user,
                         "password_file": password_file, "tls_ca": tls_ca,
                         "tls_cert": tls_cert, "tls_key": tls_key},
             "launch": {"parent": parent},
@@ -165,9 +132,9 @@ def node(
     with user_errors(BusError):
         auth = client_overrides(net.user, net.password_file, net.tls_ca, net.tls_cert,
                                 net.tls_key)
-        creds = Credentials(auth["transport/auth/usrpwd/user"],
-                            auth["transport/auth/usrpwd/password"]) \
-            if "transport/auth/usrpwd/user" in auth else None
+        login, password = (auth.get(f"transport/auth/usrpwd/{k}") for k in ("user", "password"))
+        creds = Credentials(login, password) \
+            if isinstance(login, str) and isinstance(password, str) else None
         bus = ZenohBus(cfg.run.rig, connect=[net.endpoint], config_overrides=auth)
     try:
         with user_errors(BusError, RecordingError):
@@ -184,3 +151,12 @@ def node(
     finally:
         bus.close()
     sys.exit(0)
+
+
+def _given_besides_config(ctx: typer.Context) -> list[str]:
+    """The options given beside --config, in the command's order (a flag given as off and an
+    option left out are None or False: not given)."""
+    return [p.opts[0] for p in ctx.command.params
+            if p.param_type_name == "option" and p.name != "config"
+            and ctx.params.get(p.name or "") is not None
+            and ctx.params.get(p.name or "") is not False]

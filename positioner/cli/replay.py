@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import signal
 import sys
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from types import FrameType
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn
 
+from . import options as opts
 from .errors import fail, user_errors
 
 if TYPE_CHECKING:  # the command imports them when it runs (a fast --help)
@@ -32,8 +35,7 @@ def replay(
         "--topics", help="channels to replay by key suffix, fnmatch patterns (sensors/*, "
                          "events); repeat the option or separate with commas; default: every "
                          "channel but command/*")] = None,
-    rig: Annotated[str | None, typer.Option(
-        "--rig", help="publish under this rig (default: the recording's)")] = None,
+    rig: opts.RigReplay = None,
     as_source: Annotated[bool, typer.Option(
         "--as-source", help="play the source node (sensors, truth, its events, and the "
                             "calibration, also answered to queries) for a live controller "
@@ -41,18 +43,11 @@ def replay(
     allow_commands: Annotated[bool, typer.Option(
         "--allow-commands", help="also replay command/* (a stage on this rig would move)")] =
         False,
-    listen: Annotated[str | None, typer.Option(
-        "--listen", help="endpoint of the router replay starts (default "
-                         "tcp/127.0.0.1:7447)")] = None,
-    connect: Annotated[str | None, typer.Option(
-        "--connect", help="use the router at this endpoint instead of starting one")] = None,
-    user: Annotated[str | None, typer.Option(
-        "--user", help="user name at the router (with --password-file)")] = None,
-    password_file: Annotated[Path | None, typer.Option(
-        "--password-file", help="file whose first line is the password")] = None,
-    wait_for: Annotated[str, typer.Option(
-        "--wait-for", help="comma-separated nodes (liveliness names, e.g. logger,controller) "
-                           "to wait for before the first message")] = "",
+    listen: opts.ListenReplay = None,
+    connect: opts.Connect = None,
+    user: opts.UserReplay = None,
+    password_file: opts.PasswordFileReplay = None,
+    wait_for: opts.WaitForReplay = "",
     wait_timeout: Annotated[float, typer.Option(
         "--wait-timeout", help="s to wait for the --wait-for nodes")] = 30.0,
     linger: Annotated[float | None, typer.Option(
@@ -98,7 +93,7 @@ def replay(
 
 
 def _run(rec: Recording, sel: Selection, rig: str, opt: ReplayOptions, listen: str | None,
-         connect: str | None, overrides: dict[str, Any]) -> None:
+         connect: str | None, overrides: Mapping[str, object]) -> None:
     """The replay on Zenoh, once the input is known good: router, session, bar, summary."""
     from positioner.bus.protocol import BusError
     from positioner.bus.router import start_router
@@ -109,7 +104,7 @@ def _run(rec: Recording, sel: Selection, rig: str, opt: ReplayOptions, listen: s
     console = Console(stderr=True)
     stopped = {"flag": False}
 
-    def on_signal(signum: int, frame: Any) -> None:
+    def on_signal(signum: int, frame: FrameType | None) -> None:
         stopped["flag"] = True
 
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -6,21 +6,17 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from . import options as opts
 from .errors import user_errors
 
 
 def router(
-    listen: Annotated[list[str] | None, typer.Option(
-        "--listen", help="endpoint to listen on (repeatable); default: the config's, else "
-                         "tcp/127.0.0.1:7447")] = None,
-    config: Annotated[Path | None, typer.Option(
-        "--config", help="router config TOML: listen, users with roles (node, monitor, "
-                         "operator), TLS; see the README")] = None,
+    listen: opts.ListenRouter = None,
+    config: opts.ConfigRouter = None,
     insecure: Annotated[bool, typer.Option(
         "--insecure", help="allow listening beyond loopback without credentials (a closed lab "
                            "network only: anyone who reaches it can move the stage)")] = False,

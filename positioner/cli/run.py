@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from . import options as opts
 from .errors import fail, user_errors
 from .run_config import build, on_off
+
+if TYPE_CHECKING:  # the event's vocabulary loads numpy: imported when an event comes
+    from positioner.datasets import events
 
 # config key -> option of `positioner run`, for errors
 FLAGS = {
@@ -29,44 +33,24 @@ FLAGS = {
 def run(
     experiment: Annotated[str, typer.Argument(
         help="experiment or suite name (see `positioner experiments`), or a TOML file")] = "paper",
-    in_process: Annotated[bool, typer.Option(
-        "--in-process", help="run every node in this process over the in-memory bus")] = False,
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="MCAP file to write (default runs/<name>-<UTC time>.mcap)")] = None,
-    seed: Annotated[int, typer.Option("--seed", help="noise seed (same seed, same run)")] = 0,
-    stage_seed: Annotated[int, typer.Option(
-        "--stage-seed", help="the simulated build: Hall offsets, gains, sensor places, "
-                             "rotations and heights drawn within their tolerances from this "
-                             "seed (0: the build of every run before tolerances were "
-                             "drawn)")] = 0,
-    decoder: Annotated[str, typer.Option(
-        "--decoder", help="Hall decoder: paper (Section III) or quadrature (better)")] =
-        "quadrature",
-    duration: Annotated[float | None, typer.Option(
-        "--duration", help="override the experiment's duration, s")] = None,
-    rig: Annotated[str, typer.Option("--rig", help="rig name in the key space")] = "sim0",
-    truth: Annotated[str, typer.Option(
-        "--truth", help="on|off: publish the simulator's truth/pose")] = "on",
-    mode: Annotated[str, typer.Option(
-        "--mode", help="lockstep (deterministic, faster than real time) or realtime")] =
-        "lockstep",
-    listen: Annotated[str | None, typer.Option(
-        "--listen", help="endpoint of the router this run starts (default: a free loopback "
-                         "port)")] = None,
-    connect: Annotated[str | None, typer.Option(
-        "--connect", help="use the router at this endpoint instead of starting one")] = None,
+    in_process: opts.InProcessRun = False,
+    out: opts.OutRun = None,
+    seed: opts.SeedRun = 0,
+    stage_seed: opts.StageSeedRun = 0,
+    decoder: opts.DecoderRun = "quadrature",
+    duration: opts.DurationRun = None,
+    rig: opts.Rig = opts.DEFAULT_RIG,
+    truth: opts.TruthRun = "on",
+    mode: opts.ModeRun = "lockstep",
+    listen: opts.ListenRun = None,
+    connect: opts.Connect = None,
     router_config: Annotated[Path | None, typer.Option(
         "--router-config", help="the router's config (users, roles, TLS; see `positioner "
                                 "router --help`): for the router this run starts with --listen, "
                                 "or the nodes' credentials with --connect")] = None,
-    calibration: Annotated[Path | None, typer.Option(
-        "--calibration", help="calibration record (TOML); default: the newest for the rig "
-                              "in calibrations/, else the datasheet record")] = None,
-    watchdog_ms: Annotated[float, typer.Option(
-        "--watchdog-ms", help="source: no command for this long -> safe state")] = 20.0,
-    tilt_gain: Annotated[float | None, typer.Option(
-        "--tilt-gain", help="scale of the tilt loops (eqs. 15-16); default 1, or 0.3 in "
-                            "realtime, where the loop latency leaves eq. 16 unstable")] = None,
+    calibration: opts.CalibrationRun = None,
+    watchdog_ms: opts.WatchdogRun = 20.0,
+    tilt_gain: opts.TiltGainRun = None,
 ) -> None:
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
@@ -159,10 +143,12 @@ def run(
     report(path, stats, console)
 
 
-def _progress_events(status: Callable[[str], None]) -> Callable[[dict[str, Any]], None]:
+def _progress_events(status: Callable[[str], None]) -> Callable[[events.Json], None]:
     """The run's events as progress text: which experiment runs, and the calibration fit."""
-    def on_event(e: dict[str, Any]) -> None:
-        d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+    from positioner.datasets.events import detail_of
+
+    def on_event(e: events.Json) -> None:
+        d = detail_of(e)
         if e.get("type") == "experiment_start":
             status(f"{d.get('name', '')}")
         elif e.get("type") == "experiment_end" and "calibration" in (d.get("figures") or []):
@@ -170,11 +156,13 @@ def _progress_events(status: Callable[[str], None]) -> Callable[[dict[str, Any]]
     return on_event
 
 
-def calibration_lines(evs: list[dict[str, Any]]) -> list[str]:
+def calibration_lines(evs: list[events.Json]) -> list[str]:
     """One line per calibration fit of a run (a written record, or why there is none)."""
+    from positioner.datasets.events import detail_of
+
     out = []
     for e in evs:
-        d = e.get("detail") if isinstance(e.get("detail"), dict) else {}
+        d = detail_of(e)
         if e.get("type") == "calibration_fitted":
             out.append(f"calibration {d.get('name')} fitted from {d.get('scan')}"
                        + (f", written to {d['file']}" if d.get("file") else ""))
@@ -218,7 +206,7 @@ def _alarms(path: Path) -> list[str]:
     return out
 
 
-def report(path: Path, stats: dict[str, dict[str, int]], console: Console) -> None:
+def report(path: Path, stats: Mapping[str, Mapping[str, int | None]], console: Console) -> None:
     from .summary import print_summary
 
     gaps = {t: s["gaps"] for t, s in stats.items() if s.get("gaps")}

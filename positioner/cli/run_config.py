@@ -4,7 +4,7 @@ value is checked; a refused one is reported under the option's name, in one line
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -23,12 +23,12 @@ def on_off(flag: str, text: str | None) -> bool | None:
     return text == "on"
 
 
-def given(section: Mapping[str, Any]) -> dict[str, Any]:
+def given(section: Mapping[str, object]) -> dict[str, object]:
     """The options that were given (None: not given, so the config's default applies)."""
     return {k: v for k, v in section.items() if v is not None}
 
 
-def build(mapping: Mapping[str, Mapping[str, Any]], flags: Mapping[str, str]) -> RunConfig:
+def build(mapping: Mapping[str, Mapping[str, object]], flags: Mapping[str, str]) -> RunConfig:
     """The run config of ``mapping``; a refused value exits with one line that names the
     option (``flags``: config key -> option)."""
     from positioner.run.config import ConfigError, RunConfig
@@ -44,7 +44,7 @@ def refused(e: ConfigError, flags: Mapping[str, str]) -> typer.Exit:
     return fail(e.text(spell=lambda key: flags.get(key, key), show=_shown))
 
 
-def _shown(v: Any) -> str:
+def _shown(v: object) -> str:
     if isinstance(v, list | tuple):  # a comma-separated option
         text = ",".join(map(str, v))
     else:
