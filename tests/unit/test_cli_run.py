@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+from typer.testing import CliRunner
+
+from positioner.cli.main import app
 from positioner.cli.run import _alarms, _loop_line
 from positioner.datasets import channels as ch
 from positioner.datasets import events
@@ -41,3 +45,26 @@ def test_alarms_lists_faults_and_safe_states_of_the_recording(tmp_path: Path) ->
         "safe_state from source at 0.292 s: no command",
     ]
     assert _alarms(tmp_path / "missing.mcap") == []
+
+
+def test_a_flag_of_two_commands_is_declared_once_in_cli_options() -> None:
+    """Issue 15: "--connect/--rig/--user declared in five CLI files: once" -- every flag is
+    declared in one module of positioner/cli (options.py for those several commands take)."""
+    cli = Path(__file__).parents[2] / "positioner" / "cli"
+    where: dict[str, set[str]] = {}
+    for path in cli.glob("*.py"):
+        for flag in re.findall(r'(?:typer\.Option|_option)\(\s*"(--[a-z0-9-]+)"',
+                               path.read_text()):
+            where.setdefault(flag, set()).add(path.name)
+    assert {"--connect", "--rig", "--user", "--tls-ca"} <= set(where)
+    assert {f: m for f, m in where.items() if len(m) > 1} == {}
+    assert where["--connect"] == where["--rig"] == {"options.py"}
+
+
+def test_a_node_given_its_config_names_the_options_to_drop(tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["node", "source", "--config", str(tmp_path / "run.toml"),
+                                   "--seed", "0", "--calibrate-first", "--rig", "a"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines() == [
+        (f"positioner: error: --config {tmp_path / 'run.toml'} holds every setting of the run: "
+         "drop --rig, --seed, --calibrate-first")]

@@ -134,6 +134,18 @@ def test_duration_override() -> None:
         load_experiment("paper", duration_s=1.0)
 
 
+def test_a_run_refuses_a_duration_for_a_suite_in_the_words_of_its_option() -> None:
+    """The refusal is load_experiment's (one check); a run says it as its --duration."""
+    from positioner.run.schedule import load_run
+
+    with pytest.raises(ValueError, match=r"^--duration applies to one experiment, not the "
+                                         r"suite 'paper'$"):
+        load_run("paper", 1.0)
+    with pytest.raises(ExperimentError, match=r"duration_s: must be a number in \(0, 3600\]"):
+        load_run("hold", 0.0)
+    assert [e.duration_s for e in load_run("hold", 0.25)[1]] == [0.25]
+
+
 def test_unknown_name_lists_the_known_ones() -> None:
     with pytest.raises(ExperimentError) as info:
         load_experiment("step-q")
@@ -175,6 +187,7 @@ BAD = {
     "unknown figure": (HEAD + 'figures = ["bode"]\n', "figures"),
     "name unfit for a file name": ('name = "a b/c"\nduration_s = 1.0\n', "name"),
     "name not a string": ('name = 3\nduration_s = 1.0\n', "name"),
+    "name ending in a newline": ('name = "ab\\n"\nduration_s = 1.0\n', "name: must be 1-64"),
     "out of travel": (
         HEAD + '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 150\n',
         "x: reference reaches x = 150 mm, outside the travel [-110, 110] mm",

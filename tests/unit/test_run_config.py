@@ -154,6 +154,8 @@ def test_the_tilt_gain_defaults_by_mode() -> None:
     (at("network.listen", "localhost:7447"), "network.listen = 'localhost:7447': must be an"),
     (at("source.wait_for", "logger"), "source.wait_for = 'logger': must be a list of node"),
     (at("source.wait_for", ["logger", "logger"]), "'logger']: names a node twice"),
+    (at("run.seed", 10**5000), "run.seed = <an integer of 16610 bits>: must be <= "),
+    (at("source.wait_for", [10**5000]), "wait_for = <a list holding a huge integer>: must be"),
     (at("launch.parent", "mum"), "launch.parent = 'mum': choose one of source"),
     ({"network": {"listen": "tcp/127.0.0.1:1", "connect": "tcp/127.0.0.1:2"},
       "run": {"mode": "lockstep"}}, "network.connect = 'tcp/127.0.0.1:2': give network.listen"),
