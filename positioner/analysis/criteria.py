@@ -9,7 +9,6 @@ Rig constants come from the parameters (``stage.params``: the platen mass of Sec
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -17,9 +16,11 @@ from positioner.control.designs import XY
 from positioner.control.loops import AxisPlant, margins
 from positioner.stage.params import COMMAND_DELAY_S, MASS_KG, NOMINAL, SAMPLE_PERIOD_S
 
-from .measure import Experiment, Motion, Staircase, StepSet
+from .measure import MeasuredExperiment
 from .metrics import CYCLIC_LOWPASS_HZ
-from .report import Row, num, unit
+from .report import Json, Row
+from .responses import Motion, Staircase, StepSet
+from .units import num, unit
 
 # Section V: "A 100-um step response in the x-direction and a 20-um step response in the
 # y-direction are presented in Fig. 4. The results demonstrate a rise time of less than 25 ms,
@@ -77,7 +78,7 @@ X_PHASE_MARGIN_NOTE = ("the paper's inconsistency (DESIGN.md section 7): eq. 13 
                        "target")
 
 
-def _common(s: StepSet) -> dict[str, Any]:
+def _common(s: StepSet) -> Json:
     f = s.figures
     return {"n_steps": f.n_steps, "step_size": s.ensemble.size,
             "window_s": float(s.ensemble.t[-1]), "settling_band_pct": f.band * 100,
@@ -85,7 +86,7 @@ def _common(s: StepSet) -> dict[str, Any]:
             "settling_time_raw_s": f.settling_time_raw_s}
 
 
-def step_rows(e: Experiment) -> list[Row]:
+def step_rows(e: MeasuredExperiment) -> list[Row]:
     """Fig. 4: rise, overshoot, settling and steady-state error of every step ensemble."""
     rows: list[Row] = []
     lo, hi = OVERSHOOT_RANGE_PCT
@@ -120,7 +121,7 @@ def step_rows(e: Experiment) -> list[Row]:
     return rows
 
 
-def noise_rows(e: Experiment, decoder: str) -> list[Row]:
+def noise_rows(e: MeasuredExperiment, decoder: str) -> list[Row]:
     """Section V's 6 um rms, and DESIGN.md's half of it with better decoding."""
     rows: list[Row] = []
     for source, signal_name in (("estimate", "estimate"), ("truth", "platen")):
@@ -146,11 +147,11 @@ def noise_rows(e: Experiment, decoder: str) -> list[Row]:
     return rows
 
 
-def _stair(e: Experiment, axis: str) -> Staircase | None:
+def _stair(e: MeasuredExperiment, axis: str) -> Staircase | None:
     return next((s for s in e.staircases if s.axis == axis), None)
 
 
-def resolution_rows(e: Experiment) -> list[Row]:
+def resolution_rows(e: MeasuredExperiment) -> list[Row]:
     """Section V: "The resolution is better than 10 um"."""
     rows: list[Row] = []
     for axis in ("x", "y"):
@@ -183,7 +184,7 @@ def resolution_rows(e: Experiment) -> list[Row]:
     return rows
 
 
-def psi_rows(e: Experiment) -> list[Row]:
+def psi_rows(e: MeasuredExperiment) -> list[Row]:
     """Fig. 5: the 0.1 deg and 0.01 deg staircases about z, each step as commanded."""
     st = _stair(e, "psi")
     if st is None:
@@ -207,11 +208,11 @@ def psi_rows(e: Experiment) -> list[Row]:
     return rows
 
 
-def _motion(e: Experiment, axis: str) -> Motion | None:
+def _motion(e: MeasuredExperiment, axis: str) -> Motion | None:
     return next((m for m in e.motions if m.axis == axis), None)
 
 
-def rotation_rows(e: Experiment) -> list[Row]:
+def rotation_rows(e: MeasuredExperiment) -> list[Row]:
     """Fig. 6(a): 18.6 deg about z."""
     mo = _motion(e, "psi")
     if mo is None:
@@ -227,7 +228,7 @@ def rotation_rows(e: Experiment) -> list[Row]:
                                 "commanded_deg": cmd})]
 
 
-def travel_rows(e: Experiment, decoder: str) -> list[Row]:
+def travel_rows(e: MeasuredExperiment, decoder: str) -> list[Row]:
     """Fig. 6(b): the travel ranges and the 8 mm/s scan; DESIGN.md's cyclic error bound."""
     moves = [m for m in e.motions if m.axis in TRAVEL_MM]
     if not moves:
@@ -264,7 +265,7 @@ def travel_rows(e: Experiment, decoder: str) -> list[Row]:
     return rows
 
 
-def velocity_rows(e: Experiment) -> list[Row]:
+def velocity_rows(e: MeasuredExperiment) -> list[Row]:
     """Fig. 7: 0.3 m/s at 3.6 m/s^2 in y, < 5 % overshoot at the move ends."""
     mo = _motion(e, "y")
     if mo is None or mo.velocity is None:
@@ -299,7 +300,7 @@ def velocity_rows(e: Experiment) -> list[Row]:
     return rows
 
 
-def paper_rows(e: Experiment, decoder: str) -> list[Row]:
+def paper_rows(e: MeasuredExperiment, decoder: str) -> list[Row]:
     """The rows of the paper's figures this experiment reproduces (its ``figures`` list)."""
     figs = set(e.segment.figures)
     rows: list[Row] = []

@@ -10,15 +10,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
+from numpy.typing import NDArray
 
 # DESIGN.md section 7 ("cyclic decoding error ... at most 10 um rms"): the decoding error that
 # repeats with the field's pitch. A scan at 8 mm/s crosses a pitch in 6.4 s, so even its 9th
 # harmonic lies below 2 Hz; the error is low-passed at 100 Hz (sensor noise above it is not
 # cyclic) and its mean removed (a constant offset is the platen frame's, not an error).
 CYCLIC_LOWPASS_HZ = 100.0
+# Savitzky-Golay window of the speed and acceleration of a move: wide enough to average the
+# sensor noise, short against Fig. 7's 0.1 s moves
+SAVGOL_WINDOW_S = 0.021
 
 
 def cyclic_error_rms(t: np.ndarray, error: np.ndarray,
@@ -38,9 +42,23 @@ def cyclic_error_rms(t: np.ndarray, error: np.ndarray,
     return float(np.sqrt(np.mean(e * e)))
 
 
+class StaircaseMetrics(TypedDict):
+    """What ``staircase_metrics`` finds (SI units of the signal)."""
+
+    levels: NDArray[np.float64]  # mean of each plateau
+    sigmas: NDArray[np.float64]  # per plateau, ddof=1
+    counts: NDArray[np.int64]  # samples per plateau
+    step_sizes: NDArray[np.float64]  # signed differences of adjacent levels
+    sigma: float  # pooled
+    threshold: float  # 2*sqrt(2)*sigma
+    separation: NDArray[np.float64]  # |step| / (sqrt(2)*sigma)
+    distinguishable: bool
+    significant: bool
+
+
 def staircase_metrics(
     t: np.ndarray, y: np.ndarray, step_times: np.ndarray, dwell_s: float, settle_s: float
-) -> dict[str, Any]:
+) -> StaircaseMetrics:
     """Plateau levels and whether adjacent plateaus of a staircase are distinguishable.
 
     Plateau 0 is the level before the first step, over ``[t_0 - dwell_s + settle_s, t_0)``;
@@ -54,10 +72,7 @@ def staircase_metrics(
     Gaussian noise). ``significant`` is the weaker, averaged criterion: every step exceeds 3x
     the standard error of the difference of the two plateau means.
 
-    Returns a dict with ``levels``, ``sigmas`` (per plateau, ddof=1), ``counts``,
-    ``step_sizes`` (signed differences of adjacent levels), ``sigma`` (pooled),
-    ``threshold`` (2*sqrt(2)*sigma), ``separation`` (|step| / (sqrt(2)*sigma)),
-    ``distinguishable`` and ``significant``.
+    Returns a :class:`StaircaseMetrics`.
     """
     t, y = np.asarray(t, dtype=float), np.asarray(y, dtype=float)
     steps = np.asarray(step_times, dtype=float)
@@ -137,7 +152,8 @@ def _moves(y_ref: np.ndarray) -> list[tuple[int, int]]:
 
 
 def velocity_metrics(
-    t: np.ndarray, y: np.ndarray, y_ref: np.ndarray, window_s: float = 0.021, polyorder: int = 3
+    t: np.ndarray, y: np.ndarray, y_ref: np.ndarray, window_s: float = SAVGOL_WINDOW_S,
+    polyorder: int = 3
 ) -> VelocityMetrics:
     """Speed, acceleration, end-of-move overshoot and fast window of ``y`` against the
     reference ``y_ref`` (same times). ``window_s`` is the Savitzky-Golay window (odd samples,
@@ -164,7 +180,7 @@ def velocity_metrics(
         max_speed=float(speed.max()),
         max_accel=float(np.abs(acc).max()),
         overshoot_pct=tuple(overshoot),
-        fast_windows_s=tuple(windows),  # type: ignore[arg-type]
+        fast_windows_s=tuple(windows),
     )
 
 

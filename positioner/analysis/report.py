@@ -1,9 +1,10 @@
-"""The report of one recording: its model, its JSON (schema ``positioner.report/1``, documented
-in docs/report-schema.md), its terminal rendering and its plain-text lines.
+"""The report of one recording: its model, its JSON (schema ``positioner.report/1``,
+documented in docs/report-schema.md) and the file it is written to; ``render`` shows it on a
+terminal and as plain lines.
 
-A report holds what every experiment of the recording shows (``measure.Experiment``), the
-paper-vs-measured rows (one view of those measurements, ``criteria``), and the loop-design
-figures of the model, once (they are not figures of the recording).
+A report holds what every experiment of the recording shows (``measure.MeasuredExperiment``),
+the paper-vs-measured rows (one view of those measurements, ``criteria``), and the
+loop-design figures of the model, once (they are not figures of the recording).
 """
 
 from __future__ import annotations
@@ -13,17 +14,24 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from positioner.atomic import write_text
 
-from .measure import Experiment, Measured, Motion, Staircase, StepSet
+from .measure import Measured, MeasuredExperiment
+from .responses import Motion, Staircase, StepSet
 from .steps import Spread
+from .units import motion_units, num, speed_scale, unit
+
+if TYPE_CHECKING:
+    from rich.console import Group
 
 SCHEMA = "positioner.report/1"
-LINEAR = ("x", "y", "z")
+# a JSON object of the report as it is built (numpy values and NaN in it: ``jsonable`` makes
+# it JSON)
+Json = dict[str, object]
 
 
 @dataclass
@@ -41,7 +49,7 @@ class Row:
     source: str  # "estimate" | "truth" | "model"
     experiment: str
     text: str = ""  # measured value as text when one number does not tell it (lists)
-    detail: dict[str, Any] = field(default_factory=dict)
+    detail: Json = field(default_factory=dict)
     note: str = ""  # e.g. why a model figure cannot meet the paper's
 
     def measured_text(self) -> str:
@@ -51,7 +59,7 @@ class Row:
             return "n/a"
         return fmt(self.measured)
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> Json:
         return {"figure": self.figure, "quantity": self.quantity, "paper": self.paper,
                 "measured": self.measured, "measured_text": self.measured_text(),
                 "unit": self.unit, "ok": self.ok, "criterion": self.criterion,
@@ -72,12 +80,9 @@ def fmt(v: float) -> str:
     return f"{v:.3g}"
 
 
-def num(v: Any) -> float | None:
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
-def jsonable(obj: Any) -> Any:
+def jsonable(obj: object) -> object:
+    """``obj`` as JSON takes it: numpy arrays and scalars as lists and numbers, NaN and
+    infinities as None."""
     if isinstance(obj, dict):
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
@@ -93,17 +98,12 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-def unit(axis: str) -> tuple[float, str]:
-    """(scale, unit) of small displacements: um for x, y, z, urad for the angles."""
-    return (1e6, "um") if axis in LINEAR else (1e6, "urad")
-
-
-def _spread(s: Spread, scale: float = 1.0) -> dict[str, Any]:
+def _spread(s: Spread, scale: float = 1.0) -> Json:
     return {"mean": s.mean * scale, "std": s.std * scale, "min": s.minimum * scale,
             "max": s.maximum * scale, "n": s.n}
 
 
-def steps_json(s: StepSet) -> dict[str, Any]:
+def steps_json(s: StepSet) -> Json:
     k, u = unit(s.axis)
     f = s.figures
     sp = s.spreads()
@@ -119,7 +119,7 @@ def steps_json(s: StepSet) -> dict[str, Any]:
                        "steady_state_error": _spread(sp["steady_state_error"], k)}}
 
 
-def staircase_json(s: Staircase) -> dict[str, Any]:
+def staircase_json(s: Staircase) -> Json:
     k, u = unit(s.axis)
     m = s.metrics
     return {"axis": s.axis, "unit": u, "dwell_s": s.dwell_s, "settle_s": s.settle_s,
@@ -133,19 +133,10 @@ def staircase_json(s: Staircase) -> dict[str, Any]:
                                             s.stderr)]}
 
 
-def motion_units(axis: str) -> tuple[float, dict[str, str]]:
-    """(scale of ranges, units) of a move: mm and m/s, or deg and deg/s."""
-    if axis in LINEAR:
-        return 1e3, {"range": "mm", "velocity": "m/s", "acceleration": "m/s^2",
-                     "cyclic_error": "um"}
-    return math.degrees(1.0), {"range": "deg", "velocity": "deg/s",
-                               "acceleration": "deg/s^2", "cyclic_error": "urad"}
-
-
-def motion_json(m: Motion) -> dict[str, Any]:
+def motion_json(m: Motion) -> Json:
     r, units = motion_units(m.axis)
-    v = 1.0 if m.axis in LINEAR else math.degrees(1.0)
-    out: dict[str, Any] = {
+    v = speed_scale(m.axis)
+    out: Json = {
         "axis": m.axis, "units": units, "range": m.travel.range * r,
         "min": m.travel.minimum * r, "max": m.travel.maximum * r,
         "commanded_range": m.commanded_range * r,
@@ -161,7 +152,7 @@ def motion_json(m: Motion) -> dict[str, Any]:
     return out
 
 
-def experiment_json(e: Experiment) -> dict[str, Any]:
+def experiment_json(e: MeasuredExperiment) -> Json:
     s = e.segment
     lat = e.latency
     return {
@@ -215,9 +206,9 @@ class Report:
         """The recording's rows that miss the paper's criterion (the model's are apart)."""
         return [r for r in self.rows if r.ok is False]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> Json:
         m = self.measured
-        return jsonable({
+        doc: Json = {
             "schema": SCHEMA,
             "recording": str(self.path),
             "rig": m.rig,
@@ -228,6 +219,8 @@ class Report:
             "channels": {t: {"messages": n, **({"logger": m.logger_stats[t]}
                                                if t in m.logger_stats else {})}
                          for t, n in sorted(m.counts.items())},
+            # keys of the schema (docs/report-schema.md), not event kinds: the source's
+            # run_end event and its realtime event's detail, as they came
             "run_end": m.run_end,
             "realtime": m.realtime,
             "accounting": {k: {"published": a.published, "received": a.received,
@@ -237,167 +230,14 @@ class Report:
             "model": [r.to_json() for r in self.model_rows],
             "passed": sum(r.ok is True for r in self.rows),
             "failed": sum(r.ok is False for r in self.rows),
-        })
+        }
+        return {k: jsonable(v) for k, v in doc.items()}
 
-    def render(self) -> Any:
+    def render(self) -> Group:
         """Rich renderables: the experiments, the paper table, the model's loop design."""
-        from rich.console import Group
+        from .render import renderables
 
-        return Group(*experiment_tables(self), accounting_rich(self), paper_rich(self),
-                     model_rich(self))
-
-
-# -- rendering ----------------------------------------------------------------------------
-def _pm(value: float, s: Spread, digits: int = 1) -> str:
-    if not math.isfinite(value):
-        return "n/a"
-    text = f"{value:.{digits}f}"
-    if s.n > 1 and math.isfinite(s.std):
-        text += f" ± {s.std:.{digits}f}"
-    return text
-
-
-def experiment_lines(e: Experiment, realtime: dict[str, Any] | None = None
-                     ) -> list[tuple[str, str]]:
-    """(what, figures) lines describing an experiment; ``realtime``: the run's source's
-    ``realtime`` event detail, whose wake-up figures go beside the loop latency."""
-    out: list[tuple[str, str]] = []
-    for s in e.steps:
-        k, u = unit(s.axis)
-        f, sp = s.figures, s.spreads()
-        what = f"{s.axis} steps {s.ensemble.size * k:.4g} {u} x{f.n_steps} ({s.source})"
-        out.append((what, (f"rise {_pm(f.rise_time_s * 1e3, _scaled(sp['rise_time_s'], 1e3))}"
-                    f" ms, overshoot {_pm(f.overshoot_pct, sp['overshoot_pct'])} %, settling "
-                    f"{_pm(f.settling_time_s * 1e3, _scaled(sp['settling_time_s'], 1e3), 0)}"
-                    f" ms, steady-state error {f.steady_state_error * k:+.2f} {u}"
-                    " (mean response; ± the spread of single steps)")))
-    for st in e.staircases:
-        k, u = unit(st.axis)
-        m = st.metrics
-        sizes = ", ".join(f"{v * k:+.1f}" for v in m["step_sizes"])
-        out.append((f"{st.axis} staircase, {st.commanded.size} steps",
-                    (f"steps {sizes} {u}; plateau noise {m['sigma'] * k:.2f} {u}; "
-                    f"{'every' if m['significant'] else 'not every'} step > 3 SE")))
-    for src, per in e.noise.items():
-        parts = [f"{a} {n.rms * unit(a)[0]:.2f} {unit(a)[1]}" for a, n in per.items()]
-        label = {"platen": "platen (truth)", "decoder_error": "decoder error"}.get(src, src)
-        out.append((f"hold noise rms, {label}", ", ".join(parts)))
-    for mo in e.motions:
-        r, units = motion_units(mo.axis)
-        v = 1.0 if mo.axis in LINEAR else math.degrees(1.0)
-        txt = (f"range {mo.travel.range * r:.3f} {units['range']} (commanded "
-               f"{mo.commanded_range * r:.3f})")
-        if mo.velocity is not None:
-            over = max(mo.velocity.overshoot_pct) if mo.velocity.overshoot_pct else 0.0
-            txt += (f", peak {mo.velocity.max_speed * v:.3g} {units['velocity']}, "
-                    f"{mo.velocity.max_accel * v:.3g} {units['acceleration']}, end "
-                    f"overshoot {over:.2f} %")
-        if math.isfinite(mo.cyclic_error_rms):
-            txt += f", cyclic error {mo.cyclic_error_rms * 1e6:.2f} {units['cyclic_error']}"
-        out.append((f"{mo.axis} move", txt))
-    if e.latency is not None:
-        lat = e.latency
-        out.append(("loop latency", (f"p50 {lat.p50_s * 1e3:.3f} ms, p99 {lat.p99_s * 1e3:.3f}"
-                    f" ms, p99.9 ~{lat.p999_s * 1e3:.3f} ms, max {lat.max_s * 1e3:.3f} ms; "
-                    f"{lat.misses} misses in {lat.samples} samples")))
-        wake = [realtime.get(k) for k in ("wakeup_p50_ns", "wakeup_p99_ns",
-                                          "wakeup_max_ns")] if realtime else []
-        if wake and all(isinstance(v, int | float) for v in wake):  # older runs: none
-            p50, p99, mx = (float(v) for v in wake)
-            out.append(("machine wake-up", (
-                f"p50 {p50 * 1e-3:.0f} us, p99 {p99 * 1e-3:.0f} us, max {mx * 1e-6:.2f} ms over "
-                f"{realtime.get('wakeup_sleeps')} sleeps of the source before sample 0 "
-                f"({realtime.get('granted')}): the floor under the loop latency")))
-    gaps = {k: c.seq_gaps for k, c in e.channels.items() if c.seq_gaps}
-    n = sum(c.messages for c in e.channels.values())
-    out.append(("messages", f"{n} on {len(e.channels)} channels; "
-                + (", ".join(f"{k}: {g} seq gaps" for k, g in gaps.items()) if gaps
-                   else "no seq gaps")))
-    if e.calibration is not None:
-        c = e.calibration
-        txt = f"{c.get('name')} (from {c.get('from')})"
-        if "residual_rms_v" in c:
-            txt += ("; fit residual rms " + ", ".join(f"{v * 1e3:.2f}"
-                                                      for v in c["residual_rms_v"]) + " mV")
-        out.append(("calibration", txt))
-    for f in e.faults:
-        out.append(("fault", (f"{f.get('type')} from {f.get('node')} at "
-                    f"{(int(f.get('stamp_ns', 0)) - e.segment.t0_ns) * 1e-9:.3f} s: "
-                    f"{json.dumps(f.get('detail'))[:120]}")))
-    return out
-
-
-def _scaled(s: Spread, k: float) -> Spread:
-    return Spread(s.mean * k, s.std * k, s.minimum * k, s.maximum * k, s.n)
-
-
-def experiment_tables(report: Report) -> list[Any]:
-    from rich.table import Table
-
-    tables = []
-    for e in report.measured.experiments:
-        s = e.segment
-        title = (f"{s.name}: {s.duration_s:.2f} s, {e.samples} samples"
-                 + ("" if s.complete else ", incomplete (the recording ends inside it)"))
-        t = Table(title=title, show_header=False, title_justify="left")
-        t.add_column("what", style="bold")
-        t.add_column("figures")
-        for what, text in experiment_lines(e, report.measured.realtime):
-            t.add_row(what, text)
-        tables.append(t)
-    return tables
-
-
-def accounting_rich(report: Report) -> Any:
-    """Messages per channel: published by their node, received by the logger, recorded."""
-    from rich.table import Table
-
-    t = Table(title="Messages per channel (published by its node, received by the logger, "
-                    "in the file)", title_justify="left")
-    for col in ("channel", "published", "received", "recorded", "lost", "seq gaps"):
-        t.add_column(col, justify="left" if col == "channel" else "right")
-
-    def cell(v: int | None) -> str:
-        return "-" if v is None else str(v)
-
-    for suffix, a in report.measured.accounts.items():
-        topic = f"positioner/{report.rig}/{suffix}"
-        gaps = report.measured.logger_stats.get(topic, {}).get("gaps")
-        lost = a.lost
-        t.add_row(suffix, cell(a.published), cell(a.received), str(a.recorded),
-                  "-" if lost is None else f"[red]{lost}[/]" if lost else "0",
-                  cell(gaps if isinstance(gaps, int) else None))
-    return t
-
-
-def _rows_table(title: str, rows: list[Row], notes: bool = False) -> Any:
-    from rich.table import Table
-
-    table = Table(title=title)
-    for col in ("figure", "quantity", "paper", "measured", "unit", "source", "ok"):
-        table.add_column(col, justify="right" if col == "measured" else "left")
-    for r in rows:
-        ok = {True: "[green]pass[/]", False: "[red]FAIL[/]", None: "[dim]-[/]"}[r.ok]
-        if notes and r.note:
-            ok = "[yellow]paper[/]"
-        table.add_row(r.figure, r.quantity, r.paper, r.measured_text(), r.unit, r.source, ok)
-    return table
-
-
-def paper_rich(report: Report) -> Any:
-    title = f"Paper vs measured: {report.path.name} (decoder {report.decoder}" + \
-        (", truncated)" if report.truncated else ")")
-    return _rows_table(title, report.rows)
-
-
-def model_rich(report: Report) -> Any:
-    from rich.console import Group
-    from rich.text import Text
-
-    notes = [Text(f"* {r.quantity}: {r.note}", style="yellow") for r in report.model_rows
-             if r.note]
-    return Group(_rows_table("Loop design of the model (eq. 13 on eq. 10; not a figure of "
-                             "the recording)", report.model_rows, notes=True), *notes)
+        return renderables(self)
 
 
 # -- files --------------------------------------------------------------------------------
@@ -420,25 +260,6 @@ def write_json(report: Report, path: str | os.PathLike[str] | None = None) -> Pa
     return write_text(out, text)
 
 
-def summary_text(report: Report) -> str:
-    """One plain line per paper row, e.g. ``PASS step  x 100 um step ...: overshoot = 20.4 %
-    (paper about 20 %; 15-25 %) [estimate, step-x]``, after a header line; then the model's
-    rows."""
-    ok = {True: "PASS", False: "FAIL", None: "info"}
-    head = (f"{report.path.name}: decoder {report.decoder}, experiments "
-            f"{', '.join(report.experiments) or 'none'}"
-            + (" (truncated)" if report.truncated else "")
-            + f"; {sum(r.ok is True for r in report.rows)} pass, "
-            f"{sum(r.ok is False for r in report.rows)} fail")
-    lines = [head]
-    for r in [*report.rows, *report.model_rows]:
-        u = f" {r.unit}" if r.unit else ""
-        where = f"{r.source}, {r.experiment}" if r.experiment else r.source
-        mark = "note" if r.note else ok[r.ok]
-        lines.append(f"{mark} {r.figure:<13} {r.quantity} = {r.measured_text()}{u} "
-                     f"(paper {r.paper}; {r.criterion}) [{where}]")
-    return "\n".join(lines)
 
-
-__all__ = ["SCHEMA", "Report", "Row", "experiment_json", "fmt", "json_path", "jsonable",
-           "num", "summary_text", "write_json"]
+__all__ = ["SCHEMA", "Json", "Report", "Row", "experiment_json", "fmt", "json_path",
+           "jsonable", "write_json"]

@@ -3,28 +3,9 @@
 One :class:`RerunSink` serves both: the monitor streams small batches of samples as they arrive,
 :func:`export_recording` sends a whole recording at once. Everything temporal goes through
 ``send_columns`` on one duration timeline, ``time`` (seconds of the source clock, i.e. the
-samples' ``stamp_ns``), so a file made live and a file made from the MCAP look the same.
-
-Entity paths and display units (SI inside, display units only here, at the edge):
-
-- ``truth/<axis>``, ``estimate/<axis>``, ``setpoint/<axis>`` -- ``Scalars`` series, one per
-  axis of x, y, z (µm) and theta, phi, psi (mrad). ``truth`` is the simulator's platen pose
-  (``truth/pose``; the ``pose=`` argument), ``estimate`` the decoded pose.
-- ``error/<axis>`` -- setpoint - truth, or setpoint - estimate where there is no truth (a real
-  rig), same units.
-- ``world`` (static, right-handed, z up, metres): ``world/magnet_matrix`` (the 304.8 mm matrix
-  as a flat box, with ``world/magnet_matrix/pitch_grid`` lines one field pitch apart through
-  the field origin), ``world/travel`` (the centre's travel, Section V), and the platen:
-  ``world/platen`` carries a ``Transform3D`` at most ``frame_rate_hz`` times a second, under it
-  the static ``world/platen/body`` box (170.18 x 152.40 x 53.34 mm) and
-  ``world/platen/hall_sensors`` (A, B, C).
-- ``events`` -- ``TextLog`` lines.
-
-The platen's transform: translation (x, y, z0 + z), rotation R = Rx(theta) Ry(phi) Rz(psi)
-about the platen centre on the armature plane: psi turns the platen in its plane, then the
-tilts act about the world's x and y axes. To first order this is ``stage.geometry``'s
-convention (a platen point at world offset r from the centre rises by z + r_y theta - r_x phi).
-Rerun keeps transforms in float32 (~7 nm at 0.1 m); the series are float64.
+samples' ``stamp_ns``), so a file made live and a file made from the MCAP look the same. What
+the file holds (entity paths, display units, the platen's transform, the blueprint) is
+``rerun_layout``'s.
 
 Sizes measured here (2 shared cores): 60 s at 1 kHz of truth, estimate and setpoint make a
 29 MB ``.rrd``; ``export_recording`` writes it in ~2 s. Live, the sink sends what it holds every
@@ -33,11 +14,13 @@ Sizes measured here (2 shared cores): 60 s at 1 kHz of truth, estimate and setpo
 
 Rerun is imported inside the functions that need it (``import rerun`` costs ~1 s, and the CLI's
 other commands should not pay it).
+
+A little over 400 lines on purpose: the live sink and the whole-recording export are one
+writer (the export feeds the sink's own series and frame senders, so both make the same file).
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -46,7 +29,7 @@ from collections.abc import Callable
 from importlib.util import find_spec
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -54,81 +37,41 @@ from positioner.datasets import channels as ch
 from positioner.stage.limits import MAGNET_MATRIX_SIZE_M, TRAVEL_M
 from positioner.stage.params import NOMINAL, PLATEN_SIZE_M, RigParams
 
+from .rerun_layout import (
+    AXES,
+    COLORS,
+    ERROR,
+    ESTIMATE,
+    EVENTS,
+    GROUPS,
+    PLATEN,
+    SCALE,
+    SETPOINT,
+    TIMELINE,
+    TRUTH,
+    UNIT,
+    as_duration,
+    default_blueprint,
+    duration_ns,
+    entity,
+    event_text,
+    frame_rows,
+    platen_quaternion,
+)
+
 if TYPE_CHECKING:
     import rerun as rr
-    import rerun.blueprint as rrb
+    from rerun.sinks import LogSinkLike
+
+    from .reading import Columns
 
 APPLICATION_ID = "positioner"
-TIMELINE = "time"  # duration timeline, seconds of the source clock (stamp_ns)
-AXES = ("x", "y", "z", "theta", "phi", "psi")
-# display scale and unit per axis: SI -> µm, rad -> mrad
-SCALE = {"x": 1e6, "y": 1e6, "z": 1e6, "theta": 1e3, "phi": 1e3, "psi": 1e3}
-UNIT = {"x": "µm", "y": "µm", "z": "µm", "theta": "mrad", "phi": "mrad", "psi": "mrad"}
-TRUTH, ESTIMATE, SETPOINT, ERROR = "truth", "estimate", "setpoint", "error"
-GROUPS = (TRUTH, ESTIMATE, SETPOINT, ERROR)
-EVENTS = "events"
-PLATEN = "world/platen"
 FRAME_RATE_HZ = 50.0  # platen transforms per second of source time (keeps files small)
 _BLOCK = 100_000  # rows per send_columns call when exporting (chunks the viewer handles well)
-_COLORS = {TRUTH: (46, 160, 67), ESTIMATE: (31, 119, 180), SETPOINT: (255, 127, 14),
-           ERROR: (214, 39, 40)}
-_EVENT_LEVELS = {"fault": "ERROR", "safe_state": "WARN", "sensor_timeout": "WARN",
-                 "node_lost": "WARN", "calibration_failed": "WARN"}
 
 
 class ViewerError(OSError):
     """No Rerun viewer can be spawned here. An OSError, so the CLI prints it as one line."""
-
-
-def entity(group: str, axis: str) -> str:
-    """The entity path of one series, e.g. ``entity("error", "x") == "error/x"``."""
-    return f"{group}/{axis}"
-
-
-# -- pure helpers ----------------------------------------------------------------------------
-def platen_quaternion(theta: np.ndarray, phi: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """(n, 4) quaternions (x, y, z, w: Rerun's order) of R = Rx(theta) Ry(phi) Rz(psi)."""
-    def axis_q(angle: np.ndarray, k: int) -> np.ndarray:
-        q = np.zeros((np.size(angle), 4))
-        q[:, k] = np.sin(0.5 * np.asarray(angle, dtype=float))
-        q[:, 3] = np.cos(0.5 * np.asarray(angle, dtype=float))
-        return q
-
-    return _qmul(_qmul(axis_q(theta, 0), axis_q(phi, 1)), axis_q(psi, 2))
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (n, 4) xyzw quaternions."""
-    ax, ay, az, aw = a.T
-    bx, by, bz, bw = b.T
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=1)
-
-
-def _frame_rows(t_ns: np.ndarray, period_ns: int, last_bucket: int) -> tuple[np.ndarray, int]:
-    """Indices of the samples that start a new ``period_ns`` bucket after ``last_bucket``: the
-    decimation of the platen's transform, the same however a stream is cut into batches."""
-    if t_ns.size == 0:
-        return np.zeros(0, np.int64), last_bucket
-    bucket = t_ns // period_ns  # integer ns: no float rounding at the bucket edges
-    new = np.r_[True, bucket[1:] != bucket[:-1]] & (bucket > last_bucket)
-    idx = np.flatnonzero(new)
-    return idx, (int(bucket[idx].max()) if idx.size else last_bucket)
-
-
-def _duration(t: np.ndarray) -> np.ndarray:
-    """Times as timedelta64[ns]: float seconds rounded to the ns, as Rerun does."""
-    if np.issubdtype(t.dtype, np.timedelta64):
-        return t.astype("timedelta64[ns]")
-    if np.issubdtype(t.dtype, np.integer):
-        raise ValueError("samples: t_s must be seconds (float) or numpy timedelta64, not int")
-    return np.round(t.astype(np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-
-
-def _ns(t: np.ndarray) -> np.ndarray:
-    return t.astype("timedelta64[ns]").astype(np.int64)
 
 
 def _viewer_executable() -> str | None:
@@ -201,7 +144,7 @@ class RerunSink:
         self._closed = False
         self.counts: dict[str, int] = dict.fromkeys((*GROUPS, "platen_frames", EVENTS), 0)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
-        sinks: list[Any] = []
+        sinks: list[LogSinkLike] = []
         try:
             if spawn:
                 try:
@@ -298,14 +241,14 @@ class RerunSink:
             given[label] = a
         if t.size == 0 or not given:
             return
-        t = _duration(t)
+        t = as_duration(t)
         ref = given.get(TRUTH, given.get(ESTIMATE))
         if SETPOINT in given and ref is not None:
             given[ERROR] = given[SETPOINT] - ref
         for label, a in given.items():
             self._pending.setdefault(label, []).append((t, a))
         if ref is not None:
-            idx, self._last_bucket = _frame_rows(_ns(t), self._period_ns,
+            idx, self._last_bucket = frame_rows(duration_ns(t), self._period_ns,
                                                  self._last_bucket)
             if idx.size:
                 self._pending.setdefault(PLATEN, []).append((t[idx], ref[idx]))
@@ -353,7 +296,7 @@ class RerunSink:
                 path = entity(group, axis)
                 if path not in self._styled:
                     self.rec.log(path, rr.SeriesLines(
-                        colors=[_COLORS[group]], names=[f"{group} {axis} [{UNIT[axis]}]"],
+                        colors=[COLORS[group]], names=[f"{group} {axis} [{UNIT[axis]}]"],
                         widths=[1.0]), static=True)
                     self._styled.add(path)
                 self.rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(
@@ -362,7 +305,7 @@ class RerunSink:
 
     def _frames(self, t: np.ndarray, pose: np.ndarray) -> None:
         """The platen's transforms of a whole time-ordered series, decimated."""
-        idx, self._last_bucket = _frame_rows(_ns(t), self._period_ns,
+        idx, self._last_bucket = frame_rows(duration_ns(t), self._period_ns,
                                              self._last_bucket)
         if idx.size:
             self._send_frames(t[idx], pose[idx])
@@ -414,46 +357,9 @@ class RerunSink:
             self.abort()
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """The layout: the platen over the matrix and the events on the left; per axis, truth,
-    estimate and setpoint in one plot (tab ``pose``) and the error (tab ``error``)."""
-    import rerun.blueprint as rrb
-
-    def series(groups: tuple[str, ...], axis: str) -> rrb.TimeSeriesView:
-        title = (f"{axis} [{UNIT[axis]}]" if len(groups) > 1
-                 else f"{groups[0]} {axis} [{UNIT[axis]}]")
-        return rrb.TimeSeriesView(name=title, origin="/",
-                                  contents=[f"/{entity(g, axis)}" for g in groups])
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(name="platen over the magnet matrix", origin="/world"),
-                         rrb.TextLogView(name="events", origin=f"/{EVENTS}"),
-                         row_shares=[3, 1]),
-            rrb.Tabs(rrb.Grid(*(series((TRUTH, ESTIMATE, SETPOINT), a) for a in AXES),
-                              name="pose", grid_columns=2),
-                     rrb.Grid(*(series((ERROR,), a) for a in AXES), name="error",
-                              grid_columns=2)),
-            column_shares=[2, 3]),
-        collapse_panels=True)
-
-
 # -- a whole recording -----------------------------------------------------------------------
-def _poses(data: dict[str, np.ndarray]) -> np.ndarray:
+def _poses(data: Columns) -> np.ndarray:
     return np.stack([data[a] for a in AXES], axis=1)
-
-
-def event_text(ev: dict[str, Any]) -> tuple[str, str]:
-    """(text, level) of an event message {stamp_ns, node, type, detail}."""
-    detail = ev.get("detail")
-    text = f"{ev.get('node', '?')}: {ev.get('type', '?')}"
-    if isinstance(detail, dict) and "name" in detail:  # experiment_start/end
-        text += f" {detail['name']}"
-        detail = {k: v for k, v in detail.items() if k not in ("name", "description")}
-    if detail:
-        extra = json.dumps(detail, sort_keys=True, separators=(",", ":"), default=str)
-        text += f" {extra[:300]}{'...' if len(extra) > 300 else ''}"
-    return text, _EVENT_LEVELS.get(str(ev.get("type")), "INFO")
 
 
 def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathLike[str],
@@ -463,8 +369,10 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
     an ``.rrd`` (absent channels are skipped). ``progress(done, total)`` counts steps.
     Returns the counts: samples per group, platen frames, events. On an error the partial
     file is removed and the error raised."""
-    from positioner.datasets.reader import Recording
+    from positioner.datasets.reader import Recording  # here: the live view needs no reader
     from positioner.datasets.segments import find_rig
+
+    from .reading import Channels, stamp_of
 
     mcap_path, rrd_path = Path(mcap_path), Path(rrd_path)
     steps, done = 5.0, 0.0
@@ -477,17 +385,11 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
 
     with Recording(mcap_path) as rec:
         rig = find_rig(rec) if rig is None else ch.check_rig(rig)
-        topics = rec.topics()
-        data: dict[str, dict[str, np.ndarray]] = {}
-        for group, c in ((TRUTH, ch.TRUTH), (ESTIMATE, ch.ESTIMATE), (SETPOINT, ch.SETPOINT)):
-            k = ch.key(rig, c)
-            if k in topics:
-                d = rec.read(k)
-                if d["stamp_ns"].size:
-                    order = np.argsort(d["stamp_ns"], kind="stable")
-                    data[group] = {f: v[order] for f, v in d.items()}
-        events_key = ch.key(rig, ch.EVENTS)
-        events = rec.json(events_key) if events_key in topics else []
+        chans = Channels(rec, rig)
+        data = {group: d for group, c in ((TRUTH, ch.TRUTH), (ESTIMATE, ch.ESTIMATE),
+                                          (SETPOINT, ch.SETPOINT))
+                if (d := chans.read(c)) is not None}
+        events = chans.events()
         step()
         stem = mcap_path.name.removesuffix(".part").removesuffix(".mcap")
         sink = RerunSink(stem, save=rrd_path, name=stem)
@@ -507,7 +409,7 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
                 sink._frames(_stamps(ref), _poses(ref))
             for ev in events:
                 text, level = event_text(ev)
-                sink.event(int(ev.get("stamp_ns", 0)) * 1e-9, text, level)
+                sink.event(stamp_of(ev) * 1e-9, text, level)
             sink.close()
         except BaseException:
             part = sink.abort()
@@ -518,12 +420,9 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
         return dict(sink.counts)
 
 
-def _stamps(data: dict[str, np.ndarray]) -> np.ndarray:
+def _stamps(data: Columns) -> np.ndarray:
     """A channel's ``stamp_ns`` as timedelta64[ns]: exact on the timeline (no float round)."""
     return data["stamp_ns"].astype(np.int64).astype("timedelta64[ns]")
 
 
-__all__ = ["APPLICATION_ID", "AXES", "ERROR", "ESTIMATE", "EVENTS", "PLATEN", "SCALE",
-           "SETPOINT", "TIMELINE", "TRUTH", "UNIT", "RerunSink", "ViewerError",
-           "default_blueprint", "entity", "event_text", "export_recording",
-           "platen_quaternion"]
+__all__ = ["APPLICATION_ID", "FRAME_RATE_HZ", "RerunSink", "ViewerError", "export_recording"]

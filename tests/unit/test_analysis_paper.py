@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from positioner.analysis.paper import paper_table
-from positioner.analysis.report import json_path, summary_text, write_json
+from positioner.analysis.render import summary_text
+from positioner.analysis.report import json_path, write_json
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.mcap_io import RunWriter

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from positioner.analysis import noise as nz
+from positioner.analysis import noise_stats as ns
+from positioner.analysis.units import AXES
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.mcap_io import RunWriter
@@ -23,7 +25,7 @@ RIG = "sim0"
 def test_white_noise_psd_integrates_back_to_its_variance() -> None:
     rng = np.random.default_rng(7)
     y = rng.normal(0.0, SIGMA, 2**15)
-    n = nz.axis_noise(y, FS)
+    n = ns.axis_noise(y, FS)
     # Parseval: the rectangle sum of the one-sided density is the variance
     assert n.cum_rms[-1] == pytest.approx(np.std(y), rel=0.02)
     assert n.rms == pytest.approx(SIGMA, rel=0.02)
@@ -45,8 +47,8 @@ def test_psd_is_scipy_welch_with_the_documented_settings(n: int, nperseg: int | 
 
     rng = np.random.default_rng(n)
     y = np.cumsum(rng.normal(0.0, SIGMA, n)) + 3e-6 * np.sin(np.arange(n) * 0.3)
-    f, p = nz.psd(y, FS, nperseg)
-    seg = nz.welch_segment(n) if nperseg is None else min(n, nperseg)
+    f, p = ns.psd(y, FS, nperseg)
+    seg = ns.welch_segment(n) if nperseg is None else min(n, nperseg)
     f_ref, p_ref = signal.welch(y, fs=FS, window="hann", nperseg=seg, detrend="linear",
                                 scaling="density")
     np.testing.assert_allclose(f, f_ref, rtol=1e-12)
@@ -56,7 +58,7 @@ def test_psd_is_scipy_welch_with_the_documented_settings(n: int, nperseg: int | 
 def test_white_noise_psd_is_flat_at_2_sigma2_over_fs() -> None:
     # a one-sided density of white noise of variance sigma^2 sampled at fs: 2 sigma^2 / fs
     rng = np.random.default_rng(2)
-    f, p = nz.psd(rng.normal(0.0, SIGMA, 100_000), FS, 1024)
+    f, p = ns.psd(rng.normal(0.0, SIGMA, 100_000), FS, 1024)
     assert f[-1] == pytest.approx(FS / 2)
     assert np.mean(p[1:-1]) == pytest.approx(2 * SIGMA**2 / FS, rel=0.02)
 
@@ -64,7 +66,7 @@ def test_white_noise_psd_is_flat_at_2_sigma2_over_fs() -> None:
 def test_sine_variance_sits_at_its_frequency() -> None:
     t = np.arange(2**14) / FS
     a, f0 = 5e-6, 62.5  # on a bin of the 4096-sample segment (df = 0.244 Hz)
-    n = nz.axis_noise(a * np.sin(2 * math.pi * f0 * t), FS)
+    n = ns.axis_noise(a * np.sin(2 * math.pi * f0 * t), FS)
     assert n.cum_rms[-1] == pytest.approx(a / math.sqrt(2), rel=0.01)  # A^2/2
     assert n.f50_hz == pytest.approx(f0, abs=0.5)
     assert n.f90_hz == pytest.approx(f0, abs=0.5)
@@ -73,13 +75,13 @@ def test_sine_variance_sits_at_its_frequency() -> None:
 def test_rms_and_peak_to_peak_remove_a_linear_trend_or_the_mean() -> None:
     t = np.arange(1000) / FS
     y = 1e-3 + 2e-5 * t + np.where(np.arange(1000) % 2, 1e-6, -1e-6)
-    rms, pp = nz.rms_pp(y, t, "linear")
+    rms, pp = ns.rms_pp(y, t, "linear")
     assert rms == pytest.approx(1e-6, rel=1e-3)
     assert pp == pytest.approx(2e-6, rel=1e-2)
-    rms_mean, _ = nz.rms_pp(y, t, "mean")
+    rms_mean, _ = ns.rms_pp(y, t, "mean")
     assert rms_mean > 5e-6  # the 20 um ramp stays in
     with pytest.raises(ValueError, match="trend"):
-        nz.rms_pp(y, t, "quadratic")
+        ns.rms_pp(y, t, "quadratic")
 
 
 def test_white_noise_allan_deviation_falls_as_tau_to_the_minus_half() -> None:
@@ -87,10 +89,10 @@ def test_white_noise_allan_deviation_falls_as_tau_to_the_minus_half() -> None:
     # AVAR(tau) = sigma^2 Ts / tau, i.e. ADEV = sigma / sqrt(m) for m-sample clusters
     rng = np.random.default_rng(3)
     y = rng.normal(0.0, SIGMA, 200_000)
-    tau, adev = nz.allan_deviation(y, FS)
+    tau, adev = ns.allan_deviation(y, FS)
     assert tau[0] == pytest.approx(1 / FS)
     assert tau[-1] <= 0.1 * y.size / FS + 1e-12
-    assert nz.log_slope(tau, adev) == pytest.approx(-0.5, abs=0.03)
+    assert ns.log_slope(tau, adev) == pytest.approx(-0.5, abs=0.03)
     m = np.round(tau * FS)
     for i in (0, len(m) // 2):
         assert adev[i] == pytest.approx(SIGMA / math.sqrt(m[i]), rel=0.05)
@@ -104,17 +106,17 @@ def test_random_walk_allan_deviation_rises_as_tau_to_the_plus_half() -> None:
     q = 1e-7
     y = np.cumsum(rng.normal(0.0, q, 400_000))
     m = np.array([10, 30, 100, 300, 1000])
-    tau, adev = nz.allan_deviation(y, FS, m)
-    assert nz.log_slope(tau, adev) == pytest.approx(0.5, abs=0.05)
+    tau, adev = ns.allan_deviation(y, FS, m)
+    assert ns.log_slope(tau, adev) == pytest.approx(0.5, abs=0.05)
     expect = q * np.sqrt((2 * m**2 + 1) / (6 * m))
     np.testing.assert_allclose(adev[:3], expect[:3], rtol=0.08)
 
 
 def test_allan_taus_span_one_sample_to_a_tenth_of_the_record() -> None:
-    m = nz.allan_taus(2000, FS)
+    m = ns.allan_taus(2000, FS)
     assert m[0] == 1 and m[-1] == 200
     assert np.all(np.diff(m) > 0)
-    assert nz.allan_taus(2, FS).size == 0
+    assert ns.allan_taus(2, FS).size == 0
 
 
 def synthetic_setpoint() -> tuple[np.ndarray, np.ndarray]:
@@ -143,7 +145,7 @@ def test_flat_parts_start_a_settle_time_after_each_change() -> None:
         (6.7, 7.999 + 1e-9, 1300)]]
     # the 0.4 s plateau at 6.0 s is 100 samples once settled: too short
     assert not any(5.9 < p.t0_ns / 1e9 < 6.5 for p in parts)
-    cols = {a: q[:, i] for i, a in enumerate(nz.AXES)}
+    cols = {a: q[:, i] for i, a in enumerate(AXES)}
     assert nz.flat_parts(stamp, cols, 500, 0.3) == parts
 
 
@@ -156,7 +158,7 @@ def truth_and_estimate(n: int = 6000, seed: int = 11
     t = seq / FS
     truth: dict[str, np.ndarray] = {"stamp_ns": seq * 1_000_000 + 10**9, "seq": seq + 5}
     motion = 2e-6 * np.sin(2 * math.pi * 3.0 * t)
-    for a in nz.AXES:
+    for a in AXES:
         truth[a] = motion.copy() if a in ("x", "y") else np.zeros_like(t)
     err = rng.normal(0.0, 1.5e-6, seq.size)
     keep = (seq >= 0) & ~((seq >= 100) & (seq < 110))
@@ -202,12 +204,12 @@ def write_hold(path: Path, events: bool = True) -> Path:
                                                  "detail": detail}), t0)
         for k in range(truth["seq"].size):
             s, q = int(truth["stamp_ns"][k]), int(truth["seq"][k])
-            pose = [float(truth[a][k]) for a in nz.AXES]
+            pose = [float(truth[a][k]) for a in AXES]
             w.write(ids[ch.TRUTH], t_c.pack(s, q, *pose, [0.0] * 6), s, sequence=q)
             w.write(ids[ch.SETPOINT], s_c.pack(s, q, *[0.0] * 6), s, sequence=q)
         for k in range(est["seq"].size):
             s, q = int(est["stamp_ns"][k]), int(est["seq"][k])
-            pose = [float(est[a][k]) for a in nz.AXES]
+            pose = [float(est[a][k]) for a in AXES]
             w.write(ids[ch.ESTIMATE], e_c.pack(s, q, *pose, 0, 0, 0, 0, 0.0), s, sequence=q)
         t1 = int(truth["stamp_ns"][-1]) + 1
         if events:

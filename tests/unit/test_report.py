@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from positioner.analysis.paper import report
-from positioner.analysis.report import SCHEMA, experiment_lines
+from positioner.analysis.render import experiment_lines
+from positioner.analysis.report import SCHEMA
 from positioner.control.trajectory import Trapezoid
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec, encode_json

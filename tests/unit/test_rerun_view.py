@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from positioner.analysis import rerun_layout as rl
 from positioner.analysis import rerun_view as rv
 from positioner.datasets import channels
 from positioner.datasets.codec import codec, encode_json
@@ -35,12 +36,12 @@ def read_rrd(path: Path) -> dict[str, dict[str, Any]]:
     for chunk in RrdReader(path).stream():
         batch = chunk.to_record_batch()
         ent = out.setdefault(chunk.entity_path, {"static": True})
-        if rv.TIMELINE in batch.schema.names:
+        if rl.TIMELINE in batch.schema.names:
             ent["static"] = False
             times[chunk.entity_path].append(
-                batch.column(rv.TIMELINE).cast(pa.int64()).to_numpy())
+                batch.column(rl.TIMELINE).cast(pa.int64()).to_numpy())
         for name in batch.schema.names:
-            if name not in (rv.TIMELINE, "rerun.controls.RowId", "log_time", "log_tick"):
+            if name not in (rl.TIMELINE, "rerun.controls.RowId", "log_time", "log_tick"):
                 ent.setdefault(name, []).extend(batch.column(name).to_pylist())
     for name, parts in times.items():
         t = np.concatenate(parts)
@@ -104,7 +105,7 @@ def test_platen_transform_is_decimated_to_50_hz_and_follows_the_pose(tmp_path: P
         sink.scene()
         for k in range(0, n, 13):
             sink.samples(t[k:k + 13], pose=truth[k:k + 13])
-    platen = read_rrd(out)[f"/{rv.PLATEN}"]
+    platen = read_rrd(out)[f"/{rl.PLATEN}"]
     t_ns = np.round(t * 1e9).astype(np.int64)
     first = np.flatnonzero(np.r_[True, np.diff(t_ns // 20_000_000) != 0])  # one per 20 ms
     assert len(first) == 13 and sink.counts["platen_frames"] == 13
@@ -116,7 +117,7 @@ def test_platen_transform_is_decimated_to_50_hz_and_follows_the_pose(tmp_path: P
     np.testing.assert_allclose(translation, want, rtol=0, atol=1e-8)
     quaternion = np.array([row[0] for row in platen["Transform3D:quaternion"]])
     p = truth[first]
-    np.testing.assert_allclose(quaternion, rv.platen_quaternion(p[:, 3], p[:, 4], p[:, 5]),
+    np.testing.assert_allclose(quaternion, rl.platen_quaternion(p[:, 3], p[:, 4], p[:, 5]),
                                atol=1e-7)  # stored as float32
 
 
@@ -132,7 +133,7 @@ def test_error_is_setpoint_minus_estimate_where_there_is_no_truth(tmp_path: Path
     assert "/truth/x" not in rrd
     np.testing.assert_allclose(scalars(rrd["/error/psi"]), (setpoint - estimate)[:, 5] * 1e3,
                                rtol=1e-12)
-    assert len(rrd[f"/{rv.PLATEN}"]["Transform3D:translation"]) == 2  # 0-19 ms, 20-39 ms
+    assert len(rrd[f"/{rl.PLATEN}"]["Transform3D:translation"]) == 2  # 0-19 ms, 20-39 ms
 
 
 def test_scene_logs_the_magnet_matrix_pitch_grid_and_platen_statically(tmp_path: Path) -> None:
@@ -236,7 +237,7 @@ def test_platen_rotation_agrees_with_stage_geometry_to_first_order() -> None:
     rng = np.random.default_rng(4)
     theta, phi = rng.uniform(-2e-3, 2e-3, 50), rng.uniform(-2e-3, 2e-3, 50)
     psi = rng.uniform(-math.radians(9.3), math.radians(9.3), 50)  # Section V: 18.6 deg
-    q = rv.platen_quaternion(theta, phi, psi)
+    q = rl.platen_quaternion(theta, phi, psi)
     px, py = 0.085, -0.076  # a platen corner
     for i in range(50):
         x, y, z, w = q[i]
@@ -299,7 +300,7 @@ def test_export_recording_writes_every_channel_and_reads_back(tmp_path: Path) ->
     np.testing.assert_allclose(scalars(rrd["/error/x"]),
                                (src["setpoint"] - src["truth"])[3:, 0] * 1e6, rtol=1e-9,
                                atol=1e-9)
-    assert len(rrd[f"/{rv.PLATEN}"]["Transform3D:translation"]) == 6  # 120 ms at 50 Hz
+    assert len(rrd[f"/{rl.PLATEN}"]["Transform3D:translation"]) == 6  # 120 ms at 50 Hz
     events = rrd["/events"]
     assert events["TextLog:text"][0] == ["source: experiment_start step-x"]
     assert events["TextLog:level"][1] == ["ERROR"]  # a fault
