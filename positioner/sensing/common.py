@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from positioner.stage.geometry import lever, lift
+from positioner.stage.geometry import lever, point_gaps
 from positioner.stage.packing import member, pack, scalar
 
 from .params import DecoderParams
@@ -140,10 +140,9 @@ def normalise(t: DecoderTerms, hall: np.ndarray, z: float, theta: float, phi: fl
     """Eqs. 2-5: n_j = omega_j (V_j - offset_j), rescaled by e^(gamma1 (gap - gap_ref)) with
     the gap each sensor is at (from the lasers), so n_j ~ sin(electrical angle) at any
     height; and those gaps."""
-    c, s = math.cos(psi), math.sin(psi)
+    gaps[:] = t.gap0
+    point_gaps(z, theta, phi, psi, t.points, gaps)
     for k in range(3):
-        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
-        gaps[k] = t.gap0[k] + lift(z, theta, phi, rx, ry)
         amp = math.exp(t.gamma1 * (gaps[k] - t.gap_ref))
         for j in (2 * k, 2 * k + 1):
             n[j] = t.omega[j] * (hall[j] - t.offsets[j]) * amp

@@ -26,7 +26,7 @@ from .common import (
     readings,
     unpack_decoder,
 )
-from .paper import decode_paper, pair_inputs, reset_paper
+from .paper import decode_paper, pair_inputs, reset_paper, tracked_angles
 from .params import DecoderParams
 from .quadrature import decode_quadrature, reset_quadrature
 
@@ -65,6 +65,14 @@ def _reset_packed(buf: np.ndarray, index: np.ndarray, st: np.ndarray,
 def _pair_inputs_packed(buf: np.ndarray, index: np.ndarray, st: np.ndarray, n: np.ndarray,
                         psi: float, wx: np.ndarray, wy: np.ndarray, sc: np.ndarray) -> None:
     pair_inputs(unpack_decoder(buf, index), n, psi, st[12:14], wx, wy, sc)
+
+
+@njit(cache=True, error_model="numpy")
+def _tracked_angles_packed(buf: np.ndarray, index: np.ndarray, xyp: np.ndarray,
+                           out: np.ndarray) -> None:
+    t = unpack_decoder(buf, index)
+    for i in range(xyp.shape[0]):
+        tracked_angles(t, xyp[i, 0], xyp[i, 1], xyp[i, 2], out[i])
 
 
 class _Decoder:
@@ -116,6 +124,14 @@ class PaperDecoder(_Decoder):
         _pair_inputs_packed(self.buf, self.index, self.state, np.asarray(n, dtype=float),
                             float(psi), wx, wy, sc)
         return wx, wy, [(float(sc[0]), float(sc[1])), (float(sc[2]), float(sc[3]))]
+
+    def tracked_angles(self, xyp: np.ndarray) -> np.ndarray:
+        """``paper.tracked_angles`` at N known poses, xyp (N, 3) of x, y, psi: (N, 4) of x of
+        A, y of A, y of B, x of C (the pairs' angles first)."""
+        xyp = np.ascontiguousarray(xyp, dtype=float)
+        out = np.empty((xyp.shape[0], 4))
+        _tracked_angles_packed(self.buf, self.index, xyp, out)
+        return out
 
 
 DECODERS: dict[str, type[_Decoder]] = {"quadrature": QuadratureDecoder, "paper": PaperDecoder}

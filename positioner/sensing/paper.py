@@ -104,9 +104,9 @@ def pair_inputs(t: DecoderTerms, n: np.ndarray, psi: float, tracked: np.ndarray,
     c, s = math.cos(psi), math.sin(psi)
     for i in range(2):
         first, second, axis = PAIRS[i]
-        dx = t.points[second, 0] - t.points[first, 0]
-        dy = t.points[second, 1] - t.points[first, 1]
-        delta = t.gamma1 * ((c * dx - s * dy) if axis == 0 else (s * dx + c * dy))
+        dx, dy = lever(c, s, t.points[second, 0] - t.points[first, 0],
+                       t.points[second, 1] - t.points[first, 1])
+        delta = t.gamma1 * (dx if axis == 0 else dy)
         s1 = wx[first] if axis == 0 else wy[first]
         s2 = wx[second] if axis == 0 else wy[second]
         sd, cd = math.sin(delta), math.cos(delta)
@@ -189,12 +189,14 @@ def _solve(t: DecoderTerms, st: np.ndarray, n: np.ndarray, psi: float, prior: fl
     # end of the triangle moves over to the tracked pair angle (always in a sensitive
     # interval). The difference is then as good as B's channel slope.
     ang_ay, sens_ay = _anchor(wy[0], angles[1])
-    exp_b = ang_ay + g * (s * (bx - ax) + c * (by - ay))
+    _, ab_y = lever(c, s, bx - ax, by - ay)
+    exp_b = ang_ay + g * ab_y
     ang_b = _nearest_branch(wy[1], exp_b)
     psi_ab = math.atan(((ang_b - ang_ay) / g - (by - ay)) / t.ab)  # eq. 8
     # the same triangle read along x: C's x channel against A's, lever AC
     ang_ax, sens_ax = _anchor(wx[0], angles[0])
-    exp_c = ang_ax + g * (c * (cx - ax) - s * (cy - ay))
+    ac_x, _ = lever(c, s, cx - ax, cy - ay)
+    exp_c = ang_ax + g * ac_x
     ang_c = _nearest_branch(wx[2], exp_c)
     psi_ac = math.atan(-((ang_c - ang_ax) / g - (cx - ax)) / t.ac)
     # weights by sensitivity (inverse variance of the difference of two angles, each as
@@ -242,14 +244,20 @@ def decode_paper(t: DecoderTerms, st: np.ndarray, hall: np.ndarray, laser: np.nd
 
 
 @njit(cache=True, error_model="numpy")
+def tracked_angles(t: DecoderTerms, x: float, y: float, psi: float, out: np.ndarray) -> None:
+    """The electrical angles gamma1 (w - origin) of the four tracked sensor axes (x of A, y of
+    A, y of B, x of C) at the platen pose (x, y, psi): what the decoder tracks there."""
+    c, s = math.cos(psi), math.sin(psi)
+    for i, (k, axis) in enumerate(((0, 0), (0, 1), (1, 1), (2, 0))):
+        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
+        w = x + rx - t.origin_x if axis == 0 else y + ry - t.origin_y
+        out[i] = t.gamma1 * w
+
+
+@njit(cache=True, error_model="numpy")
 def reset_paper(t: DecoderTerms, st: np.ndarray, pose: np.ndarray) -> None:
     """Start tracking from a known pose (homing): the pitch count is not observable."""
     st[S_POSE:S_POSE + 6] = pose
-    c, s = math.cos(pose[5]), math.sin(pose[5])
-    # x of A, y of A, y of B, x of C
-    for i, (k, axis) in enumerate(((0, 0), (0, 1), (1, 1), (2, 0))):
-        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
-        w = pose[0] + rx - t.origin_x if axis == 0 else pose[1] + ry - t.origin_y
-        st[S_ANGLES + i] = t.gamma1 * w
+    tracked_angles(t, pose[0], pose[1], pose[5], st[S_ANGLES:S_ANGLES + 4])
     st[S_PRIMARY:S_PRIMARY + 2] = -1.0
     st[S_OFFSETS:S_OFFSETS + 2] = 0.0

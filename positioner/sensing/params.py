@@ -18,7 +18,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from positioner.stage.harmonics import harmonic_amplitudes, harmonic_ratios
+import numpy as np
+
+from positioner.stage.harmonics import (
+    FloatOrArray,
+    fundamental_t,
+    harmonic_amplitudes,
+    harmonic_ratios,
+)
 from positioner.stage.params import RigParams
 
 DATASHEET = "datasheet"
@@ -79,14 +86,24 @@ class DecoderParams:
             raise ValueError(f"calibration: gamma1 {self.gamma1} 1/m is outside 50..500")
 
 
+def channel_amplitude_v(design: RigParams, gap_m: FloatOrArray,
+                        gains: float | np.ndarray = 1.0) -> np.ndarray:
+    """The Hall amplitude model: the amplitude (V) of a channel's fundamental at a sensor gap
+    (m; or an array of gaps, each channel's), Table II's sensitivity times the channel's gain
+    times the field's fundamental there (``stage.harmonics.fundamental_t``), as the simulator
+    reads it (``stage.sensors.hall_read``). omega (eqs. 2-5) is its reciprocal at gap_ref."""
+    b1 = float(harmonic_amplitudes(design.mu0_ms_t, design.harmonics)[0])
+    return np.asarray(design.hall.sensitivity_v_per_t * np.asarray(gains)
+                      * fundamental_t(b1, design.gamma1, gap_m))
+
+
 def datasheet(design: RigParams) -> DecoderParams:
     """The record a rig starts from before any calibration: Table II's nominal sensitivity
     on every channel, zero offsets, the drawing's sensor places (Fig. 2) and the design
     sensor height, and the field model's harmonic ratios. Nothing here is measured."""
-    bn = harmonic_amplitudes(design.mu0_ms_t, design.harmonics)
     heights = tuple(float(h) for h in design.hall.height_offsets_m)
     gap_ref = design.z0_m + sum(heights) / 3.0
-    amp_v = design.hall.sensitivity_v_per_t * float(bn[0]) * math.exp(-design.gamma1 * gap_ref)
+    amp_v = float(channel_amplitude_v(design, gap_ref))
     ratios = harmonic_ratios(design.harmonics)
     return DecoderParams(
         gamma1=design.gamma1,

@@ -5,10 +5,15 @@ matrix (m), z the deviation of the air gap from its nominal z0 (m), theta/phi th
 about x/y and psi the rotation about z (rad). A platen-frame point (px, py) sits at
 (x, y) + R(psi) (px, py) in the world, and its gap above the armature plane's nominal level
 moves by z + r_y theta - r_x phi (small tilts), with (r_x, r_y) = R(psi) (px, py).
+``point_gaps`` is that for the three sensors (Hall or laser) of the platen: the simulator's
+sensors, the decoders' normalisation and (``point_gaps_many``) the calibration fits use it.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from numba import njit
 
 
@@ -24,3 +29,27 @@ def lift(z: float, theta: float, phi: float, rx: float, ry: float) -> float:
     """How far a point at world offset (rx, ry) from the centre rises for a platen at height
     z and tilts theta (about x), phi (about y)."""
     return z + ry * theta - rx * phi
+
+
+@njit(cache=True, error_model="numpy")
+def point_gaps(z: float, theta: float, phi: float, psi: float, points: np.ndarray,
+               gaps: np.ndarray) -> None:
+    """The gaps of three platen points (points (3, 2), platen frame) for a platen at height z,
+    tilts theta, phi and rotation psi: ``gaps`` (3) holds each point's gap at rest on entry
+    and its gap at this pose on return (rest + ``lift``)."""
+    c, s = math.cos(psi), math.sin(psi)
+    for k in range(3):
+        rx, ry = lever(c, s, points[k, 0], points[k, 1])
+        gaps[k] += lift(z, theta, phi, rx, ry)
+
+
+@njit(cache=True, error_model="numpy")
+def point_gaps_many(rest: np.ndarray, vertical: np.ndarray, psi: np.ndarray,
+                    points: np.ndarray) -> np.ndarray:
+    """``point_gaps`` for N poses: rest (3) the points' gaps at rest, vertical (N, 3) of z,
+    theta, phi and psi (N); returns the gaps (N, 3)."""
+    out = np.empty((vertical.shape[0], 3))
+    for i in range(vertical.shape[0]):
+        out[i] = rest
+        point_gaps(vertical[i, 0], vertical[i, 1], vertical[i, 2], psi[i], points, out[i])
+    return out

@@ -8,15 +8,15 @@ field noise), the electronics noise, the channel's gain and offset, and the 16-b
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from .field import sensor_field
-from .geometry import lever, lift
-from .harmonics import harmonic_amplitudes, harmonic_ratios
+from .geometry import point_gaps
+from .harmonics import fundamental_t, harmonic_amplitudes, harmonic_ratios
 from .noise import NoiseSource, convert, to_grid
 from .packing import member, scalar
 from .params import RigParams
@@ -71,6 +71,9 @@ def laser_terms(rig: RigParams) -> LaserTerms:
 
 
 HALL_MEMBERS, LASER_MEMBERS = len(HallTerms._fields), len(LaserTerms._fields)
+# compiled for the simulator (on a float gap); the formula is in stage/harmonics.py
+_scalar_fundamental: Callable[[float, float, float], float] = fundamental_t
+fundamental = njit(cache=True, error_model="numpy")(_scalar_fundamental)
 
 
 @njit(cache=True, error_model="numpy")
@@ -96,19 +99,16 @@ def unpack_lasers(buf: np.ndarray, index: np.ndarray, k: int) -> LaserTerms:
 def hall_field(pose: np.ndarray, t: HallTerms, out: np.ndarray, scratch: np.ndarray) -> None:
     """Flux density (T) along each sensor's own axes at a pose, noise-free (``scratch``: 21
     floats of working space)."""
-    c, s = math.cos(pose[5]), math.sin(pose[5])
-    points, gap0, g = t.points, t.gap0, t.gamma1
+    g = t.gamma1
     gaps = scratch[0:3]
-    for k in range(3):
-        rx, ry = lever(c, s, points[k, 0], points[k, 1])
-        gaps[k] = gap0[k] + lift(pose[2], pose[3], pose[4], rx, ry)
-    sensor_field(pose[0], pose[1], pose[5], gaps, points, t.rotations, t.ratios, t.orders,
+    gaps[:] = t.gap0
+    point_gaps(pose[2], pose[3], pose[4], pose[5], t.points, gaps)
+    sensor_field(pose[0], pose[1], pose[5], gaps, t.points, t.rotations, t.ratios, t.orders,
                  g, t.origin_x, t.origin_y, out, scratch[3:21])
-    b1 = t.b1
     for k in range(3):
-        fundamental = b1 * math.exp(-g * gaps[k])
-        out[2 * k] *= fundamental
-        out[2 * k + 1] *= fundamental
+        b = fundamental(t.b1, g, gaps[k])
+        out[2 * k] *= b
+        out[2 * k + 1] *= b
 
 
 @njit(cache=True, error_model="numpy")
@@ -127,10 +127,8 @@ def hall_read(pose: np.ndarray, field_noise: np.ndarray, electronics_noise: np.n
 @njit(cache=True, error_model="numpy")
 def laser_gaps(pose: np.ndarray, t: LaserTerms, out: np.ndarray) -> None:
     """The gap each laser distance sensor sees (m), noise-free."""
-    c, s = math.cos(pose[5]), math.sin(pose[5])
-    for k in range(3):
-        rx, ry = lever(c, s, t.points[k, 0], t.points[k, 1])
-        out[k] = t.z0 + lift(pose[2], pose[3], pose[4], rx, ry)
+    out[:] = t.z0
+    point_gaps(pose[2], pose[3], pose[4], pose[5], t.points, out)
 
 
 @njit(cache=True, error_model="numpy")

@@ -5,15 +5,18 @@ on a field without harmonics, and both count pitches over a multi-pitch move."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from support import exact_params
 
-from positioner.sensing.common import vertical
+from positioner.sensing.common import S_ANGLES, vertical
 from positioner.sensing.decoder import PaperDecoder, QuadratureDecoder
 from positioner.sensing.paper import section_angle
-from positioner.sensing.params import DecoderParams
+from positioner.sensing.params import DecoderParams, channel_amplitude_v, datasheet
+from positioner.stage.geometry import point_gaps_many
+from positioner.stage.harmonics import harmonic_amplitudes
 from positioner.stage.params import NOMINAL, PITCH_M, RigParams
 from positioner.stage.sensors import HallModel, LaserModel
 
@@ -170,6 +173,63 @@ def test_lasers_decode_inverts_the_laser_gaps() -> None:
         assert got[3] and np.allclose(got[:3], (z, th, ph), rtol=0, atol=1e-15)
         pose = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), z, th, ph, psi])
         np.testing.assert_allclose(LaserModel(NOMINAL).distances(pose), gaps, atol=1e-18)
+
+
+def test_point_gaps_are_each_sensors_gap_of_the_small_tilt_geometry() -> None:
+    """The gaps the decoders and the calibration fits use (``stage.geometry.point_gaps``): a
+    sensor at platen point p, resting at its own gap, sits z + r_y theta - r_x phi higher for
+    r = R(psi) p (small tilts)."""
+    rng = np.random.default_rng(9)
+    pts = np.array(NOMINAL.sensor_points_m)
+    rest = 2.3e-3 + np.array([1.1e-3, 2.0e-3, 1.6e-3])
+    ztp = rng.uniform(-1, 1, (50, 3)) * np.array([3e-4, 1e-3, 1e-3])
+    psi = rng.uniform(-0.16, 0.16, 50)
+    c, s = np.cos(psi)[:, None], np.sin(psi)[:, None]
+    rx, ry = c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]
+    want = rest + ztp[:, 0:1] + ry * ztp[:, 1:2] - rx * ztp[:, 2:3]
+    np.testing.assert_allclose(point_gaps_many(rest, ztp, psi, pts), want, rtol=0, atol=1e-18)
+
+
+def test_channel_amplitude_is_what_the_simulated_sensor_reads() -> None:
+    """The Hall amplitude model: Table II's 400 mV/T times the channel's gain times the
+    field's fundamental b1 e^(-gamma1 gap) at the sensor's gap. A rig whose field is its
+    fundamental alone reads offset + that amplitude where A_x's wave peaks; the datasheet's
+    omega (eq. 2) is its reciprocal at the reference gap."""
+    hall = replace(NOMINAL.hall, gains=(1.02, 0.99, 1.0, 1.01, 0.98, 1.03))
+    rig = NOMINAL.with_(harmonics=(1,), hall=hall)
+    gap_a = rig.z0_m + rig.hall.height_offsets_m[0]
+    b1 = harmonic_amplitudes(rig.mu0_ms_t, (1,))[0]
+    amp = channel_amplitude_v(rig, gap_a, np.asarray(rig.hall.gains))
+    assert amp[0] == pytest.approx(0.400 * 1.02 * b1 * math.exp(-rig.gamma1 * gap_a),
+                                   rel=1e-14)  # Table II: 400 mV/T
+    ax = rig.sensor_points_m[0][0]
+    pose = np.array([PITCH_M / 4 - ax + rig.field_origin_m[0], 0.0, 0.0, 0.0, 0.0, 0.0])
+    v = HallModel(rig).volts(pose)  # A_x at theta = pi/2
+    assert v[0] - rig.hall.offsets_v[0] == pytest.approx(amp[0], rel=1e-12)
+    p = datasheet(NOMINAL)
+    assert p.omega == (1.0 / float(channel_amplitude_v(NOMINAL, p.gap_ref_m)),) * 6
+
+
+def test_paper_decoders_tracked_angles_are_gamma1_times_each_axis_place() -> None:
+    """The angles the paper's decoder tracks (x of A, y of A, y of B, x of C) at a pose are
+    gamma1 (w - w0), w the sensor's world coordinate along that axis (x + R(psi) p): homing
+    sets them, and the calibration fits read them at many poses at once."""
+    p = exact_params(NOMINAL)
+    dec = PaperDecoder(p)
+    rng = np.random.default_rng(10)
+    xyp = np.column_stack([rng.uniform(-0.1, 0.1, (20, 2)), rng.uniform(-0.16, 0.16, 20)])
+    got = dec.tracked_angles(xyp)
+    for (x, y, psi), angles in zip(xyp, got):
+        c, s = math.cos(psi), math.sin(psi)
+        want = []
+        for k, axis in ((0, 0), (0, 1), (1, 1), (2, 0)):
+            px, py = p.sensor_points_m[k]
+            w = x + c * px - s * py - p.field_origin_m[0] if axis == 0 else \
+                y + s * px + c * py - p.field_origin_m[1]
+            want.append(p.gamma1 * w)
+        np.testing.assert_allclose(angles, want, rtol=0, atol=1e-12)
+        dec.reset(np.array([x, y, 0.0, 0.0, 0.0, psi]))
+        np.testing.assert_array_equal(dec.state[S_ANGLES:S_ANGLES + 4], angles)
 
 
 def test_section_angle_recovers_the_electrical_angle() -> None:
