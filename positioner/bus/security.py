@@ -55,7 +55,8 @@ __all__ = [
 ]
 
 ROLES = ("node", "monitor", "operator")
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_PORT = 7447  # zenoh's own default port, on loopback (DESIGN.md section 8)
+DEFAULT_LISTEN = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 _LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
 # user names and endpoints, matched whole (fullmatch: ``$`` alone lets a trailing newline in)
 NAME_RE = re.compile(r"[A-Za-z0-9_.\-]{1,64}")

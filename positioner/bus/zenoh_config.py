@@ -17,12 +17,12 @@ from collections.abc import Callable, Iterable, Mapping
 import zenoh
 
 from positioner.bus.protocol import BusError
+from positioner.bus.security import DEFAULT_LISTEN
 
 log = logging.getLogger(__name__)
 
 RUNTIME_TUNING = "(rx:(handover:app),tx:(handover:app),acc:(handover:app),net:(handover:app))"
-DEFAULT_PORT = 7447
-DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+DEFAULT_ENDPOINT = DEFAULT_LISTEN  # where a client looks for its router unless told
 CLOSE_TIMEOUT_S = 5.0
 _MODES = ("client", "peer", "router")
 _PR_SET_TIMERSLACK = 29
