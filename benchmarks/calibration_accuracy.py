@@ -20,12 +20,13 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 DECODERS = ("quadrature", "paper")
+# one stage seed's figures: (record, decoder, experiment, figure) -> value; stage_seed, wall_s
+Figures = dict[str | tuple[str, str, str, str], float]
 
 
-def _one(stage_seed: int) -> dict[str, Any]:
+def _one(stage_seed: int) -> Figures:
     from positioner.analysis.paper import paper_table
     from positioner.calibration.record import datasheet_record, load_record
     from positioner.launch.inprocess import run_in_process
@@ -33,7 +34,7 @@ def _one(stage_seed: int) -> dict[str, Any]:
     from positioner.stage.params import NOMINAL
 
     t0 = time.perf_counter()
-    out: dict[str, Any] = {"stage_seed": stage_seed}
+    out: Figures = {"stage_seed": stage_seed}
     with tempfile.TemporaryDirectory(prefix="positioner-calacc-") as tmp:
         d = Path(tmp)
         rec_path = d / "fitted.toml"
@@ -51,15 +52,20 @@ def _one(stage_seed: int) -> dict[str, Any]:
                         if r.source != "truth":
                             continue
                         if "cyclic" in r.quantity:
-                            out[(label, dec, exp, "cyclic_um")] = r.measured
+                            out[(label, dec, exp, "cyclic_um")] = _or_nan(r.measured)
                         elif "platen step / commanded" in r.quantity:
-                            out[(label, dec, exp, "ratio")] = r.measured
+                            out[(label, dec, exp, "ratio")] = _or_nan(r.measured)
                         elif r.figure == "step":
                             key = ("rise_ms" if "rise" in r.quantity else "overshoot_pct"
                                    if "overshoot" in r.quantity else "settling_ms")
-                            out[(label, dec, exp, key)] = r.measured
+                            out[(label, dec, exp, key)] = _or_nan(r.measured)
     out["wall_s"] = time.perf_counter() - t0
     return out
+
+
+def _or_nan(v: float | None) -> float:
+    """A figure the report could not measure prints as nan, like one it does not have."""
+    return float("nan") if v is None else v
 
 
 def main() -> None:

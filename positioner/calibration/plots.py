@@ -15,10 +15,12 @@ from positioner.figure_io import pyplot, save_png
 from positioner.sensing.common import Normaliser
 from positioner.sensing.decoder import QuadratureDecoder
 from positioner.stage.field import sensor_field_many
+from positioner.stage.harmonics import fundamental_t
 from positioner.stage.sensors import HALL_CHANNELS
 
-from .fit import PAIRS, Scan
+from .ellipse import PAIRS
 from .record import CalibrationRecord
+from .samples import Scan
 
 
 def lissajous_png(scan: Scan, record: CalibrationRecord, path: Path) -> Path:
@@ -74,7 +76,9 @@ def residual_png(scan: Scan, record: CalibrationRecord, path: Path,
                                np.asarray(p.sensor_rotation_rad, dtype=float),
                                np.array([1.0, *p.harmonic_ratio]), orders, p.gamma1,
                                *p.field_origin_m)
-    amp = np.exp(-p.gamma1 * (np.repeat(g, 2, axis=1) - p.gap_ref_m)) / np.asarray(p.omega)
+    # 1/omega at the reference gap, changing with the gap as the field's fundamental does
+    amp = fundamental_t(1.0, p.gamma1, np.repeat(g, 2, axis=1) - p.gap_ref_m) / np.asarray(
+        p.omega)
     resid = scan.hall_v[idx] - np.asarray(p.offset_v) - amp * rel
     fig, axes = plt.subplots(3, 2, figsize=(11, 9), sharey=True)
     for j, (ax, name) in enumerate(zip(axes.ravel(), HALL_CHANNELS)):

@@ -28,10 +28,15 @@ from positioner import __version__
 from positioner.sensing.params import DATASHEET, DecoderParams, datasheet
 from positioner.stage.params import RigParams
 
+# A TOML/JSON table as read: its values are of any type until a reader checks them (the fit
+# report and the provenance are read as they are, by key).
+TomlTable = dict[str, Any]
 RECORD_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 MODELS = ("quadrature", "paper")  # one parameter set per decoder (control.settings.DECODER_NAMES)
 _FIELDS = {f.name: f for f in dataclasses.fields(DecoderParams) if f.name != "meta"}
+# what a field of DecoderParams holds: a name, a number, numbers, integers or (x, y) pairs
+FieldValue = str | float | tuple[float, ...] | tuple[int, ...] | tuple[tuple[float, ...], ...]
 _TOP = {"version", "rig", "name", "package_version", "created", "fit_model", "provenance",
         "models", "fit", "stamp_ns"}
 
@@ -43,8 +48,8 @@ class CalibrationRecord:
     rig: str
     name: str  # e.g. "sim0-20261216T160000Z", or "datasheet"
     models: Mapping[str, DecoderParams]
-    fit: dict[str, Any] = field(default_factory=dict)
-    provenance: dict[str, Any] = field(default_factory=dict)
+    fit: TomlTable = field(default_factory=dict)
+    provenance: TomlTable = field(default_factory=dict)
     fit_model: str = ""
     created: str = ""
     package_version: str = __version__
@@ -61,7 +66,7 @@ class CalibrationRecord:
     def is_datasheet(self) -> bool:
         return self.name == DATASHEET
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> TomlTable:
         """The version-2 document (plain values: TOML and JSON write it as it is)."""
         return {"version": RECORD_VERSION, "rig": self.rig, "name": self.name,
                 "package_version": self.package_version, "created": self.created,
@@ -70,19 +75,19 @@ class CalibrationRecord:
                 "fit": _plain(self.fit)}
 
     def to_toml(self) -> str:
-        return dumps_toml(_toml_safe(self.to_dict()))
+        return dumps_toml(_toml_safe_table(self.to_dict()))
 
 
 def datasheet_record(rig: str, design: RigParams) -> CalibrationRecord:
     """The uncalibrated record: ``sensing.params.datasheet`` for both decoders."""
     p = datasheet(design)
     return CalibrationRecord(rig=rig, name=DATASHEET, models={m: p for m in MODELS},
-                             fit_model="none: Table II sensitivity, zero offsets, the "
+                             fit_model="none: TomlTable II sensitivity, zero offsets, the "
                              "drawing's geometry (Fig. 2), design sensor height",
-                             provenance={"source": "datasheet (Table II, Fig. 2)"})
+                             provenance={"source": "datasheet (TomlTable II, Fig. 2)"})
 
 
-def from_dict(doc: Any, rig: str | None = None,
+def from_dict(doc: object, rig: str | None = None,
               where: str = "calibration record") -> CalibrationRecord:
     """A record from its document (TOML or JSON), version 1 or 2, checked field by field."""
     if not isinstance(doc, dict):
@@ -132,7 +137,7 @@ def load_record(path: str | Path, rig: str | None = None) -> CalibrationRecord:
 
 # -- version 1 ------------------------------------------------------------------------------
 
-def _from_v1(doc: dict[str, Any], rig: str, where: str) -> CalibrationRecord:
+def _from_v1(doc: TomlTable, rig: str, where: str) -> CalibrationRecord:
     """Version 1: one ``params`` table for both decoders, one sensor height for all three
     sensors, and a per-channel phase instead of the sensors' places (a channel's phase is its
     sensor's place along that channel's axis, gamma1 * place)."""
@@ -166,13 +171,13 @@ def _from_v1(doc: dict[str, Any], rig: str, where: str) -> CalibrationRecord:
 
 # -- fields ---------------------------------------------------------------------------------
 
-def _params(values: Any, where: str, name: str, prov: dict[str, Any]) -> DecoderParams:
+def _params(values: object, where: str, name: str, prov: TomlTable) -> DecoderParams:
     if not isinstance(values, dict):
         raise ValueError(f"{where}: expected a table")
     unknown = sorted(set(values) - set(_FIELDS))
     if unknown:
         raise ValueError(f"{where}.{unknown[0]}: unknown key")
-    kwargs = {k: _typed(k, v, where) for k, v in values.items()}
+    kwargs: TomlTable = {k: _typed(k, v, where) for k, v in values.items()}
     kwargs["source"] = name
     try:
         p = DecoderParams(**kwargs, meta={k: str(v) for k, v in prov.items()})
@@ -189,19 +194,18 @@ def _checked(p: DecoderParams, where: str) -> DecoderParams:
     return p
 
 
-def _params_dict(p: DecoderParams) -> dict[str, Any]:
+def _params_dict(p: DecoderParams) -> TomlTable:
     return {k: _plain(getattr(p, k)) for k in _FIELDS if k != "source"}
 
 
-def _typed(name: str, value: Any, where: str) -> Any:
+def _typed(name: str, value: object, where: str) -> FieldValue:
     kind = str(_FIELDS[name].type)
     if kind == "str":
         if not isinstance(value, str):
             raise ValueError(f"{where}.{name}: must be a string")
         return value
     if kind.startswith("tuple[tuple"):
-        ok = isinstance(value, list) and all(isinstance(v, list) for v in value)
-        if not ok:
+        if not (isinstance(value, list) and all(isinstance(v, list) for v in value)):
             raise ValueError(f"{where}.{name}: must be an array of [x, y] pairs")
         return tuple(tuple(_num(name, x, where) for x in v) for v in value)
     if kind.startswith("tuple[int"):
@@ -216,13 +220,13 @@ def _typed(name: str, value: Any, where: str) -> Any:
     return _num(name, value, where)
 
 
-def _num(name: str, v: Any, where: str) -> float:
+def _num(name: str, v: object, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
         raise ValueError(f"{where}.{name}: must be finite numbers, got {v!r:.30}")
     return float(v)
 
 
-def _string(doc: dict[str, Any], key: str, where: str, required: bool = False) -> str:
+def _string(doc: TomlTable, key: str, where: str, required: bool = False) -> str:
     v = doc.get(key, None)
     if v is None and not required:
         return ""
@@ -232,14 +236,14 @@ def _string(doc: dict[str, Any], key: str, where: str, required: bool = False) -
     return v
 
 
-def _table(doc: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+def _table(doc: TomlTable, key: str, where: str) -> TomlTable:
     v = doc.get(key, {})
     if not isinstance(v, dict):
         raise ValueError(f"{where}: '{key}' must be a table")
     return dict(v)
 
 
-def _plain(v: Any) -> Any:
+def _plain(v: object) -> object:
     """Tuples to lists, numpy scalars and arrays to Python numbers and lists."""
     if isinstance(v, Mapping):
         return {str(k): _plain(x) for k, x in v.items()}
@@ -252,12 +256,12 @@ def _plain(v: Any) -> Any:
     return str(v)
 
 
-def dumps_toml(doc: dict[str, Any]) -> str:
+def dumps_toml(doc: TomlTable) -> str:
     """A TOML document of nested tables, scalars and arrays, one line per key (arrays inline,
     floats as ``repr``, which reads back to the same double)."""
     lines: list[str] = []
 
-    def value(v: Any) -> str:
+    def value(v: object) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, int):
@@ -270,7 +274,7 @@ def dumps_toml(doc: dict[str, Any]) -> str:
             return "[" + ", ".join(value(x) for x in v) + "]"
         raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
-    def table(d: dict[str, Any], prefix: str) -> None:
+    def table(d: TomlTable, prefix: str) -> None:
         plain = {k: v for k, v in d.items() if not isinstance(v, dict)}
         if prefix and (plain or not any(isinstance(v, dict) for v in d.values())):
             lines.extend(["", f"[{prefix}]"])
@@ -288,10 +292,14 @@ def _key(k: str) -> str:
     return k if k.replace("_", "").replace("-", "").isalnum() and k.isascii() else json.dumps(k)
 
 
-def _toml_safe(v: Any) -> Any:
+def _toml_safe_table(d: TomlTable) -> TomlTable:
     """TOML has no null and no NaN in strict readers: drop Nones, keep NaN as a string."""
+    return {k: _toml_safe(x) for k, x in d.items() if x is not None}
+
+
+def _toml_safe(v: object) -> object:
     if isinstance(v, dict):
-        return {k: _toml_safe(x) for k, x in v.items() if x is not None}
+        return _toml_safe_table(v)
     if isinstance(v, list):
         return [_toml_safe(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):

@@ -7,7 +7,8 @@ the rich model's values with their standard uncertainties, the paper model's, th
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Sequence
+from typing import Protocol
 
 import numpy as np
 from rich.table import Table
@@ -17,6 +18,22 @@ from positioner.stage.sensors import HALL_CHANNELS
 from .record import CalibrationRecord
 
 SENSORS = ("A", "B", "C")
+
+
+class ErrorRow(Protocol):
+    """One cyclic decoding error, as ``analysis.cyclic.DecodingError`` holds it (calibration
+    and analysis are independent layers: neither imports the other)."""
+
+    @property
+    def label(self) -> str: ...
+    @property
+    def decoder(self) -> str: ...
+    @property
+    def x_um(self) -> float: ...
+    @property
+    def y_um(self) -> float: ...
+    @property
+    def psi_urad(self) -> float: ...
 
 
 def _pm(v: float, s: float, scale: float = 1.0, digits: int = 3) -> str:
@@ -83,7 +100,7 @@ def fit_tables(record: CalibrationRecord) -> list[Table]:
     return out
 
 
-def error_table(errors: list[Any], title: str) -> Table:
+def error_table(errors: Sequence[ErrorRow], title: str) -> Table:
     """Cyclic decoding errors (``analysis.cyclic.DecodingError``) side by side."""
     t = Table("record", "decoder", "x (um rms)", "y (um rms)", "psi (urad rms)", title=title)
     for e in errors:

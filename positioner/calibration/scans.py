@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Container, Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -22,13 +21,15 @@ from positioner.datasets.reader import Recording
 from positioner.datasets.segments import CALIBRATION_FIGURE, Segment, find_rig, segments
 from positioner.stage.params import RigParams
 
-from .fit import FIT_MODEL, Calibration, CalibrationError, Scan, calibrate, scan_from_channels
+from .fit import FIT_MODEL, Calibration, calibrate
 from .record import CalibrationRecord
+from .samples import CalibrationError, Scan, scan_from_channels
 
 
-def is_scan(detail: dict[str, Any]) -> bool:
+def is_scan(detail: Mapping[str, object]) -> bool:
     """Whether an experiment (its ``experiment_start`` detail) is a calibration scan."""
-    return CALIBRATION_FIGURE in (detail.get("figures") or [])
+    figures = detail.get("figures") or []
+    return isinstance(figures, Container) and CALIBRATION_FIGURE in figures
 
 
 def scan_segments(rec: Recording, rig: str | None = None) -> list[Segment]:
@@ -66,7 +67,7 @@ def make_record(cal: Calibration, rig: str, name: str, *, recording: str = "",
                 stage_seed: int | None = None, fitted: str = "offline") -> CalibrationRecord:
     """The version-2 record of a calibration, with its provenance."""
     s = cal.scan
-    prov: dict[str, Any] = {
+    prov: dict[str, str | int] = {
         "file": recording or s.source, "t0_ns": s.t0_ns, "t1_ns": s.t1_ns,
         "samples": int(s.seq.size), "sha256": s.digest(), "package_version": __version__,
         "fitted": fitted}

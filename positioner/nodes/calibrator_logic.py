@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from positioner.calibration.fit import CalibrationError, calibrate, scan_from_channels
+from positioner.calibration.fit import calibrate
 from positioner.calibration.record import CalibrationRecord
+from positioner.calibration.samples import CalibrationError, scan_from_channels
 from positioner.calibration.scans import is_scan, make_record
 from positioner.calibration.store import record_name, write_record
 from positioner.datasets import channels as ch

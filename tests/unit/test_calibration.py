@@ -10,13 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from positioner.calibration.fit import GAUGE, Scan, calibrate, fit_ellipse
+from positioner.calibration.ellipse import fit_ellipse
+from positioner.calibration.fit import calibrate
 from positioner.calibration.record import (
     CalibrationRecord,
     datasheet_record,
     from_dict,
     load_record,
 )
+from positioner.calibration.rich_model import GAUGE
+from positioner.calibration.samples import Scan
 from positioner.calibration.store import choose_record, newest_record, write_record
 from positioner.sensing.params import datasheet
 from positioner.stage.build import TOLERANCES, built_rig
