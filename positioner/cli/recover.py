@@ -4,12 +4,15 @@ recording (DESIGN.md section 8), and one line saying what was saved and what was
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from .analyze import Stages, check_input, show_progress, writable_file
 from .errors import user_errors
+
+if TYPE_CHECKING:
+    from positioner.datasets.recover import Recovered
 
 
 def recover(
@@ -37,7 +40,7 @@ def recover(
     print(report_line(result))
 
 
-def report_line(r: dict[str, Any]) -> str:
+def report_line(r: Recovered) -> str:
     """``recovered IN -> OUT: N messages saved, M lost, K chunks skipped (...); ...``."""
     skipped = r["skipped_chunks"]
     lost = r["lost"] + r["orphans"]

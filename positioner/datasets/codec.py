@@ -17,11 +17,19 @@ import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
-from typing import Any
+from typing import Any, TypeAlias, cast
 
 import numpy as np
 
 from positioner.datasets.schema import PACKAGE, SPECS, Field, MessageSpec
+
+# A field's value: int (sfixed/fixed), float (double) or list[float] (doubles), by the
+# field's kind in SPECS. Callers pick fields by name and know their kind, where a union would
+# want a cast at every read.
+FieldValue: TypeAlias = Any
+# A decoded JSON object (an event, a calibration record, a JSON schema): its values are of
+# any JSON type until whoever takes them checks them (``validate``).
+Json: TypeAlias = dict[str, Any]
 
 # kind -> (protobuf wire type, struct code, numpy dtype)
 _WIRE = {
@@ -94,7 +102,7 @@ class Codec:
         })
         self._names = tuple(s.field.name for s in self._slots)
         self.pack: Callable[..., bytes] = self._build_pack(template)
-        self.values: Callable[[bytes], tuple[Any, ...]] = self._build_values()
+        self.values: Callable[[bytes], tuple[FieldValue, ...]] = self._build_values()
 
     def _build_pack(self, template: list[int | None]) -> Callable[..., bytes]:
         # Generated source: one struct call with the tag bytes inlined as constants is the only
@@ -126,16 +134,16 @@ class Codec:
         def _bad_value(e: Exception) -> None:
             raise ValueError(f"{spec_name}: cannot pack: {e}") from None
 
-        env: dict[str, Any] = {"_pack": self._struct.pack, "_ndarray": np.ndarray,
-                               "_bad_count": _bad_count, "_bad_value": _bad_value,
-                               "struct": struct}
+        env: dict[str, object] = {"_pack": self._struct.pack, "_ndarray": np.ndarray,
+                                  "_bad_count": _bad_count, "_bad_value": _bad_value,
+                                  "struct": struct}
         exec(compile(src, f"<codec {self.name}>", "exec"), env)  # noqa: S102 - trusted source
-        pack: Callable[..., bytes] = env["pack"]
+        pack = cast(Callable[..., bytes], env["pack"])
         pack.__doc__ = (f"Pack a {self.name}: ({', '.join(names)}) -> {self.size} bytes; "
                         "doubles fields as sequences of exactly their count.")
         return pack
 
-    def _build_values(self) -> Callable[[bytes], tuple[Any, ...]]:
+    def _build_values(self) -> Callable[[bytes], tuple[FieldValue, ...]]:
         # Generated like ``pack``: one struct call, the tag and length bytes compared as
         # inlined constants, the fields picked by constant indices: ~3x faster per message
         # than a loop over the slots building a dict (HallSample: 1.0 us against 3.3 us).
@@ -151,13 +159,13 @@ class Codec:
                f"    return _generic(data)\n")
         names = self._names
 
-        def _generic(data: bytes) -> tuple[Any, ...]:
+        def _generic(data: bytes) -> tuple[FieldValue, ...]:
             d = self._decode_generic(data)
             return tuple(d[name] for name in names)
 
-        env: dict[str, Any] = {"_unpack": self._struct.unpack, "_generic": _generic}
+        env: dict[str, object] = {"_unpack": self._struct.unpack, "_generic": _generic}
         exec(compile(src, f"<codec {self.name} values>", "exec"), env)  # noqa: S102 - trusted
-        values: Callable[[bytes], tuple[Any, ...]] = env["values"]
+        values = cast(Callable[[bytes], tuple[FieldValue, ...]], env["values"])
         values.__doc__ = (f"Decode a {self.name} payload to its field values in field order "
                           f"({', '.join(names)}); doubles fields as lists of floats.")
         return values
@@ -178,13 +186,13 @@ class Codec:
         return rows
 
     # -- decoding ----------------------------------------------------------------------------
-    def decode(self, data: bytes) -> dict[str, Any]:
+    def decode(self, data: bytes) -> dict[str, FieldValue]:
         """One payload -> {field: value}; doubles fields as lists of floats."""
         return dict(zip(self._names, self.values(data)))
 
-    def _decode_generic(self, data: bytes) -> dict[str, Any]:
+    def _decode_generic(self, data: bytes) -> dict[str, FieldValue]:
         # here: protobuf is only needed for payloads off the fixed layout (~30 ms to import)
-        from google.protobuf.message import DecodeError
+        from google.protobuf.message import DecodeError  # type: ignore[import-untyped]
 
         from positioner.datasets.proto import message_class
 
@@ -192,7 +200,7 @@ class Codec:
             msg = message_class(self.name).FromString(bytes(data))
         except DecodeError as e:
             raise ValueError(f"{self.name}: cannot decode {len(data)}-byte payload: {e}") from None
-        out: dict[str, Any] = {}
+        out: dict[str, FieldValue] = {}
         for f in self.spec.fields:
             v = getattr(msg, f.name)
             if f.kind == "doubles":
@@ -208,6 +216,11 @@ class Codec:
         rows = np.zeros(n, dtype=self.dtype)
         return {name: np.array(rows[name]) for name in self.dtype.names or ()}
 
+    def off_layout(self, rows: np.ndarray) -> np.ndarray:
+        """Which of (N, size) uint8 payloads are off the fixed layout (a tag or length byte
+        differs: another serializer's encoding, or not this message), as N bools."""
+        return np.asarray((rows[:, self._const_pos] != self._const_val).any(axis=1))
+
     def decode_rows(self, rows: np.ndarray, bad: list[int] | None = None
                     ) -> dict[str, np.ndarray]:
         """(N, size) uint8 array of payloads -> columns; rows off the layout go generic
@@ -217,7 +230,7 @@ class Codec:
         rows = np.ascontiguousarray(rows, dtype=np.uint8)
         view = rows.reshape(-1).view(self.dtype)
         out = {name: np.array(view[name]) for name in self.dtype.names or ()}
-        for i in np.flatnonzero((rows[:, self._const_pos] != self._const_val).any(axis=1)):
+        for i in np.flatnonzero(self.off_layout(rows)):
             try:
                 self._fill(out, int(i), self._decode_generic(rows[i].tobytes()))
             except ValueError:
@@ -241,16 +254,16 @@ class Codec:
         out = self.empty(n)
         idx = np.flatnonzero(fast)
         if len(idx):
-            rows = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=np.uint8)
+            rows = np.frombuffer(b"".join(payloads[i] for i in idx.tolist()), dtype=np.uint8)
             part_bad: list[int] | None = None if bad is None else []
             part = self.decode_rows(rows.reshape(len(idx), self.size), part_bad)
             if bad is not None and part_bad:
                 bad.extend(int(idx[j]) for j in part_bad)
             for k, v in part.items():
                 out[k][idx] = v
-        for i in np.flatnonzero(~fast):
+        for i in np.flatnonzero(~fast).tolist():
             try:
-                self._fill(out, int(i), self._decode_generic(payloads[i]))
+                self._fill(out, i, self._decode_generic(payloads[i]))
             except ValueError:
                 if bad is None:
                     raise
@@ -258,7 +271,7 @@ class Codec:
         return out
 
     @staticmethod
-    def _fill(out: dict[str, np.ndarray], i: int, values: dict[str, Any]) -> None:
+    def _fill(out: dict[str, np.ndarray], i: int, values: dict[str, FieldValue]) -> None:
         for k, v in values.items():
             out[k][i] = v
 
@@ -288,7 +301,7 @@ def codec(name: str) -> Codec:
 
 
 # -- JSON channels --------------------------------------------------------------------------
-EVENT_SCHEMA: dict[str, Any] = {
+EVENT_SCHEMA: Json = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": f"{PACKAGE}.Event",
     "description": "A sparse event: experiment_start/end, fault, safe_state, ...",
@@ -301,7 +314,7 @@ EVENT_SCHEMA: dict[str, Any] = {
         "detail": {"description": "free-form, type-dependent"},
     },
 }
-CALIBRATION_SCHEMA: dict[str, Any] = {
+CALIBRATION_SCHEMA: Json = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": f"{PACKAGE}.Calibration",
     "description": "The current calibration record (its own format is versioned)",
@@ -310,12 +323,12 @@ CALIBRATION_SCHEMA: dict[str, Any] = {
     "properties": {"version": {}, "rig": {"type": "string"}},
 }
 # "json:<name>" message names of channels.py -> (MCAP schema name, JSON schema)
-JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+JSON_SCHEMAS: dict[str, tuple[str, Json]] = {
     "json:event": (EVENT_SCHEMA["title"], EVENT_SCHEMA),
     "json:calibration": (CALIBRATION_SCHEMA["title"], CALIBRATION_SCHEMA),
 }
 
-_JSON_TYPES: dict[str, Callable[[Any], bool]] = {
+_JSON_TYPES: dict[str, Callable[[object], bool]] = {
     "object": lambda v: isinstance(v, dict),
     "array": lambda v: isinstance(v, list),
     "string": lambda v: isinstance(v, str),
@@ -326,11 +339,13 @@ _JSON_TYPES: dict[str, Callable[[Any], bool]] = {
 }
 
 
-def validate(obj: Any, schema: dict[str, Any]) -> None:
+def validate(obj: object, schema: Json) -> None:
     """Check the subset of JSON Schema we use (type, required, properties' types)."""
     what = schema.get("title", "object")
     if not _JSON_TYPES[schema["type"]](obj):
         raise ValueError(f"{what}: expected a JSON {schema['type']}, got {type(obj).__name__}")
+    if not isinstance(obj, dict):
+        return  # (required and properties are an object's)
     missing = [k for k in schema.get("required", ()) if k not in obj]
     if missing:
         raise ValueError(f"{what}: missing required key(s) {', '.join(missing)}")
@@ -340,16 +355,16 @@ def validate(obj: Any, schema: dict[str, Any]) -> None:
                              f"got {type(obj[key]).__name__} {obj[key]!r:.40}")
 
 
-def validate_event(obj: Any) -> None:
+def validate_event(obj: object) -> None:
     """Raise ValueError unless obj is an event {stamp_ns:int, node:str, type:str, detail}."""
     validate(obj, EVENT_SCHEMA)
 
 
-def validate_calibration(obj: Any) -> None:
+def validate_calibration(obj: object) -> None:
     validate(obj, CALIBRATION_SCHEMA)
 
 
-def _finite(obj: Any) -> Any:
+def _finite(obj: object) -> object:
     if isinstance(obj, float) and not math.isfinite(obj):
         return str(obj)  # "nan", "inf": keeps the file valid JSON for every viewer
     if isinstance(obj, dict):
@@ -359,7 +374,7 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-def encode_json(obj: Any) -> bytes:
+def encode_json(obj: object) -> bytes:
     """Compact JSON with sorted keys; non-finite floats become strings (strict JSON)."""
     try:
         try:
@@ -372,7 +387,7 @@ def encode_json(obj: Any) -> bytes:
     return text.encode()
 
 
-def decode_json(data: bytes) -> dict[str, Any]:
+def decode_json(data: bytes) -> Json:
     """A JSON message payload -> dict; anything else is a one-line ValueError."""
     try:
         obj = json.loads(bytes(data))

@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
+import pandas as pd  # type: ignore[import-untyped]  # (no pandas-stubs among the dependencies)
 
 from positioner.datasets.reader import Recording
 

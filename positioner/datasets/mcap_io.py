@@ -20,10 +20,9 @@ import os
 import struct
 import time
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
 import numpy as np
 import zstandard
@@ -36,6 +35,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    McapRecord,
     Metadata,
     MetadataIndex,
     Schema,
@@ -44,14 +44,17 @@ from mcap.records import (
 )
 
 from positioner.datasets.codec import JSON_SCHEMAS
+from positioner.datasets.mcap_records import MAGIC, MESSAGE_FIXED, RECORD_HEAD
 from positioner.datasets.proto import file_descriptor_set
 from positioner.datasets.schema import PACKAGE, SPECS
+from positioner.datasets.seq_stats import SeqCounts, SeqStats
 
-MAGIC = b"\x89MCAP0\r\n"
 LIBRARY = "positioner.datasets"
-_MSG = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log, publish time
-_MSG_FIXED = 2 + 4 + 8 + 8
+# a message record's head in one struct call: opcode, record length, then its fixed fields
+_MSG = struct.Struct(RECORD_HEAD.format + "HIQQ")
 _INDEX_ENTRY = struct.Struct("<QQ")
+_MESSAGE = int(Opcode.MESSAGE)  # (a plain int: packed per message)
+assert _MSG.size == RECORD_HEAD.size + MESSAGE_FIXED
 
 
 def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
@@ -64,53 +67,6 @@ def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
         known = ", ".join([*SPECS, *JSON_SCHEMAS])
         raise ValueError(f"unknown message type {message_name!r}; known: {known}")
     return SPECS[short].full_name, "protobuf", file_descriptor_set(), "protobuf"
-
-
-_SEQ_FIELDS = ("count", "gaps", "missing", "first_seq", "last_seq", "out_of_order")
-
-
-class _SeqStats:
-    __slots__ = ("checked", "count", "first_seq", "gaps", "last_seq", "missing", "out_of_order")
-
-    def __init__(self, checked: bool) -> None:
-        self.count = self.gaps = self.missing = self.out_of_order = 0
-        self.first_seq: int | None = None
-        self.last_seq = 0
-        self.checked = checked  # JSON channels carry no seq
-
-    def add(self, sequence: int) -> None:
-        """Count one message of this seq (gaps, missing and out-of-order seqs)."""
-        if self.count and self.checked:
-            step = sequence - self.last_seq
-            if step != 1:
-                if step > 1:
-                    self.gaps += 1
-                    self.missing += step - 1
-                else:
-                    self.out_of_order += 1
-        elif not self.count:
-            self.first_seq = sequence
-        self.last_seq = sequence
-        self.count += 1
-
-    def add_block(self, seq: np.ndarray) -> None:
-        """``add`` of every seq of a block, in order, in numpy."""
-        steps = np.diff(np.concatenate([[self.last_seq], seq])) if self.count else \
-            np.diff(seq)
-        if self.checked:
-            self.gaps += int((steps > 1).sum())
-            self.missing += int(np.maximum(steps - 1, 0).sum())
-            self.out_of_order += int((steps < 1).sum())
-        if not self.count:
-            self.first_seq = int(seq[0])
-        self.last_seq = int(seq[-1])
-        self.count += int(seq.size)
-
-    def as_dict(self) -> dict[str, int | None]:
-        out: dict[str, int | None] = {k: getattr(self, k) for k in _SEQ_FIELDS}
-        if not self.count:
-            out["last_seq"] = None
-        return out
 
 
 def _part(v: np.ndarray | int, n: int, start: int) -> np.ndarray | int:
@@ -142,12 +98,18 @@ class RunWriter:
         self._schemas: dict[str, Schema] = {}  # by schema name
         self._channels: dict[int, Channel] = {}
         self._by_topic: dict[str, int] = {}
-        self._seq: dict[int, _SeqStats] = {}
+        self._seq: dict[int, SeqStats] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
         self._msg_count = 0
         self._start_time: int | None = None
         self._end_time = 0
+        # the chunk in progress: its records, index entries by channel, time span, count
+        self._buf: bytearray
+        self._index: dict[int, bytearray]
+        self._chunk_start: int
+        self._chunk_end: int
+        self._chunk_msgs: int
         self._new_chunk()
         self._flush_due = time.monotonic() + flush_interval_s
         self._write_top(lambda b: Header(profile=profile, library=LIBRARY).write(b), magic=True)
@@ -181,7 +143,7 @@ class RunWriter:
                      schema_id=schema.id, metadata=dict(metadata or {}))
         self._channels[cid] = ch
         self._by_topic[topic] = cid
-        self._seq[cid] = _SeqStats(checked=message_encoding == "protobuf")
+        self._seq[cid] = SeqStats(checked=message_encoding == "protobuf")
         self._write_top(ch.write)
         return cid
 
@@ -198,8 +160,9 @@ class RunWriter:
             raise ValueError(f"{self.part_path}: unknown channel id {channel_id}")
         buf = self._buf
         offset = len(buf)
-        buf += _MSG.pack(5, _MSG_FIXED + len(data), channel_id, sequence & 0xFFFFFFFF,
-                         log_time_ns, log_time_ns if publish_time_ns is None else publish_time_ns)
+        buf += _MSG.pack(_MESSAGE, MESSAGE_FIXED + len(data), channel_id,
+                         sequence & 0xFFFFFFFF, log_time_ns,
+                         log_time_ns if publish_time_ns is None else publish_time_ns)
         buf += data
         index = self._index.get(channel_id)
         if index is None:
@@ -238,7 +201,7 @@ class RunWriter:
         rec = np.empty(n, dtype=np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"),
                                           ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8"),
                                           ("data", "u1", (size,))]))
-        rec["op"], rec["len"], rec["ch"] = 5, _MSG_FIXED + size, channel_id
+        rec["op"], rec["len"], rec["ch"] = _MESSAGE, MESSAGE_FIXED + size, channel_id
         rec["seq"] = (seq & 0xFFFFFFFF).astype(np.uint32)
         rec["log"], rec["pub"], rec["data"] = log, publish_time_ns, rows
         base = len(self._buf)
@@ -283,7 +246,7 @@ class RunWriter:
         self._file.write(raw)
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(raw), name=name))
 
-    def stats(self) -> dict[str, dict[str, Any]]:
+    def stats(self) -> dict[str, SeqCounts]:
         """Per topic: count, gaps (seq jumps > 1), missing (skipped seqs), first/last seq."""
         return {ch.topic: self._seq[cid].as_dict() for cid, ch in self._channels.items()}
 
@@ -329,7 +292,7 @@ class RunWriter:
     def _tell(self) -> int:
         return self._file.tell()
 
-    def _write_top(self, write: Any, magic: bool = False) -> None:
+    def _write_top(self, write: Callable[[RecordBuilder], None], magic: bool = False) -> None:
         builder = RecordBuilder()
         write(builder)
         if magic:
@@ -338,7 +301,7 @@ class RunWriter:
 
     def _new_chunk(self) -> None:
         self._buf = bytearray()
-        self._index: dict[int, bytearray] = {}
+        self._index = {}
         self._chunk_start = 2**64 - 1
         self._chunk_end = 0
         self._chunk_msgs = 0
@@ -384,7 +347,7 @@ class RunWriter:
         b = RecordBuilder()
         offsets: list[SummaryOffset] = []
 
-        def group(opcode: Opcode, records: list[Any]) -> None:
+        def group(opcode: Opcode, records: Sequence[McapRecord]) -> None:
             if not records:
                 return
             start = b.count

@@ -8,9 +8,14 @@ record and the shipped ``messages.proto`` all come from one table and cannot dri
 from __future__ import annotations
 
 from functools import cache
-from typing import Any
 
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+# (no stubs: types-protobuf is not among the dependencies)
+from google.protobuf import (  # type: ignore[import-untyped]
+    descriptor_pb2,
+    descriptor_pool,
+    message_factory,
+)
+from google.protobuf.message import Message  # type: ignore[import-untyped]
 
 from positioner.datasets.schema import PACKAGE, SPECS, Field, MessageSpec
 
@@ -72,7 +77,7 @@ def _pool() -> descriptor_pool.DescriptorPool:
 
 
 @cache
-def message_class(name: str) -> Any:
+def message_class(name: str) -> type[Message]:
     """Generated protobuf class of a message (short or full name), for generic decoding."""
     spec = _spec(name)
     return message_factory.GetMessageClass(_pool().FindMessageTypeByName(spec.full_name))

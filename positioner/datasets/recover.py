@@ -3,8 +3,9 @@
 A killed logger leaves ``<run>.mcap.part``: complete chunks, no summary; a bad disk or a copy
 cut short leaves worse. ``recover`` salvages every record it can trust -- schemas verbatim,
 channels, metadata, messages with their times and sequence numbers -- into a finalised,
-indexed MCAP that every MCAP tool reads. It scans the file itself instead of going through
-``Recording``, because it must go on where the reader rightly stops:
+indexed MCAP that every MCAP tool reads. It parses records with the reader's record layer
+(``mcap_records``: the same framing, record and chunk parsers) but scans the file itself
+instead of going through ``Recording``, because it must go on where the reader rightly stops:
 
 - a chunk that does not decompress or fails its CRC is skipped and counted; the messages it
   held are counted as lost from the message indexes that follow it, when they are readable;
@@ -19,33 +20,48 @@ source stays mapped while the copy is written elsewhere.
 
 from __future__ import annotations
 
-import io
 import mmap
 import os
-import struct
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TypedDict
 
 import numpy as np
-import zstandard
-from mcap.data_stream import ReadDataStream
-from mcap.opcode import Opcode
-from mcap.records import Channel, Metadata, Schema
 
 from positioner.datasets.mcap_io import RunWriter
-from positioner.datasets.reader import MAGIC
+from positioner.datasets.mcap_records import (
+    CHUNK_HEAD,
+    COMPRESSION_NAME_MAX,
+    DATA_END_LENGTH,
+    FOOTER_LENGTH,
+    HEAD,
+    KNOWN_OPCODES,
+    MAGIC,
+    MESSAGE_FIXED,
+    RECORD_HEAD,
+    RECORD_NAMES,
+    ChannelRecord,
+    Chunk,
+    ChunkError,
+    MetadataRecord,
+    Opcode,
+    Read,
+    SchemaRecord,
+    chunk_data,
+    chunk_records,
+    locate_chunk,
+    message_at,
+    message_channel,
+    message_index,
+    mmap_reader,
+    parse_record,
+)
+from positioner.datasets.seq_stats import SeqCounts
 
-_HEAD = struct.Struct("<BQ")  # opcode, record length
-_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
-_MSG_HEAD = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
-_MSG_FIXED = _MSG_HEAD.size  # 22
 # records the resync looks for: they parse exactly, so garbage rarely passes for one
 _RESYNC_OPS = np.array([Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK,
                         Opcode.METADATA, Opcode.DATA_END], dtype=np.uint8)
-_KNOWN_OPS = {int(op) for op in Opcode}
 _RESYNC_BLOCK = 16 * 1024 * 1024
 
 
@@ -79,20 +95,20 @@ class _Copier:
     def __init__(self, writer: RunWriter, out: _Salvage) -> None:
         self.writer = writer
         self.out = out
-        self.schemas: dict[int, Schema] = {}
+        self.schemas: dict[int, SchemaRecord] = {}
         self.ids: dict[int, int] = {}  # source channel id -> writer channel id
         self.top_level = 0  # messages found outside chunks (files of other writers)
 
     def record(self, op: int, body: bytes | memoryview) -> bool:
         """Copy a schema, channel or metadata record; False when it does not parse."""
         try:
-            parsed = _parse(op, body)
-        except Exception:  # noqa: BLE001 - any parse failure means a corrupt record
+            parsed = parse_record(op, body, exact=True)
+        except ValueError:  # any parse failure means a corrupt record
             self.out.bad_records += 1
             return False
-        if isinstance(parsed, Schema):
+        if isinstance(parsed, SchemaRecord):
             self.schemas[parsed.id] = parsed
-        elif isinstance(parsed, Channel):
+        elif isinstance(parsed, ChannelRecord):
             if parsed.id not in self.ids:
                 s = self.schemas.get(parsed.schema_id)
                 try:
@@ -102,85 +118,27 @@ class _Copier:
                 except ValueError:  # a second channel of a topic, with another schema
                     self.out.bad_records += 1
                     return False
-        elif isinstance(parsed, Metadata):
+        elif isinstance(parsed, MetadataRecord):
             self.writer.metadata(parsed.name, parsed.metadata)
             self.out.metadata += 1
         return True
 
-    def message(self, raw: bytes | mmap.mmap, pos: int, length: int) -> None:
-        cid, seq, log, pub = _MSG_HEAD.unpack_from(raw, pos + 9)
+    def message(self, raw: bytes | mmap.mmap, pos: int) -> None:
+        cid, seq, log, pub, data = message_at(raw, pos)
         new = self.ids.get(cid)
         if new is None:
             self.out.orphans += 1
             return
-        self.writer.write(new, bytes(raw[pos + 9 + _MSG_FIXED:pos + 9 + length]), log, pub, seq)
+        self.writer.write(new, data, log, pub, seq)
         self.out.messages += 1
 
 
-def _parse(op: int, body: bytes | memoryview) -> Schema | Channel | Metadata:
-    stream = ReadDataStream(io.BytesIO(bytes(body)))
-    rec: Schema | Channel | Metadata
-    if op == Opcode.SCHEMA:
-        rec = Schema.read(stream)
-    elif op == Opcode.CHANNEL:
-        rec = Channel.read(stream)
-    else:
-        rec = Metadata.read(stream)
-    if stream.count != len(body):
-        raise ValueError("record length does not match its fields")
-    return rec
-
-
-def _chunk_header(mm: mmap.mmap, pos: int, length: int) -> tuple[int, int, str, int, int] | None:
-    """(data offset, data length, compression, uncompressed size, crc) of the chunk record at
-    ``pos``, or None when its fields do not add up to its length."""
-    if length < _CHUNK_HEAD.size + 8:
-        return None
-    _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(mm, pos + 9)
-    if clen > 16 or _CHUNK_HEAD.size + clen + 8 > length:
-        return None
-    c0 = pos + 9 + _CHUNK_HEAD.size
+def _chunk_at(read: Read, pos: int, length: int) -> Chunk | None:
+    """The chunk record at ``pos`` when its fields add up to its length exactly, else None."""
     try:
-        compression = mm[c0:c0 + clen].decode("ascii")
-    except UnicodeDecodeError:
+        return locate_chunk(read, pos, length, strict=True)
+    except ValueError:
         return None
-    (dlen,) = struct.unpack_from("<Q", mm, c0 + clen)
-    if _CHUNK_HEAD.size + clen + 8 + dlen != length:
-        return None
-    return c0 + clen + 8, dlen, compression, usize, crc
-
-
-def _decompress(data: bytes, compression: str, usize: int) -> bytes | str:
-    """The chunk's records, or why not."""
-    try:
-        if compression == "zstd":
-            raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-        elif compression == "lz4":
-            import lz4.frame  # only for files from other writers
-
-            raw = lz4.frame.decompress(data)
-        elif compression == "":
-            raw = data
-        else:
-            return f"unsupported compression {compression!r}"
-    except Exception:  # noqa: BLE001 - zstd and lz4 raise their own kinds on corrupt data
-        return "does not decompress"
-    return raw
-
-
-def _chunk_records(raw: bytes) -> list[tuple[int, int, int]] | None:
-    """(opcode, position, length) of the records in a chunk, or None when one overruns."""
-    out = []
-    pos, size = 0, len(raw)
-    while pos < size:
-        if pos + 9 > size:
-            return None
-        op, length = _HEAD.unpack_from(raw, pos)
-        if pos + 9 + length > size or (op == Opcode.MESSAGE and length < _MSG_FIXED):
-            return None
-        out.append((op, pos, length))
-        pos += 9 + length
-    return out
 
 
 def _plausible(mm: mmap.mmap, pos: int, size: int, copier: _Copier, chain: bool = True
@@ -188,47 +146,43 @@ def _plausible(mm: mmap.mmap, pos: int, size: int, copier: _Copier, chain: bool 
     """Whether a record that parses exactly starts at ``pos``, followed by the end of the
     file or (``chain``) by another such record: the resync test. Compressed data passes for a
     record only by a long chance; for one followed by another, a longer one still."""
-    op, length = _HEAD.unpack_from(mm, pos)
-    end = pos + 9 + length
+    op, length = RECORD_HEAD.unpack_from(mm, pos)
+    end = pos + HEAD + length
     if end > size:
         return False
+    read = mmap_reader(mm)
     if op == Opcode.CHUNK:
-        ok = _chunk_header(mm, pos, length) is not None
+        ok = _chunk_at(read, pos, length) is not None
     elif op == Opcode.DATA_END:
-        ok = length == 4
+        ok = length == DATA_END_LENGTH
     elif op == Opcode.MESSAGE:
         # only in files that hold top-level messages (ours never do: their messages are in
         # chunks); its channel must be known
-        ok = copier.top_level > 0 and length >= _MSG_FIXED and \
-            struct.unpack_from("<H", mm, pos + 9)[0] in copier.ids
+        ok = copier.top_level > 0 and length >= MESSAGE_FIXED and \
+            message_channel(read, pos) in copier.ids
     elif op == Opcode.MESSAGE_INDEX:
-        ok = _index_entries(mm, pos, length) is not None
-    elif op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
+        ok = message_index(read, pos, length) is not None
+    elif op in RECORD_NAMES:
         ok = _parses(mm, pos, op, length)
     else:
-        ok = op in _KNOWN_OPS
+        ok = op in KNOWN_OPCODES
     if not ok or not chain or end == size:
         return ok
-    return end + 9 <= size and _plausible(mm, end, size, copier, chain=False)
+    return end + HEAD <= size and _plausible(mm, end, size, copier, chain=False)
 
 
 def _torn_chunk(mm: mmap.mmap, pos: int, length: int, size: int) -> bool:
     """Whether the chunk record at ``pos``, running past the end of the file, was cut short
     (its header agrees with its length) rather than damaged."""
-    head_end = pos + 9 + _CHUNK_HEAD.size
-    if head_end + 16 + 8 > size:
+    if pos + HEAD + CHUNK_HEAD.size + COMPRESSION_NAME_MAX + 8 > size:
         return True  # too little left to tell: a tear
-    _, _, _, _, clen = _CHUNK_HEAD.unpack_from(mm, pos + 9)
-    if clen > 16:
-        return False
-    (dlen,) = struct.unpack_from("<Q", mm, head_end + clen)
-    return _CHUNK_HEAD.size + clen + 8 + dlen == length
+    return _chunk_at(mmap_reader(mm), pos, length) is not None
 
 
 def _parses(mm: mmap.mmap, pos: int, op: int, length: int) -> bool:
     try:
-        _parse(op, memoryview(mm)[pos + 9:pos + 9 + length])
-    except Exception:  # noqa: BLE001 - any parse failure: not this record
+        parse_record(op, mm[pos + HEAD:pos + HEAD + length], exact=True)
+    except ValueError:  # any parse failure: not this record
         return False
     return True
 
@@ -237,7 +191,7 @@ def _resync(mm: mmap.mmap, start: int, size: int, copier: _Copier) -> int:
     """The offset of the next plausible record at or after ``start``, or ``size``."""
     arr = np.frombuffer(mm, dtype=np.uint8)
     a = start
-    while a + 9 <= size:
+    while a + HEAD <= size:
         b = min(size - 8, a + _RESYNC_BLOCK)  # candidates p in [a, b): p + 9 <= size
         # an opcode we want, then a length below 2**40 (its three top bytes zero)
         cand = (np.isin(arr[a:b], _RESYNC_OPS) & (arr[a + 6:b + 6] == 0)
@@ -249,8 +203,35 @@ def _resync(mm: mmap.mmap, start: int, size: int, copier: _Copier) -> int:
     return size
 
 
+class SkippedChunk(TypedDict):
+    offset: int
+    reason: str
+    lost: int | None  # its messages, from the message indexes after it; None: unknown
+
+
+class Recovered(TypedDict):
+    """What ``recover`` kept and lost."""
+
+    src: str
+    dst: str
+    truncated: bool  # the data end record was not reached
+    messages: int  # copied
+    counts: dict[str, int]  # messages copied per topic
+    stats: dict[str, SeqCounts]  # per topic, as the writer counted them
+    metadata: int
+    chunks: int  # copied
+    skipped_chunks: list[SkippedChunk]
+    lost: int  # messages of skipped chunks, where their indexes said
+    lost_unknown_chunks: int  # skipped chunks without a readable index
+    orphans: int  # messages on a channel whose channel record is lost
+    bad_records: int
+    garbage_bytes: int
+    tail_bytes: int
+    missing: int  # samples missing by seq in what was copied
+
+
 def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
-            progress: Callable[[float, float], None] | None = None) -> dict[str, Any]:
+            progress: Callable[[float, float], None] | None = None) -> Recovered:
     """Rewrite what ``src`` holds into a finalised MCAP at ``dst``; returns what was kept and
     what was lost (see the module doc). ``progress(bytes done, bytes total)`` per chunk.
 
@@ -275,11 +256,11 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
             "lost_unknown_chunks": sum(k.lost is None for k in out.skipped),
             "orphans": out.orphans, "bad_records": out.bad_records,
             "garbage_bytes": out.garbage_bytes, "tail_bytes": out.tail_bytes,
-            "missing": sum(int(s.get("missing", 0)) for s in stats.values())}
+            "missing": sum(s["missing"] for s in stats.values())}
 
 
 def _copy(mm: mmap.mmap, size: int, dst: Path, progress: Callable[[float, float], None] | None
-          ) -> tuple[_Salvage, dict[str, dict[str, Any]]]:
+          ) -> tuple[_Salvage, dict[str, SeqCounts]]:
     out = _Salvage()
     # bounded by size only: the wall-time flush of a live logger means nothing here
     writer = RunWriter(dst, part_path=f"{dst}.recovering", fsync=False,
@@ -301,21 +282,22 @@ def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
     pos = len(MAGIC)
     prev = int(Opcode.HEADER)
     skip: _Skip | None = None  # the chunk just skipped: its message indexes count its loss
+    read = mmap_reader(mm)
     while pos < size:
-        if pos + 9 > size:
+        if pos + HEAD > size:
             out.tail_bytes = size - pos
             return
-        op, length = _HEAD.unpack_from(mm, pos)
-        end = pos + 9 + length
+        op, length = RECORD_HEAD.unpack_from(mm, pos)
+        end = pos + HEAD + length
         if op == 0 and not any(mm[pos:min(size, pos + 4096)]):  # zero fill: the end
             out.tail_bytes = size - pos
             return
-        if op not in _KNOWN_OPS or end > size:
+        if op not in KNOWN_OPCODES or end > size:
             if op == Opcode.CHUNK and _torn_chunk(mm, pos, length, size):
                 out.tail_bytes = size - pos
                 return
             nxt = _resync(mm, pos + 1, size, copier)
-            if nxt >= size and op in _KNOWN_OPS:  # a record cut short: the torn tail
+            if nxt >= size and op in KNOWN_OPCODES:  # a record cut short: the torn tail
                 out.tail_bytes = size - pos
                 return
             if op == Opcode.CHUNK:
@@ -325,25 +307,26 @@ def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
             continue
         kind = _classify(mm, pos, op, length, prev)
         if kind == Opcode.CHUNK:
-            head = _chunk_header(mm, pos, length)
-            if head is None:  # its length or header is damaged: find the next record
+            chunk = _chunk_at(read, pos, length)
+            if chunk is None:  # its length or header is damaged: find the next record
                 out.skipped.append(_Skip(pos, "damaged header"))
                 nxt = _resync(mm, pos + 1, size, copier)
                 out.garbage_bytes += nxt - pos
                 pos, prev, skip = nxt, 0, None
                 continue
-            skip = None if _copy_chunk(mm, pos, head, copier, out) else out.skipped[-1]
+            skip = None if _copy_chunk(mm, chunk, copier, out) else out.skipped[-1]
             if progress is not None:
                 progress(float(end), float(size))
         elif kind == Opcode.MESSAGE_INDEX:
-            n = _index_entries(mm, pos, length)
-            if skip is not None and prev in (Opcode.CHUNK, Opcode.MESSAGE_INDEX) and n:
-                skip.lost = (skip.lost or 0) + n
-        elif kind in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA):
-            copier.record(kind, memoryview(mm)[pos + 9:end])
+            index = message_index(read, pos, length)
+            if skip is not None and prev in (Opcode.CHUNK, Opcode.MESSAGE_INDEX) and index \
+                    and index[1]:
+                skip.lost = (skip.lost or 0) + index[1]
+        elif kind in RECORD_NAMES:
+            copier.record(kind, memoryview(mm)[pos + HEAD:end])
         elif kind == Opcode.MESSAGE:
             copier.top_level += 1
-            copier.message(mm, pos, length)
+            copier.message(mm, pos)
         elif kind in (Opcode.DATA_END, Opcode.FOOTER):
             out.complete = True
             return
@@ -353,63 +336,51 @@ def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
         pos = end
 
 
-def _index_entries(mm: mmap.mmap, pos: int, length: int) -> int | None:
-    """The entry count of a message index record at ``pos``, or None when it is not one."""
-    if length < 6:
-        return None
-    (n,) = struct.unpack_from("<I", mm, pos + 9 + 2)
-    return n // 16 if 6 + n == length and n % 16 == 0 else None
-
-
 def _classify(mm: mmap.mmap, pos: int, op: int, length: int, prev: int) -> int:
     """The record a top-level record at ``pos`` really is, checked against its layout: its
     opcode; CHUNK or MESSAGE_INDEX when a flipped opcode hides one (the chunk's CRC then
     vouches for its data); -1 for a record that fits no layout."""
+    read = mmap_reader(mm)
     after_chunk = prev in (Opcode.CHUNK, Opcode.MESSAGE_INDEX)
     if op == Opcode.CHUNK:
         return op  # (its header is checked where it is copied)
-    if op == Opcode.MESSAGE_INDEX and _index_entries(mm, pos, length) is not None:
+    if op == Opcode.MESSAGE_INDEX and message_index(read, pos, length) is not None:
         return op
-    if op == Opcode.MESSAGE and length >= _MSG_FIXED and not (
-            after_chunk and _index_entries(mm, pos, length) is not None):
+    if op == Opcode.MESSAGE and length >= MESSAGE_FIXED and not (
+            after_chunk and message_index(read, pos, length) is not None):
         return op
-    if op in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.METADATA) and _parses(mm, pos, op, length):
+    if op in RECORD_NAMES and _parses(mm, pos, op, length):
         return op
-    if (op == Opcode.DATA_END and length == 4) or (op == Opcode.FOOTER and length == 20) \
+    if (op == Opcode.DATA_END and length == DATA_END_LENGTH) \
+            or (op == Opcode.FOOTER and length == FOOTER_LENGTH) \
             or (op == Opcode.HEADER and pos == len(MAGIC)):
         return op
-    if _chunk_header(mm, pos, length) is not None:
-        return int(Opcode.CHUNK)
-    if after_chunk and _index_entries(mm, pos, length) is not None:
-        return int(Opcode.MESSAGE_INDEX)
+    if _chunk_at(read, pos, length) is not None:
+        return Opcode.CHUNK
+    if after_chunk and message_index(read, pos, length) is not None:
+        return Opcode.MESSAGE_INDEX
     if op in (Opcode.CHUNK_INDEX, Opcode.ATTACHMENT, Opcode.ATTACHMENT_INDEX,
               Opcode.STATISTICS, Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET):
         return op  # not copied, so not checked
     return -1
 
 
-def _copy_chunk(mm: mmap.mmap, pos: int, head: tuple[int, int, str, int, int],
-                copier: _Copier, out: _Salvage) -> bool:
-    """Copy a chunk's records; False (and the chunk counted as skipped) when it is corrupt."""
-    data_offset, dlen, compression, usize, crc = head
-    raw = _decompress(mm[data_offset:data_offset + dlen], compression, usize)
-    why = raw if isinstance(raw, str) else ""
-    if not why and isinstance(raw, bytes):
-        if len(raw) != usize:
-            why = "size mismatch"
-        elif crc and zlib.crc32(raw) != crc:
-            why = "CRC mismatch"
-    records = None if why or not isinstance(raw, bytes) else _chunk_records(raw)
-    if records is None or not isinstance(raw, bytes):
-        out.skipped.append(_Skip(pos, why or "records overrun"))
+def _copy_chunk(mm: mmap.mmap, chunk: Chunk, copier: _Copier, out: _Salvage) -> bool:
+    """Copy a chunk's records; False (and the chunk counted as skipped) when it is corrupt:
+    it does not decompress, its size or CRC differ, or a record inside breaks its framing."""
+    try:
+        raw = chunk_data(chunk, mm[chunk.data_offset:chunk.data_offset + chunk.data_length])
+        records = list(chunk_records(chunk, raw))  # all or none: each is checked first
+    except ChunkError as e:
+        out.skipped.append(_Skip(chunk.offset, e.reason))
         return False
     for op, p, length in records:
         if op == Opcode.MESSAGE:
-            copier.message(raw, p, length)
+            copier.message(raw, p)
         elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
-            copier.record(op, memoryview(raw)[p + 9:p + 9 + length])
+            copier.record(op, memoryview(raw)[p + HEAD:p + HEAD + length])
     out.chunks += 1
     return True
 
 
-__all__ = ["recover"]
+__all__ = ["Recovered", "SkippedChunk", "recover"]

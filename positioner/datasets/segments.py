@@ -10,11 +10,11 @@ marked ``complete=False``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from positioner.datasets import channels as ch
+from positioner.datasets.codec import Json
 from positioner.datasets.reader import Recording
 
 START = "experiment_start"
@@ -31,7 +31,7 @@ class Segment:
     index: int
     t0_ns: int
     t1_ns: int
-    detail: dict[str, Any] = field(default_factory=dict)
+    detail: Json = field(default_factory=dict)
     complete: bool = True  # False when the recording ends before experiment_end
 
     @property
@@ -84,8 +84,8 @@ def segments(rec: Recording, rig: str | None = None) -> list[Segment]:
     topic = ch.key(rig, ch.EVENTS)
     if topic not in rec.topics():
         return []
-    starts: list[dict[str, Any]] = []
-    ends: list[dict[str, Any]] = []
+    starts: list[Json] = []
+    ends: list[Json] = []
     for ev in rec.json(topic):
         if ev.get("type") == START:
             starts.append(ev)

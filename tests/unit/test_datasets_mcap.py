@@ -7,15 +7,18 @@ import json
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
@@ -24,6 +27,19 @@ from positioner.datasets import channels
 from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.frames import to_dataframe, to_parquet
 from positioner.datasets.mcap_io import RunWriter
+from positioner.datasets.mcap_records import (
+    MESSAGE_FIXED,
+    MESSAGE_PREFIX,
+    ChannelRecord,
+    Chunk,
+    ChunkError,
+    Opcode,
+    chunk_data,
+    chunk_records,
+    message_at,
+    parse_record,
+)
+from positioner.datasets.mcap_stream import McapFile
 from positioner.datasets.proto import file_descriptor_set
 from positioner.datasets.reader import Recording
 from positioner.datasets.recover import recover
@@ -416,12 +432,12 @@ def test_chunks_are_decompressed_once_across_channel_reads(tmp_path: Path,
     _write_run(path, n=500)  # two chunks of ~45 kB each
     calls: list[int] = []
     crc_calls: list[int] = []
-    real = Recording._decompress
+    real = McapFile.decompress
     import zlib as _zlib
 
-    from positioner.datasets import reader as reader_mod
+    from positioner.datasets import mcap_records
 
-    def counting(self: Recording, c: Any) -> bytes:
+    def counting(self: McapFile, c: Chunk) -> bytes:
         calls.append(c.offset)
         return real(self, c)
 
@@ -431,8 +447,8 @@ def test_chunks_are_decompressed_once_across_channel_reads(tmp_path: Path,
             crc_calls.append(len(data))
             return _zlib.crc32(data)
 
-    monkeypatch.setattr(Recording, "_decompress", counting)
-    monkeypatch.setattr(reader_mod, "zlib", _Zlib)
+    monkeypatch.setattr(McapFile, "decompress", counting)
+    monkeypatch.setattr(mcap_records, "zlib", _Zlib)
     with Recording(path, cache_bytes=cache_bytes) as rec:
         chunks = len(list(rec._chunks()))
         first = rec.read(HALL)
@@ -445,7 +461,7 @@ def test_chunks_are_decompressed_once_across_channel_reads(tmp_path: Path,
         assert len(crc_calls) == chunks  # each chunk's CRC checked once
         # 10 kB is smaller than a chunk: nothing kept, every read decompresses again
         assert len(calls) == (chunks if cache_bytes > 10_000 else 4 * chunks)
-    assert rec._cache == {}  # closed: released
+    assert rec._file.cache == {}  # closed: released
 
 
 @pytest.mark.parametrize("corrupt", [None, 0, 1, 4])
@@ -488,3 +504,73 @@ def test_chunks_decompressed_ahead_in_a_thread_read_the_same(tmp_path: Path,
         for k, v in got[0][1].items():
             np.testing.assert_array_equal(got[3][1][k], v)
         assert got[3][0]["seq"].tolist() == list(range(600))
+
+
+# -- the record layer (mcap_records): what the reader and recover share ----------------------
+def _message_record(cid: int, seq: int, data: bytes) -> bytes:
+    return struct.pack("<BQHIQQ", Opcode.MESSAGE, MESSAGE_FIXED + len(data), cid, seq, seq, seq) \
+        + data
+
+
+def _chunk(raw: bytes, compression: str = "", crc: int | None = None) -> tuple[Chunk, bytes]:
+    data = zstandard.ZstdCompressor().compress(raw) if compression == "zstd" else raw
+    return Chunk(0, 0, len(data), compression, len(raw),
+                 zlib.crc32(raw) if crc is None else crc), data
+
+
+@pytest.mark.parametrize("tail", [b"\x05\x10", _message_record(1, 3, b"xyz")[:-1],
+                                  struct.pack("<BQ", Opcode.MESSAGE, 4) + bytes(4)])
+def test_a_chunks_whole_records_before_a_break_come_out_then_the_break_is_named(
+        tail: bytes) -> None:
+    """A head cut short, a record overrunning the chunk, a message shorter than its fixed
+    fields: the records before it are framed and yielded, then one ChunkError where it is."""
+    good = _message_record(1, 1, b"ab") + _message_record(2, 2, b"")
+    chunk, raw = _chunk(good + tail)
+    got = []
+    with pytest.raises(ChunkError, match="chunk at offset 0 is corrupt") as e:
+        for _op, pos, _length in chunk_records(chunk, raw):
+            got.append(message_at(raw, pos))
+    assert e.value.reason == "records overrun"
+    assert got == [(1, 1, 1, 1, b"ab"), (2, 2, 2, 2, b"")]
+    assert [r[1] for r in chunk_records(*_chunk(good))] == [0, len(good) - MESSAGE_PREFIX]
+
+
+@pytest.mark.parametrize(("compression", "crc", "reason"), [
+    ("zstd", None, None), ("", None, None), ("zstd", 1, "CRC mismatch"),
+    ("brotli", None, "unsupported compression 'brotli'")])
+def test_chunk_data_checks_size_and_crc_once_and_says_why_it_refuses(
+        compression: str, crc: int | None, reason: str | None) -> None:
+    raw = _message_record(1, 1, b"payload")
+    chunk, data = _chunk(raw, compression, crc)
+    if reason is None:
+        assert chunk_data(chunk, data) == raw and chunk.verified
+        chunk.crc ^= 1  # verified: a re-read does not pay for the CRC again
+        assert chunk_data(chunk, data) == raw
+        return
+    with pytest.raises(ChunkError) as e:
+        chunk_data(chunk, data)
+    assert e.value.reason == reason and "chunk at offset 0" in str(e.value)
+    assert not chunk.verified
+    if compression == "zstd":  # damaged compressed bytes and a wrong size are said as such
+        with pytest.raises(ChunkError) as e:
+            chunk_data(chunk, data[:-3])
+        assert e.value.reason == "does not decompress"
+        chunk.uncompressed_size += 1
+        with pytest.raises(ChunkError) as e:
+            chunk_data(chunk, data)
+        assert e.value.reason == "size mismatch"
+
+
+def test_a_record_with_fields_appended_reads_but_is_no_exact_fit() -> None:
+    """The spec lets later versions append fields: the reader takes them, recover's test of
+    a record against garbage wants an exact fit."""
+    body = struct.pack("<HH", 3, 1) + b"".join(
+        struct.pack("<I", len(s)) + s for s in (b"positioner/sim0/events", b"json")) \
+        + struct.pack("<I", 0)
+    rec = parse_record(Opcode.CHANNEL, body, exact=True)
+    assert rec == ChannelRecord(3, 1, "positioner/sim0/events", "json", {})
+    assert parse_record(Opcode.CHANNEL, body + b"new field") == rec
+    with pytest.raises(ValueError, match="does not match its fields"):
+        parse_record(Opcode.CHANNEL, body + b"new field", exact=True)
+    with pytest.raises(ValueError):
+        parse_record(Opcode.CHANNEL, body[:-1])
