@@ -10,10 +10,9 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 from enum import StrEnum
-from typing import Any
 
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import decode_json, encode_json
+from positioner.datasets.codec import Json, decode_json, encode_json
 
 # an experiment with this figure is a calibration scan (the calibrator fits when it ends)
 CALIBRATION_FIGURE = "calibration"
@@ -52,8 +51,6 @@ FAULTS = (Kind.FAULT, Kind.SAFE_STATE, Kind.SENSOR_TIMEOUT, Kind.NODE_LOST,
 
 # an event's detail as built: what json.dumps takes (its shape is each builder's to say)
 Detail = Mapping[str, object]
-# an event or its detail as received: parsed JSON, each field checked by whoever takes it
-Json = dict[str, Any]  # Any: JSON's values are of any JSON type until a reader checks them
 
 
 def event(stamp_ns: int, node: str, kind: Kind, detail: Detail | None = None) -> bytes:
