@@ -31,7 +31,9 @@ from positioner.control.settings import ControllerConfig
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import codec
 from positioner.nodes.controller_logic import ControllerLogic
-from positioner.nodes.source_logic import SimSource, SourceConfig
+from positioner.nodes.rig import RigSetup
+from positioner.nodes.sim_rig import SimRig
+from positioner.nodes.source_logic import SourceConfig, SourceLogic
 from positioner.run.schedule import Schedule, Slot, load_run
 from positioner.sensing.decoder import DECODERS
 from positioner.stage.params import NOMINAL
@@ -42,8 +44,8 @@ Pairs = list[tuple[bytes, bytes]]
 
 def record(slot: Slot, decoder: str, samples: int, seed: int) -> Pairs:
     """Sensor payloads of a closed-loop run (untimed)."""
-    src = SimSource(NOMINAL, SourceConfig(seed=seed, truth=False),
-                    np.asarray(slot.experiment.start))
+    src = SourceLogic(SimRig(RigSetup(seed=seed, start_pose=tuple(slot.experiment.start)),
+                             NOMINAL), SourceConfig(truth=False))
     ctl = _logic(slot, decoder)
     pairs = []
     for _ in range(samples):

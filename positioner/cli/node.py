@@ -23,6 +23,7 @@ FLAGS = {
     "run.target": "--experiment", "run.duration_s": "--duration", "run.seed": "--seed",
     "run.stage_seed": "--stage-seed", "run.truth": "--truth", "run.mode": "--mode",
     "run.decoder": "--decoder", "run.rig": "--rig", "run.out": "--out",
+    "run.rig_driver": "--rig-driver",
     "source.watchdog_ms": "--watchdog-ms", "source.wait_for": "--wait-for",
     "controller.wait_for": "--wait-for", "calibration.wait_for": "--wait-for",
     "controller.tilt_gain": "--tilt-gain", "calibration.record": "--calibration",
@@ -40,6 +41,7 @@ def node(
     name: Annotated[str, typer.Argument(help="source, controller, calibrator or logger")],
     config: opts.ConfigNode = None,
     rig: opts.RigNode = None,
+    rig_driver: opts.RigDriverNode = None,
     connect: opts.ConnectNode = None,
     experiment: Annotated[str | None, typer.Option(
         "--experiment", help="experiment or suite (source, controller; default paper)")] = None,
@@ -100,7 +102,7 @@ def node(
             "run": {"target": experiment, "duration_s": duration, "seed": seed,
                     "stage_seed": stage_seed, "calibrate_first": calibrate_first,
                     "truth": on_off("--truth", truth), "mode": mode or "lockstep",
-                    "decoder": decoder, "rig": rig,
+                    "decoder": decoder, "rig": rig, "rig_driver": rig_driver,
                     "out": out if name == "logger" else recording},
             "source": {"watchdog_ms": watchdog_ms, "wait_for": waits if name == "source"
                        else None},

@@ -74,6 +74,14 @@ RigNode = Annotated[str | None, _option(
 RigReplay = Annotated[str | None, _option(
     "--rig", "publish under this rig (default: the recording's)")]
 
+# --rig-driver: the rig's I/O (nodes.rig): the simulator, or a lab's DAQ driver
+RigDriverRun = Annotated[str, _option(
+    "--rig-driver", "the rig's I/O: a driver of the entry-point group positioner.rigs (sim: "
+                    "the simulator), or a module:Class path")]
+RigDriverNode = Annotated[str | None, _option(
+    "--rig-driver", "the rig's I/O (source): a positioner.rigs driver (default sim, the "
+                    "simulator), or a module:Class path")]
+
 # --wait-for: nodes (liveliness names) to wait for
 WaitForNode = Annotated[str | None, _option(
     "--wait-for", "comma-separated nodes this node waits for: the source before sample 0, the "

@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # the event's vocabulary loads numpy: imported when an event 
 FLAGS = {
     "run.target": "EXPERIMENT", "run.seed": "--seed", "run.stage_seed": "--stage-seed",
     "run.decoder": "--decoder", "run.duration_s": "--duration", "run.rig": "--rig",
+    "run.rig_driver": "--rig-driver",
     "run.out": "--out", "run.mode": "--mode", "source.watchdog_ms": "--watchdog-ms",
     "controller.tilt_gain": "--tilt-gain", "network.listen": "--listen",
     "network.connect": "--connect", "network.router_config": "--router-config",
@@ -40,6 +41,7 @@ def run(
     decoder: opts.DecoderRun = "quadrature",
     duration: opts.DurationRun = None,
     rig: opts.Rig = opts.DEFAULT_RIG,
+    rig_driver: opts.RigDriverRun = "sim",
     truth: opts.TruthRun = "on",
     mode: opts.ModeRun = "lockstep",
     listen: opts.ListenRun = None,
@@ -63,6 +65,7 @@ def run(
     cfg = build({
         "run": {"target": experiment, "seed": seed, "stage_seed": stage_seed,
                 "decoder": decoder, "duration_s": duration, "rig": rig, "out": out,
+                "rig_driver": rig_driver,
                 "truth": on_off("--truth", truth),
                 "mode": "in-process" if in_process else mode},
         "source": {"watchdog_ms": watchdog_ms},
@@ -72,7 +75,10 @@ def run(
     }, FLAGS)
     with user_errors():
         from positioner.calibration.store import RECORDS_DIR, choose_record
+        from positioner.nodes.rig import check_driver
         from positioner.run.schedule import asks_to_calibrate
+
+        check_driver(rig_driver)  # found (not loaded: no simulator in this process)
 
         if not in_process:  # the router config and the nodes' login, before anything starts
             from positioner.launch.launcher import login

@@ -1,5 +1,6 @@
-"""Runs: what to run (experiment or suite, seed, decoder), the run's metadata, and the
-in-process runner: the lockstep schedule in compiled blocks, recorded in bulk.
+"""The in-process runner: source, controller, calibrator and logger in one process, the
+lockstep schedule in blocks of samples (on the simulator one compiled call each), recorded in
+bulk.
 
 A suite is one recording: its experiments run back to back on one sample clock, each
 between an ``experiment_start`` and an ``experiment_end`` event. Between two experiments the
@@ -21,25 +22,22 @@ from positioner.calibration.record import CalibrationRecord, datasheet_record
 from positioner.control.controller import (
     COMMAND,
     HALTED,
-    O_CUR,
     O_EST,
-    O_SET,
-    O_WRENCH,
     ControllerConfig,
     PositionController,
 )
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import codec
 from positioner.launch.metadata import RunResult, run_metadata
 from positioner.nodes.calibrator_logic import CalibratorLogic
 from positioner.nodes.controller_logic import fault_event
+from positioner.nodes.encoders import ENCODERS
 from positioner.nodes.logger_logic import LoggerLogic
-from positioner.nodes.source_logic import Block, SimSource, SourceConfig
+from positioner.nodes.rig import RigSetup, close_rig, open_rig
+from positioner.nodes.source_logic import Block, SourceConfig, SourceLogic
 from positioner.run.config import RunSpec
+from positioner.run.experiments import Experiment
 from positioner.run.schedule import Schedule, is_scan
-from positioner.stage.build import built_rig
-from positioner.stage.limits import AXES
 from positioner.stage.params import NOMINAL, RigParams
 
 BLOCK_SAMPLES = 2000  # samples per compiled call of the in-process loop (2 s simulated)
@@ -84,35 +82,26 @@ class _Recorder(threading.Thread):
             except BaseException as e:  # noqa: BLE001 - handed to the producer
                 self.error = e
 
-    def _rows(self, c: ch.Channel, columns: dict[str, np.ndarray]) -> None:
-        rows = codec(c.message).pack_rows(columns)
-        self.logger.on_rows(ch.key(self.rig, c), rows, columns["stamp_ns"], columns["seq"])
+    def _rows(self, c: ch.Channel, stamp: np.ndarray, seq: np.ndarray,
+              arrays: dict[str, np.ndarray]) -> None:
+        rows = ENCODERS[c].rows(stamp, seq, arrays)
+        self.logger.on_rows(ch.key(self.rig, c), rows, stamp, seq)
 
     def _messages(self, out: list[tuple[ch.Channel, bytes]]) -> None:
         for c, payload in out:
             self.logger.on_message(ch.key(self.rig, c), payload)
 
     def _block(self, b: Block) -> None:
-        """A block's messages, encoded from its arrays (one numpy pass per channel)."""
-        self._rows(ch.HALL, {"stamp_ns": b.stamp, "seq": b.seq, "volts": b.hall})
-        self._rows(ch.LASER, {"stamp_ns": b.stamp, "seq": b.seq, "distances": b.laser})
-        if self.truth:
-            self._rows(ch.TRUTH, {"stamp_ns": b.stamp, "seq": b.seq, "twist": b.twist,
-                                  **{a: b.pose[:, i] for i, a in enumerate(AXES)}})
+        """A block's messages, encoded from its arrays (one numpy pass per channel; the
+        encoder table of ``nodes.encoders``, as the nodes' per-sample messages)."""
+        arrays = b.arrays()
+        for c in (ch.HALL, ch.LASER, *((ch.TRUTH,) if self.truth else ())):
+            self._rows(c, b.stamp, b.seq, arrays)
         ok = b.status == COMMAND
         if ok.any():
-            s, q, o = b.stamp[ok], b.seq[ok], b.ctl[ok]
-            self._rows(ch.CURRENTS, {"stamp_ns": s, "seq": q,
-                                     "currents": o[:, O_CUR:O_CUR + 9]})
-            self._rows(ch.ESTIMATE, {"stamp_ns": s, "seq": q,
-                                     **{a: o[:, O_EST + i] for i, a in enumerate(AXES)},
-                                     "section_x": o[:, 6], "section_y": o[:, 7],
-                                     "pitch_x": o[:, 8], "pitch_y": o[:, 9],
-                                     "residual": o[:, 10]})
-            self._rows(ch.SETPOINT, {"stamp_ns": s, "seq": q,
-                                     **{a: o[:, O_SET + i] for i, a in enumerate(AXES)}})
-            self._rows(ch.WRENCH, {"stamp_ns": s, "seq": q,
-                                   "values": o[:, O_WRENCH:O_WRENCH + 6]})
+            answers = {"control": b.ctl[ok]}
+            for c in (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH):
+                self._rows(c, b.stamp[ok], b.seq[ok], answers)
         for i in np.flatnonzero(~ok & (b.status != HALTED)):  # the controller's faults
             self._messages([(ch.EVENTS, fault_event(int(b.status[i]), int(b.stamp[i]),
                                                     int(b.seq[i]), b.ctl[i, O_EST:O_EST + 6]))])
@@ -157,7 +146,8 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     experiment runs in blocks of samples through the compiled loop (``lockstep``) and is
     written to the recording in bulk.
 
-    The simulator runs the rig as built for ``spec.stage_seed``; the controller and the
+    The rig is ``spec.rig_driver``'s (``nodes.rig``): by default the simulator, which runs
+    the rig as built for ``spec.stage_seed`` in compiled blocks; the controller and the
     calibrator know only ``design`` and the calibration record (the datasheet record unless
     one is given). A calibration scan in the run is fitted when it ends, and the experiments
     after it run on the fit (written to ``record_out``, or into ``records_dir``).
@@ -166,6 +156,20 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     published and received per channel, then the controller's and the calibrator's
     ``node_counts``."""
     name, exps = spec.experiments()
+    period_ns = int(round(design.sample_period_s * 1e9))
+    rig = open_rig(spec.rig_driver, RigSetup(spec.seed, spec.stage_seed,
+                                             tuple(exps[0].start), period_ns))
+    try:
+        return _run(spec, name, exps, SourceLogic(rig, SourceConfig(truth=spec.truth), design),
+                    design, calibration, record_out, records_dir, progress, status)
+    finally:
+        close_rig(rig)
+
+
+def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
+         design: RigParams, calibration: CalibrationRecord | None, record_out: Path | None,
+         records_dir: Path | None, progress: Callable[[float, float], None] | None,
+         status: Callable[[str], None] | None) -> RunResult:
     record = calibration or datasheet_record(spec.rig, design)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -173,18 +177,15 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     nodes = ["source", "controller", "calibrator", "logger"]
     logger = LoggerLogic(path, start_ns, run_metadata(spec, name, exps, record, nodes,
                                                       start_ns))
-    log = _Recorder(logger, spec.rig, spec.truth)
+    log = _Recorder(logger, spec.rig, source.truth)
     calibrator = CalibratorLogic(spec.rig, record, design, recording=str(path),
                                  stage_seed=spec.stage_seed, out=record_out,
                                  records_dir=records_dir, progress=status)
     events_key = ch.key(spec.rig, ch.EVENTS)
-    schedule = Schedule(exps, int(round(design.sample_period_s * 1e9)))
+    schedule = Schedule(exps, source.period_ns)
     total = schedule.simulated_s
     wall0 = time.perf_counter()
-    source = SimSource(built_rig(spec.stage_seed), SourceConfig(seed=spec.seed,
-                                                                truth=spec.truth),
-                       np.asarray(exps[0].start))
-    counts = _Accounts(spec.truth)
+    counts = _Accounts(source.truth)
     log.put(counts.cal_pub.out([(ch.CALIBRATION, calibrator.record_payload())]))
     config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
@@ -210,10 +211,10 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                 counts.block(block, scan)
                 log.put(block)
                 if scan:
+                    arrays = block.arrays()
                     calibrator.add_columns(
-                        {"stamp_ns": block.stamp, "seq": block.seq, "volts": block.hall},
-                        {"stamp_ns": block.stamp, "seq": block.seq,
-                         "distances": block.laser})
+                        ENCODERS[ch.HALL].columns(block.stamp, block.seq, arrays),
+                        ENCODERS[ch.LASER].columns(block.stamp, block.seq, arrays))
                 if progress is not None:
                     progress(done + (k0 + n) * 1e-3, total)
             end = source.end(slot)
@@ -223,7 +224,7 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                 log.put(counts.cal_pub.out(calibrator.on_message(events_key, end[0][1])))
             done += slot.experiment.duration_s
         log.put(counts.src_pub.out(source.finish(counts.src_pub, counts.src_rx)))
-        t_end = source.sim.t_ns
+        t_end = source.t_ns
         log.put([(ch.EVENTS, events.node_counts(t_end, "controller", counts.ctl_pub,
                                                 counts.ctl_rx)),
                  (ch.EVENTS, events.node_counts(t_end, "calibrator", counts.cal_pub,

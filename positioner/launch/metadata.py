@@ -8,7 +8,6 @@ import platform
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from positioner import __version__
 from positioner.calibration.record import CalibrationRecord
@@ -23,7 +22,8 @@ class RunResult:
     experiments: list[str]
     sim_s: float
     wall_s: float
-    stats: dict[str, Any] = field(default_factory=dict)
+    # per topic: count, gaps, missing, first and last seq (RunWriter.stats)
+    stats: dict[str, dict[str, int | None]] = field(default_factory=dict)
     fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
 
     @property
@@ -36,7 +36,7 @@ def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
                  start_ns: int) -> dict[str, dict[str, str]]:
     config = {"seed": str(spec.seed), "decoder": spec.decoder, "mode": spec.mode,
               "rig": spec.rig, "truth": str(spec.truth).lower(),
-              "stage_seed": str(spec.stage_seed),
+              "stage_seed": str(spec.stage_seed), "rig_driver": spec.rig_driver,
               "duration_s": "" if spec.duration_s is None else str(spec.duration_s)}
     return {
         "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),

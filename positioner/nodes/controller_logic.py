@@ -9,7 +9,6 @@ its safe state. The controller itself is ``control.controller.control_step``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
@@ -19,10 +18,7 @@ from positioner.control.controller import (
     FAULT_READING,
     FAULT_SINGULAR,
     HALTED,
-    O_CUR,
     O_EST,
-    O_SET,
-    O_WRENCH,
     ControllerConfig,
     PositionController,
     out_of_range,
@@ -31,9 +27,13 @@ from positioner.control.trajectory import Trajectory
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec
+from positioner.nodes.encoders import ENCODERS
 from positioner.run.schedule import Slot
 from positioner.sensing.params import DecoderParams
 from positioner.stage.params import RigParams
+
+# a HallSample's or LaserSample's field values: stamp_ns, seq, the readings (codec.values)
+Fields = tuple[int, int, list[float]]
 
 
 class ControllerLogic:
@@ -47,12 +47,11 @@ class ControllerLogic:
         # field values in field order (HallSample, LaserSample: stamp_ns, seq, readings)
         self._hall = codec("HallSample").values
         self._laser = codec("LaserSample").values
-        self._est = codec("EstimatePose").pack
-        self._set = codec("SetpointPose").pack
-        self._wrench = codec("Wrench").pack
-        self._currents = codec("PhaseCurrents").pack
+        # the command first: the source waits for it, the rest is for the log
+        self._answer = tuple((c, ENCODERS[c].pack)
+                             for c in (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH))
         # seq -> [hall values, laser values], each None until it arrives
-        self._pending: dict[int, list[tuple[Any, ...] | None]] = {}
+        self._pending: dict[int, list[Fields | None]] = {}
         self.faults = 0
         self.commands = 0
         self.last_stamp_ns = 0
@@ -81,7 +80,7 @@ class ControllerLogic:
     def on_laser(self, payload: bytes) -> ch.Out:
         return self._on(1, self._laser, payload)
 
-    def _on(self, kind: int, values: Callable[[bytes], tuple[Any, ...]], payload: bytes) -> ch.Out:
+    def _on(self, kind: int, values: Callable[[bytes], Fields], payload: bytes) -> ch.Out:
         """Pair the sample's Hall (kind 0) and laser (kind 1) messages by seq; step on the
         second to arrive."""
         try:
@@ -107,7 +106,7 @@ class ControllerLogic:
                 del pending[old]
         return self._step(hall, laser)
 
-    def _step(self, hall: tuple[Any, ...], laser: tuple[Any, ...]) -> ch.Out:
+    def _step(self, hall: Fields, laser: Fields) -> ch.Out:
         """One sample from the field values of its HallSample and LaserSample."""
         stamp, seq = int(hall[0]), int(hall[1])
         self.last_stamp_ns = stamp
@@ -119,16 +118,9 @@ class ControllerLogic:
         if status != COMMAND:
             self.faults += 1
             return [(ch.EVENTS, fault_event(status, stamp, seq, ctl.out[O_EST:O_EST + 6]))]
-        o = ctl.out
         self.commands += 1
-        e, r = o[O_EST:O_EST + 6], o[O_SET:O_SET + 6]
-        return [  # the command first: the source waits for it, the rest is for the log
-            (ch.CURRENTS, self._currents(stamp, seq, o[O_CUR:O_CUR + 9])),
-            (ch.ESTIMATE, self._est(stamp, seq, e[0], e[1], e[2], e[3], e[4], e[5],
-                                    int(o[6]), int(o[7]), int(o[8]), int(o[9]), o[10])),
-            (ch.SETPOINT, self._set(stamp, seq, r[0], r[1], r[2], r[3], r[4], r[5])),
-            (ch.WRENCH, self._wrench(stamp, seq, o[O_WRENCH:O_WRENCH + 6])),
-        ]
+        o = ctl.out.tolist()
+        return [(c, pack(stamp, seq, o)) for c, pack in self._answer]
 
 
 _REASONS = {FAULT_READING: "sensor value NaN or out of range",

@@ -7,8 +7,6 @@ import threading
 import time
 from collections.abc import Iterable
 
-import numpy as np
-
 from positioner.bus.liveliness import ROUTER_WAIT_S, Supervision, wait_for_nodes
 from positioner.bus.loop_link import LoopLink
 from positioner.bus.protocol import Bus, BusError, Publisher, Subscription
@@ -17,12 +15,13 @@ from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.nodes import realtime as rt
+from positioner.nodes.rig import RigSetup, close_rig, open_rig
 from positioner.nodes.shell import Outbox, Stop, realtime_setup
-from positioner.nodes.source_logic import SimSource, SourceConfig
+from positioner.nodes.source_logic import SourceConfig, SourceLogic
 from positioner.nodes.warmup import warm_source
 from positioner.run.config import RunConfig
 from positioner.run.schedule import Schedule, is_scan
-from positioner.stage.build import built_rig
+from positioner.stage.params import NOMINAL
 
 # lockstep waits this long for a command before counting a miss; it does not wait at all once
 # the controller's liveliness token has gone
@@ -43,13 +42,14 @@ def run_source(bus: Bus, cfg: RunConfig,
     stop = Stop()
     spec = cfg.run
     _, exps = spec.experiments()
-    rig = built_rig(spec.stage_seed)  # the simulated rig as built: its truth stays in here
-    warm_source()  # the compiled stage, loaded before sample 0 (not during it)
-    period = int(round(rig.sample_period_s * 1e9))
+    warm_source()  # the compiled kernels, loaded before sample 0 (not during it)
+    period = int(round(NOMINAL.sample_period_s * 1e9))
     schedule = Schedule(exps, period)
-    src = SimSource(rig, SourceConfig(seed=spec.seed, truth=spec.truth,
-                                      watchdog_ns=int(cfg.source.watchdog_ms * 1e6)),
-                    np.asarray(exps[0].start))
+    # the rig's I/O (the simulator by default: its truth stays in there)
+    rig = open_rig(spec.rig_driver, RigSetup(spec.seed, spec.stage_seed, tuple(exps[0].start),
+                                             period))
+    src = SourceLogic(rig, SourceConfig(truth=spec.truth,
+                                        watchdog_ns=int(cfg.source.watchdog_ms * 1e6)))
     box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
     received = events.Counts()  # commands
     realtime = spec.mode == "realtime"
@@ -85,14 +85,14 @@ def run_source(bus: Bus, cfg: RunConfig,
             running[0] = begun[0][1]
             box.put(begun)
             if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
-                wall0 = time.monotonic_ns() - src.sim.t_ns  # paced anew after the fit's pause
+                wall0 = time.monotonic_ns() - src.t_ns  # paced anew after the fit's pause
             for _ in range(slot.samples):
                 if stop.flag or sup.lost():
                     raise KeyboardInterrupt
                 if not realtime and not bus.connected():
                     _await_router(bus, sup, stop, cfg.source.wait_for)
                 if realtime and not first:
-                    _sleep_until(wall0 + src.sim.t_ns, spin)
+                    _sleep_until(wall0 + src.t_ns, spin)
                 t_prev, t_pub = t_pub, time.monotonic_ns()
                 out = src.sample()
                 loop.put(out)  # the controller's two messages first ...
@@ -128,7 +128,7 @@ def run_source(bus: Bus, cfg: RunConfig,
                         lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
                     box.put(src.command(m.payload, lat))
                 if src.k == 0:
-                    wall0 = time.monotonic_ns() - src.sim.t_ns  # the clock starts now
+                    wall0 = time.monotonic_ns() - src.t_ns  # the clock starts now
                 if realtime:
                     box.put(log_out)
                 box.put(src.advance())
@@ -143,10 +143,11 @@ def run_source(bus: Bus, cfg: RunConfig,
     except KeyboardInterrupt:
         why = stop.reason or sup.reason or "stopped"
         box.put(src.stop(why))
-        box.put([(ch.EVENTS, events.node_counts(src.sim.t_ns, "source", box.counts, received))])
+        box.put([(ch.EVENTS, events.node_counts(src.t_ns, "source", box.counts, received))])
         return {"stopped": why, "published": box.counts.snapshot(),
                 "received": received.snapshot()}
     finally:
+        close_rig(rig)
         alarm.close()
         loop.close()
         serving.close()

@@ -21,29 +21,34 @@ from positioner.control.settings import ControllerConfig
 from positioner.control.trajectory import Trajectory
 from positioner.datasets import channels as ch
 from positioner.nodes.controller_logic import ControllerLogic
-from positioner.nodes.source_logic import SimSource, SourceConfig
+from positioner.nodes.lockstep import watchdog_due
+from positioner.nodes.rig import RigSetup
+from positioner.nodes.sim_rig import SimRig
+from positioner.nodes.source_logic import SourceConfig, SourceLogic
 from positioner.run.schedule import Schedule, Slot, load_run
 from positioner.sensing.decoder import DECODERS
 from positioner.sensing.params import DecoderParams
 from positioner.sensing.quadrature import gauss_newton_many
 from positioner.stage.field import sensor_field_many
 from positioner.stage.params import NOMINAL, RigParams
-from positioner.stage.simulator import StageSimulator, sim_advance
+from positioner.stage.simulator import StageSimulator
 
 
 def warm_source() -> None:
-    """Load (or, after an install, compile) the simulator's kernels now: a throwaway stage
-    samples, takes a command and steps once."""
+    """Load (or, after an install, compile) the simulator's kernels and the source's
+    watchdog now: a throwaway stage samples, takes a command and steps once."""
     sim = StageSimulator(NOMINAL, seed=0)
     sim.sample()
     sim.command(np.zeros(9), 200_000)
-    sim_advance(sim.sf, sim.si, sim.tf, sim.ti, 0, 1_000_000, True, 20_000_000, np.zeros(6))
+    sim.step(1_000_000)
+    watchdog_due(0, True, 1_000_000, -1, 20_000_000)
 
 
 def warm_controller(model: RigParams, calibration: DecoderParams, slot: Slot,
                     config: ControllerConfig) -> None:
     """Run a throwaway controller on a few simulated samples (first-call costs, caches)."""
-    src = SimSource(model, SourceConfig(seed=1), np.asarray(slot.experiment.start))
+    rig = SimRig(RigSetup(seed=1, start_pose=tuple(slot.experiment.start)), model)
+    src = SourceLogic(rig, SourceConfig(), model)
     logic = ControllerLogic.for_slot(model, calibration, slot, config)
     for _ in range(20):
         out = src.sample()
@@ -62,8 +67,9 @@ def warm_kernels() -> float:
     slot = Schedule(load_run("hold", 0.01)[1], 1_000_000).slots[0]
     for decoder in DECODERS:
         params = record.params(decoder)
-        src = SimSource(NOMINAL, SourceConfig(), np.zeros(6))
-        s = src.sim.sample()
+        rig = SimRig(RigSetup(), NOMINAL)
+        s = rig.read(0, 0)
+        src = SourceLogic(rig, SourceConfig())
         DECODERS[decoder](params).decode(s.hall_v, s.laser_m)
         ctl = PositionController(NOMINAL, params, Trajectory(np.zeros(6), {}),
                                  ControllerConfig(decoder=decoder), np.zeros(6))

@@ -6,9 +6,10 @@ t_k and the arrival the D/A holds the previous command (DESIGN.md 4).
 
 The state lives in arrays (``SimState``) that compiled functions step: ``integrate`` (the
 plant, eqs. 10-12, with the command applied at its arrival), ``read`` (the sensors),
-``advance`` (one sample period of the lockstep schedule, watchdog included). The Zenoh source
-calls them one sample at a time, the in-process runner inside its compiled loop; both run the
-same code. ``StageSimulator`` wraps them for callers that hold arrays.
+``step`` (the plant and the airflow to the next sample). The Zenoh source calls them one
+sample at a time (through ``nodes.sim_rig``), the in-process runner inside its compiled loop;
+both run the same code. ``StageSimulator`` wraps them for callers that hold arrays. The
+watchdog is the source's, not the stage's (``nodes.lockstep.watchdog_due``).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ from .sensors import (
 )
 
 # clock fields of SimState.clock (int64)
-T_NS, PENDING_AT, LAST_COMMAND, SAFE = 0, 1, 2, 3
+T_NS, PENDING_AT = 0, 1
+CLOCK = 2
 ZOH_SLOTS = 8  # step lengths whose ZOH coefficients are kept (lockstep needs two)
 TILT_STOP_RAD = 5e-3  # assumed: the bearing pads stop a tilt past 5 mrad
 GAP_STOP_M = 0.2e-3  # assumed: the platen cannot close the air gap below 0.2 mm
@@ -72,17 +74,17 @@ class SimState(NamedTuple):
     pending: np.ndarray  # (9,) the command on its way
     dist: np.ndarray  # (6,) airflow wrench
     zoh_c: np.ndarray  # (ZOH_SLOTS, 6, 6) per axis: phi00, phi01, phi10, phi11, gam0, gam1
-    clock: np.ndarray  # int64: t_ns, pending_at_ns (-1: none), last command's arrival, safe
+    clock: np.ndarray  # int64: t_ns, pending_at_ns (-1: none)
     zoh_dt: np.ndarray  # (ZOH_SLOTS,) int64 step lengths of the cached coefficients
     scratch: np.ndarray  # (SCRATCH,) working space of the per-sample functions (no allocation)
 
 
 SCRATCH = 40
 # The packed state: floats q 6, dq 6, currents 9, pending 9, dist 6, zoh_c, scratch; ints
-# clock 4, zoh_dt ZOH_SLOTS
+# clock CLOCK, zoh_dt ZOH_SLOTS
 _ZOH_END = 36 + ZOH_SLOTS * 36
 STATE_FLOATS = _ZOH_END + SCRATCH
-STATE_INTS = 4 + ZOH_SLOTS
+STATE_INTS = CLOCK + ZOH_SLOTS
 
 
 def sim_terms(rig: RigParams, max_substep_ns: int = 1_000_000) -> tuple[np.ndarray, np.ndarray]:
@@ -116,14 +118,14 @@ def new_state(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sf = np.zeros(STATE_FLOATS)
     sf[0:6] = np.asarray(pose, dtype=float).reshape(6)
     si = np.full(STATE_INTS, -1, dtype=np.int64)
-    si[T_NS], si[SAFE] = 0, 0
+    si[T_NS] = 0
     return sf, si
 
 
 @njit(cache=True, error_model="numpy")
 def unpack_state(sf: np.ndarray, si: np.ndarray) -> SimState:
     return SimState(sf[0:6], sf[6:12], sf[12:21], sf[21:30], sf[30:36],
-                    sf[36:_ZOH_END].reshape((ZOH_SLOTS, 6, 6)), si[0:4], si[4:],
+                    sf[36:_ZOH_END].reshape((ZOH_SLOTS, 6, 6)), si[0:CLOCK], si[CLOCK:],
                     sf[_ZOH_END:])
 
 
@@ -145,7 +147,6 @@ def command(st: SimState, t: SimTerms, currents: np.ndarray, apply_at_ns: int) -
             return False
     dac(currents, t, st.pending)
     st.clock[PENDING_AT] = max(apply_at_ns, st.clock[T_NS])
-    st.clock[LAST_COMMAND] = st.clock[PENDING_AT]
     return True
 
 
@@ -233,21 +234,10 @@ def read(st: SimState, t: SimTerms, field_noise: np.ndarray, electronics_noise: 
 
 
 @njit(cache=True, error_model="numpy")
-def advance(st: SimState, t: SimTerms, t_k_ns: int, period_ns: int, answered: bool,
-            watchdog_ns: int, airflow_noise: np.ndarray) -> bool:
-    """One sample period of the schedule after sample k: the watchdog (no command applied for
-    ``watchdog_ns``: the currents drop to zero), the plant to t_k+1, the airflow's next
-    value. Returns whether the stage entered its safe state now."""
-    t_next = t_k_ns + period_ns
-    last = max(st.clock[LAST_COMMAND], 0)
-    entered = False
-    if st.clock[SAFE] == 0 and not answered and t_next - last >= watchdog_ns:
-        safe_state(st)
-        st.clock[SAFE] = 1
-        entered = True
-    integrate(st, t, t_next)
+def step(st: SimState, t: SimTerms, t_end_ns: int, airflow_noise: np.ndarray) -> None:
+    """To the next sample: the plant to ``t_end_ns``, then the airflow's next value."""
+    integrate(st, t, t_end_ns)
     airflow(st, t, airflow_noise)
-    return entered
 
 
 # -- entry points: packed state (sf, si) and terms (tf, ti) -----------------------------------
@@ -279,18 +269,7 @@ def sim_safe_state(sf: np.ndarray, si: np.ndarray) -> None:
 def sim_step(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray, t_end_ns: int,
              airflow_noise: np.ndarray) -> None:
     b = borrowed
-    st, t = unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti))
-    integrate(st, t, t_end_ns)
-    airflow(st, t, b(airflow_noise))
-
-
-@njit(cache=True, error_model="numpy")
-def sim_advance(sf: np.ndarray, si: np.ndarray, tf: np.ndarray, ti: np.ndarray, t_k_ns: int,
-                period_ns: int, answered: bool, watchdog_ns: int,
-                airflow_noise: np.ndarray) -> bool:
-    b = borrowed
-    return advance(unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti)), t_k_ns, period_ns,
-                   answered, watchdog_ns, b(airflow_noise))
+    step(unpack_state(b(sf), b(si)), unpack_terms(b(tf), b(ti)), t_end_ns, b(airflow_noise))
 
 
 @njit(cache=True, error_model="numpy")

@@ -1,11 +1,11 @@
-"""The source's loop timing (nodes/source_logic.LoopTiming): the run's latency percentiles in
+"""The source's loop timing (nodes/loop_timing.LoopTiming): the run's latency percentiles in
 constant memory, equal sample by sample and block by block."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from positioner.nodes.source_logic import LATENCY_BIN_NS, LoopTiming
+from positioner.nodes.loop_timing import LATENCY_BIN_NS, LoopTiming
 
 
 def test_lockstep_latencies_are_exact_and_misses_counted() -> None:
