@@ -82,9 +82,9 @@ def datasheet_record(rig: str, design: RigParams) -> CalibrationRecord:
     """The uncalibrated record: ``sensing.params.datasheet`` for both decoders."""
     p = datasheet(design)
     return CalibrationRecord(rig=rig, name=DATASHEET, models={m: p for m in MODELS},
-                             fit_model="none: TomlTable II sensitivity, zero offsets, the "
+                             fit_model="none: Table II sensitivity, zero offsets, the "
                              "drawing's geometry (Fig. 2), design sensor height",
-                             provenance={"source": "datasheet (TomlTable II, Fig. 2)"})
+                             provenance={"source": "datasheet (Table II, Fig. 2)"})
 
 
 def from_dict(doc: object, rig: str | None = None,
