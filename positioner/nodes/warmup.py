@@ -26,10 +26,11 @@ from positioner.nodes.rig import RigSetup
 from positioner.nodes.sim_rig import SimRig
 from positioner.nodes.source_logic import SourceConfig, SourceLogic
 from positioner.run.schedule import Schedule, Slot, load_run
-from positioner.sensing.decoder import DECODERS
+from positioner.sensing.decoder import DECODERS, PaperDecoder
 from positioner.sensing.params import DecoderParams
 from positioner.sensing.quadrature import gauss_newton_many
 from positioner.stage.field import sensor_field_many
+from positioner.stage.geometry import point_gaps_many
 from positioner.stage.params import NOMINAL, RigParams
 from positioner.stage.simulator import StageSimulator
 
@@ -76,9 +77,12 @@ def warm_kernels() -> float:
         ctl.step_status(0.0, s.hall_v, s.laser_m)
         src.begin(slot)
         src.run_block(ctl, 2)  # the in-process loop
+        if decoder == "paper":  # the paper fit's expected angles
+            PaperDecoder(params).tracked_angles(np.zeros((1, 3)))
     xyp, gaps = np.zeros((1, 3)), np.full((1, 3), 4e-3)
     pts, rot, one = np.zeros((3, 2)), np.zeros(3), np.ones(1)
     sensor_field_many(xyp, gaps, pts, rot, one, one, 123.0, 0.0, 0.0)
+    point_gaps_many(np.full(3, 4e-3), np.zeros((1, 3)), np.zeros(1), pts)  # the fits' gaps
     gauss_newton_many(np.zeros((1, 6)), np.ones((1, 6)), xyp, gaps, pts, rot, one, one, 123.0,
                       0.0, 0.0, 1)
     return time.perf_counter() - t0
