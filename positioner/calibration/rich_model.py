@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
 
 from positioner.sensing.common import Normaliser
 from positioner.sensing.decoder import QuadratureDecoder
@@ -185,6 +184,8 @@ def fit_rich(scan: Scan, design: RigParams, ellipses: list[Ellipse],
     vertical = _vertical(scan, index, poses[:, 2], base)
     free0 = np.concatenate([gains0, offsets * 1e3, heights0 * 1e3, np.zeros(6)])
     model = _RichModel(scan, index, design, poses, vertical)
+    # here: importing scipy.optimize costs ~1-2 s, paid by every calibrator node at start-up
+    from scipy.optimize import least_squares
     res = None
     for rnd in range(2):  # the second round starts every sample's solve from the first's
         if progress:

@@ -10,6 +10,7 @@ kills what is left (by pid) and fails the test.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -100,11 +101,9 @@ def no_scratch_left(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
                     f"now): {', '.join(left)}")
 
 
-@pytest.fixture(autouse=True)
-def no_leftovers(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
-    tag = uuid.uuid4().hex
-    monkeypatch.setenv(TAG_VAR, tag)
-    yield tag
+def _reap(tag: str, what: str) -> None:
+    """Fail ``what`` if processes carrying ``tag`` outlive it by ``LEFTOVER_WAIT_S`` (they are
+    killed, by pid, first)."""
     deadline = time.monotonic() + LEFTOVER_WAIT_S
     left = tagged_processes(tag)
     while left and time.monotonic() < deadline:
@@ -116,8 +115,34 @@ def no_leftovers(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
         except ProcessLookupError:
             pass
     if left:
-        pytest.fail("processes left behind {:g} s after the test (killed now): {}".format(
-            LEFTOVER_WAIT_S, "; ".join(f"{pid}: {cmd}" for pid, cmd in left.items())))
+        pytest.fail("processes left behind {:g} s after {} (killed now): {}".format(
+            LEFTOVER_WAIT_S, what, "; ".join(f"{pid}: {cmd}" for pid, cmd in left.items())))
+
+
+@pytest.fixture(autouse=True)
+def no_leftovers(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    tag = uuid.uuid4().hex
+    monkeypatch.setenv(TAG_VAR, tag)
+    yield tag
+    _reap(tag, "the test")
+
+
+@contextlib.contextmanager
+def tagged(what: str) -> Iterator[str]:
+    """``no_leftovers`` for a run that several tests share (a module-scoped fixture, set up
+    before any test's own tag): the processes started inside carry a tag of their own, and
+    any still running ``LEFTOVER_WAIT_S`` after the block fails the fixture."""
+    tag = uuid.uuid4().hex
+    old = os.environ.get(TAG_VAR)
+    os.environ[TAG_VAR] = tag
+    try:
+        yield tag
+    finally:
+        if old is None:
+            os.environ.pop(TAG_VAR, None)
+        else:
+            os.environ[TAG_VAR] = old
+    _reap(tag, what)
 
 
 @pytest.fixture
@@ -141,10 +166,34 @@ def run_cli(args: list[str], timeout: float = 40.0, cwd: Path | None = None,
             env: dict[str, str] | None = None) -> CliResult:
     """``positioner ARGS`` through the real console script (environment inherited, so the
     processes it starts carry the test's tag)."""
+    return finish_cli(start_cli(args, cwd, env), timeout)
+
+
+def start_cli(args: list[str], cwd: Path | None = None, env: dict[str, str] | None = None
+              ) -> subprocess.Popen[str]:
+    """``run_cli`` started in the background, to run beside others; ``finish_cli`` ends it."""
     t0 = time.monotonic()
-    p = subprocess.run([POSITIONER, *args], capture_output=True, text=True, timeout=timeout,
-                       cwd=cwd, env=env, stdin=subprocess.DEVNULL, check=False)
-    return CliResult(p.returncode, p.stdout, p.stderr, time.monotonic() - t0)
+    p = subprocess.Popen([POSITIONER, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=cwd, env=env, stdin=subprocess.DEVNULL)
+    _STARTED[p.pid] = t0
+    return p
+
+
+_STARTED: dict[int, float] = {}  # pid -> when start_cli started it
+
+
+def finish_cli(p: subprocess.Popen[str], timeout: float = 40.0) -> CliResult:
+    """What ``start_cli``'s process said, once it has exited (killed past ``timeout``, as
+    ``subprocess.run`` does, and the timeout raised)."""
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        raise
+    finally:
+        t0 = _STARTED.pop(p.pid, None)
+    return CliResult(p.returncode, out, err, time.monotonic() - (t0 or time.monotonic()))
 
 
 def assert_one_line_error(res: CliResult, *needles: str) -> str:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import finish_cli, start_cli
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
 from mcap.records import Schema
@@ -79,12 +79,21 @@ def read_stock(path: Path) -> StockRead:
     counts: dict[str, int] = {}
     events: list[dict[str, Any]] = []
     cols: dict[str, dict[str, list[float]]] = {w: {} for w in topics.values()}
+    factories: list[DecoderFactory] = [ProtobufDecoderFactory(), JsonDecoderFactory()]
+    decoders: dict[int, Callable[[bytes], Any]] = {}
     with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[ProtobufDecoderFactory(),
-                                                   JsonDecoderFactory()])
-        for _, channel, _ in reader.iter_messages():
+        # one pass: every message counted, the wanted ones decoded as iter_decoded_messages
+        # does it (the first factory with a decoder for the channel's encoding and schema)
+        for schema, channel, message in make_reader(f).iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-        for _, channel, _, msg in reader.iter_decoded_messages(topics=[*topics, events_topic]):
+            if channel.topic != events_topic and channel.topic not in topics:
+                continue
+            decode = decoders.get(channel.id)
+            if decode is None:
+                decode = next(d for d in (fac.decoder_for(channel.message_encoding, schema)
+                                          for fac in factories) if d is not None)
+                decoders[channel.id] = decode
+            msg = decode(message.data)
             if channel.topic == events_topic:
                 events.append(msg)
                 continue
@@ -120,24 +129,39 @@ class Case:
 
 
 class Cases:
-    """Each experiment recorded and analysed once per module, when a test first asks."""
+    """Every experiment recorded and analysed once per module, when a test first asks: the
+    ``positioner analyze`` processes run side by side, and beside them this process reads
+    each recording with the stock reader (each is a few seconds of one core)."""
 
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         self._done: dict[str, Case] = {}
 
     def __getitem__(self, experiment: str) -> Case:
-        if experiment not in self._done:
-            path = self.tmp / f"{experiment}.mcap"
+        if not self._done:
+            self._make_all()
+        return self._done[experiment]
+
+    def _make_all(self) -> None:
+        paths = {e: self.tmp / f"{e}.mcap" for e in EXPERIMENTS}
+        for experiment, path in paths.items():
             # The shipped experiment at its shipped length: the step runs average 16 (x) and
             # 32 (y) steps so that the mean response shows its overshoot and settling above
             # the 1 um noise; each simulates in under a second. Noise seed 0, stage seed 0,
             # the datasheet calibration (no calibrations/ directory is read): deterministic.
             run_in_process(RunSpec(experiment, seed=0, out=path))
-            res = run_cli(["analyze", str(path), "--json"], timeout=120)
-            assert res.returncode == 0, res.stderr
-            self._done[experiment] = Case(path, json.loads(res.stdout), read_stock(path))
-        return self._done[experiment]
+        analyses = {e: start_cli(["analyze", str(path), "--json"]) for e, path in paths.items()}
+        try:
+            stock = {e: read_stock(path) for e, path in paths.items()}
+            for e, proc in analyses.items():
+                res = finish_cli(proc, timeout=120)
+                assert res.returncode == 0, res.stderr
+                self._done[e] = Case(paths[e], json.loads(res.stdout), stock[e])
+        finally:
+            for proc in analyses.values():
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
 
 
 @pytest.fixture(scope="module")

@@ -1,16 +1,22 @@
 """The Hall calibration through the pipeline (DESIGN.md section 6): ``positioner calibrate``
 over Zenoh, the live fit of a scan inside a run, the controller taking the new record between
-experiments, and the offline refit of the recording giving the live fit's values."""
+experiments, and the offline refit of the recording giving the live fit's values.
+
+The two calibrations over Zenoh (each a scan, a live fit and an offline refit: tens of seconds,
+much of it one core fitting) run side by side, once per module; the tests check what each
+gave. Neither has a timing bound: lockstep and the fits give the same values at any speed."""
 
 from __future__ import annotations
 
 import math
 import shutil
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, run_cli
+from conftest import REPO, CliResult, run_cli, tagged
 
 from positioner.calibration.record import load_record
 from positioner.datasets.reader import Recording
@@ -29,15 +35,57 @@ def _models_equal(a, b, rel: float = 1e-9) -> None:
             np.testing.assert_allclose(va, vb, rtol=rel, atol=1e-15, err_msg=f"{name}.{field}")
 
 
+Step = tuple[list[str], float]  # a CLI command and its timeout
+
+
+def _one_after_another(steps: list[Step], cwd: Path) -> list[CliResult]:
+    """Each command once the one before it has succeeded; what each said."""
+    out: list[CliResult] = []
+    for args, timeout in steps:
+        out.append(run_cli(args, timeout=timeout, cwd=cwd))
+        if out[-1].returncode != 0:
+            break
+    return out
+
+
+@dataclass
+class Calibrations:
+    calibrate: Path  # the directory of ``positioner calibrate --scan`` and its refit
+    calibrated: list[CliResult]
+    suite: Path  # the directory of the suite (scan, then hold) and its refit
+    suited: list[CliResult]
+
+
+@pytest.fixture(scope="module")
+def calibrations(tmp_path_factory: pytest.TempPathFactory) -> Calibrations:
+    a, b = tmp_path_factory.mktemp("calibrate"), tmp_path_factory.mktemp("suite")
+    shutil.copy(QUICK_SCAN, b / "quick-scan.toml")
+    (b / "hold-short.toml").write_text(
+        'name = "hold-short"\ndescription = "hold"\nfigures = ["noise"]\nduration_s = 0.5\n')
+    (b / "suite.toml").write_text(
+        'name = "suite"\ndescription = "scan, then hold"\nsuite = ["quick-scan", "hold-short"]\n')
+    calibrate: list[Step] = [
+        (["calibrate", "--scan", str(QUICK_SCAN), "--stage-seed", "2", "--out",
+          str(a / "rec.toml"), "--recording", str(a / "scan.mcap")], 300),
+        (["calibrate", "--from", str(a / "scan.mcap"), "--out", str(a / "again.toml")], 120)]
+    suite: list[Step] = [
+        (["run", str(b / "suite.toml"), "--stage-seed", "5", "--out", str(b / "run.mcap"),
+          "--decoder", "quadrature"], 300),
+        (["calibrate", "--from", str(b / "run.mcap"), "--out", str(b / "off.toml")], 120)]
+    with tagged("the calibrations over Zenoh"), ThreadPoolExecutor(2) as pool:
+        done = [pool.submit(_one_after_another, steps, cwd)
+                for steps, cwd in ((calibrate, a), (suite, b))]
+        return Calibrations(a, done[0].result(), b, done[1].result())
+
+
 def test_positioner_calibrate_over_zenoh_scores_the_fit_and_refits_offline(
-        tmp_path: Path) -> None:
+        calibrations: Calibrations) -> None:
     """The scan runs as processes over loopback Zenoh, the calibrator node fits it live and
     writes the record; the report scores it against the simulator's truth (DESIGN.md 7: at
     most 10 um rms cyclic error after a reference-free calibration); ``--from`` refits the
     recorded scan offline to the same values."""
+    tmp_path, (res, *refit) = calibrations.calibrate, calibrations.calibrated
     rec, scan = tmp_path / "rec.toml", tmp_path / "scan.mcap"
-    res = run_cli(["calibrate", "--scan", str(QUICK_SCAN), "--stage-seed", "2", "--out",
-                   str(rec), "--recording", str(scan)], timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     live = load_record(rec, "sim0")
     assert live.provenance["fitted"] == "live" and live.provenance["stage_seed"] == 2
@@ -52,8 +100,7 @@ def test_positioner_calibrate_over_zenoh_scores_the_fit_and_refits_offline(
         kinds = [e["type"] for e in r.json("positioner/sim0/events")]
     assert "calibration_fitted" in kinds
     again = tmp_path / "again.toml"
-    res = run_cli(["calibrate", "--from", str(scan), "--out", str(again)], timeout=120,
-                  cwd=tmp_path)
+    (res,) = refit  # ``calibrate --from scan.mcap --out again.toml``
     assert res.returncode == 0, res.stderr
     offline = load_record(again, "sim0")
     assert offline.provenance["fitted"] == "offline"
@@ -61,18 +108,13 @@ def test_positioner_calibrate_over_zenoh_scores_the_fit_and_refits_offline(
     _models_equal(live, offline)
 
 
-def test_controller_takes_the_fitted_record_between_experiments(tmp_path: Path) -> None:
+def test_controller_takes_the_fitted_record_between_experiments(
+        calibrations: Calibrations) -> None:
     """A suite of a calibration scan and a hold over Zenoh: the calibrator fits the scan when
     it ends, the source waits until the controller has the record, and the hold runs on it;
     the events name the record, and the run's record is in its recording."""
-    shutil.copy(QUICK_SCAN, tmp_path / "quick-scan.toml")
-    (tmp_path / "hold-short.toml").write_text(
-        'name = "hold-short"\ndescription = "hold"\nfigures = ["noise"]\nduration_s = 0.5\n')
-    (tmp_path / "suite.toml").write_text(
-        'name = "suite"\ndescription = "scan, then hold"\nsuite = ["quick-scan", "hold-short"]\n')
+    tmp_path, (res, *refit) = calibrations.suite, calibrations.suited
     out = tmp_path / "run.mcap"
-    res = run_cli(["run", str(tmp_path / "suite.toml"), "--stage-seed", "5", "--out", str(out),
-                   "--decoder", "quadrature"], timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     files = list((tmp_path / "calibrations").glob("sim0-*.toml"))
     assert len(files) == 1
@@ -91,25 +133,26 @@ def test_controller_takes_the_fitted_record_between_experiments(tmp_path: Path) 
     assert [c["name"] for c in cal][-1] == record.name
     assert math.isfinite(record.fit["rich"]["noise_v"])
     # the recording refits offline to the live record
-    res = run_cli(["calibrate", "--from", str(out), "--out", str(tmp_path / "off.toml")],
-                  timeout=120, cwd=tmp_path)
+    (res,) = refit  # ``calibrate --from run.mcap --out off.toml``
     assert res.returncode == 0, res.stderr
     _models_equal(record, load_record(tmp_path / "off.toml", "sim0"))
 
 
 def test_calibrate_refuses_what_it_cannot_fit(tmp_path: Path) -> None:
-    from conftest import assert_one_line_error
+    from conftest import assert_one_line_error, finish_cli, start_cli
 
     hold = tmp_path / "hold.mcap"
+    # the refusals that need no recording run beside the hold (each is an interpreter's
+    # start-up); the checks as before
+    missing = start_cli(["calibrate", "--from", str(tmp_path / "none.mcap")], cwd=tmp_path)
+    not_scan = start_cli(["calibrate", "--scan", "hold", "--in-process"], cwd=tmp_path)
+    not_toml = start_cli(["calibrate", "--out", "x.json"], cwd=tmp_path)
     res = run_cli(["run", "hold", "--duration", "0.3", "--in-process", "--out", str(hold)],
                   cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     res = run_cli(["calibrate", "--from", str(hold)], cwd=tmp_path)
     assert_one_line_error(res, "no calibration scan")
-    res = run_cli(["calibrate", "--from", str(tmp_path / "none.mcap")], cwd=tmp_path)
-    assert_one_line_error(res, "no such file")
-    res = run_cli(["calibrate", "--scan", "hold", "--in-process"], cwd=tmp_path)
-    assert_one_line_error(res, "not a calibration scan")
-    res = run_cli(["calibrate", "--out", "x.json"], cwd=tmp_path)
-    assert_one_line_error(res, ".toml")
+    assert_one_line_error(finish_cli(missing), "no such file")
+    assert_one_line_error(finish_cli(not_scan), "not a calibration scan")
+    assert_one_line_error(finish_cli(not_toml), ".toml")
     assert not (tmp_path / "calibrations").exists()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, finish_cli, start_cli
 
 from positioner.analysis.paper import PaperTable, paper_table
 from positioner.calibration.record import CalibrationRecord
@@ -105,9 +105,13 @@ def test_bad_experiment_file_is_one_line_and_writes_nothing(tmp_path: Path) -> N
     bad.write_text('name = "bad"\nduration_s = 1.0\nfigures = ["step"]\n'
                    '[[x]]\nkind = "step"\nat_s = 0.1\namplitude_mm = 500.0\n')
     out = tmp_path / "runs"
-    res = run_cli(["run", str(bad), "--in-process", "--out", str(out / "x.mcap")], cwd=tmp_path)
+    # both refusals side by side (each is an interpreter's start-up); the checks as before
+    bad_file = start_cli(["run", str(bad), "--in-process", "--out", str(out / "x.mcap")],
+                         cwd=tmp_path)
+    unknown = start_cli(["run", "no-such-experiment", "--in-process"], cwd=tmp_path)
+    res = finish_cli(bad_file)
     assert_one_line_error(res, "bad.toml", "x")
     assert not out.exists() and not (tmp_path / "runs").exists()
-    res = run_cli(["run", "no-such-experiment", "--in-process"], cwd=tmp_path)
+    res = finish_cli(unknown)
     assert_one_line_error(res, "unknown experiment")
     assert not (tmp_path / "runs").exists()

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from conftest import (
     CliResult,
     assert_one_line_error,
     run_cli,
+    tagged,
     tagged_processes,
 )
 
@@ -62,9 +64,13 @@ def lockstep(tmp: Path, target: str, duration: float, seed: int = 0,
     """A lockstep launch over Zenoh on a free loopback port; asserts the MCAP was finalised."""
     spec = RunSpec(target, seed=seed, duration_s=duration, out=tmp / f"{name}.mcap",
                    mode="lockstep")
-    res = launch_on_loopback(spec, tmp)
+    return finalised(launch_on_loopback(spec, tmp), tmp / f"{name}.mcap")
+
+
+def finalised(res: LaunchResult, path: Path) -> LaunchResult:
+    """``res`` had no problems and its MCAP at ``path`` was finalised."""
     assert not res.problems, f"launch problems: {res.problems}"
-    assert res.path == tmp / f"{name}.mcap" and res.path.exists(), res.path
+    assert res.path == path and res.path.exists(), res.path
     assert not Path(f"{res.path}.part").exists()
     return res
 
@@ -92,8 +98,17 @@ def event_list(r: Recording) -> list[dict]:
 # --------------------------------------------------------------------------- a full run
 
 
-def test_full_lockstep_run(tmp_path: Path) -> None:
-    res = lockstep(tmp_path, "hold", 1.0)
+@pytest.fixture(scope="module")
+def hold_run(tmp_path_factory: pytest.TempPathFactory) -> LaunchResult:
+    """One clean lockstep ``hold`` of 1 s over Zenoh, seed 0: the full run's recording, and
+    the Zenoh side of the determinism check (a launch costs seconds of node start-up)."""
+    tmp = tmp_path_factory.mktemp("hold")
+    with tagged("the shared hold run"):
+        return lockstep(tmp, "hold", 1.0)
+
+
+def test_full_lockstep_run(hold_run: LaunchResult) -> None:
+    res = hold_run
     with Recording(res.path) as r:
         assert not r.truncated
         counts = r.counts()
@@ -128,7 +143,9 @@ def test_full_lockstep_run(tmp_path: Path) -> None:
 
 
 # The controller stalls 80 ms on its first sample, as a cold or descheduled process does on a
-# loaded machine (seen in about one run in four here: one miss in the first 100 ms).
+# loaded machine (seen in about one run in four here: one miss in the first 100 ms). The same
+# run lets the source's process linger after its node exits (test_launcher_accepts_...):
+# one launch for both, the stall at the run's start, the linger after its end.
 _STALL_CONTROLLER = textwrap.dedent("""
     import sys
     argv = getattr(sys, "orig_argv", [])
@@ -146,16 +163,40 @@ _STALL_CONTROLLER = textwrap.dedent("""
 """)
 
 
+def _lingering_source(real: Callable[[str, Path], list[str]]
+                      ) -> Callable[[str, Path], list[str]]:
+    """The launcher's node command, the source's process lingering 1 s after its node."""
+    def cmd(name: str, config: Path) -> list[str]:
+        if name != "source":
+            return real(name, config)
+        return ["/bin/sh", "-c", '"$@"; rc=$?; sleep 1; exit $rc', "sh", *real(name, config)]
+    return cmd
+
+
+@pytest.fixture(scope="module")
+def stalled_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[LaunchResult, Path]:
+    """A lockstep ``hold`` of 0.3 s whose controller stalls on its first sample and whose
+    source process lingers after its node has exited; the run and where it was asked to
+    record."""
+    tmp = tmp_path_factory.mktemp("stalled")
+    site = tmp / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_STALL_CONTROLLER)
+    with pytest.MonkeyPatch.context() as mp, tagged("the stalled run"):
+        # inherited by the launcher's node processes (before what the path already holds)
+        mp.setenv("PYTHONPATH", os.pathsep.join(filter(None, (str(site),
+                                                              os.environ.get("PYTHONPATH")))))
+        mp.setattr(launcher_mod, "_node_cmd", _lingering_source(launcher_mod._node_cmd))
+        spec = RunSpec("hold", duration_s=0.3, out=tmp / "stalled.mcap", mode="lockstep")
+        return launch_on_loopback(spec, tmp), tmp / "stalled.mcap"
+
+
 def test_lockstep_is_deterministic_with_a_stalled_controller(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        stalled_run: tuple[LaunchResult, Path], tmp_path: Path) -> None:
     """A controller that stalls once (80 ms) must not cost a lockstep miss: the source waits
     for the command (was a strict xfail while the lockstep timeout was 50 ms; fixed in
     765788e, timeout 500 ms)."""
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(_STALL_CONTROLLER)
-    monkeypatch.setenv("PYTHONPATH", str(site))  # inherited by the launcher's node processes
-    z = lockstep(tmp_path, "hold", 0.3, name="stalled")
+    z = finalised(*stalled_run)
     ip = run_in_process(RunSpec("hold", duration_s=0.3, out=tmp_path / "inproc.mcap"))
     assert z.loop.get("misses") == 0, f"lockstep run had misses: {z.loop}"
     assert payloads(z.path, ch.HALL) == payloads(ip.path, ch.HALL)
@@ -164,17 +205,17 @@ def test_lockstep_is_deterministic_with_a_stalled_controller(
 # ----------------------------------------------------------------------- determinism
 
 
-def test_lockstep_is_deterministic(tmp_path: Path) -> None:
+def test_lockstep_is_deterministic(hold_run: LaunchResult, tmp_path: Path) -> None:
     """DESIGN.md section 4: "the same seed and config give byte-identical message payloads".
-    A Zenoh run equals the in-process run of its seed (so any two Zenoh runs of one seed equal
-    each other), and another seed gives other payloads."""
-    a = lockstep(tmp_path, "hold", 0.5, seed=0, name="a")
+    A Zenoh run (the shared 1 s hold, seed 0) equals the in-process run of its seed (so any two
+    Zenoh runs of one seed equal each other), and another seed gives other payloads."""
+    a = hold_run
     require_no_misses(a)
-    b = run_in_process(RunSpec("hold", seed=0, duration_s=0.5, out=tmp_path / "b.mcap"))
-    c = run_in_process(RunSpec("hold", seed=1, duration_s=0.5, out=tmp_path / "c.mcap"))
+    b = run_in_process(RunSpec("hold", seed=0, duration_s=1.0, out=tmp_path / "b.mcap"))
+    c = run_in_process(RunSpec("hold", seed=1, duration_s=1.0, out=tmp_path / "c.mcap"))
     for channel in (ch.HALL, ch.CURRENTS):
         pa, pb, pc = (payloads(x.path, channel) for x in (a, b, c))
-        assert len(pa) == 500
+        assert len(pa) == 1000
         assert pa == pb, f"{channel.suffix}: same seed, different payloads"
         assert pa != pc, f"{channel.suffix}: different seeds, same payloads"
 
@@ -342,7 +383,8 @@ def _cli_error(kind: str, tmp: Path) -> CliResult:
     site = tmp / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_BREAK_CONTROLLER)
-    env = dict(os.environ, PYTHONPATH=str(site))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (
+        str(site), os.environ.get("PYTHONPATH")))))
     return run_cli([*args, "--listen", f"tcp/127.0.0.1:{free_port()}"], timeout=40, env=env)
 
 
@@ -351,51 +393,49 @@ _NEEDLES = {"connect": ("cannot open zenoh client session", "Unable to connect")
             "node": ("node controller failed to start", "code 3", "injected start failure")}
 
 
-@pytest.mark.parametrize("kind", ["connect", "listen", "node"])
-def test_cli_run_errors(kind: str, tmp_path: Path) -> None:
+@pytest.fixture(scope="module", params=["connect", "listen", "node"])
+def cli_error(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+              ) -> tuple[str, CliResult, Path]:
+    """Each failed run once (the kind, what the CLI said, its directory), for both tests."""
+    kind: str = request.param
+    tmp = tmp_path_factory.mktemp(f"cli-{kind}")
+    with tagged(f"the failed run ({kind})"):  # nothing left running
+        return kind, _cli_error(kind, tmp), tmp
+
+
+def test_cli_run_errors(cli_error: tuple[str, CliResult, Path]) -> None:
     """Exit non-zero, quickly, with an error naming the cause; nothing written, nothing left
-    running (conftest.no_leftovers). The one-line form is checked separately below."""
-    res = _cli_error(kind, tmp_path)
+    running (conftest.tagged). The one-line form is checked separately below."""
+    kind, res, tmp = cli_error
     assert res.returncode != 0
     text = " ".join(" ".join(ln.split()) for ln in res.error_lines())
     assert text.startswith("positioner: error: "), res.stderr
     for n in _NEEDLES[kind]:
         assert n in text, f"{n!r} not in {text!r}"
     assert res.wall_s < (10 if kind != "node" else 30), res.wall_s
-    assert not (tmp_path / "x.mcap").exists()
+    assert not (tmp / "x.mcap").exists()
 
 
-@pytest.mark.parametrize("kind", ["connect", "listen", "node"])
-def test_cli_run_errors_are_one_line(kind: str, tmp_path: Path) -> None:
-    res = _cli_error(kind, tmp_path)
+def test_cli_run_errors_are_one_line(cli_error: tuple[str, CliResult, Path]) -> None:
+    kind, res, _ = cli_error
     assert_one_line_error(res, *_NEEDLES[kind])
 
 
 # ------------------------------------------------------------- launcher finishing race
 
 
-def test_launcher_accepts_nodes_finishing_before_the_source(tmp_path: Path,
-                                                           monkeypatch: pytest.MonkeyPatch
-                                                           ) -> None:
+def test_launcher_accepts_nodes_finishing_before_the_source(
+        stalled_run: tuple[LaunchResult, Path]) -> None:
     """The controller and the logger end by themselves on run_end; the source process may
     take a moment longer to exit (closing its session is bounded at 5 s). A run whose nodes
     all exit 0 must be a success whatever the order of their exits.
 
     Found as an intermittent failure of ``positioner run step-x --duration 1`` (about one run
     in six): "node controller exited with code 0: {"controller": {"commands": 1000, ...}}".
-    Made deterministic here by letting the source's process linger 1 s after its node exits.
+    Made deterministic here by letting the source's process linger 1 s after its node exits
+    (``stalled_run``, whose controller also stalls at the start).
     """
-    real = launcher_mod._node_cmd
-
-    def slow_source(name: str, config: Path) -> list[str]:
-        cmd = real(name, config)
-        if name != "source":
-            return cmd
-        return ["/bin/sh", "-c", '"$@"; rc=$?; sleep 1; exit $rc', "sh", *cmd]
-
-    monkeypatch.setattr(launcher_mod, "_node_cmd", slow_source)
-    spec = RunSpec("hold", duration_s=0.3, out=tmp_path / "race.mcap", mode="lockstep")
-    res = launch_on_loopback(spec, tmp_path)
+    res, _ = stalled_run
     assert res.ok, res.problems
 
 

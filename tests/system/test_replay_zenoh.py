@@ -19,8 +19,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import POSITIONER, assert_one_line_error, run_cli
+from conftest import (
+    POSITIONER,
+    CliResult,
+    assert_one_line_error,
+    finish_cli,
+    run_cli,
+    start_cli,
+    tagged,
+)
 
+from positioner.bus.zenoh_config import free_port
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
@@ -259,21 +268,37 @@ def test_as_source_drives_a_live_controller(original: Path, endpoint: str,
 # ---------------------------------------------------------------------------- bad input
 
 
-@pytest.mark.parametrize("case", ["commands-only", "not-mcap", "missing", "speed",
-                                  "user-alone"])
-def test_bad_input_is_one_line_and_publishes_nothing(case: str, original: Path, endpoint: str,
-                                                     tmp_path: Path) -> None:
-    bad = tmp_path / "notes.mcap"
+BAD_CASES = ("commands-only", "not-mcap", "missing", "speed", "user-alone")
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(original: Path, tmp_path_factory: pytest.TempPathFactory
+               ) -> dict[str, tuple[CliResult, tuple[str, ...]]]:
+    """Each bad input's replay (what it said, what its error must name), the five processes
+    side by side (each refuses within its start-up), each on a port of its own."""
+    tmp = tmp_path_factory.mktemp("bad-input")
+    bad = tmp / "notes.mcap"
     bad.write_text("hello\n")
-    args, needles = {
+    cases = {
         "commands-only": ([str(original), "--topics", "command/*"],
                           ("only command channels", "--allow-commands")),
         "not-mcap": ([str(bad)], ("not an MCAP file", str(bad))),
-        "missing": ([str(tmp_path / "nope.mcap")], ("no such file",)),
+        "missing": ([str(tmp / "nope.mcap")], ("no such file",)),
         "speed": ([str(original), "--speed", "0"], ("--speed 0", "> 0")),
         "user-alone": ([str(original), "--user", "lab"], ("--user and --password-file",)),
-    }[case]
-    res = run_cli(["replay", *args, "--listen", endpoint], timeout=30)
+    }
+    with tagged("the bad inputs' replays"):
+        started = {case: start_cli(["replay", *args, "--listen",
+                                    f"tcp/127.0.0.1:{free_port()}"])
+                   for case, (args, _) in cases.items()}
+        return {case: (finish_cli(p, timeout=30), cases[case][1])
+                for case, p in started.items()}
+
+
+@pytest.mark.parametrize("case", BAD_CASES)
+def test_bad_input_is_one_line_and_publishes_nothing(
+        case: str, bad_inputs: dict[str, tuple[CliResult, tuple[str, ...]]]) -> None:
+    res, needles = bad_inputs[case]
     assert res.returncode == 2
     assert_one_line_error(res, *needles)
     assert "router listening" not in res.stdout  # refused before the bus was touched
