@@ -59,14 +59,35 @@ def login(tmp: Path, user: str, endpoint: str) -> ZenohBus:
         "transport/auth/usrpwd/password": (tmp / f"{user}.pw").read_text().strip()})
 
 
-def monitor_once(endpoint: str, *auth: str, netns: str | None = None,
-                 timeout: float = 40) -> subprocess.CompletedProcess[str]:
+def monitor_cmd(endpoint: str, *auth: str, netns: str | None = None) -> list[str]:
     cmd = [POSITIONER, "monitor", "--connect", endpoint, *auth, "--once", "--json",
            "--wait", "8"]
-    if netns is not None:
-        cmd = ["ip", "netns", "exec", netns, *cmd]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL, check=False)
+    return ["ip", "netns", "exec", netns, *cmd] if netns is not None else cmd
+
+
+def monitor_once(endpoint: str, *auth: str, netns: str | None = None,
+                 timeout: float = 40) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(monitor_cmd(endpoint, *auth, netns=netns), capture_output=True,
+                          text=True, timeout=timeout, stdin=subprocess.DEVNULL, check=False)
+
+
+def monitor_beside(endpoint: str, *auth: str, netns: str | None = None
+                   ) -> subprocess.Popen[str]:
+    """``monitor_once`` started in the background: a check that needs the router, not the
+    run, goes on beside the run's start-up; ``monitor_result`` collects it."""
+    return subprocess.Popen(monitor_cmd(endpoint, *auth, netns=netns), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+
+
+def monitor_result(p: subprocess.Popen[str], timeout: float = 40
+                   ) -> subprocess.CompletedProcess[str]:
+    try:
+        out, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return subprocess.CompletedProcess(p.args, p.returncode, out, err)
 
 
 def wait_for_pose(endpoint: str, auth: list[str], netns: str | None = None,
@@ -96,10 +117,15 @@ def test_monitor_role_reads_but_cannot_move_the_stage(tmp_path: Path) -> None:
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               stdin=subprocess.DEVNULL)
     run = None
+    strangers: list[subprocess.Popen[str]] = []
     try:
         assert router.stdout is not None
         line = router.stdout.readline()
         assert "listening on" in line and "alice (monitor)" in line, line
+        # strangers: a wrong password, and no credentials at all (the router refuses them:
+        # beside the run's start-up)
+        strangers = [monitor_beside(ep, "--user", "alice", "--password-file",
+                                    str(tmp_path / "wrong.pw")), monitor_beside(ep)]
         out = tmp_path / "run.mcap"
         run = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "12", "--connect", ep,
                                 "--router-config", str(cfg), "--out", str(out)],
@@ -119,15 +145,13 @@ def test_monitor_role_reads_but_cannot_move_the_stage(tmp_path: Path) -> None:
                 op.put(ch.CURRENTS, MARK)
                 op.put(ch.SETPOINT, b"OPERATOR-SETPOINT")
                 time.sleep(0.01)
-        # strangers: a wrong password, and no credentials at all
-        wrong = monitor_once(ep, "--user", "alice", "--password-file", str(tmp_path / "wrong.pw"))
+        wrong, anon = (monitor_result(p) for p in strangers)
         assert wrong.returncode == 2 and "refused these credentials" in wrong.stderr, wrong.stderr
-        anon = monitor_once(ep)
         assert anon.returncode == 2 and "without credentials" in anon.stderr, anon.stderr
         _, err = run.communicate(timeout=120)
         assert run.returncode == 0, err
     finally:
-        for p in (run, router):
+        for p in (*strangers, run, router):
             if p is not None and p.poll() is None:
                 p.terminate()
                 p.wait(15)
@@ -202,14 +226,16 @@ def test_a_monitor_on_another_host_sees_the_run_and_strangers_are_kept_out(
         assert {"source", "controller", "logger"} <= set(snap["nodes"])
         assert snap["loop"] is not None and snap["loop"]["samples"] > 0
         first = snap["stamp_ns"]
+        # strangers from the laptop: a wrong password, no credentials (beside what follows)
+        strangers = [monitor_beside(ep, "--user", "alice", "--password-file",
+                                    str(tmp_path / "wrong.pw"), netns=lap_ns),
+                     monitor_beside(ep, netns=lap_ns)]
         time.sleep(1.0)
         later = wait_for_pose(ep, alice, netns=lap_ns)
         assert later["stamp_ns"] > first  # live: the poses move on across the link
 
-        wrong = monitor_once(ep, "--user", "alice", "--password-file",
-                             str(tmp_path / "wrong.pw"), netns=lap_ns)
+        wrong, anon = (monitor_result(p) for p in strangers)
         assert wrong.returncode == 2 and "refused" in wrong.stderr, wrong.stderr
-        anon = monitor_once(ep, netns=lap_ns)
         assert anon.returncode == 2 and "without credentials" in anon.stderr, anon.stderr
 
         # a monitor-role client in the laptop namespace puts where only nodes may
@@ -309,6 +335,7 @@ def test_tls_listener_with_client_certificates(tmp_path: Path, certificates: Pat
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         alice = ["--user", "alice", "--password-file", str(tmp_path / "alice.pw"),
                  "--tls-ca", str(pki / "ca.pem")]
+        without = monitor_beside(tls, *alice)  # refused by the router: needs no node
         try:
             deadline = time.monotonic() + 30
             while True:
@@ -319,9 +346,12 @@ def test_tls_listener_with_client_certificates(tmp_path: Path, certificates: Pat
                     break
                 assert time.monotonic() < deadline, "the logger never showed over TLS"
                 time.sleep(0.5)
-            no_cert = monitor_once(tls, *alice)
+            no_cert = monitor_result(without)
             assert no_cert.returncode == 2 and "refused" in no_cert.stderr, no_cert.stderr
         finally:
+            if without.poll() is None:
+                without.kill()
+                without.wait()
             tok.terminate()
             tok.wait(15)
     finally:
