@@ -207,10 +207,12 @@ def assert_one_line_error(res: CliResult, *needles: str) -> str:
     return lines[0]
 
 
-def start_run(tmp: Path, name: str, *extra: str) -> tuple[subprocess.Popen[str], Path]:
-    """``positioner run hold --duration 20`` in the background, on a free loopback port."""
+def start_run(tmp: Path, name: str, *extra: str, duration: float = 20.0
+              ) -> tuple[subprocess.Popen[str], Path]:
+    """``positioner run hold --duration DURATION`` in the background, on a free loopback port."""
     out = tmp / f"{name}.mcap"
-    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", "20", "--out", str(out),
+    p = subprocess.Popen([POSITIONER, "run", "hold", "--duration", f"{duration:g}", "--out",
+                          str(out),
                           "--listen", f"tcp/127.0.0.1:{free_port()}", *extra],
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)

@@ -47,7 +47,9 @@ def watched(tmp_path_factory: pytest.TempPathFactory) -> Watched:
     tmp = tmp_path_factory.mktemp("watched")
     rrd = tmp / "live.rrd"
     with tagged("the watched run") as tag:
-        run, out = start_run(tmp, "watched")
+        # long enough never to end by itself: a monitor's start-up and its Rerun file take
+        # seconds, and the run must still be going when the Ctrl-C comes
+        run, out = start_run(tmp, "watched", duration=300)
         try:
             find_node(tag, "source")
             wait_for_data(out, run, 0.5)  # samples are being recorded: the run has started

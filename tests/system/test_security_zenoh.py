@@ -59,16 +59,20 @@ def login(tmp: Path, user: str, endpoint: str) -> ZenohBus:
         "transport/auth/usrpwd/password": (tmp / f"{user}.pw").read_text().strip()})
 
 
-def monitor_cmd(endpoint: str, *auth: str, netns: str | None = None) -> list[str]:
+def monitor_cmd(endpoint: str, *auth: str, netns: str | None = None, wait: float = 8
+                ) -> list[str]:
+    """``monitor --once --json``, waiting up to ``wait`` s for a pose (none comes where no
+    run is going: then it answers after ``wait`` with the nodes it saw)."""
     cmd = [POSITIONER, "monitor", "--connect", endpoint, *auth, "--once", "--json",
-           "--wait", "8"]
+           "--wait", f"{wait:g}"]
     return ["ip", "netns", "exec", netns, *cmd] if netns is not None else cmd
 
 
 def monitor_once(endpoint: str, *auth: str, netns: str | None = None,
-                 timeout: float = 40) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(monitor_cmd(endpoint, *auth, netns=netns), capture_output=True,
-                          text=True, timeout=timeout, stdin=subprocess.DEVNULL, check=False)
+                 timeout: float = 40, wait: float = 8) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(monitor_cmd(endpoint, *auth, netns=netns, wait=wait),
+                          capture_output=True, text=True, timeout=timeout,
+                          stdin=subprocess.DEVNULL, check=False)
 
 
 def monitor_beside(endpoint: str, *auth: str, netns: str | None = None
@@ -339,8 +343,9 @@ def test_tls_listener_with_client_certificates(tmp_path: Path, certificates: Pat
         try:
             deadline = time.monotonic() + 30
             while True:
+                # no run, so no pose: a short wait, then the nodes it saw (polled below)
                 ok = monitor_once(tls, *alice, "--tls-cert", str(pki / "laptop.pem"),
-                                  "--tls-key", str(pki / "laptop.key"))
+                                  "--tls-key", str(pki / "laptop.key"), wait=1)
                 assert ok.returncode == 0, ok.stderr
                 if "logger" in json.loads(ok.stdout)["nodes"]:
                     break
