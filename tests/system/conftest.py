@@ -6,6 +6,11 @@ test every process still carrying the tag is a leftover, even one that was orpha
 parent was killed -- and processes of other people's runs on this shared machine are never
 touched. The autouse ``no_leftovers`` fixture waits up to 5 s for tagged processes to go,
 kills what is left (by pid) and fails the test.
+
+On a checkout whose kernels are not compiled yet (a fresh clone, as in CI: about 40-90 s on this
+2-core VM), ``pytest_configure`` starts the warm-up as soon as these fixtures load, so it
+compiles while the rest of the suite is collected; ``kernels_warm`` holds the first system test
+until it is done.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -30,12 +36,51 @@ from positioner.bus.zenoh_config import free_port
 
 if TYPE_CHECKING:
     from positioner.calibration.record import CalibrationRecord
+    from positioner.launch.launcher import LaunchResult
+    from positioner.run.config import RunSpec
 
 TAG_VAR = "POSITIONER_SYSTEST_TAG"
 REPO = Path(__file__).resolve().parents[2]
 VENV_BIN = Path(sys.executable).parent
 POSITIONER = str(VENV_BIN / "positioner")
 LEFTOVER_WAIT_S = 5.0
+
+
+_WARMING: list[threading.Thread] = []  # the kernels' warm-up, if pytest_configure started it
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The warm-up in the background, for a run of the whole suite (system tests first) or of
+    system tests only, without -m or -k (which may leave no system test): nothing in this
+    process calls a kernel before ``kernels_warm`` has waited for it, so the warm-up is the
+    only process compiling."""
+    from positioner.launch import warm
+
+    here = Path(__file__).parent
+    paths = [Path(str(a).split("::", 1)[0]).resolve() for a in config.args]
+    system_only = all(p == here or here in p.parents for p in paths)
+    whole = config.args_source == pytest.Config.ArgsSource.TESTPATHS
+    if config.option.markexpr or config.option.keyword or not (whole or system_only):
+        return
+    if warm.warmed():
+        return
+
+    def compile_kernels() -> None:
+        try:
+            warm.ensure()
+        except warm.WarmError:
+            pass  # the first run's own warm-up says why, in one line
+
+    _WARMING.append(threading.Thread(target=compile_kernels, daemon=True, name="warm-up"))
+    _WARMING[0].start()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def kernels_warm() -> None:
+    """The system tests start with the kernels compiled (by the warm-up above, when it runs;
+    else the first run compiles them, as any first run does)."""
+    for t in _WARMING:
+        t.join()
 
 
 def tagged_processes(tag: str) -> dict[int, str]:
@@ -228,6 +273,30 @@ def wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
         assert time.monotonic() < deadline, "no data recorded within 25 s"
         time.sleep(0.05)
     time.sleep(seconds)
+
+
+def launch_on_loopback(spec: RunSpec, log_dir: Path) -> LaunchResult:
+    """``spec`` launched over Zenoh (``launch.launcher.launch``), its router on a free
+    loopback port."""
+    from positioner.launch.launcher import launch
+    from positioner.run.config import NetworkSettings, RunConfig
+
+    cfg = RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}"))
+    return launch(cfg, log_dir=log_dir)
+
+
+@pytest.fixture(scope="session")
+def clean_hold(tmp_path_factory: pytest.TempPathFactory) -> tuple[LaunchResult, Path]:
+    """One clean lockstep ``hold`` of 1 s over Zenoh, seed 0, and where it was asked to record:
+    the full run's recording (test_pipeline), the Zenoh side of the determinism check and of
+    the message accounting (test_faults_zenoh). Each launch costs seconds of node start-up."""
+    from positioner.run.config import RunSpec
+
+    tmp = tmp_path_factory.mktemp("clean-hold")
+    out = tmp / "run.mcap"
+    with tagged("the shared hold run"):
+        return launch_on_loopback(RunSpec("hold", seed=0, duration_s=1.0, out=out,
+                                          mode="lockstep"), tmp), out
 
 
 @pytest.fixture(scope="session")

@@ -41,6 +41,7 @@ from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import decode_json
 from positioner.datasets.reader import Recording
+from positioner.launch.launcher import LaunchResult
 from positioner.nodes.logger import FLUSH_INTERVAL_S
 
 pytestmark = pytest.mark.slow
@@ -223,17 +224,17 @@ def _balanced(k: Kept) -> dict[str, tuple[int, int | None, int]]:
 
 
 def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
-        tmp_path: Path) -> None:
+        tmp_path: Path, clean_hold: tuple[LaunchResult, Path]) -> None:
     """Issue 11, part 5: the source's ``run_end`` and the other nodes' ``node_counts`` say
     what each put on every channel; in a clean run that is what the logger received and
-    what the file holds, channel by channel, in process as over Zenoh."""
+    what the file holds, channel by channel, in process as over Zenoh (the clean lockstep
+    hold of 1 s that test_pipeline checks too: conftest.clean_hold)."""
     from positioner.launch.inprocess import run_in_process
     from positioner.run.config import RunSpec
 
     ip = run_in_process(RunSpec("hold", duration_s=1.0, out=tmp_path / "ip.mcap"))
-    p, out, _ = start(tmp_path, "zenoh", "hold", "--duration", "1")
-    err = finish(p)
-    assert p.returncode == 0, err
+    res, out = clean_hold
+    assert res.ok, res.problems
     for path in (ip.path, out):
         k = kept(path)
         counts = [i for i, e in enumerate(k.events) if e["type"] == events.Kind.NODE_COUNTS]

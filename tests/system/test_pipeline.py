@@ -23,6 +23,7 @@ import pytest
 from conftest import (
     CliResult,
     assert_one_line_error,
+    launch_on_loopback,
     run_cli,
     tagged,
     tagged_processes,
@@ -38,8 +39,8 @@ from positioner.datasets.codec import codec, decode_json
 from positioner.datasets.reader import Recording
 from positioner.launch import launcher as launcher_mod
 from positioner.launch.inprocess import run_in_process
-from positioner.launch.launcher import LaunchResult, launch
-from positioner.run.config import NetworkSettings, RunConfig, RunSpec
+from positioner.launch.launcher import LaunchResult
+from positioner.run.config import RunSpec
 
 pytestmark = pytest.mark.slow
 
@@ -51,12 +52,6 @@ LOOP_FIELDS = ("stamp_ns", "seq", "samples", "misses", "latency_p50_ns", "latenc
 
 def topic(channel: ch.Channel) -> str:
     return ch.key(RIG, channel)
-
-
-def launch_on_loopback(spec: RunSpec, log_dir: Path) -> LaunchResult:
-    """``spec`` launched over Zenoh, its router on a free loopback port."""
-    cfg = RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}"))
-    return launch(cfg, log_dir=log_dir)
 
 
 def lockstep(tmp: Path, target: str, duration: float, seed: int = 0,
@@ -98,17 +93,8 @@ def event_list(r: Recording) -> list[dict]:
 # --------------------------------------------------------------------------- a full run
 
 
-@pytest.fixture(scope="module")
-def hold_run(tmp_path_factory: pytest.TempPathFactory) -> LaunchResult:
-    """One clean lockstep ``hold`` of 1 s over Zenoh, seed 0: the full run's recording, and
-    the Zenoh side of the determinism check (a launch costs seconds of node start-up)."""
-    tmp = tmp_path_factory.mktemp("hold")
-    with tagged("the shared hold run"):
-        return lockstep(tmp, "hold", 1.0)
-
-
-def test_full_lockstep_run(hold_run: LaunchResult) -> None:
-    res = hold_run
+def test_full_lockstep_run(clean_hold: tuple[LaunchResult, Path]) -> None:
+    res = finalised(*clean_hold)  # conftest: a lockstep hold of 1 s, seed 0
     with Recording(res.path) as r:
         assert not r.truncated
         counts = r.counts()
@@ -205,11 +191,12 @@ def test_lockstep_is_deterministic_with_a_stalled_controller(
 # ----------------------------------------------------------------------- determinism
 
 
-def test_lockstep_is_deterministic(hold_run: LaunchResult, tmp_path: Path) -> None:
+def test_lockstep_is_deterministic(clean_hold: tuple[LaunchResult, Path],
+                                   tmp_path: Path) -> None:
     """DESIGN.md section 4: "the same seed and config give byte-identical message payloads".
     A Zenoh run (the shared 1 s hold, seed 0) equals the in-process run of its seed (so any two
     Zenoh runs of one seed equal each other), and another seed gives other payloads."""
-    a = hold_run
+    a = finalised(*clean_hold)
     require_no_misses(a)
     b = run_in_process(RunSpec("hold", seed=0, duration_s=1.0, out=tmp_path / "b.mcap"))
     c = run_in_process(RunSpec("hold", seed=1, duration_s=1.0, out=tmp_path / "c.mcap"))
