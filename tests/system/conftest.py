@@ -9,8 +9,8 @@ kills what is left (by pid) and fails the test.
 
 On a checkout whose kernels are not compiled yet (a fresh clone, as in CI: about 40-90 s on this
 2-core VM), ``pytest_configure`` starts the warm-up as soon as these fixtures load, so it
-compiles while the rest of the suite is collected; ``kernels_warm`` holds the first system test
-until it is done.
+compiles while the rest of the suite is collected and the tests marked ``no_kernels`` run; every
+other system test waits for it.
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ _WARMING: list[threading.Thread] = []  # the kernels' warm-up, if pytest_configu
 def pytest_configure(config: pytest.Config) -> None:
     """The warm-up in the background, for a run of the whole suite (system tests first) or of
     system tests only, without -m or -k (which may leave no system test): nothing in this
-    process calls a kernel before ``kernels_warm`` has waited for it, so the warm-up is the
-    only process compiling."""
+    process calls a kernel before ``pytest_runtest_setup`` has waited for it, so the warm-up is
+    the only process compiling."""
     from positioner.launch import warm
 
     here = Path(__file__).parent
@@ -75,12 +75,21 @@ def pytest_configure(config: pytest.Config) -> None:
     _WARMING[0].start()
 
 
-@pytest.fixture(scope="session", autouse=True)
-def kernels_warm() -> None:
-    """The system tests start with the kernels compiled (by the warm-up above, when it runs;
-    else the first run compiles them, as any first run does)."""
-    for t in _WARMING:
-        t.join()
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """While the warm-up compiles, the tests marked ``no_kernels`` (no process of theirs loads
+    a kernel) run first, in their order; the others keep theirs."""
+    if _WARMING:
+        first = [it for it in items if it.get_closest_marker("no_kernels")]
+        items[:] = first + [it for it in items if not it.get_closest_marker("no_kernels")]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """A system test that loads kernels starts (its fixtures too) once the warm-up above is
+    done, when it runs; else the first run compiles them, as any first run does."""
+    if item.get_closest_marker("no_kernels") is None:
+        for t in _WARMING:
+            t.join()
 
 
 def tagged_processes(tag: str) -> dict[int, str]:

@@ -22,7 +22,7 @@ from positioner.bus.zenoh_config import free_port
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.no_kernels]
 
 CHILD = r"""
 import json, sys

@@ -110,6 +110,7 @@ def test_ctrl_c_stops_every_node(watched: Watched) -> None:
         assert rec.counts()[ch.key("sim0", ch.HALL)] > 100
 
 
+@pytest.mark.no_kernels
 def test_monitor_without_a_router_is_one_line(tmp_path: Path) -> None:
     from positioner.bus.zenoh_config import free_port
     t0 = time.monotonic()

@@ -312,6 +312,7 @@ def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
 # ------------------------------------------------------------------ logger gap counting
 
 
+@pytest.mark.no_kernels
 def test_logger_counts_gaps(tmp_path: Path, endpoint: str) -> None:
     out = tmp_path / "gaps.mcap"
     skipped = {10, 11, 50, 97}
@@ -429,6 +430,7 @@ def test_launcher_accepts_nodes_finishing_before_the_source(
 # ------------------------------------------------------------------ the leftover check
 
 
+@pytest.mark.no_kernels
 def test_leftover_detection_sees_tagged_children(no_leftovers: str) -> None:
     p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:

@@ -37,6 +37,7 @@ def test_run_connects_to_a_separate_router(tmp_path: Path) -> None:
         assert router.wait(10) == 0
 
 
+@pytest.mark.no_kernels
 def test_router_refuses_to_listen_beyond_loopback_without_credentials() -> None:
     # DESIGN.md section 8: listening beyond loopback needs credentials
     t0 = time.monotonic()

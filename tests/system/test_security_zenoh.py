@@ -275,12 +275,14 @@ def test_launcher_refuses_an_open_listener_in_one_line(tmp_path: Path) -> None:
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.no_kernels
 def test_a_bad_router_config_is_one_line(tmp_path: Path) -> None:
     cfg = tmp_path / "r.toml"
     cfg.write_text('[[users]]\nname = "bob"\nrole = "admin"\npassword_file = "x"\n')
     assert_one_line_error(run_cli(["router", "--config", str(cfg)]), "role 'admin'")
 
 
+@pytest.mark.no_kernels
 def test_bus_error_names_refused_credentials(tmp_path: Path) -> None:
     ep = f"tcp/127.0.0.1:{free_port()}"
     cfg = write_config(tmp_path, ep)
@@ -315,6 +317,7 @@ def certificates(tmp_path: Path) -> Path:
     return d
 
 
+@pytest.mark.no_kernels
 def test_tls_listener_with_client_certificates(tmp_path: Path, certificates: Path) -> None:
     """TLS with client certificates (mTLS) on the laptops' listener, user/password roles on
     every link: a monitor with the CA, its certificate and its password sees the run over TLS;
