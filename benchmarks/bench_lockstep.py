@@ -1,11 +1,11 @@
-"""Lockstep over Zenoh: simulated seconds per wall second (DESIGN.md section 7, aim >= 5).
+"""Lockstep over Zenoh: simulated seconds per wall second (DESIGN.md section 7: loop >= 8, end to end >= 5).
 
 Launches a ``hold`` (default 10 s) with every node its own process on a free loopback port,
-exactly as ``positioner run hold --duration 10`` does. Two figures: end to end (launch to the
-finalised MCAP, start-up included) and the loop alone (``experiment_start`` to ``run_end`` as
-seen by the launcher's event subscriber).
+exactly as ``positioner run hold --duration 10`` does, once per loop link (unix, zenoh). Two
+figures each: the loop (``experiment_start`` to ``run_end`` as the launcher hears them, every
+sample logged) and end to end (launch to the finalised MCAP, start-up included).
 
-    .venv/bin/python benchmarks/bench_lockstep.py [--seconds 10] [--experiment hold]
+    .venv/bin/python benchmarks/bench_lockstep.py [--seconds 10] [--links unix,zenoh]
 """
 
 from __future__ import annotations
@@ -23,33 +23,44 @@ from positioner.launch.launcher import launch
 from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=10.0, help="simulated duration")
-    ap.add_argument("--experiment", default="hold")
-    args = ap.parse_args()
+def one(experiment: str, seconds: float, link: str) -> dict[str, float]:
     seen: dict[str, float] = {}
 
     def on_event(e: dict[str, Any]) -> None:
         seen.setdefault(str(e.get("type")), time.monotonic())
 
     with tempfile.TemporaryDirectory() as tmp:
-        spec = RunSpec(args.experiment, duration_s=args.seconds, out=Path(tmp) / "ls.mcap",
+        spec = RunSpec(experiment, duration_s=seconds, out=Path(tmp) / "ls.mcap",
                        mode="lockstep")
-        res = launch(RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}")),
-                     on_event=on_event)
-    print(f"bench_lockstep  {dt.datetime.now().isoformat(timespec='seconds')}  "
-          f"cpus={os.cpu_count()}")
+        net = NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}", loop_link=link)
+        res = launch(RunConfig(spec, network=net), on_event=on_event)
     if res.problems:
-        print(f"launch problems: {res.problems}")
-    print(f"{args.experiment}: {res.sim_s:.1f} s simulated; end to end {res.wall_s:.2f} s wall "
-          f"-> {res.speed:.2f} simulated s per wall s")
-    if "experiment_start" in seen and "run_end" in seen:
-        loop = seen["run_end"] - seen["experiment_start"]
-        print(f"loop only (experiment_start -> run_end): {loop:.2f} s wall -> "
-              f"{res.sim_s / loop:.2f} simulated s per wall s (aim >= 5)")
-    if res.loop:
-        print(f"samples {res.loop.get('samples')}, misses {res.loop.get('misses')}")
+        print(f"{link}: launch problems: {res.problems}")
+    loop = seen.get("run_end", 0.0) - seen.get("experiment_start", 0.0)
+    return {"sim": res.sim_s, "wall": res.wall_s, "end_to_end": res.speed,
+            "loop": res.sim_s / loop if loop > 0 else float("nan"),
+            "misses": float(res.loop.get("misses", -1))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="simulated duration")
+    ap.add_argument("--experiment", default="hold")
+    ap.add_argument("--links", default="unix,zenoh", help="comma-separated: unix, zenoh")
+    args = ap.parse_args()
+    print(f"bench_lockstep  {dt.datetime.now().isoformat(timespec='seconds')}  "
+          f"cpus={os.cpu_count()}  load={os.getloadavg()[0]:.2f}  {args.experiment} "
+          f"{args.seconds:g} s, every sample logged")
+    print(f"{'link':<7}{'loop (sim s / wall s)':>24}{'end to end':>12}{'wall s':>9}"
+          f"{'misses':>8}")
+    rows = {link: one(args.experiment, args.seconds, link) for link in args.links.split(",")}
+    for link, r in rows.items():
+        print(f"{link:<7}{r['loop']:>24.2f}{r['end_to_end']:>12.2f}{r['wall']:>9.2f}"
+              f"{r['misses']:>8.0f}")
+    if "unix" in rows and "zenoh" in rows:
+        print(f"unix / zenoh: loop {rows['unix']['loop'] / rows['zenoh']['loop']:.2f}x, "
+              f"end to end {rows['unix']['end_to_end'] / rows['zenoh']['end_to_end']:.2f}x "
+              "(aims: loop >= 8, end to end >= 5 simulated s per wall s)")
 
 
 if __name__ == "__main__":

@@ -47,6 +47,10 @@ class LinkClosed(BusError):
     """The other end of the loop link went away (its process ended or closed it)."""
 
 
+class LinkTimeout(BusError):
+    """No peer connected to the listener in time."""
+
+
 def pack(out: ch.Out) -> bytes:
     """The loop messages of ``out`` as one datagram (others are skipped)."""
     parts = []
@@ -221,8 +225,8 @@ class UnixLoopListener:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise BusError(f"loop link: no peer connected to {self.path} within "
-                               f"{timeout_s:g} s")
+                raise LinkTimeout(f"loop link: no peer connected to {self.path} within "
+                                  f"{timeout_s:g} s")
             r, _, _ = select.select([self._sock], [], [], min(left, 0.2))
             if not r:
                 continue

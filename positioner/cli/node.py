@@ -30,6 +30,8 @@ FLAGS = {
     "calibration.out": "--out", "calibration.records_dir": "--records-dir",
     "logger.epoch_ns": "--epoch-ns", "logger.metadata": "--metadata",
     "network.connect": "--connect", "network.loop": "--loop", "network.user": "--user",
+    "network.loop_link": "--loop-link", "network.loop_socket": "--loop-socket",
+    "network.loop_spin_us": "--loop-spin-us",
     "network.password_file": "--password-file", "network.tls_ca": "--tls-ca",
     "network.tls_cert": "--tls-cert", "network.tls_key": "--tls-key",
     "launch.parent": "--parent",
@@ -62,6 +64,9 @@ def node(
     loop: Annotated[str | None, typer.Option(
         "--loop", help="the direct source-controller link: the controller listens on this "
                        "endpoint, the source connects (default: through the router)")] = None,
+    loop_link: opts.LoopLinkNode = None,
+    loop_socket: opts.LoopSocketNode = None,
+    loop_spin_us: opts.LoopSpinUs = None,
     records_dir: Annotated[Path | None, typer.Option(
         "--records-dir", help="where the calibrator writes the records it fits")] = None,
     recording: opts.RecordingNode = None,
@@ -112,7 +117,9 @@ def node(
                             "record": calibration, "records_dir": records_dir,
                             "out": out if name == "calibrator" else None},
             "logger": {"epoch_ns": epoch_ns, "metadata": metadata},
-            "network": {"connect": connect or opts.DEFAULT_CONNECT, "loop": loop, "user": user,
+            "network": {"connect": connect or opts.DEFAULT_CONNECT, "loop": loop,
+                        "loop_link": loop_link or ("zenoh" if loop else None),
+                        "loop_socket": loop_socket, "loop_spin_us": loop_spin_us, "user": user,
                         "password_file": password_file, "tls_ca": tls_ca,
                         "tls_cert": tls_cert, "tls_key": tls_key},
             "launch": {"parent": parent},

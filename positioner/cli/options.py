@@ -82,6 +82,20 @@ RigDriverNode = Annotated[str | None, _option(
     "--rig-driver", "the rig's I/O (source): a positioner.rigs driver (default sim, the "
                     "simulator), or a module:Class path")]
 
+# --loop-link: the source-controller link (DESIGN.md section 4)
+LoopLinkRun = Annotated[str, _option(
+    "--loop-link", "the loop's link between source and controller: unix (a socket: one host) "
+                   "or zenoh (a peer link, for a controller on another host)")]
+LoopLinkNode = Annotated[str | None, _option(
+    "--loop-link", "the loop's link (source, controller): unix (a socket on this host, the "
+                   "default) or zenoh (the peer link on --loop, else the router)")]
+LoopSocketNode = Annotated[Path | None, _option(
+    "--loop-socket", "the unix link's socket, in a directory of this user's own (default: "
+                     "one per rig in the temporary directory)")]
+LoopSpinUs = Annotated[float | None, _option(
+    "--loop-spin-us", "the unix link's wait: spin this long on a non-blocking receive before "
+                      "sleeping (CPU for latency; default 0)")]
+
 # --wait-for: nodes (liveliness names) to wait for
 WaitForNode = Annotated[str | None, _option(
     "--wait-for", "comma-separated nodes this node waits for: the source before sample 0, the "

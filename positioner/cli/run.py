@@ -27,6 +27,7 @@ FLAGS = {
     "run.out": "--out", "run.mode": "--mode", "source.watchdog_ms": "--watchdog-ms",
     "controller.tilt_gain": "--tilt-gain", "network.listen": "--listen",
     "network.connect": "--connect", "network.router_config": "--router-config",
+    "network.loop_link": "--loop-link", "network.loop_spin_us": "--loop-spin-us",
     "calibration.record": "--calibration",
 }
 
@@ -53,6 +54,8 @@ def run(
     calibration: opts.CalibrationRun = None,
     watchdog_ms: opts.WatchdogRun = 20.0,
     tilt_gain: opts.TiltGainRun = None,
+    loop_link: opts.LoopLinkRun = "unix",
+    loop_spin_us: opts.LoopSpinUs = None,
 ) -> None:
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
@@ -70,7 +73,8 @@ def run(
                 "mode": "in-process" if in_process else mode},
         "source": {"watchdog_ms": watchdog_ms},
         "controller": {"tilt_gain": tilt_gain},
-        "network": {"listen": listen, "connect": connect, "router_config": router_config},
+        "network": {"listen": listen, "connect": connect, "router_config": router_config,
+                    "loop_link": loop_link, "loop_spin_us": loop_spin_us},
         "calibration": {"record": calibration},
     }, FLAGS)
     with user_errors():

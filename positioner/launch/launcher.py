@@ -117,7 +117,9 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
     network: dict[str, object] = {"connect": endpoint} if net.connect else {"listen": endpoint}
     if login is not None:
         network |= {"user": login[0], "password_file": login[1]}
-    if cfg.launch.direct and net.loop is None:
+    if cfg.launch.direct and net.loop_link == "unix" and net.loop_socket is None:
+        network["loop_socket"] = workdir / "loop.sock"  # workdir is mode 0700 (mkdtemp)
+    elif cfg.launch.direct and net.loop_link == "zenoh" and net.loop is None:
         network["loop"] = f"unixsock-stream/{workdir / 'loop.sock'}"
     return cfg.updated({
         "run": {"out": recording},
@@ -187,7 +189,8 @@ def _prepare(plan: _Plan, workdir: Path, start_ns: int
     cfg = plan.cfg
     meta_file = workdir / "metadata.json"
     meta_file.write_text(json.dumps(run_metadata(cfg.run, plan.name, plan.exps,
-                                                 plan.calibration, list(NODES), start_ns)))
+                                                 plan.calibration, list(NODES), start_ns,
+                                                 cfg.network.loop_link)))
     net = cfg.network
     # the nodes reach a router of the run's own on its unix socket (see the module doc)
     inner = plan.endpoint if net.connect else f"unixsock-stream/{workdir / ROUTER_SOCKET}"

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from positioner.bus.liveliness import Supervision, wait_for_nodes
-from positioner.bus.loop_link import LoopLink
-from positioner.bus.protocol import Bus, Publisher, Subscription
+from positioner.bus.loop_link import LinkClosed, LinkTimeout, LoopEnd, UnixListening
+from positioner.bus.protocol import Bus, BusError, Subscription
 from positioner.bus.security import Credentials
 from positioner.calibration.record import (
     CalibrationRecord,
@@ -22,7 +24,14 @@ from positioner.datasets import events
 from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.nodes import realtime as rt
 from positioner.nodes.controller_logic import ControllerLogic
-from positioner.nodes.shell import Outbox, Stop, put_counts, realtime_setup
+from positioner.nodes.shell import (
+    LINK_TIMEOUT_S,
+    Outbox,
+    Stop,
+    controller_listens,
+    put_counts,
+    realtime_setup,
+)
 from positioner.nodes.warmup import warm_controller
 from positioner.run.config import RunConfig
 from positioner.run.schedule import Schedule
@@ -58,9 +67,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
     config = ControllerConfig(decoder=decoder, tilt_gain=cfg.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
     received = events.Counts()
-    loop = LoopLink(bus, cfg.network.loop, (ch.CURRENTS,), "sensors/*", connect=False,
-                    credentials=credentials, counts=box.counts)
-    sensors = loop.inbox
+    # the link's listening side exists before the token, so the source finds it
+    listening = controller_listens(bus, cfg, credentials, box.counts)
     evs = bus.subscribe(ch.EVENTS, capacity=1024)
     # Ready before the token says so: the first experiment's logic is built and the code
     # path warmed on a throwaway instance, so sample 0 is answered in time (realtime).
@@ -77,27 +85,36 @@ def run_controller(bus: Bus, cfg: RunConfig,
     box.put([(ch.EVENTS, events.event(0, "controller", events.Kind.CALIBRATION_LOADED,
                                       {"name": record.name, "decoder": decoder,
                                        "from": where}))])
+    loop: LoopEnd | None = None
     watch = _ControllerWatch(bus, evs, sup, stop, SENSOR_TIMEOUT_MS * 1e-3, record,
-                             wake=loop.bus.publisher(ch.WAKE), published=box.counts,
-                             received=received, holds_without_router=not realtime)
-    watch.start()
+                             published=box.counts, received=received,
+                             holds_without_router=not realtime)
     try:
+        loop = _accept(listening, stop, sup)
+        watch.wake = loop.wake
+        watch.start()
         while not watch.done:
-            # blocking receive: zenoh wakes this thread the moment a sample lands (a timed
-            # receive polls, which costs tens of microseconds a hop); the watch thread wakes
-            # it with a WAKE message when the run ends or the node must stop
-            m = sensors.recv(None)
-            if m is None or m.key.endswith("/wake"):
+            # a blocking receive: the link wakes this thread the moment a sample lands (a
+            # timed receive polls); the watch thread wakes it when the run ends or the node
+            # must stop
+            try:
+                got = loop.recv(None)
+            except LinkClosed:  # the source died: nothing to answer, nothing commanded
+                watch.source_gone()
+                while not watch.done:
+                    time.sleep(0.02)
+                break
+            if got is None:
                 continue
             # Every sample, in order: the loops are discrete filters at 1 kHz, and a skipped
             # sample would change their dynamics. Answers that come too late are ignored by
             # the source (the D/A keeps the last one that arrived in time).
-            for x in (m, *sensors.drain()):
-                if x.key.endswith("/wake"):
+            for channel, payload in got:
+                if channel is not ch.HALL and channel is not ch.LASER:
                     continue
-                received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
+                received.add(channel.suffix)
                 try:
-                    stamp = stamp_seq(x.payload)[0]
+                    stamp = stamp_seq(payload)[0]
                 except ValueError:  # the logic says why in a fault event; same experiment
                     stamp = logic.last_stamp_ns if logic else 0
                 s = schedule.slot_at(stamp)
@@ -113,8 +130,9 @@ def run_controller(bus: Bus, cfg: RunConfig,
                             {"name": record.name, "decoder": decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(model, calibration, s, config)
                 assert logic is not None
-                out = logic.on_sensor(x.key, x.payload)
-                loop.put(out)  # the command to the source first ...
+                out = logic.on_hall(payload) if channel is ch.HALL else logic.on_laser(payload)
+                with contextlib.suppress(LinkClosed):  # the next recv says so
+                    loop.send(out)  # the command to the source first ...
                 box.put(out if loop.direct else out[1:] if out and out[0][0] is ch.CURRENTS
                         else out)  # ... then the log's
             watch.fed(logic.last_stamp_ns if logic else 0)
@@ -126,8 +144,30 @@ def run_controller(bus: Bus, cfg: RunConfig,
         watch.done = True
         watch.join(1.0)  # its last events go before the counts
         put_counts(box, "controller", logic.last_stamp_ns if logic else 0, received)
-        loop.close()
+        if loop is not None:
+            loop.close()
+        elif isinstance(listening, UnixListening):
+            listening.close()
         token.close()
+
+
+def _accept(listening: UnixListening | LoopEnd, stop: Stop, sup: Supervision) -> LoopEnd:
+    """The controller's end of the link: the unix link once the source has connected
+    (a signal or the launcher going away ends the wait), the zenoh link as it is."""
+    if not isinstance(listening, UnixListening):
+        return listening
+    deadline = time.monotonic() + LINK_TIMEOUT_S
+    while True:
+        if stop.flag or sup.lost():
+            listening.close()
+            raise KeyboardInterrupt
+        try:
+            return listening.accept(min(0.2, max(0.01, deadline - time.monotonic())))
+        except LinkTimeout:
+            if time.monotonic() >= deadline:
+                listening.close()
+                raise BusError(f"controller: the source did not connect to the loop link "
+                               f"within {LINK_TIMEOUT_S:g} s") from None
 
 
 class _ControllerWatch(threading.Thread):
@@ -136,7 +176,7 @@ class _ControllerWatch(threading.Thread):
     controller then has nothing to answer, so it stops commanding)."""
 
     def __init__(self, bus: Bus, evs: Subscription, sup: Supervision, stop: Stop,
-                 timeout_s: float, record: CalibrationRecord, wake: Publisher,
+                 timeout_s: float, record: CalibrationRecord,
                  published: events.Counts, received: events.Counts,
                  holds_without_router: bool) -> None:
         super().__init__(daemon=True, name="controller-watch")
@@ -148,7 +188,8 @@ class _ControllerWatch(threading.Thread):
         self.done = False
         self.last_rx = time.monotonic()
         self.last_stamp = 0
-        self.wake = wake  # on the session the controller's blocking receive listens on
+        self.wake: Callable[[], None] = lambda: None  # ends the loop's blocking receive
+        self._source_gone = False
         self._events = bus.publisher(ch.EVENTS)
         self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
         self.known = record.name
@@ -205,7 +246,7 @@ class _ControllerWatch(threading.Thread):
             if self.stop_.flag or self.sup.lost() or \
                     any(events.is_event(e.payload, events.Kind.RUN_END) for e in evs):
                 self.done = True
-                self.wake.put(b"{}")
+                self.wake()
                 return
             if any(events.is_scan_end(e.payload) for e in evs) or (
                     self.holds_without_router and not self.bus.connected()):
@@ -215,13 +256,22 @@ class _ControllerWatch(threading.Thread):
             quiet = time.monotonic() - max(self.last_rx, thawed) > self.timeout_s
             if self.paused_at is not None and self.last_rx > self.paused_at:
                 self.paused_at = None  # samples again
-            if quiet and not timed_out and self.last_stamp and self.paused_at is None:
+            if self._source_gone and not timed_out:
+                timed_out = True  # its end of the link closed: no waiting for the silence
+                self._put(events.event(self.last_stamp, "controller", events.Kind.SENSOR_TIMEOUT,
+                                       {"after_ms": 0, "action": "stopped commanding",
+                                        "reason": "the source's end of the loop link closed"}))
+            elif quiet and not timed_out and self.last_stamp and self.paused_at is None:
                 timed_out = True
                 self._put(events.event(self.last_stamp, "controller", events.Kind.SENSOR_TIMEOUT,
                                        {"after_ms": self.timeout_s * 1e3,
                                         "action": "stopped commanding"}))
-            elif not quiet:
+            elif not quiet and not self._source_gone:
                 timed_out = False
+
+    def source_gone(self) -> None:
+        """The source's end of the link closed: said at once (``sensor_timeout``)."""
+        self._source_gone = True
 
 
 

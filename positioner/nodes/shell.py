@@ -9,10 +9,19 @@ from collections.abc import Iterable
 from pathlib import Path
 from types import FrameType
 
+from positioner.bus.loop_link import (
+    LoopEnd,
+    UnixListening,
+    ZenohEnd,
+    default_socket,
+    unix_connect,
+)
 from positioner.bus.protocol import Bus, BusError, Publisher
+from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.nodes import realtime as rt
+from positioner.run.config import RunConfig
 
 
 class Stop:
@@ -65,3 +74,31 @@ def metadata_from_file(path: Path | None) -> dict[str, dict[str, str]]:
         return {}
     data = json.loads(Path(path).read_text())
     return {str(k): {str(a): str(b) for a, b in v.items()} for k, v in data.items()}
+
+
+LINK_TIMEOUT_S = 30.0  # the source connects once it has seen the controller's token
+
+
+def loop_socket(cfg: RunConfig) -> Path:
+    return cfg.network.loop_socket or default_socket(cfg.run.rig)
+
+
+def source_end(bus: Bus, cfg: RunConfig, credentials: Credentials | None,
+               counts: events.Counts) -> LoopEnd:
+    """The source's end of the loop's link (the controller listens: it is up by now)."""
+    net = cfg.network
+    if net.loop_link == "unix":
+        return unix_connect(loop_socket(cfg), net.loop_spin_us, LINK_TIMEOUT_S)
+    return ZenohEnd(bus, net.loop, (ch.HALL, ch.LASER), "command/*", ch.COMMAND_WAKE,
+                    connect=True, credentials=credentials, counts=counts)
+
+
+def controller_listens(bus: Bus, cfg: RunConfig, credentials: Credentials | None,
+                       counts: events.Counts) -> UnixListening | LoopEnd:
+    """The controller's side of the link, before the source comes: the unix link's listener
+    (``accept`` it once the token is up), or the zenoh link's end."""
+    net = cfg.network
+    if net.loop_link == "unix":
+        return UnixListening(loop_socket(cfg), net.loop_spin_us)
+    return ZenohEnd(bus, net.loop, (ch.CURRENTS,), "sensors/*", ch.WAKE, connect=False,
+                    credentials=credentials, counts=counts)

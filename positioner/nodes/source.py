@@ -2,21 +2,19 @@
 
 from __future__ import annotations
 
-import contextlib
-import threading
 import time
 from collections.abc import Iterable
 
 from positioner.bus.liveliness import ROUTER_WAIT_S, Supervision, wait_for_nodes
-from positioner.bus.loop_link import LoopLink
-from positioner.bus.protocol import Bus, BusError, Publisher, Subscription
+from positioner.bus.loop_link import LinkClosed
+from positioner.bus.protocol import Bus, Subscription
 from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.nodes import realtime as rt
 from positioner.nodes.rig import RigSetup, close_rig, open_rig
-from positioner.nodes.shell import Outbox, Stop, realtime_setup
+from positioner.nodes.shell import Outbox, Stop, realtime_setup, source_end
 from positioner.nodes.source_logic import SourceConfig, SourceLogic
 from positioner.nodes.warmup import warm_source
 from positioner.run.config import RunConfig
@@ -48,110 +46,115 @@ def run_source(bus: Bus, cfg: RunConfig,
     # the rig's I/O (the simulator by default: its truth stays in there)
     rig = open_rig(spec.rig_driver, RigSetup(spec.seed, spec.stage_seed, tuple(exps[0].start),
                                              period))
-    src = SourceLogic(rig, SourceConfig(truth=spec.truth,
-                                        watchdog_ns=int(cfg.source.watchdog_ms * 1e6)))
-    box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
-    received = events.Counts()  # commands
-    realtime = spec.mode == "realtime"
-    if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
-        granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
-    spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
-    evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
-        is_scan(s.experiment) for s in schedule.slots) else None
-    token = bus.token("source")
-    running: list[bytes | None] = [None]  # the current experiment_start, for late monitors
-    serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
-    sup = Supervision(bus, cfg.launch.parent)
-    wait_for_nodes(bus, cfg.source.wait_for, 30.0)
-    if realtime:
-        box.put([(ch.EVENTS, events.event(0, "source", events.Kind.REALTIME, granted))])
-    # the loop's two channels: over the direct link when there is one (the controller
-    # listens; it is up now), else through the router
-    loop = LoopLink(bus, cfg.network.loop, (ch.HALL, ch.LASER), "command/*", connect=True,
-                    credentials=credentials, counts=box.counts)
-    # the wait for a command blocks (a timed receive polls, which costs tens of microseconds
-    # a sample and takes the CPU from the controller) and a timer wakes it at the deadline
-    cmds = loop.inbox
-    alarm = _Alarm(loop.bus.publisher(ch.COMMAND_WAKE))
-    wait_ns = (period - 50_000) if realtime else int(LOCKSTEP_TIMEOUT_MS * 1e6)
-    if realtime:
-        rt.freeze_gc()
-    wall0 = time.monotonic_ns()
-    t_pub = wall0
-    first = True
-    try:
-        for slot in schedule.slots:
-            begun = src.begin(slot)
-            running[0] = begun[0][1]
-            box.put(begun)
-            if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
-                wall0 = time.monotonic_ns() - src.t_ns  # paced anew after the fit's pause
-            for _ in range(slot.samples):
-                if stop.flag or sup.lost():
-                    raise KeyboardInterrupt
-                if not realtime and not bus.connected():
-                    _await_router(bus, sup, stop, cfg.source.wait_for)
-                if realtime and not first:
-                    _sleep_until(wall0 + src.t_ns, spin)
-                t_prev, t_pub = t_pub, time.monotonic_ns()
-                out = src.sample()
-                loop.put(out)  # the controller's two messages first ...
-                log_out = out if loop.direct else out[2:]  # ... then the log's (and truth):
-                if not realtime:  # while the controller computes, or in realtime
-                    box.put(log_out)  # once the command is in (the CPU is shared then)
-                wait = wait_ns
-                if first:  # the first exchange sets up the routes: wait for it, then pace
-                    wait, first = int(LOCKSTEP_TIMEOUT_MS * 1e6), False
-                deadline = t_pub + (0 if sup.gone("controller") else wait)
-                ticket = alarm.set(min(deadline, t_pub + _CHECK_NS))
-                while not src.answered:
-                    if time.monotonic_ns() >= deadline:
-                        break
-                    m = cmds.recv(None)
-                    if m is None or m.key.endswith("/wake"):
-                        if not alarm.rang(ticket):
-                            continue  # a wake-up left over from an earlier wait
-                        now = time.monotonic_ns()
-                        if now >= deadline or sup.gone("controller"):
-                            break  # a miss; with the controller gone, no waiting at all
-                        ticket = alarm.set(min(deadline, now + _CHECK_NS))
-                        continue
-                    if not m.key.endswith("/currents"):
-                        continue
-                    received.add(ch.CURRENTS.suffix)
-                    lat = None
-                    if realtime:  # measured from the sample the command answers
+    try:  # the rig closes (its currents dropped) however the node ends
+        src = SourceLogic(rig, SourceConfig(truth=spec.truth,
+                                            watchdog_ns=int(cfg.source.watchdog_ms * 1e6)))
+        box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP))
+        received = events.Counts()  # commands
+        realtime = spec.mode == "realtime"
+        if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
+            granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
+        spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
+        evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
+            is_scan(s.experiment) for s in schedule.slots) else None
+        token = bus.token("source")
+        running: list[bytes | None] = [None]  # the current experiment_start, for late monitors
+        serving = bus.serve(ch.EXPERIMENT, lambda: running[0])
+        sup = Supervision(bus, cfg.launch.parent)
+        wait_for_nodes(bus, cfg.source.wait_for, 30.0)
+        if realtime:
+            box.put([(ch.EVENTS, events.event(0, "source", events.Kind.REALTIME, granted))])
+        # the loop's two channels: on the loop's link (the controller listens; it is up now)
+        loop = source_end(bus, cfg, credentials, box.counts)
+        wait_ns = (period - 50_000) if realtime else int(LOCKSTEP_TIMEOUT_MS * 1e6)
+        controller_gone = False  # its end of the link closed: no waiting for it any more
+        if realtime:
+            rt.freeze_gc()
+        wall0 = time.monotonic_ns()
+        t_pub = wall0
+        first = True
+        try:
+            for slot in schedule.slots:
+                begun = src.begin(slot)
+                running[0] = begun[0][1]
+                box.put(begun)
+                if realtime and slot.index and is_scan(schedule.slots[slot.index - 1].experiment):
+                    wall0 = time.monotonic_ns() - src.t_ns  # paced anew after the fit's pause
+                for _ in range(slot.samples):
+                    if stop.flag or sup.lost():
+                        raise KeyboardInterrupt
+                    if not realtime and not bus.connected():
+                        _await_router(bus, sup, stop, cfg.source.wait_for)
+                    if realtime and not first:
+                        _sleep_until(wall0 + src.t_ns, spin)
+                    t_prev, t_pub = t_pub, time.monotonic_ns()
+                    out = src.sample()
+                    if not controller_gone:
                         try:
-                            answered = stamp_seq(m.payload)[1]
-                        except ValueError:  # src.command refuses it in a fault event
-                            answered = -1
-                        lat = time.monotonic_ns() - (t_pub if answered == src.k else t_prev)
-                    box.put(src.command(m.payload, lat))
-                if src.k == 0:
-                    wall0 = time.monotonic_ns() - src.t_ns  # the clock starts now
+                            loop.send(out)  # the controller's two messages first ...
+                        except LinkClosed:
+                            controller_gone = True
+                            box.put(src.controller_lost())
+                    log_out = out if loop.direct else out[2:]  # ... then the log's (and truth):
+                    if not realtime:  # while the controller computes, or in realtime
+                        box.put(log_out)  # once the command is in (the CPU is shared then)
+                    wait = wait_ns
+                    if first:  # the first exchange sets up the routes: wait for it, then pace
+                        wait, first = int(LOCKSTEP_TIMEOUT_MS * 1e6), False
+                    gone = controller_gone or sup.gone("controller")
+                    deadline = t_pub + (0 if gone else wait)
+                    while not src.answered:
+                        now = time.monotonic_ns()
+                        if now >= deadline:
+                            break
+                        try:
+                            got = loop.recv((min(deadline, now + _CHECK_NS) - now) * 1e-9)
+                        except LinkClosed:  # the controller died: the currents drop now
+                            controller_gone = True
+                            box.put(src.controller_lost())
+                            break
+                        if got is None:  # the check interval passed, or the deadline
+                            if sup.gone("controller"):
+                                break  # a miss; with the controller gone, no waiting at all
+                            continue
+                        for channel, payload in got:
+                            if channel is not ch.CURRENTS:
+                                continue
+                            received.add(ch.CURRENTS.suffix)
+                            lat = None
+                            if realtime:  # measured from the sample the command answers
+                                try:
+                                    answered = stamp_seq(payload)[1]
+                                except ValueError:  # src.command refuses it in a fault event
+                                    answered = -1
+                                lat = time.monotonic_ns() - (t_pub if answered == src.k
+                                                             else t_prev)
+                            box.put(src.command(payload, lat))
+                    if src.k == 0:
+                        wall0 = time.monotonic_ns() - src.t_ns  # the clock starts now
+                    if realtime:
+                        box.put(log_out)
+                    box.put(src.advance())
+                box.put(src.end(slot))
+                if evs is not None and is_scan(slot.experiment):
+                    _await_calibration(evs, stop, sup)
                 if realtime:
-                    box.put(log_out)
-                box.put(src.advance())
-            box.put(src.end(slot))
-            if evs is not None and is_scan(slot.experiment):
-                _await_calibration(evs, stop, sup)
-            if realtime:
-                rt.collect()  # between experiments, outside the loop
-        fin = src.finish(box.counts, received)
-        box.put(fin)
-        return dict(decode_json(fin[0][1])["detail"])
-    except KeyboardInterrupt:
-        why = stop.reason or sup.reason or "stopped"
-        box.put(src.stop(why))
-        box.put([(ch.EVENTS, events.node_counts(src.t_ns, "source", box.counts, received))])
-        return {"stopped": why, "published": box.counts.snapshot(),
-                "received": received.snapshot()}
+                    rt.collect()  # between experiments, outside the loop
+            fin = src.finish(box.counts, received)
+            box.put(fin)
+            return dict(decode_json(fin[0][1])["detail"])
+        except KeyboardInterrupt:
+            why = stop.reason or sup.reason or "stopped"
+            box.put(src.stop(why))
+            box.put([(ch.EVENTS, events.node_counts(src.t_ns, "source", box.counts, received))])
+            return {"stopped": why, "published": box.counts.snapshot(),
+                    "received": received.snapshot()}
+        finally:
+            loop.close()
+            serving.close()
+            token.close()
     finally:
         close_rig(rig)
-        alarm.close()
-        loop.close()
-        serving.close()
-        token.close()
 
 
 _CHECK_NS = 20_000_000  # a long (lockstep) wait looks at the controller's token this often
@@ -193,56 +196,6 @@ def _await_calibration(evs: Subscription, stop: Stop, sup: Supervision) -> None:
             return
         if sup.gone("controller") or sup.gone("calibrator"):
             return
-
-
-class _Alarm(threading.Thread):
-    """Wakes the source's blocking receive at a deadline: ``set`` arms it and returns a ticket,
-    ``rang(ticket)`` tells whether that arming has fired."""
-
-    def __init__(self, pub: Publisher) -> None:
-        super().__init__(daemon=True, name="source-alarm")
-        self.pub = pub
-        self.cv = threading.Condition()
-        self.deadline_ns = 0
-        self.ticket = 0
-        self.rung = 0
-        self.closed = False
-        self.start()
-
-    def set(self, deadline_ns: int) -> int:
-        with self.cv:
-            self.ticket += 1
-            self.deadline_ns = deadline_ns
-            self.cv.notify()
-            return self.ticket
-
-    def rang(self, ticket: int) -> bool:
-        return self.rung >= ticket
-
-    def close(self) -> None:
-        with self.cv:
-            self.closed = True
-            self.cv.notify()
-
-    def run(self) -> None:
-        while True:
-            with self.cv:
-                while not self.closed and self.rung >= self.ticket:
-                    self.cv.wait(0.1)
-                if self.closed:
-                    return
-                deadline, ticket = self.deadline_ns, self.ticket
-            left = deadline - time.monotonic_ns()
-            if left > 0:
-                time.sleep(left * 1e-9)
-            with self.cv:
-                if self.closed:  # the link (and this publisher) may be gone by now
-                    return
-                if self.ticket != ticket:  # re-armed meanwhile
-                    continue
-                self.rung = ticket
-            with contextlib.suppress(BusError):  # closed meanwhile
-                self.pub.put(b"{}")
 
 
 def _sleep_until(t_ns: int, spin: bool = True) -> None:

@@ -147,18 +147,24 @@ class SourceLogic:
         """The run stops before its end (a signal, the launcher or the router gone): the
         currents drop to zero (safe state, unless the watchdog got there first) and the
         events say why."""
-        out: ch.Out = []
-        if not self.safe:
-            last = int(self.loop[L_LAST_COMMAND])
-            self.rig.safe_state()
-            self.loop[L_SAFE] = 1
-            out.append((ch.EVENTS, events.event(
-                self.t_ns, self.name, events.Kind.SAFE_STATE,
-                {"reason": "stopped", "last_command_ns": last if last >= 0 else None,
-                 "seq": self.k})))
+        out = self._safe_now("stopped")
         out.append((ch.EVENTS, events.event(self.t_ns, self.name, events.Kind.STOPPED,
                                             {"reason": reason, "seq": self.k})))
         return out
+
+    def controller_lost(self) -> ch.Out:
+        """The controller's end of the loop link closed (its process ended): the currents
+        drop now, not a watchdog period later."""
+        return self._safe_now("controller gone")
+
+    def _safe_now(self, reason: str) -> ch.Out:
+        """Drop the currents (unless the stage is safe already) and say why."""
+        if self.safe:
+            return []
+        last = int(self.loop[L_LAST_COMMAND])
+        self.rig.safe_state()
+        self.loop[L_SAFE] = 1
+        return [(ch.EVENTS, events.safe_state(self.t_ns, self.name, reason, last, self.k))]
 
     def _take(self) -> Reading:
         """Sample k: its readings at t_k."""
@@ -239,10 +245,8 @@ class SourceLogic:
                         self.config.watchdog_ns):
             self.rig.safe_state()
             loop[L_SAFE] = 1
-            out.append((ch.EVENTS, events.event(
-                t_next, self.name, events.Kind.SAFE_STATE,
-                {"reason": "no command", "last_command_ns": last if last >= 0 else None,
-                 "timeout_ns": self.config.watchdog_ns, "seq": self.k})))
+            out.append((ch.EVENTS, events.safe_state(t_next, self.name, "no command", last,
+                                                     self.k, self.config.watchdog_ns)))
         self.rig.advance(t_next)
         self.t_ns = t_next
         if (self.k + 1) % self.config.status_every == 0:
@@ -297,10 +301,9 @@ class SourceLogic:
             if b.flags[i] & SAFE_ENTERED:
                 before = np.flatnonzero(answered[:i])
                 at = int(b.stamp[before[-1]]) + self.delay_ns if before.size else last
-                b.out.append((ch.EVENTS, events.event(
-                    t + self.period_ns, self.name, events.Kind.SAFE_STATE,
-                    {"reason": "no command", "last_command_ns": at if at >= 0 else None,
-                     "timeout_ns": self.config.watchdog_ns, "seq": k})))
+                b.out.append((ch.EVENTS, events.safe_state(
+                    t + self.period_ns, self.name, "no command", at, k,
+                    self.config.watchdog_ns)))
         for j, samples, misses, p50, p99, pmax in self.timing.record_block(
                 np.where(answered, self.delay_ns, -1), self.config.status_every):
             b.out.append((ch.LOOP, self._loop(int(b.stamp[j]), self._status_seq, samples,

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar
 
+from positioner.bus.loop_link import LINKS as LOOP_LINKS
 from positioner.bus.security import ENDPOINT_RE, credential_problem
 from positioner.control.settings import DECODER_NAMES, TILT_GAIN_RANGE
 from positioner.datasets import channels as ch
@@ -217,10 +218,24 @@ class NetworkSettings(Section):
     tls_ca: Path | None = field(default=None, metadata=checked(_SOME_PATH))
     tls_cert: Path | None = field(default=None, metadata=checked(_SOME_PATH))
     tls_key: Path | None = field(default=None, metadata=checked(_SOME_PATH))
-    # the direct source-controller link (the controller listens); None: through the router
+    # the loop's link (DESIGN.md section 4): "unix", a socket (source and controller on one
+    # host), or "zenoh": a peer link on network.loop (the controller listens), else the router
+    loop_link: str = field(default="unix", metadata=checked(checks.choice(LOOP_LINKS)))
+    # the zenoh link's endpoint (the controller listens); None: through the router
     loop: str | None = field(default=None, metadata=checked(_ENDPOINT))
+    # the unix link's socket, in a directory of this user's own (None: one per rig in the
+    # system's temporary directory)
+    loop_socket: Path | None = field(default=None, metadata=checked(_SOME_PATH))
+    # the unix link's wait: a non-blocking receive spun this long before sleeping in poll
+    loop_spin_us: float = field(default=0.0, metadata=checked(checks.number(0.0, 1000.0)))
 
     def _cross(self) -> None:
+        if self.loop is not None and self.loop_link != "zenoh":
+            raise ConfigError("network.loop", "is the zenoh link's endpoint: give "
+                              '{network.loop_link} = "zenoh" with it', self.loop)
+        if self.loop_socket is not None and self.loop_link != "unix":
+            raise ConfigError("network.loop_socket", "is the unix link's socket: drop it or "
+                              'give {network.loop_link} = "unix"', str(self.loop_socket))
         if self.listen is not None and self.connect is not None:
             raise ConfigError("network.connect", "give {network.listen} (start a router) or "
                               "{network.connect} (use one), not both", self.connect)
@@ -244,7 +259,8 @@ class LaunchSettings(Section):
     # the nodes exit when this liveliness token goes away (the launcher's)
     parent: str | None = field(default=None, metadata=checked(checks.optional(checks.choice(
         ch.NODE_NAMES))))
-    # the launcher puts the loop on a unix socket in the run's directory (network.loop)
+    # the launcher puts the loop's link in the run's directory (network.loop_socket, or with
+    # the zenoh link network.loop on a unix socket there)
     direct: bool = field(default=True, metadata=checked(checks.flag))
     # realtime: the launcher (and the router in it) on the CPU the loop does not use
     pin: bool = field(default=True, metadata=checked(checks.flag))
