@@ -62,7 +62,8 @@ def full() -> RunConfig:
         "network": {"connect": "tcp/10.0.0.2:7447", "router_config": "router.toml",
                     "user": "rig", "password_file": "rig.pw", "tls_ca": "ca.pem",
                     "tls_cert": "me.pem", "tls_key": "me.key",
-                    "loop": "unixsock-stream//tmp/x/loop.sock"},
+                    "loop": "unixsock-stream//tmp/x/loop.sock", "loop_link": "zenoh",
+                    "loop_spin_us": 50.0},
         "launch": {"parent": "launcher", "direct": False, "pin": False},
     })
 
@@ -163,6 +164,11 @@ def test_the_tilt_gain_defaults_by_mode() -> None:
     ({"network": {"tls_cert": "c.pem", "tls_key": "k.pem"}}, "tls_cert needs network.tls_ca"),
     (at("network.listen", "tcp/127.0.0.1:1"), "'tcp/127.0.0.1:1': an in-process run has no"),
     (at("controller.tilt_gain", 0.3), "controller.tilt_gain = 0.3: applies to the Zenoh"),
+    (at("network.loop_link", "shm"), "network.loop_link = 'shm': choose one of unix, zenoh"),
+    (at("network.loop_spin_us", 5000), "network.loop_spin_us = 5000: must be 0 to 1000"),
+    ({"network": {"loop": "tcp/127.0.0.1:9"}}, "network.loop = 'tcp/127.0.0.1:9': is the zenoh"),
+    ({"network": {"loop_link": "zenoh", "loop_socket": "/tmp/x.sock"}},
+     "network.loop_socket = '/tmp/x.sock': is the unix link's socket"),
 ])
 def test_each_refusal_is_one_line_naming_the_key(doc: Any, needle: str) -> None:
     text = refusal(doc)
@@ -224,7 +230,15 @@ def test_the_launcher_writes_one_config_every_node_runs(tmp_path: Path) -> None:
     for name in ("source", "controller", "calibrator", "logger"):
         nodes.require_node(name)
     assert nodes.network.listen == "tcp/127.0.0.1:7000" and nodes.network.user == "rig"
-    assert nodes.network.loop == f"unixsock-stream/{tmp_path / 'loop.sock'}"
+    # the loop's link (issue 16): the unix socket in the run's private directory by default,
+    # the zenoh peer link on a unix socket there when asked
+    assert nodes.network.loop_link == "unix" and nodes.network.loop is None
+    assert nodes.network.loop_socket == tmp_path / "loop.sock"
+    zen = node_config(cfg.updated({"network": {"loop_link": "zenoh"}}),
+                      endpoint="tcp/127.0.0.1:7000", recording=tmp_path / "r.mcap",
+                      workdir=tmp_path, start_ns=5, metadata=tmp_path / "metadata.json")
+    assert zen.network.loop == f"unixsock-stream/{tmp_path / 'loop.sock'}"
+    assert zen.network.loop_socket is None
     assert nodes.controller.tilt_gain == 0.3 and nodes.launch.parent == "launcher"
     assert nodes.run.out == tmp_path / "r.mcap" and nodes.logger.epoch_ns == 5
     written = nodes.write(tmp_path / "run.toml")
