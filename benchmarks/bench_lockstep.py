@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from positioner.bus.zenoh_config import free_port
+from positioner.datasets import channels as ch
+from positioner.datasets.reader import Recording
 from positioner.launch.launcher import launch
 from positioner.run.config import NetworkSettings, RunConfig, RunSpec
 
@@ -34,12 +36,20 @@ def one(experiment: str, seconds: float, link: str) -> dict[str, float]:
                        mode="lockstep")
         net = NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}", loop_link=link)
         res = launch(RunConfig(spec, network=net), on_event=on_event)
+        cost = {"source": res.loop.get("publish_us_per_sample", float("nan"))}
+        if res.path.exists():
+            with Recording(res.path) as r:
+                for e in r.json(ch.key(spec.rig, ch.EVENTS)):
+                    if e.get("type") == "node_counts" and e.get("node") == "controller":
+                        cost["controller"] = e["detail"].get("publish_us_per_sample")
     if res.problems:
         print(f"{link}: launch problems: {res.problems}")
     loop = seen.get("run_end", 0.0) - seen.get("experiment_start", 0.0)
     return {"sim": res.sim_s, "wall": res.wall_s, "end_to_end": res.speed,
             "loop": res.sim_s / loop if loop > 0 else float("nan"),
-            "misses": float(res.loop.get("misses", -1))}
+            "misses": float(res.loop.get("misses", -1)),
+            "pub_src": float(cost.get("source") or float("nan")),
+            "pub_ctl": float(cost.get("controller") or float("nan"))}
 
 
 def main() -> None:
@@ -52,11 +62,11 @@ def main() -> None:
           f"cpus={os.cpu_count()}  load={os.getloadavg()[0]:.2f}  {args.experiment} "
           f"{args.seconds:g} s, every sample logged")
     print(f"{'link':<7}{'loop (sim s / wall s)':>24}{'end to end':>12}{'wall s':>9}"
-          f"{'misses':>8}")
+          f"{'misses':>8}{'zenoh puts us/sample: source':>31}{'controller':>12}")
     rows = {link: one(args.experiment, args.seconds, link) for link in args.links.split(",")}
     for link, r in rows.items():
         print(f"{link:<7}{r['loop']:>24.2f}{r['end_to_end']:>12.2f}{r['wall']:>9.2f}"
-              f"{r['misses']:>8.0f}")
+              f"{r['misses']:>8.0f}{r['pub_src']:>31.1f}{r['pub_ctl']:>12.1f}")
     if "unix" in rows and "zenoh" in rows:
         print(f"unix / zenoh: loop {rows['unix']['loop'] / rows['zenoh']['loop']:.2f}x, "
               f"end to end {rows['unix']['end_to_end'] / rows['zenoh']['end_to_end']:.2f}x "

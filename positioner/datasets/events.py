@@ -148,8 +148,11 @@ class Counts:
         return dict(sorted(n.items()))
 
 
-def node_counts(stamp_ns: int, node: str, published: Counts, received: Counts) -> bytes:
-    """The ``node_counts`` event of ``node``, counting itself among the published events."""
+def node_counts(stamp_ns: int, node: str, published: Counts, received: Counts,
+                extra: Detail | None = None) -> bytes:
+    """The ``node_counts`` event of ``node``, counting itself among the published events
+    (``extra``: what else the node says of its run, e.g. what its publishing cost)."""
     return event(stamp_ns, node, Kind.NODE_COUNTS, {"node": node,
                                                     "published": published.snapshot(True),
-                                                    "received": received.snapshot()})
+                                                    "received": received.snapshot(),
+                                                    **(extra or {})})

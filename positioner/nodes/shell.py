@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 from collections.abc import Iterable
 from pathlib import Path
 from types import FrameType
@@ -46,14 +47,27 @@ class Outbox:
         self.bus = bus
         self.pubs: dict[str, Publisher] = {c.suffix: bus.publisher(c) for c in channels}
         self.counts = events.Counts()  # what this node put on the router, per channel
+        self.busy_ns = 0  # the time its puts took (the loop's cost of logging every sample)
 
     def put(self, out: ch.Out) -> None:
+        if not out:
+            return
+        t0 = time.perf_counter_ns()
         for channel, payload in out:
             p = self.pubs.get(channel.suffix)
             if p is None:
                 p = self.pubs[channel.suffix] = self.bus.publisher(channel)
             p.put(payload)
             self.counts.add(channel.suffix)
+        self.busy_ns += time.perf_counter_ns() - t0
+
+    def cost(self, samples: int, link: LoopEnd | None) -> dict[str, object]:
+        """What publishing (and the loop's link) cost this node: for its end-of-run event."""
+        out: dict[str, object] = {"publish_us_per_sample": round(
+            self.busy_ns / 1e3 / max(1, samples), 2)}
+        if link is not None:
+            out["loop_link"] = {"kind": link.kind, **link.stats()}
+        return out
 
 
 def realtime_setup(priority: int) -> str:
@@ -61,10 +75,12 @@ def realtime_setup(priority: int) -> str:
     return rt.setup(priority, rt.LOOP_CPU if (os.cpu_count() or 1) > 1 else 0)
 
 
-def put_counts(box: Outbox, node: str, stamp_ns: int, received: events.Counts) -> None:
+def put_counts(box: Outbox, node: str, stamp_ns: int, received: events.Counts,
+               extra: events.Detail | None = None) -> None:
     """A node's ``node_counts`` at its end (best effort: the bus may be gone by then)."""
     try:
-        box.put([(ch.EVENTS, events.node_counts(stamp_ns, node, box.counts, received))])
+        box.put([(ch.EVENTS, events.node_counts(stamp_ns, node, box.counts, received,
+                                                extra))])
     except BusError:
         pass
 

@@ -140,7 +140,7 @@ def run_source(bus: Bus, cfg: RunConfig,
                     _await_calibration(evs, stop, sup)
                 if realtime:
                     rt.collect()  # between experiments, outside the loop
-            fin = src.finish(box.counts, received)
+            fin = src.finish(box.counts, received, box.cost(src.timing.samples, loop))
             box.put(fin)
             return dict(decode_json(fin[0][1])["detail"])
         except KeyboardInterrupt:

@@ -129,9 +129,11 @@ class SourceLogic:
                                          experiment_detail(slot)))]
 
     def finish(self, published: events.Counts | None = None,
-               received: events.Counts | None = None) -> ch.Out:
-        """The last message of a run: loop timing over the whole run, and what the source
-        ``published`` per channel (this event included) and ``received`` (commands)."""
+               received: events.Counts | None = None,
+               extra: events.Detail | None = None) -> ch.Out:
+        """The last message of a run: loop timing over the whole run, what the source
+        ``published`` per channel (this event included) and ``received`` (commands), and
+        ``extra`` (the node's: what publishing and the loop's link cost)."""
         t = self.timing
         detail: dict[str, object] = {
             "samples": t.samples, "misses": t.misses, "late_applied": self.late,
@@ -141,6 +143,7 @@ class SourceLogic:
             detail["published"] = published.snapshot(plus_event=True)
         if received is not None:
             detail["received"] = received.snapshot()
+        detail.update(extra or {})
         return [(ch.EVENTS, events.event(self.t_ns, self.name, events.Kind.RUN_END, detail))]
 
     def stop(self, reason: str) -> ch.Out:
