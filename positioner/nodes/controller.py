@@ -86,6 +86,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
                                       {"name": record.name, "decoder": decoder,
                                        "from": where}))])
     loop: LoopEnd | None = None
+    keys = {c.suffix: ch.key(bus.rig, c) for c in (ch.HALL, ch.LASER)}  # what on_sensor takes
     watch = _ControllerWatch(bus, evs, sup, stop, SENSOR_TIMEOUT_MS * 1e-3, record,
                              published=box.counts, received=received,
                              holds_without_router=not realtime)
@@ -130,7 +131,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
                             {"name": record.name, "decoder": decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(model, calibration, s, config)
                 assert logic is not None
-                out = logic.on_hall(payload) if channel is ch.HALL else logic.on_laser(payload)
+                out = logic.on_sensor(keys[channel.suffix], payload)
                 with contextlib.suppress(LinkClosed):  # the next recv says so
                     loop.send(out)  # the command to the source first ...
                 box.put(out if loop.direct else out[1:] if out and out[0][0] is ch.CURRENTS
