@@ -64,27 +64,39 @@ def default_socket(rig: str) -> Path:
     return Path(tempfile.gettempdir()) / f"positioner-{os.getuid()}" / rig / unix_link.SOCKET_NAME
 
 
-def _private_parent(path: Path) -> None:
+def _private_parent(path: Path) -> list[Path]:
+    """The socket's directory, mode 0700, made where missing; the directories it made."""
+    made = []
     for d in (path.parent.parent, path.parent):
-        d.mkdir(mode=0o700, exist_ok=True)
+        if not d.exists():
+            d.mkdir(mode=0o700)
+            made.append(d)
     path.parent.chmod(0o700)
+    return made
 
 
 class UnixListening:
     """The controller's side before the source connects: ``accept`` gives its end."""
 
     def __init__(self, path: Path, spin_us: float) -> None:
-        _private_parent(path)
+        self._made = _private_parent(path)
         with contextlib.suppress(FileNotFoundError):
             path.unlink()  # a socket left by a killed run: nobody listens on it
         self._listener = unix_link.UnixLoopListener(path, spin_us)
 
     def accept(self, timeout_s: float) -> UnixEnd:
-        """The end of the source that connected (:class:`LinkTimeout` after ``timeout_s``)."""
-        return UnixEnd(self._listener.accept(timeout_s), self._listener)
+        """The end of the source that connected (:class:`LinkTimeout` after ``timeout_s``).
+        The socket's file and the directories made for it go at once: a connection needs
+        neither, and a process killed later leaves nothing behind."""
+        end = UnixEnd(self._listener.accept(timeout_s))
+        self.close()
+        return end
 
     def close(self) -> None:
         self._listener.close()
+        for d in reversed(self._made):  # what it made, where nothing else is in it now
+            with contextlib.suppress(OSError):
+                d.rmdir()
 
 
 class UnixEnd:
@@ -93,9 +105,8 @@ class UnixEnd:
     kind = "unix"
     direct = True
 
-    def __init__(self, end: unix_link.UnixLoopEnd,
-                 listener: unix_link.UnixLoopListener | None = None) -> None:
-        self._end, self._listener = end, listener
+    def __init__(self, end: unix_link.UnixLoopEnd) -> None:
+        self._end = end
 
     def send(self, out: ch.Out) -> None:
         self._end.send(out)
@@ -113,8 +124,6 @@ class UnixEnd:
 
     def close(self) -> None:
         self._end.close()
-        if self._listener is not None:
-            self._listener.close()
 
 
 def unix_connect(path: Path, spin_us: float, timeout_s: float) -> UnixEnd:

@@ -284,19 +284,21 @@ def wait_for_data(out: Path, p: subprocess.Popen[str], seconds: float) -> None:
     time.sleep(seconds)
 
 
-def launch_on_loopback(spec: RunSpec, log_dir: Path) -> LaunchResult:
+def launch_on_loopback(spec: RunSpec, log_dir: Path, link: str = "unix") -> LaunchResult:
     """``spec`` launched over Zenoh (``launch.launcher.launch``), its router on a free
-    loopback port."""
+    loopback port, the loop on ``link`` (issue 16: unix, the default, or zenoh)."""
     from positioner.launch.launcher import launch
     from positioner.run.config import NetworkSettings, RunConfig
 
-    cfg = RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}"))
+    cfg = RunConfig(spec, network=NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}",
+                                                  loop_link=link))
     return launch(cfg, log_dir=log_dir)
 
 
 @pytest.fixture(scope="session")
 def clean_hold(tmp_path_factory: pytest.TempPathFactory) -> tuple[LaunchResult, Path]:
-    """One clean lockstep ``hold`` of 1 s over Zenoh, seed 0, and where it was asked to record:
+    """One clean lockstep ``hold`` of 1 s over Zenoh (the loop on the default unix link), seed
+    0, and where it was asked to record:
     the full run's recording (test_pipeline), the Zenoh side of the determinism check and of
     the message accounting (test_faults_zenoh). Each launch costs seconds of node start-up."""
     from positioner.run.config import RunSpec

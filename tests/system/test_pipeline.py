@@ -55,11 +55,12 @@ def topic(channel: ch.Channel) -> str:
 
 
 def lockstep(tmp: Path, target: str, duration: float, seed: int = 0,
-             name: str = "run") -> LaunchResult:
-    """A lockstep launch over Zenoh on a free loopback port; asserts the MCAP was finalised."""
+             name: str = "run", link: str = "unix") -> LaunchResult:
+    """A lockstep launch over Zenoh on a free loopback port, the loop on ``link``; asserts the
+    MCAP was finalised."""
     spec = RunSpec(target, seed=seed, duration_s=duration, out=tmp / f"{name}.mcap",
                    mode="lockstep")
-    return finalised(launch_on_loopback(spec, tmp), tmp / f"{name}.mcap")
+    return finalised(launch_on_loopback(spec, tmp, link), tmp / f"{name}.mcap")
 
 
 def finalised(res: LaunchResult, path: Path) -> LaunchResult:
@@ -109,6 +110,7 @@ def test_full_lockstep_run(clean_hold: tuple[LaunchResult, Path]) -> None:
         assert run["experiment"] == "hold"
         assert set(json.loads(run["nodes"])) == {"calibrator", "logger", "controller", "source"}
         assert md["config"]["seed"] == "0" and md["config"]["mode"] == "lockstep"
+        assert md["config"]["loop_link"] == "unix"  # issue 16: the default link, recorded
         assert json.loads(md["calibration"]["record"])
         stats = {t: json.loads(s) for t, s in md["logger_stats"].items()}
         for c in KHZ:
@@ -194,8 +196,9 @@ def test_lockstep_is_deterministic_with_a_stalled_controller(
 def test_lockstep_is_deterministic(clean_hold: tuple[LaunchResult, Path],
                                    tmp_path: Path) -> None:
     """DESIGN.md section 4: "the same seed and config give byte-identical message payloads".
-    A Zenoh run (the shared 1 s hold, seed 0) equals the in-process run of its seed (so any two
-    Zenoh runs of one seed equal each other), and another seed gives other payloads."""
+    A Zenoh run (the shared 1 s hold, seed 0, the loop on the unix link) equals the
+    in-process run of its seed (so any two Zenoh runs of one seed equal each other), and
+    another seed gives other payloads. The zenoh link: the next test."""
     a = finalised(*clean_hold)
     require_no_misses(a)
     b = run_in_process(RunSpec("hold", seed=0, duration_s=1.0, out=tmp_path / "b.mcap"))
@@ -208,9 +211,13 @@ def test_lockstep_is_deterministic(clean_hold: tuple[LaunchResult, Path],
 
 
 def test_zenoh_lockstep_matches_in_process(tmp_path: Path) -> None:
+    """A step over the zenoh loop link (issue 16: determinism over both links) gives the
+    in-process run's payloads and step figures."""
     from positioner.analysis.paper import paper_table
 
-    z = lockstep(tmp_path, "step-x", 1.7, name="zenoh")
+    z = lockstep(tmp_path, "step-x", 1.7, name="zenoh", link="zenoh")
+    with Recording(z.path) as r:
+        assert r.metadata()["config"]["loop_link"] == "zenoh"
     spec = RunSpec("step-x", duration_s=1.7, out=tmp_path / "inproc.mcap")
     ip = run_in_process(spec)
     require_no_misses(z)
