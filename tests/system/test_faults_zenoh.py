@@ -269,9 +269,16 @@ def _kill_mid_run(tmp: Path, tag: str, node: str, name: str, *args: str,
     return p, finish(p), out, killed_ns
 
 
-def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
-                                                     no_leftovers: str) -> None:
-    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "source", "killsrc")
+LINKS = pytest.mark.parametrize("link", ["unix", "zenoh"])  # issue 16: the loop's links
+
+
+@LINKS
+def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftovers: str,
+                                                     link: str) -> None:
+    """The controller stops commanding: at once over the unix link (the source's end of it
+    closed), after SENSOR_TIMEOUT_MS of silence over the zenoh link."""
+    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "source", f"killsrc-{link}",
+                                   "hold", "--duration", "20", "--loop-link", link)
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
@@ -285,12 +292,17 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
     got = k.received("controller")[HALL]
     assert k.recorded(ch.CURRENTS.suffix) <= got
     delay_ms = (k.rx_ns(timeout[0]) - int(k.hall_rx_ns.max())) / 1e6
-    assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
+    if link == "unix":  # the watch thread says it at its next look (every 20 ms)
+        assert timeout[0]["detail"]["after_ms"] == 0, timeout[0]
+        assert "loop link closed" in timeout[0]["detail"]["reason"], timeout[0]
+        assert 0 <= delay_ms <= 150, delay_ms
+    else:
+        assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
     assert contiguous(k.hall_seq) and k.stats[HALL]["gaps"] == 0
     # the source's own count went with it: the controller's count of samples is the bound
     assert 0 <= got - k.recorded(HALL) <= 50, (got, k.recorded(HALL))
     assert k.nothing_lost("controller"), k.lost("controller")
-    row("kill -9 source", event_types(k),
+    row(f"kill -9 source ({link} link)", event_types(k),
         f"controller: `sensor_timeout`, stopped commanding {delay_ms:.0f} ms (wall) after "
         "the last sample",
         f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
@@ -300,17 +312,22 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path,
 
 
 
+@LINKS
 def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
-                                                                no_leftovers: str) -> None:
-    """The launched run keeps the source going long enough for its watchdog: safe_state is
-    in the MCAP within 50 ms (source clock) of the last command; the error is one line naming
-    the node and the kept logs."""
-    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "controller", "killctl")
+                                                                no_leftovers: str,
+                                                                link: str) -> None:
+    """Over the unix link the source sees the controller's end close and drops the currents
+    at once: safe_state within 5 ms (source clock) of the last command (issue 16). Over the
+    zenoh link the launched run keeps the source going long enough for its watchdog:
+    safe_state within 50 ms. The error is one line naming the node and the kept logs."""
+    p, err, out, killed_ns = _kill_mid_run(tmp_path, no_leftovers, "controller",
+                                           f"killctl-{link}", "hold", "--duration", "20",
+                                           "--loop-link", link)
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1, err
     assert "node controller was killed by SIGKILL" in errs[0], err
-    logs = out.with_name("killctl.logs")
+    logs = out.with_name(f"killctl-{link}.logs")
     assert f"node logs: {logs}" in errs[0] and (logs / "source.log").is_file(), err
     k = kept(out)
     assert out.exists() and not k.truncated
@@ -319,8 +336,13 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     safe = [e for e in k.of(events.Kind.SAFE_STATE, "source") if e["stamp_ns"] > 0]
     assert safe, f"no safe_state event; events: {event_types(k)}"
     delay_ms = (safe[0]["stamp_ns"] - last_cmd) / 1e6
-    assert 0 < delay_ms <= 50, delay_ms
-    assert safe[0]["detail"]["reason"] == "no command"
+    wall_ms = (k.rx_ns(safe[0]) - killed_ns) / 1e6  # as the logger received it
+    if link == "unix":
+        assert 0 < delay_ms <= 5, delay_ms
+        assert safe[0]["detail"]["reason"] == "controller gone", safe[0]
+    else:
+        assert 0 < delay_ms <= 50, delay_ms
+        assert safe[0]["detail"]["reason"] == "no command"
     assert [e["detail"]["node"] for e in k.of(events.Kind.NODE_LOST)] == ["controller"]
     assert k.of(events.Kind.STOPPED, "source") and k.of(events.Kind.NODE_COUNTS, "source")
     assert k.nothing_lost("source"), k.lost("source")
@@ -328,9 +350,9 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     got = k.received("source")[ch.CURRENTS.suffix]  # commands the source took
     extra = got - k.recorded(ch.CURRENTS.suffix)
     assert 0 <= extra <= 5, (got, k.recorded(ch.CURRENTS.suffix))
-    row("kill -9 controller", event_types(k),
-        f"source watchdog: `safe_state` {delay_ms:.1f} ms (source clock) after the last "
-        "command",
+    row(f"kill -9 controller ({link} link)", event_types(k),
+        f"source: `safe_state` ({safe[0]['detail']['reason']}) {delay_ms:.1f} ms (source "
+        f"clock) after the last command, logged {wall_ms:.0f} ms (wall) after the kill",
         f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
         f"source's channels 0; {extra} command(s) the source took that the logger did not "
         "(the controller's own count died with it)")
@@ -406,12 +428,14 @@ def test_kill_logger_loses_at_most_its_flush_window(tmp_path: Path, no_leftovers
 # ------------------------------------------------------------------------- SIGSTOP
 
 
+@LINKS
 def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
-        tmp_path: Path, no_leftovers: str) -> None:
+        tmp_path: Path, no_leftovers: str, link: str) -> None:
     """Realtime (lockstep would just wait for the command: the stage would not notice): the
     watchdog drops the currents 20 ms after the last command, the controller comes back,
-    catches up on the samples it missed, and the source is driven again."""
-    p, out, _ = start(tmp_path, "stopctl", "hold", "--duration", "6", "--mode", "realtime")
+    catches up on the samples it missed, and the source is driven again; over either link."""
+    p, out, _ = start(tmp_path, f"stopctl-{link}", "hold", "--duration", "6", "--mode",
+                      "realtime", "--loop-link", link)
     pid = find_node(no_leftovers, "controller")
     wait_for_data(out, p, 1.0)
     stop_ns = time.time_ns()
@@ -454,7 +478,7 @@ def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
     end = k.of(events.Kind.RUN_END)[0]["detail"]
     assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
     assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
-    row("SIGSTOP controller 200 ms, SIGCONT (realtime)", event_types(k),
+    row(f"SIGSTOP controller 200 ms, SIGCONT (realtime, {link} link)", event_types(k),
         f"source watchdog: `safe_state` {delay_ms:.1f} ms after the last command; `resumed` "
         f"{back_ms:.0f} ms (wall) after SIGCONT"
         + (f" ({len(before)} safe state(s) before the stop: realtime on this VM)"
