@@ -17,7 +17,7 @@ from positioner.cli.analyze import Stages
 from positioner.cli.main import app
 from positioner.datasets.reader import Recording
 
-GOLDEN = Path(__file__).parents[1] / "data" / "golden-small.mcap"
+GOLDEN = Path(__file__).parents[2] / "data" / "golden-small.mcap"
 FIRST_CHUNK = (5344, 399)  # (offset, length) of the golden file's first chunk (its index)
 
 

@@ -47,7 +47,7 @@ from positioner.datasets.recover import recover
 HALL = channels.key("sim0", channels.HALL)
 EST = channels.key("sim0", channels.ESTIMATE)
 EVENTS = channels.key("sim0", channels.EVENTS)
-DATA = Path(__file__).parents[1] / "data"
+DATA = Path(__file__).parents[2] / "data"
 
 
 def _hall(i: int) -> bytes:

@@ -20,7 +20,7 @@ from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.mcap_io import RunWriter
 from positioner.stage.params import NOMINAL, PITCH_M, PLATEN_SIZE_M
 
-DATA = Path(__file__).parents[1] / "data"
+DATA = Path(__file__).parents[2] / "data"
 AXES = ("x", "y", "z", "theta", "phi", "psi")
 DISPLAY = np.array([1e6, 1e6, 1e6, 1e3, 1e3, 1e3])  # m -> µm, rad -> mrad
 

@@ -50,7 +50,7 @@ def test_alarms_lists_faults_and_safe_states_of_the_recording(tmp_path: Path) ->
 def test_a_flag_of_two_commands_is_declared_once_in_cli_options() -> None:
     """Issue 15: "--connect/--rig/--user declared in five CLI files: once" -- every flag is
     declared in one module of positioner/cli (options.py for those several commands take)."""
-    cli = Path(__file__).parents[2] / "positioner" / "cli"
+    cli = Path(__file__).parents[3] / "positioner" / "cli"
     where: dict[str, set[str]] = {}
     for path in cli.glob("*.py"):
         for flag in re.findall(r'(?:typer\.Option|_option)\(\s*"(--[a-z0-9-]+)"',

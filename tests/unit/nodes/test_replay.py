@@ -448,7 +448,7 @@ def test_as_source_under_another_rig_does_not_serve_a_record_of_the_recorded_rig
 
 def test_golden_recording_replays_in_order(tmp_path: Path) -> None:
     """The committed golden file (tests/data) replays to the messages it holds, time-ordered."""
-    golden = Path(__file__).parents[1] / "data" / "golden-small.mcap"
+    golden = Path(__file__).parents[2] / "data" / "golden-small.mcap"
     copy = tmp_path / "golden.mcap"
     shutil.copy(golden, copy)
     clock = FakeClock()
