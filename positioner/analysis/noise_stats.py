@@ -85,7 +85,7 @@ def psd(y: np.ndarray, fs: float, nperseg: int | None = None
     """One-sided PSD (unit**2/Hz) by Welch's method: periodic Hann window, half overlap,
     linear detrend per segment, density scaling; ``nperseg`` default ``welch_segment``.
     Returns (f in Hz, psd): the estimate of ``scipy.signal.welch`` with those settings
-    (tests/unit/test_noise.py holds them equal), in numpy alone, because importing
+    (tests/unit/analysis/test_noise.py holds them equal), in numpy alone, because importing
     scipy.signal costs more than the whole analysis of a hold."""
     y = np.asarray(y, dtype=float)
     seg = welch_segment(y.size) if nperseg is None else min(y.size, nperseg)

@@ -20,7 +20,7 @@ steady-state errors in the x- and y-axes." This module measures those four figur
   unit (without the setpoint: less the pre-step level plus the step).
 
 For a noise-free response (sigma = 0) the band is the classical 2 %, and the figures are the
-textbook ones up to the averaging's smoothing (tests/unit/test_steps.py holds them against the
+textbook ones up to the averaging's smoothing (tests/unit/analysis/test_steps.py holds them against the
 closed form of a second-order step).
 """
 

@@ -8,7 +8,7 @@ several microseconds, so each stream is drawn ahead in blocks and handed out as 
 Generator's standard normals do not depend on how the draws are split into calls (numpy's
 ziggurat fills an array one value at a time, keeping no state between calls beyond the bit
 generator's), so the blocks give exactly the numbers, in the order, that per-call draws would
-(tests/unit/test_stage.py checks this).
+(tests/unit/stage/test_stage.py checks this).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ datasheet calibration record: the same run gives the same samples on any machine
 are compiled without fastmath, DESIGN.md section 2). ``reference-<name>.report.json`` holds the
 report ``positioner analyze --json`` made of it when it was written.
 
-tests/unit/test_reference.py analyses the committed recordings and compares with the committed
+tests/unit/datasets/test_reference.py analyses the committed recordings and compares with the committed
 reports (an analysis change that moves a figure fails there), and, as a slow test, runs this
 script's ``make`` into a temporary directory to show the simulator still writes the same runs.
 Regenerate only on purpose, and say why in the commit: ``--reports-only`` after a change of a

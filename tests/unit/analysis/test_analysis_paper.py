@@ -161,7 +161,7 @@ def test_loop_design_rows_always_present(suite: Path) -> None:
     assert all(r.source == "model" for r in loop)
     judged = {r.quantity: r for r in loop if r.ok is not None}
     # Section IV: 25.27 / 22.4 Hz crossover, 73.1 / 66.3 deg phase margin (+- 10 %). The x
-    # margin is out of reach of eq. 13 on eq. 10's plant (tests/unit/test_control.py)
+    # margin is out of reach of eq. 13 on eq. 10's plant (tests/unit/control/test_control.py)
     assert judged["x crossover"].ok and judged["y crossover"].ok
     assert judged["y phase margin"].ok and not judged["x phase margin"].ok
     # DESIGN.md section 7: "Report it beside the paper's figure as the paper's inconsistency"
