@@ -14,7 +14,8 @@ bytes, little-endian][payload]``; the tags are the loop's channels (:data:`LOOP_
 
 Waiting is spin-then-block: ``recv`` tries a non-blocking receive for ``spin_us``, then
 sleeps in ``poll`` on the socket and a wake-up pipe (``wake`` from another thread ends the
-wait). The CPU the spinning costs is counted (``spin_ns``).
+wait); without a spin it polls first (a failed receive costs a system call and an exception).
+The CPU the spinning costs is counted (``spent_spinning_ns``).
 """
 
 from __future__ import annotations
@@ -131,9 +132,6 @@ class UnixLoopEnd:
     def recv(self, timeout_s: float | None = None) -> ch.Out | None:
         """The next datagram's messages; None when ``timeout_s`` passed or ``wake`` was
         called. The other end gone: :class:`LinkClosed`."""
-        got = self._take()
-        if got is not None:
-            return got
         if self.spin_ns > 0:
             t0 = time.monotonic_ns()
             end = t0 + self.spin_ns
@@ -158,7 +156,7 @@ class UnixLoopEnd:
             if fd == self._wake_r:
                 self._drain_wake()
                 return None
-        return self._take()
+        return self._take() if ready else None
 
     def wake(self) -> None:
         """End a ``recv`` waiting in another thread (it returns None)."""
