@@ -60,7 +60,8 @@ def pytest_configure(config: pytest.Config) -> None:
     paths = [Path(str(a).split("::", 1)[0]).resolve() for a in config.args]
     system_only = all(p == here or here in p.parents for p in paths)
     whole = config.args_source == pytest.Config.ArgsSource.TESTPATHS
-    if config.option.markexpr or config.option.keyword or not (whole or system_only):
+    if config.option.markexpr or config.option.keyword or config.option.collectonly \
+            or not (whole or system_only):
         return
     if warm.warmed():
         return
