@@ -55,24 +55,15 @@ class Router(Closing):
         self.endpoints = list(listen) or list(config.listen if config else [DEFAULT_ENDPOINT])
         overrides: dict[str, object] = {}
         self._secrets: Path | None = None
+        problem = exposure_problem(self.endpoints, config, config_overrides or {})
+        if problem is not None:
+            raise BusError(problem)
         if config is not None:
             config = dataclasses.replace(config, listen=tuple(self.endpoints))
-            try:
-                config.check_exposure()
-            except ValueError as e:
-                raise BusError(str(e)) from None
             if any(u.password_file for u in config.users):  # a user/password dictionary
                 self._secrets = Path(tempfile.mkdtemp(prefix="positioner-router-"))
             overrides.update(config.overrides(self._secrets))
         overrides.update(config_overrides or {})
-        secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides)
-        exposed = [e for e in self.endpoints if not is_local(e)]
-        if exposed and not secured and not (config is not None and config.insecure):
-            self._cleanup()
-            raise BusError(
-                f"router would listen beyond loopback on {', '.join(exposed)} without "
-                "credentials; configure users (user/password) or TLS, or --insecure"
-            )
         cfg = zenoh_config("router", (), self.endpoints, low_latency=low_latency,
                            overrides=overrides)
         try:
@@ -96,6 +87,27 @@ class Router(Closing):
             self._closed = True
             bounded(self._session.close, CLOSE_TIMEOUT_S, "zenoh router close")
             self._cleanup()
+
+
+def exposure_problem(endpoints: Iterable[str], config: RouterConfig | None,
+                     overrides: Mapping[str, object]) -> str | None:
+    """Why a router may not listen on ``endpoints`` (DESIGN.md section 8: beyond loopback only
+    with credentials, user/password or TLS, or ``insecure``), or None; asked before anything
+    starts (the launcher) as well as by the router itself."""
+    endpoints = list(endpoints)
+    if config is not None:
+        try:
+            dataclasses.replace(config, listen=tuple(endpoints)).check_exposure()
+        except ValueError as e:
+            return str(e)
+    secured = any(k.startswith(("transport/auth", "transport/link/tls")) for k in overrides) \
+        or (config is not None and (any(u.password_file for u in config.users)
+                                    or bool(config.tls)))
+    exposed = [e for e in endpoints if not is_local(e)]
+    if exposed and not secured and not (config is not None and config.insecure):
+        return (f"router would listen beyond loopback on {', '.join(exposed)} without "
+                "credentials; configure users (user/password) or TLS, or --insecure")
+    return None
 
 
 def start_router(

@@ -132,9 +132,11 @@ def _run(rec: Recording, sel: Selection, rig: str, opt: ReplayOptions, listen: s
             raise
     try:
         if opt.as_source:
+            # the replay's samples are on the bus: the controller takes the loop through the
+            # router (the zenoh link without an endpoint), not a unix socket of a source
             print(f"positioner replay: as the source; run the controller with "
-                  f"{_controller_args(rec.metadata())} --rig {rig} --connect {endpoint}",
-                  flush=True)
+                  f"{_controller_args(rec.metadata())} --rig {rig} --connect {endpoint} "
+                  "--loop-link zenoh", flush=True)
         with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                       TextColumn("{task.completed}/{task.total} messages"),
                       TextColumn("{task.fields[at]:.1f} s recorded"), console=console,

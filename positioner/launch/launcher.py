@@ -157,11 +157,6 @@ def _plan(cfg: RunConfig, status: Callable[[str], None] | None) -> _Plan:
     rcfg, user, password_file = login(cfg)  # a bad router config: one line, nothing started
     creds = Credentials.from_file(user, password_file) \
         if user is not None and password_file is not None else None
-    try:  # the first run after an install: compile once, not in every node
-        warm.ensure(status)
-    except warm.WarmError as e:
-        raise LaunchError(str(e)) from None
-    tune_process(runtime=False)  # it may run the router: see tune_process
     spec = cfg.run
     name, exps = spec.experiments()
     record_path = cfg.calibration.record
@@ -177,6 +172,17 @@ def _plan(cfg: RunConfig, status: Callable[[str], None] | None) -> _Plan:
     net = cfg.network
     endpoint = net.connect or net.listen or (
         rcfg.listen[0] if rcfg is not None and rcfg.source else f"tcp/127.0.0.1:{free_port()}")
+    if not net.connect:  # a router the run would not be allowed: said before any compile
+        from positioner.bus.router import exposure_problem
+
+        problem = exposure_problem([endpoint], rcfg, {})
+        if problem is not None:
+            raise LaunchError(problem)
+    try:  # the first run after an install: compile once, not in every node
+        warm.ensure(status)
+    except warm.WarmError as e:
+        raise LaunchError(str(e)) from None
+    tune_process(runtime=False)  # it may run the router: see tune_process
     return _Plan(cfg, (user, password_file) if creds and user else None, creds, name, exps,
                  Schedule(exps, int(round(NOMINAL.sample_period_s * 1e9))), calibration,
                  path, endpoint)

@@ -241,11 +241,13 @@ def test_as_source_drives_a_live_controller(original: Path, endpoint: str,
     wait_line(replay, "router listening on")
     hint = wait_line(replay, "run the controller with")
     assert "--experiment hold --duration 1.0" in hint, hint
+    assert "--loop-link zenoh" in hint, hint  # the replayed samples are on the bus
     with ZenohBus(RIG, connect=[endpoint]) as bus:
         sub = bus.subscribe(ch.CURRENTS, capacity=1 << 14)
         evs = bus.subscribe(ch.EVENTS, capacity=1024)
         token = bus.token("probe")
-        controller = node("controller", endpoint, "--experiment", "hold", "--duration", "1")
+        controller = node("controller", endpoint, "--experiment", "hold", "--duration", "1",
+                          "--loop-link", "zenoh")
         procs.append(controller)
         ctl_out, _ = controller.communicate(timeout=60)  # it stops at the replayed run_end
         time.sleep(0.2)
