@@ -30,7 +30,7 @@ from positioner.bus.zenoh_config import free_port, tune_process
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import decode_json
+from positioner.datasets.codec import decode_json, stamp_seq
 
 RIG = "sim0"
 POSITIONER = str(Path(sys.executable).parent / "positioner")
@@ -111,7 +111,7 @@ def replay_once(path: Path, *args: str) -> tuple[list[int], list[int], int, str]
                 n += 1
                 if m.key.endswith("/sensors/hall"):
                     arrivals.append(now)
-                    stamps.append(int.from_bytes(m.payload[1:9], "little", signed=True))
+                    stamps.append(stamp_seq(m.payload)[0])
                 elif m.key.endswith("/events") and \
                         decode_json(m.payload).get("type") == events.Kind.RUN_END:
                     break

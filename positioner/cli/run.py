@@ -18,6 +18,7 @@ from .run_config import build, on_off
 
 if TYPE_CHECKING:  # the event's vocabulary loads numpy: imported when an event comes
     from positioner.datasets import events
+    from positioner.datasets.seq_stats import SeqCounts
 
 # config key -> option of `positioner run`, for errors
 FLAGS = {
@@ -216,7 +217,7 @@ def _alarms(path: Path) -> list[str]:
     return out
 
 
-def report(path: Path, stats: Mapping[str, Mapping[str, int | None]], console: Console) -> None:
+def report(path: Path, stats: Mapping[str, SeqCounts], console: Console) -> None:
     from .summary import print_summary
 
     gaps = {t: s["gaps"] for t, s in stats.items() if s.get("gaps")}

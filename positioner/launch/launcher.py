@@ -33,7 +33,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from positioner.bus.liveliness import Liveliness
 from positioner.bus.protocol import Bus, BusError, Subscription
@@ -41,6 +40,7 @@ from positioner.bus.security import Credentials, RouterConfig
 from positioner.calibration.record import CalibrationRecord, datasheet_record, load_record
 from positioner.datasets import channels as ch
 from positioner.datasets import events
+from positioner.datasets.seq_stats import SeqCounts
 from positioner.launch import warm
 from positioner.launch.hearing import Hearing, RouterWatch, node_lost
 from positioner.launch.metadata import run_metadata
@@ -75,7 +75,7 @@ class LaunchResult:
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # the run finished, but lost something
     loop: events.Json = field(default_factory=dict)
-    stats: dict[str, dict[str, Any]] = field(default_factory=dict)  # RunWriter.stats()
+    stats: dict[str, SeqCounts] = field(default_factory=dict)  # RunWriter.stats()
     # calibration_fitted / calibration_failed events of the run (the calibrator's fits)
     calibrations: list[events.Json] = field(default_factory=list)
 

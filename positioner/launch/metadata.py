@@ -11,6 +11,7 @@ from pathlib import Path
 
 from positioner import __version__
 from positioner.calibration.record import CalibrationRecord
+from positioner.datasets.seq_stats import SeqCounts
 from positioner.run.config import RunSpec
 from positioner.run.experiments import Experiment
 
@@ -23,7 +24,7 @@ class RunResult:
     sim_s: float
     wall_s: float
     # per topic: count, gaps, missing, first and last seq (RunWriter.stats)
-    stats: dict[str, dict[str, int | None]] = field(default_factory=dict)
+    stats: dict[str, SeqCounts] = field(default_factory=dict)
     fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
 
     @property

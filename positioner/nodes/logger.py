@@ -8,6 +8,7 @@ from positioner.bus.liveliness import RouterOutage, Supervision
 from positioner.bus.protocol import Bus, BusError
 from positioner.datasets import channels as ch
 from positioner.datasets import events
+from positioner.datasets.seq_stats import SeqCounts
 from positioner.nodes.logger_logic import LoggerLogic
 from positioner.nodes.shell import Stop, metadata_from_file
 from positioner.run.config import RunConfig
@@ -19,7 +20,7 @@ COUNTS_WAIT_S = 3.0  # ... for this long at most
 STOP_DRAIN_S = 3.0  # stopped, it takes what is still on its way for this long at most
 
 
-def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, object]:
+def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
     """Records everything under the rig into ``run.out`` until the run ends (and the nodes
     still there have said what they published). A stretch without the router is an event in
     the recording when it is back; a file it cannot write (a full disk) ends the node with

@@ -11,13 +11,13 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import stamp_seq
 from positioner.datasets.mcap_io import RunWriter
+from positioner.datasets.seq_stats import SeqCounts
 
 _I64 = 1 << 63
 
@@ -82,7 +82,7 @@ class LoggerLogic:
     def metadata(self, name: str, data: dict[str, str]) -> None:
         self.writer.metadata(name, data)
 
-    def close(self) -> dict[str, Any]:
+    def close(self) -> dict[str, SeqCounts]:
         stats = self.writer.stats()
         self.writer.metadata("logger_stats", {t: json.dumps(s) for t, s in stats.items()})
         self.writer.close()

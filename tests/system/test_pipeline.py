@@ -35,7 +35,7 @@ from positioner.bus.zenoh_config import free_port
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import codec, decode_json
+from positioner.datasets.codec import codec, decode_json, stamp_seq
 from positioner.datasets.reader import Recording
 from positioner.launch import launcher as launcher_mod
 from positioner.launch.inprocess import run_in_process
@@ -297,7 +297,7 @@ def test_kill_controller_source_watchdog(tmp_path: Path, endpoint: str) -> None:
                 assert time.monotonic() < deadline, "the source did not get going"
                 m = hall.recv(timeout=0.2)
                 if m is not None:
-                    seq = int.from_bytes(m.payload[10:18], "little")
+                    seq = stamp_seq(m.payload)[1]
             procs["controller"].kill()
             procs["controller"].wait(5)
             safe = None

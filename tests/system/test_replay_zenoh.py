@@ -33,7 +33,7 @@ from positioner.bus.zenoh_config import free_port
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import decode_json
+from positioner.datasets.codec import decode_json, stamp_seq
 from positioner.datasets.reader import Recording
 from positioner.launch.inprocess import run_in_process
 from positioner.run.config import RunSpec
@@ -194,7 +194,7 @@ def test_speed_one_keeps_the_recorded_intervals(original: Path, endpoint: str,
             now = time.monotonic_ns()
             if m.key.endswith("/sensors/hall"):
                 arrivals.append(now)
-                stamps.append(int.from_bytes(m.payload[1:9], "little", signed=True))
+                stamps.append(stamp_seq(m.payload)[0])
             elif m.key.endswith("/events") and decode_json(m.payload)["type"] == events.Kind.RUN_END:
                 break
         baseline.done.set()
