@@ -7,12 +7,16 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 DPI = 110
 
 
-def pyplot() -> Any:
+def pyplot() -> ModuleType:
     """``matplotlib.pyplot`` on the Agg backend (imported late: it costs CLI start-up)."""
     import matplotlib
 
@@ -22,7 +26,7 @@ def pyplot() -> Any:
     return plt
 
 
-def save_png(fig: Any, path: Path, dpi: int = DPI) -> Path:
+def save_png(fig: Figure, path: Path, dpi: int = DPI) -> Path:
     """Write a figure atomically (temporary name in the same directory, then a rename)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
     os.close(fd)

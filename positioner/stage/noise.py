@@ -29,7 +29,7 @@ class NoiseSource:
         self.seed = int(seed)
         self._streams: dict[str, np.random.Generator] = {}
         # per stream: [standard normals already drawn from its generator, how many of them
-        # were handed out]
+        # were handed out] (Any: an array and a count, one mutable pair per stream)
         self._ahead: dict[str, list[Any]] = {}
 
     def stream(self, name: str) -> np.random.Generator:
