@@ -1,5 +1,8 @@
 """The Zenoh backend of :class:`positioner.bus.protocol.Bus` (the router: ``bus.router``).
 
+One piece past 400 lines: the session and its publishers, subscriptions and queryables are
+one object whose length is the binding's quirks, each handled where it bites (the list below).
+
 Why it looks the way it does (DESIGN.md section 9, re-measured with zenoh-python 1.10.2):
 
 - Every config sets ``listen/endpoints`` (zenoh's defaults are ``tcp/[::]``) and turns multicast

@@ -1,5 +1,8 @@
 """Replay: a recording's channels back onto the bus at the recorded timing (DESIGN.md section 1).
 
+One piece past 400 lines: the selection, the read-ahead, the pacing and their statistics
+serve one loop (``replay``) and its node (``run_replay``); each part says why it is so below.
+
 A controller, calibrator, monitor or logger then runs on recorded data as it would on a live
 rig. What replay does, and why:
 
