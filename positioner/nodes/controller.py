@@ -143,7 +143,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
                 "received": received.snapshot()}
     finally:
         watch.done = True
-        watch.join(1.0)  # its last events go before the counts
+        if watch.ident is not None:  # started (it is not while the link is accepted)
+            watch.join(1.0)  # its last events go before the counts
         put_counts(box, "controller", logic.last_stamp_ns if logic else 0, received,
                    box.cost(received.snapshot().get(ch.HALL.suffix, 0), loop))
         if loop is not None:
