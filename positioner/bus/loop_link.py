@@ -169,7 +169,6 @@ class ZenohEnd:
             self.bus = ZenohBus(bus.rig, mode="peer", connect=[endpoint] if connect else [],
                                 listen=[] if connect else [endpoint],
                                 config_overrides=overrides)
-        self._by_suffix = {c.suffix: c for c in channels}
         self._pubs = {c.suffix: self.bus.publisher(c) for c in channels}
         self._inbox = self.bus.subscribe(inbox, capacity=4096)
         self._wake_key = wake.suffix

@@ -86,7 +86,9 @@ def run_controller(bus: Bus, cfg: RunConfig,
                                       {"name": record.name, "decoder": decoder,
                                        "from": where}))])
     loop: LoopEnd | None = None
-    keys = {c.suffix: ch.key(bus.rig, c) for c in (ch.HALL, ch.LASER)}  # what on_sensor takes
+    # on_sensor routes by key (the stalled-controller test patches it: the warm-up does not
+    # go through it)
+    keys = {c.suffix: ch.key(bus.rig, c) for c in (ch.HALL, ch.LASER)}
     watch = _ControllerWatch(bus, evs, sup, stop, SENSOR_TIMEOUT_MS * 1e-3, record,
                              published=box.counts, received=received,
                              holds_without_router=not realtime)
@@ -149,8 +151,6 @@ def run_controller(bus: Bus, cfg: RunConfig,
                    box.cost(received.snapshot().get(ch.HALL.suffix, 0), loop))
         if loop is not None:
             loop.close()
-        elif isinstance(listening, UnixListening):
-            listening.close()
         token.close()
 
 
@@ -160,17 +160,19 @@ def _accept(listening: UnixListening | LoopEnd, stop: Stop, sup: Supervision) ->
     if not isinstance(listening, UnixListening):
         return listening
     deadline = time.monotonic() + LINK_TIMEOUT_S
-    while True:
-        if stop.flag or sup.lost():
-            listening.close()
-            raise KeyboardInterrupt
-        try:
-            return listening.accept(min(0.2, max(0.01, deadline - time.monotonic())))
-        except LinkTimeout:
-            if time.monotonic() >= deadline:
-                listening.close()
-                raise BusError(f"controller: the source did not connect to the loop link "
-                               f"within {LINK_TIMEOUT_S:g} s") from None
+    try:
+        while True:
+            if stop.flag or sup.lost():
+                raise KeyboardInterrupt
+            try:  # accepted: the listener closes itself (its socket file goes)
+                return listening.accept(min(0.2, max(0.01, deadline - time.monotonic())))
+            except LinkTimeout:
+                if time.monotonic() >= deadline:
+                    raise BusError(f"controller: the source did not connect to the loop link "
+                                   f"within {LINK_TIMEOUT_S:g} s") from None
+    except BaseException:
+        listening.close()
+        raise
 
 
 class _ControllerWatch(threading.Thread):
