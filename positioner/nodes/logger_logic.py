@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from positioner.catalog.finish import finish
 from positioner.datasets import channels as ch
 from positioner.datasets.codec import stamp_seq
 from positioner.datasets.mcap_io import RunWriter
@@ -85,5 +86,5 @@ class LoggerLogic:
     def close(self) -> dict[str, SeqCounts]:
         stats = self.writer.stats()
         self.writer.metadata("logger_stats", {t: json.dumps(s) for t, s in stats.items()})
-        self.writer.close()
+        finish(self.writer)  # measured into its metadata, finalised, catalogued
         return stats

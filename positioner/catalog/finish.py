@@ -1,0 +1,49 @@
+"""The end of a run's recording: its figures written into it, then the catalog told.
+
+``finish(writer)`` is what the run's logger (the logger node, the in-process runner: both
+close through ``nodes.logger_logic.LoggerLogic``) calls instead of ``writer.close()``. With
+every chunk on disk, the ``.part`` is read back and measured (``analysis.paper.report``, as
+``positioner analyze`` does), the figures go in as the ``metrics`` metadata record
+(``record``), the file is finalised, and its row enters ``catalog.duckdb`` beside it. Neither
+a figure that cannot be measured nor a busy catalog costs the recording: each is a warning
+line (``positioner runs`` enters a recording the catalog missed, measuring it then).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from positioner.datasets.mcap_io import RunWriter
+
+from . import record as rc
+
+
+def finish(writer: RunWriter) -> Path:
+    """Measure, finalise and catalogue ``writer``'s recording; returns its path. A write
+    error (a full disk) is raised as ``writer.close()`` raises it."""
+    writer.flush()  # every chunk in the .part, readable
+    try:
+        figures: dict[str, str] | None = measured(writer.part_path)
+    except Exception as e:  # noqa: BLE001 - the recording matters more than its figures
+        text = str(e).strip().splitlines()
+        print(f"positioner: warning: {writer.path.name}: no metrics record "
+              f"({text[0] if text else type(e).__name__})", file=sys.stderr)
+        figures = None
+    if figures is not None:
+        writer.metadata(rc.NAME, figures)
+    path = writer.close()
+    from .store import record_run
+
+    record_run(path)
+    return path
+
+
+def measured(path: str | Path) -> dict[str, str]:
+    """The ``metrics`` record of a recording (complete or a ``.part``)."""
+    from positioner.analysis.paper import report
+
+    return rc.run_metrics(report(path)).to_record()
+
+
+__all__ = ["finish", "measured"]
