@@ -207,11 +207,30 @@ class Catalog:
     def runs(self) -> list[Row]:
         """The rows of ``runs``, oldest run first."""
         with self.connect(write=False) as con:
-            return _rows(con, "SELECT * FROM runs ORDER BY start_time NULLS LAST, file")
+            return rows(con, "SELECT * FROM runs ORDER BY start_time NULLS LAST, file")
+
+    def copy_into(self, con: duckdb.DuckDBPyConnection) -> None:
+        """Copies of ``runs`` and ``metrics`` in another session (an in-memory one)."""
+        import duckdb
+
+        if not self.path.exists():
+            _create(con)
+            return
+        path = "'" + str(self.path).replace("'", "''") + "'"
+        with self._lock(required=False):
+            try:
+                con.execute(f"ATTACH {path} AS catalog_file (READ_ONLY)")
+            except duckdb.Error as e:
+                raise ValueError(f"{self.path}: {_first_line(e)}") from None
+            try:
+                con.execute("CREATE TABLE runs AS SELECT * FROM catalog_file.runs")
+                con.execute("CREATE TABLE metrics AS SELECT * FROM catalog_file.metrics")
+            finally:
+                con.execute("DETACH catalog_file")
 
     def metrics(self, file: str) -> list[Row]:
         with self.connect(write=False) as con:
-            return _rows(con, "SELECT experiment, axis, source, quantity, value, unit "
+            return rows(con, "SELECT experiment, axis, source, quantity, value, unit "
                               "FROM metrics WHERE file = ? ORDER BY rowid", [file])
 
 
@@ -262,7 +281,7 @@ def _insert(con: duckdb.DuckDBPyConnection, entries: list[Entry]) -> None:
         con.executemany("INSERT INTO metrics VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
 
 
-def _rows(con: duckdb.DuckDBPyConnection, sql: str, params: list[object] | None = None
+def rows(con: duckdb.DuckDBPyConnection, sql: str, params: list[object] | None = None
           ) -> list[Row]:
     cur = con.execute(sql, params or [])
     names = [d[0] for d in cur.description or []]
@@ -283,4 +302,5 @@ def record_run(path: str | os.PathLike[str], lock_wait_s: float = LOCK_WAIT_S) -
         return False
 
 
-__all__ = ["DB_NAME", "METRIC_COLUMNS", "RUN_COLUMNS", "Catalog", "CatalogBusy", "record_run"]
+__all__ = ["DB_NAME", "METRIC_COLUMNS", "RUN_COLUMNS", "Catalog", "CatalogBusy", "record_run",
+           "rows"]

@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("monitor", "monitor"),
     "replay": ("replay", "replay"),
     "recover": ("recover", "recover"),
+    "runs": ("runs", "app"),  # a group: runs [DIR], runs index, runs compare, runs sql
 }
 HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
         "record, analyse.")
@@ -63,7 +64,11 @@ def build(names: Iterable[str] | None = None) -> typer.Typer:
     for name, (module, function) in COMMANDS.items():
         if name in wanted:
             mod = importlib.import_module(f"positioner.cli.{module}")
-            app.command(name)(getattr(mod, function))
+            target = getattr(mod, function)
+            if isinstance(target, typer.Typer):  # a group of subcommands
+                app.add_typer(target, name=name)
+            else:
+                app.command(name)(target)
     if len(wanted) == 1:
         # typer runs a lone command as the app itself (no command name on the command line);
         # a callback keeps it a group, so `positioner analyze FILE` parses as with every

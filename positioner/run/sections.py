@@ -115,6 +115,7 @@ def _plain(v: object) -> Plain:
     raise TypeError(f"a config value of type {type(v).__name__}")  # pragma: no cover
 
 
+RUNS_DIR = Path("runs")  # where a run's recording goes unless it is given one (and its catalog)
 _SEED = checks.integer(0, checks.MAX_SEED)
 _ENDPOINT = checks.optional(checks.pattern(ENDPOINT_RE,
                                            'an endpoint such as "tcp/127.0.0.1:7447"'))
@@ -155,7 +156,7 @@ class RunSpec(Section):
 
         return load_run(self.target, self.duration_s, self.calibrate_first)
 
-    def output_path(self, name: str, runs_dir: Path = Path("runs")) -> Path:
+    def output_path(self, name: str, runs_dir: Path = RUNS_DIR) -> Path:
         if self.out is not None:
             return Path(self.out)
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
