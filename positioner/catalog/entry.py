@@ -8,8 +8,9 @@ once from its data (the same report, ``analysis.paper.report``) when it is index
 says which (``metrics_from``: ``metadata``, ``computed`` or ``none``).
 
 The state of a recording: ``truncated`` (no summary and footer: a ``.part``, or a file cut
-short), ``recovered`` (finalised, but not by the run's logger: no ``logger_stats`` record,
-which the logger writes as it closes, or a ``recovered`` record), ``complete``, or
+short), ``recovered`` (finalised, but not by the run's logger: a ``recovered`` record, which
+``positioner recover`` writes in its copy, a ``rescued`` one, of what a full disk refused,
+or no ``logger_stats`` record, which the logger writes as it closes), ``complete``, or
 ``unreadable`` (not an MCAP file the reader opens; the row's ``note`` says why).
 """
 
@@ -85,7 +86,7 @@ def entry(path: str | os.PathLike[str], *, measure: bool = True) -> Entry:
     with rec:
         meta = rec.metadata()
         out.state = ("truncated" if rec.truncated or path.name.endswith(".part") else
-                     "recovered" if "recovered" in meta or
+                     "recovered" if "recovered" in meta or "rescued" in meta or
                      ("run" in meta and "logger_stats" not in meta) else "complete")
         out.messages = sum(rec.counts().values())
         _describe(out, meta)

@@ -93,7 +93,8 @@ class RunMetrics:
                     out.headline[parts[1]] = _value(key, text)[0]
             elif len(parts) == 4:
                 value, unit = _value(key, text)
-                out.metrics.append(Metric(*parts, value=value, unit=unit))
+                exp, axis, source, quantity = parts
+                out.metrics.append(Metric(exp, axis, source, quantity, value, unit))
             else:
                 raise ValueError(f"metrics record: key {key!r} is not experiment/axis/source/"
                                  "quantity")

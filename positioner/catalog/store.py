@@ -126,7 +126,7 @@ class Catalog:
             con.execute("BEGIN TRANSACTION")
             try:
                 for table in ("runs", "metrics"):
-                    con.executemany(f"DELETE FROM {table} WHERE file = ?",  # noqa: S608
+                    con.executemany(f"DELETE FROM {table} WHERE file = ?",
                                     [(f,) for f in files])
                 _insert(con, entries)
                 con.execute("COMMIT")
@@ -243,10 +243,13 @@ def _open(path: Path, read_only: bool) -> duckdb.DuckDBPyConnection:
         try:
             con = duckdb.connect(str(path), read_only=read_only)
         except duckdb.IOException as e:
-            if "lock" not in str(e).lower() or attempt == 49:
-                raise ValueError(f"{path}: {_first_line(e)}") from None
-            time.sleep(0.1)
-            continue
+            if "lock" in str(e).lower():
+                if attempt == 49:
+                    raise ValueError(f"{path}: {_first_line(e)}") from None
+                time.sleep(0.1)
+                continue
+            raise ValueError(f"{path}: not a catalog DuckDB opens ({_first_line(e)}); "
+                             f"`positioner runs index {path.parent}` makes it again") from None
         except duckdb.Error as e:
             raise ValueError(f"{path}: not a catalog DuckDB opens ({_first_line(e)}); "
                              f"`positioner runs index {path.parent}` makes it again") from None
@@ -274,7 +277,7 @@ def _insert(con: duckdb.DuckDBPyConnection, entries: list[Entry]) -> None:
     if not entries:
         return
     marks = ", ".join("?" * len(RUN_COLUMNS))
-    con.executemany(f"INSERT INTO runs VALUES ({marks})", [e.row() for e in entries])  # noqa: S608
+    con.executemany(f"INSERT INTO runs VALUES ({marks})", [e.row() for e in entries])
     rows = [(e.file, m.experiment, m.axis, m.source, m.quantity, m.value, m.unit)
             for e in entries for m in e.metrics]
     if rows:

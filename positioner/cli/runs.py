@@ -229,7 +229,7 @@ def compare_runs(a: tuple[Catalog, Row], b: tuple[Catalog, Row]) -> dict[str, ob
         x, y = ia.get(k), ib.get(k)
         va = x["value"] if x else None
         vb = y["value"] if y else None
-        diff = vb - va if isinstance(va, float) and isinstance(vb, float) else None  # type: ignore[operator]
+        diff = vb - va if isinstance(va, float) and isinstance(vb, float) else None
         figures.append({"experiment": (x or y or {}).get("experiment") if by_name else
                         f"{x['experiment'] if x else '-'} / {y['experiment'] if y else '-'}",
                         "axis": k[-3], "source": k[-2], "quantity": k[-1],

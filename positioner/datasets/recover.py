@@ -269,6 +269,9 @@ def _copy(mm: mmap.mmap, size: int, dst: Path, progress: Callable[[float, float]
         copier = _Copier(writer, out)
         _scan(mm, size, copier, out, progress)
         stats = writer.stats()
+        # what the copy is (the catalog lists it as recovered, not as the run's own file)
+        writer.metadata("recovered", {"messages": str(out.messages),
+                                      "chunks_skipped": str(len(out.skipped))})
         writer.close()
     except BaseException:
         writer.abort()
