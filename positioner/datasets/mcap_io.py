@@ -1,12 +1,17 @@
-"""The run writer: MCAP with chunks ended on a wall-time bound (DESIGN.md section 8).
+"""The run writer: MCAP with chunks ended on a size, a wall-time and a recording-time bound
+(DESIGN.md section 8).
 
 Why not ``mcap.writer.Writer`` as is: it costs ~6 us per message in Python (the logger writes
 ~8 kHz) and puts schema and channel records inside chunks, where a reader of a truncated file
 must decompress to find them. This writer keeps the message path to one ``struct`` call and a
 buffer append, writes schemas, channels and metadata as top-level records the moment they are
-registered, and ends the chunk in progress at least every ``flush_interval_s`` -- so a
-``kill -9`` loses at most that window, and what is on disk is a run of complete records that
-:class:`positioner.datasets.reader.Recording` reads up to the last complete chunk. The rarer
+registered, and ends the chunk in progress when it would hold ``chunk_span_s`` of recording
+time, or ``chunk_size`` bytes, and at least every ``flush_interval_s`` of wall time (then also
+fsynced) -- so a ``kill -9`` loses at most the chunk in progress (less than a second of
+recording and of wall time), and what is on disk is a run of complete records that
+:class:`positioner.datasets.reader.Recording` reads up to the last complete chunk. A write
+that fails (a full disk) leaves the file at its last complete chunk and the chunk that did not
+fit in memory, for :meth:`RunWriter.rescue` to write elsewhere. The rarer
 records (summary, indexes, footer) reuse the ``mcap`` package's record classes, and the stock
 ``mcap`` reader decodes the finished file (a unit test checks this).
 
@@ -77,23 +82,29 @@ class RunWriter:
     """Writes one recording; a context manager (``close`` on exit, even after an error)."""
 
     def __init__(self, path: str | os.PathLike[str], *, flush_interval_s: float = 1.0,
-                 chunk_size: int = 4 * 1024 * 1024, compression: str = "zstd",
-                 fsync: bool = True, part_path: str | os.PathLike[str] | None = None,
-                 profile: str = "") -> None:
+                 chunk_size: int = 4 * 1024 * 1024, chunk_span_s: float = 1.0,
+                 compression: str = "zstd", fsync: bool = True,
+                 part_path: str | os.PathLike[str] | None = None, profile: str = "") -> None:
         if compression not in ("zstd", ""):
             raise ValueError(f"compression must be 'zstd' or '' (none), not {compression!r}")
         if flush_interval_s <= 0:
             raise ValueError(f"flush_interval_s must be > 0 s, got {flush_interval_s}")
+        if chunk_span_s <= 0:
+            raise ValueError(f"chunk_span_s must be > 0 s, got {chunk_span_s}")
         self.path = Path(path)
         self.part_path = Path(part_path) if part_path else Path(f"{self.path}.part")
         self.flush_interval_s = flush_interval_s
         self.chunk_size = chunk_size
+        self.chunk_span_s = chunk_span_s
+        self._span_ns = round(chunk_span_s * 1e9) if chunk_span_s < 1e9 else 1 << 62
         self._compression = compression
         # zstd's fast level -3: 234 MB/s here for a ratio of 1.9 (level 3: 62 MB/s, 2.3), so
         # that compressing a chunk costs less than simulating it
         self._zstd = zstandard.ZstdCompressor(level=-3) if compression else None
         self._fsync = fsync
-        self._file = open(self.part_path, "wb")  # noqa: SIM115 - lives as long as the writer
+        # unbuffered: what a write call returns is in the OS, and a write that fails (a full
+        # disk) leaves nothing half-buffered behind; records are written whole, a chunk in one
+        self._file = open(self.part_path, "wb", buffering=0)  # noqa: SIM115 - the writer's
         self._closed = False
         self._schemas: dict[str, Schema] = {}  # by schema name
         self._channels: dict[int, Channel] = {}
@@ -101,6 +112,7 @@ class RunWriter:
         self._seq: dict[int, SeqStats] = {}
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
+        self._metadata_kept: list[tuple[str, dict[str, str]]] = []  # for rescue()
         self._msg_count = 0
         self._start_time: int | None = None
         self._end_time = 0
@@ -158,6 +170,8 @@ class RunWriter:
         if st is None or self._closed:
             self._check_open()
             raise ValueError(f"{self.part_path}: unknown channel id {channel_id}")
+        if self._chunk_msgs and log_time_ns - self._chunk_start >= self._span_ns:
+            self._end_chunk()  # the recording-time bound (written, fsynced on the wall bound)
         buf = self._buf
         offset = len(buf)
         buf += _MSG.pack(_MESSAGE, MESSAGE_FIXED + len(data), channel_id,
@@ -192,9 +206,17 @@ class RunWriter:
         log = np.asarray(log_time_ns, dtype=np.int64)
         seq = np.asarray(sequence, dtype=np.int64)
         room = max(1, (self.chunk_size - len(self._buf)) // (_MSG.size + size))
-        if n > room:  # keep chunks bounded: fill this one, then the rest
+        start = self._chunk_start if self._chunk_msgs else int(log[0])
+        in_span = int(np.searchsorted(log, start + self._span_ns, side="left"))
+        if in_span == 0:  # the chunk in progress holds its span already
+            self._end_chunk()
+            in_span = int(np.searchsorted(log, int(log[0]) + self._span_ns, side="left"))
+        room = min(room, max(1, in_span))
+        if n > room:  # keep chunks bounded in size and span: fill this one, then the rest
             self.write_rows(channel_id, rows[:room], log[:room], _part(publish_time_ns, room, 0),
                             seq[:room])
+            if self._chunk_msgs:
+                self._end_chunk()
             self.write_rows(channel_id, rows[room:], log[room:],
                             _part(publish_time_ns, n - room, room), seq[room:])
             return
@@ -229,7 +251,6 @@ class RunWriter:
         """End the chunk in progress, write it and its indexes, flush (and fsync) the file."""
         self._check_open()
         self._end_chunk()
-        self._file.flush()
         if self._fsync:
             os.fsync(self._file.fileno())
         self._flush_due = time.monotonic() + self.flush_interval_s
@@ -243,8 +264,49 @@ class RunWriter:
         builder = RecordBuilder()
         Metadata(name=name, metadata=dict(data)).write(builder)
         raw = builder.end()
-        self._file.write(raw)
+        self._write_all(raw)
         self._metadata_indexes.append(MetadataIndex(offset=offset, length=len(raw), name=name))
+        self._metadata_kept.append((name, dict(data)))
+
+    def pending(self) -> int:
+        """Messages held in memory, not yet in the file (the chunk in progress)."""
+        return self._chunk_msgs
+
+    def rescue(self, path: str | os.PathLike[str],
+               metadata: Mapping[str, Mapping[str, str]] | None = None) -> tuple[Path, int]:
+        """Write what this writer holds and its file does not (the chunk in progress: after a
+        full disk, the chunk that did not fit) as a complete recording at ``path``, with the
+        same schemas, channels and metadata records, plus ``metadata``; returns the path and
+        how many messages it holds. Those messages are then no longer this writer's: the
+        recordings' two files together hold every message written to it, each once."""
+        self._check_open()
+        out = RunWriter(path, flush_interval_s=3600.0, chunk_size=max(self.chunk_size,
+                        len(self._buf) + 1), chunk_span_s=float("inf"),
+                        compression=self._compression, fsync=self._fsync)
+        try:
+            schemas = self._schemas_by_id()
+            for cid in sorted(self._channels):
+                c = self._channels[cid]
+                sc = schemas[c.schema_id]
+                got = out.add_channel(c.topic, sc.name, sc.encoding, sc.data,
+                                      c.message_encoding, c.metadata)
+                assert got == cid  # channels registered in the same order get the same ids
+            for name, data in [*self._metadata_kept, *(metadata or {}).items()]:
+                out.metadata(name, dict(data))
+            buf, at, n = memoryview(self._buf), 0, 0
+            while at < len(buf):
+                _, length, cid, seq, log, pub = _MSG.unpack_from(buf, at)
+                body = at + _MSG.size
+                end = at + RECORD_HEAD.size + length
+                out.write(cid, bytes(buf[body:end]), log, pub, seq)
+                at, n = end, n + 1
+            done = out.close()
+        except BaseException:
+            out.abort()
+            out.part_path.unlink(missing_ok=True)
+            raise
+        self._new_chunk()
+        return done, n
 
     def stats(self) -> dict[str, SeqCounts]:
         """Per topic: count, gaps (seq jumps > 1), missing (skipped seqs), first/last seq."""
@@ -257,7 +319,6 @@ class RunWriter:
             return self.path
         self._end_chunk()
         self._write_summary()
-        self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
         self._closed = True
@@ -265,11 +326,14 @@ class RunWriter:
         return self.path
 
     def abort(self) -> Path:
-        """Stop without finalising: flush what is buffered and leave the ``.part`` file."""
+        """Stop without finalising: write what is buffered and leave the ``.part`` file (the
+        file closed even where that write fails, which is raised)."""
         if not self._closed:
-            self._end_chunk()
-            self._file.close()
             self._closed = True
+            try:
+                self._end_chunk()
+            finally:
+                self._file.close()
         return self.part_path
 
     def __enter__(self) -> RunWriter:
@@ -292,12 +356,29 @@ class RunWriter:
     def _tell(self) -> int:
         return self._file.tell()
 
+    def _write_all(self, data: bytes) -> None:
+        """Write all of ``data`` (an unbuffered write may take part of it); where the file
+        cannot take it all, cut it back to where this write began and raise."""
+        start = self._file.tell()
+        view = memoryview(data)
+        try:
+            while view:
+                n = self._file.write(view)
+                if not n:
+                    raise OSError(28, os.strerror(28))  # ENOSPC: the OS took nothing
+                view = view[n:]
+        except OSError:
+            try:  # the file ends at its last whole record again (a torn one would be read
+                os.ftruncate(self._file.fileno(), start)  # as damage)
+                self._file.seek(start)
+            except OSError:
+                pass
+            raise
+
     def _write_top(self, write: Callable[[RecordBuilder], None], magic: bool = False) -> None:
         builder = RecordBuilder()
         write(builder)
-        if magic:
-            self._file.write(MAGIC)
-        self._file.write(builder.end())
+        self._write_all((MAGIC if magic else b"") + builder.end())
 
     def _new_chunk(self) -> None:
         self._buf = bytearray()
@@ -328,7 +409,7 @@ class RunWriter:
             builder.write(entries)
             builder.finish_record()
         index_bytes = builder.end()
-        self._file.write(chunk_bytes + index_bytes)  # one write: chunk and its indexes
+        self._write_all(chunk_bytes + index_bytes)  # one write: chunk and its indexes
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end,
             chunk_start_offset=chunk_start, chunk_length=len(chunk_bytes),
@@ -374,8 +455,8 @@ class RunWriter:
         crc = zlib.crc32(summary)
         crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
                                      summary_offset_start), crc)
-        self._file.write(summary)
+        self._write_all(summary)
         self._write_top(Footer(summary_start=summary_start,
                                summary_offset_start=summary_offset_start,
                                summary_crc=crc).write)
-        self._file.write(MAGIC)
+        self._write_all(MAGIC)

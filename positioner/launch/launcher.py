@@ -126,7 +126,7 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
         "source": {"wait_for": ["calibrator", "logger", "controller"]},
         "controller": {"tilt_gain": cfg.tilt_gain, "wait_for": ["logger"]},
         "calibration": {"wait_for": ["logger"]},
-        "logger": {"epoch_ns": start_ns, "metadata": metadata},
+        "logger": {"epoch_ns": start_ns, "metadata": metadata, "rescue_dir": workdir},
         "network": network,
         "launch": {"parent": "launcher"},
     })

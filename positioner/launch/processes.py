@@ -83,8 +83,9 @@ def stop_router(p: subprocess.Popen[bytes]) -> None:
 def keep_logs(workdir: Path, path: Path, problems: list[str], keep: bool) -> list[str]:
     """The run's scratch directory (node logs, the config, metadata, the sockets) goes when
     the run went well; after a failure the node logs and the config move beside the
-    recording, where one looks, and the first problem names them. Where they cannot go (the
-    recording's disk is full) they stay in the scratch directory, and the problem names it."""
+    recording, where one looks, and the first problem names them (with them a chunk the logger
+    rescued from a full disk). Where they cannot go (the recording's disk is full) they stay in
+    the scratch directory, and the problem names it."""
     if not (keep and any(workdir.glob("*.log"))):
         shutil.rmtree(workdir, ignore_errors=True)
         return problems
@@ -92,7 +93,8 @@ def keep_logs(workdir: Path, path: Path, problems: list[str], keep: bool) -> lis
     try:
         shutil.rmtree(logs, ignore_errors=True)
         logs.mkdir(parents=True)
-        for f in [*workdir.glob("*.log"), workdir / CONFIG_FILE]:
+        for f in [*workdir.glob("*.log"), *workdir.glob("*.rescued.mcap"),
+                  workdir / CONFIG_FILE]:
             if f.exists():
                 shutil.copy2(f, logs / f.name)
     except OSError:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
 import time
+from pathlib import Path
 
 from positioner.bus.liveliness import RouterOutage, Supervision
 from positioner.bus.protocol import Bus, BusError
@@ -77,7 +80,7 @@ def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
         return logic.close()
     except OSError as e:  # the recording cannot be written (a full disk): it stops here
         token.close()
-        raise _cannot_write(bus, logic, e) from None
+        raise _cannot_write(bus, logic, e, cfg.logger.rescue_dir) from None
     except BaseException:
         token.close()
         logic.close()
@@ -88,19 +91,37 @@ class RecordingError(RuntimeError):
     """The logger cannot write its recording; the message is one line."""
 
 
-def _cannot_write(bus: Bus, logic: LoggerLogic, e: OSError) -> RecordingError:
-    """The logger's end when its file cannot be written: the ``fault`` event (with what it had
-    received per channel) on the bus, and the error. The ``.part`` is left as it is."""
-    part = logic.writer.part_path
+def _cannot_write(bus: Bus, logic: LoggerLogic, e: OSError,
+                  rescue_dir: Path | None) -> RecordingError:
+    """The logger's end when its file cannot be written: the chunk the file did not take goes
+    to a recording of its own in ``rescue_dir`` (so a full disk costs no message the logger
+    had), the ``fault`` event (with what it had received per channel, and where the rest is)
+    on the bus, and the error. The ``.part`` ends at its last whole chunk."""
+    writer = logic.writer
+    part = writer.part_path
     why = e.strerror or str(e)
-    received = {ch.split_key(t)[1]: s["count"] for t, s in logic.writer.stats().items()}
+    received = {ch.split_key(t)[1]: s["count"] for t, s in writer.stats().items()}
+    rescued = ""
+    if writer.pending():
+        where = Path(rescue_dir or tempfile.gettempdir())
+        name = part.name.removesuffix(".part").removesuffix(".mcap") + ".rescued.mcap"
+        try:
+            path, n = writer.rescue(where / name, {"rescued": {
+                "recording": str(writer.path), "reason": why,
+                "note": "the messages the recording's disk refused, after its last chunk"}})
+        except OSError as again:
+            rescued = f"; {writer.pending()} messages lost ({again.strerror or again})"
+        else:
+            rescued = f"; the {n} messages after it are in {path}"
+    with contextlib.suppress(OSError):  # the file closed; what it refused is counted above
+        writer.abort()
     try:
         bus.put(ch.EVENTS, events.event(logic.last_stamp_ns, "logger", events.Kind.FAULT, {
             "reason": f"cannot write {part}: {why}", "action": "stopped recording",
-            "received": received}))
+            "received": received, "rescued": rescued.removeprefix("; ")}))
     except BusError:
         pass
     return RecordingError(f"logger: cannot write {part}: {why}; recording stopped, the file "
-                          "is readable up to its last complete chunk")
+                          f"is readable up to its last complete chunk{rescued}")
 
 

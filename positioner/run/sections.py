@@ -203,6 +203,9 @@ class LoggerSettings(Section):
     # run metadata records (JSON) the logger writes into the MCAP
     metadata: Path | None = field(default=None,
                                   metadata=checked(checks.optional(checks.path(".json"))))
+    # where the chunk a full disk refused goes, as a recording of its own (default: the
+    # system's temporary directory; a launched run: its scratch directory, kept on failure)
+    rescue_dir: Path | None = field(default=None, metadata=checked(checks.optional(checks.path())))
 
 
 @dataclass(frozen=True)

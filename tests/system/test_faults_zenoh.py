@@ -591,20 +591,26 @@ def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
         in errs[0], err
     assert "Traceback" not in err
     # the node logs could not go beside the recording on the full disk: they stay in the
-    # run's scratch directory, which the error names (removed here, as a user would)
+    # run's scratch directory, which the error names, and with them the chunk the disk
+    # refused, as a recording of its own that the error names too
     logs = Path(errs[0].split("(node logs: ", 1)[1].split(")", 1)[0])
     assert (logs / "logger.log").is_file(), errs[0]
     assert "Traceback" not in (logs / "logger.log").read_text()
-    if logs.parent != small_disk:
+    rescued = Path(errs[0].split(" messages after it are in ", 1)[1].split(" ", 1)[0])
+    assert rescued.parent == logs and rescued.name == "full.rescued.mcap", errs[0]
+    k, rest = kept(out), kept(rescued)
+    if logs.parent != small_disk:  # (removed here, as a user would once they have it)
         shutil.rmtree(logs)
-    k = kept(out)
-    assert k.truncated and contiguous(k.hall_seq)
+    assert k.truncated and contiguous(k.hall_seq) and not rest.truncated
     fault = [e for _, e in bus.got if e["type"] == events.Kind.FAULT and e["node"] == "logger"]
     assert fault and "No space left on device" in fault[0]["detail"]["reason"], bus.types()
     received = fault[0]["detail"]["received"][HALL]
+    # by design, not by timing: every hall sample the logger had received is in one of the
+    # two files, once and in order (the part up to its last whole chunk, the rescued the rest)
+    both = np.concatenate([k.hall_seq, rest.hall_seq])
+    np.testing.assert_array_equal(both, np.arange(received))
     at_fault = received - k.recorded(HALL)
     rate = (len(k.hall_rx_ns) - 1) / ((k.hall_rx_ns[-1] - k.hall_rx_ns[0]) * 1e-9)
-    assert 0 <= at_fault <= rate * (FLUSH_INTERVAL_S + 0.5), (at_fault, rate)
     for t in (events.Kind.NODE_LOST, events.Kind.SAFE_STATE, events.Kind.STOPPED):
         assert t in bus.types(), bus.types()
     seen = ", ".join(dict.fromkeys(
@@ -614,9 +620,10 @@ def test_disk_full_the_logger_stops_in_one_line_the_part_stays_readable(
     row("logger's disk full (1 MiB tmpfs)", f"on the bus: {seen}",
         "run stopped, source dropped the currents (`safe_state` stopped)",
         f"`.part` readable up to its last complete chunk: {k.recorded(HALL)} samples, seq "
-        "contiguous; one error line naming the file",
-        f"{at_fault} samples the logger had received and could not write (flush window "
-        f"{FLUSH_INTERVAL_S:g} s at {rate:.0f}/s), then the run's tail")
+        "contiguous; one error line naming the file and the rescued chunk",
+        f"none of what the logger had received: the {at_fault} samples the disk refused "
+        f"({at_fault / rate:.2f} s at {rate:.0f}/s) are in the rescued recording; then the "
+        "run's tail")
 
 
 # --------------------------------------------------------------------- stalled subscriber
