@@ -193,6 +193,7 @@ PlotCalibrate = Annotated[Path | None, _option(
     "--plot", "write Lissajous and residual PNGs into this directory")]
 
 JsonAnalyze = Annotated[bool, _option("--json", "print JSON instead of a table")]
+JsonRuns = JsonAnalyze  # runs, runs index, runs compare, runs sql: the same words
 JsonMonitor = Annotated[bool, _option("--json", "print JSON, not a table")]
 
 # --rerun: a file to write in analyze, a live viewer in monitor

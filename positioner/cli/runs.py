@@ -21,6 +21,7 @@ from typer.core import TyperGroup
 
 from positioner.run.sections import RUNS_DIR
 
+from . import options as opts
 from .analyze import Stages
 from .errors import user_errors
 
@@ -53,7 +54,7 @@ DirOption = Annotated[Path, typer.Option(
 DirCompare = Annotated[Path | None, typer.Option(
     "--dir", help=f"folder of the runs named by file name (default {RUNS_DIR}/)",
     show_default=False)]
-Json = Annotated[bool, typer.Option("--json", help="print JSON instead of a table")]
+Json = opts.JsonRuns
 
 
 def _catalog(folder: Path) -> Catalog:
@@ -287,8 +288,8 @@ def sql(
 ) -> None:
     """Answer a SQL query (DuckDB) over the catalog: tables runs and metrics, and a view per
     channel across every run (sensors_hall, sensors_laser, truth_pose, estimate_pose,
-    setpoint_pose, command_wrench, command_currents, status_loop), its column run the
-    recording's file name. The channels a query names are exported to Parquet once, into
+    setpoint_pose, command_wrench, command_currents, status_loop), each with a column run:
+    the recording's file name. The channels a query names are exported to Parquet once, into
     DIR/catalog-cache/. The query runs on copies: nothing it does changes the catalog."""
     from positioner.catalog.views import query as run_query
 
