@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 
 from positioner.datasets import channels as ch
 from positioner.datasets.frames import to_parquet
+from positioner.datasets.reader import Recording
 from positioner.datasets.schema import SPECS
 
 from .store import Catalog, Row, rows
@@ -67,7 +68,10 @@ def cached_parquet(folder: Path, run: Row, suffix: str) -> Path:
             if old.name != key:
                 shutil.rmtree(old, ignore_errors=True)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return to_parquet(folder / file, ch.key(str(run["rig"]), ch.BY_SUFFIX[suffix]), out)
+    # no chunk kept for a next read: one channel is read once (a 30-minute run's chunks
+    # would hold the reader's whole cache)
+    with Recording(folder / file, cache_bytes=0) as rec:
+        return to_parquet(rec, ch.key(str(run["rig"]), ch.BY_SUFFIX[suffix]), out)
 
 
 def drop_stale(folder: Path, files: set[str]) -> None:

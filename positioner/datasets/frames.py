@@ -52,7 +52,8 @@ def to_dataframe(recording: Recording | str | os.PathLike[str], topic: str) -> p
     return pd.DataFrame(cols, index=pd.Index(time_s, name="time_s"))
 
 
-def to_parquet(path: str | os.PathLike[str], topic: str, out: str | os.PathLike[str]) -> Path:
+def to_parquet(path: Recording | str | os.PathLike[str], topic: str,
+               out: str | os.PathLike[str]) -> Path:
     """Write one topic to Parquet (needs pyarrow); written to a temp name, then renamed."""
     out = Path(out)
     tmp = out.with_name(out.name + ".part")
