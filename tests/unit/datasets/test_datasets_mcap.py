@@ -287,7 +287,9 @@ def test_recover_rewrites_a_truncated_file_into_a_finalised_one(tmp_path: Path) 
     assert out["counts"] == {HALL: 145, EVENTS: 1}
     assert out["stats"][HALL]["missing"] == 5
     with Recording(path) as rec:
-        assert not rec.truncated and rec.metadata() == {"run": {"rig": "sim0"}}
+        # the metadata copied, and the copy marked as one (the catalog lists it as recovered)
+        assert not rec.truncated and rec.metadata() == {
+            "run": {"rig": "sim0"}, "recovered": {"messages": "146", "chunks_skipped": "0"}}
         assert rec.read(HALL)["seq"].tolist() == [*range(100), *range(105, 150)]
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
