@@ -23,6 +23,8 @@ from positioner.bus.protocol import (
     encoding_of,
     key_expr,
     matches,
+    subscription_expr,
+    unbatch,
 )
 from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
 
@@ -98,9 +100,10 @@ class MemoryHub:
                     f"put on {full_key}: subscription queue {full[0]!r} is full "
                     f"(capacity reached; the in-memory bus cannot wait, so drain it faster)"
                 )
-        msg = Message(full_key, payload, encoding)
+        msgs = unbatch(full_key, payload, encoding)
         for s in targets:
-            s._push(msg)
+            for msg in msgs:
+                s._push(msg)
 
     def liveliness(self, token_key: str, kind: str) -> None:
         msg = Message(token_key, b"", kind)
@@ -156,7 +159,8 @@ class MemoryBus(SessionBase["_MemoryHandle"]):
         self._check_open()
         if capacity < 1:
             raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
-        sub = MemorySubscription(key_expr(self.rig, expr), capacity, lossy, _owner=self)
+        sub = MemorySubscription(subscription_expr(key_expr(self.rig, expr)), capacity, lossy,
+                                 _owner=self)
         matches(sub.expr, sub.expr)  # refuse unsupported syntax now, not at the first put
         self.hub.subscriptions.append(sub)
         self.hub.changed()

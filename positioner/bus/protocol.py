@@ -15,10 +15,14 @@ from types import TracebackType
 from typing import Generic, Protocol, Self, TypeVar
 
 from positioner.datasets.channels import (
+    BY_SUFFIX,
     ROOT,
     Channel,
+    batched,
     key,
+    split_key,
 )
+from positioner.datasets.codec import unpack_batch
 
 LIVELINESS_PUT = "liveliness/put"
 LIVELINESS_DELETE = "liveliness/delete"
@@ -55,7 +59,31 @@ def encoding_of(channel: Channel) -> str:
     """
     if channel.message.startswith("json:"):
         return JSON_ENCODING
+    if channel.message.startswith("batch:"):
+        return f"{PROTOBUF_ENCODING};{PROTO_PACKAGE}.Batch"
     return f"{PROTOBUF_ENCODING};{PROTO_PACKAGE}.{channel.message}"
+
+
+def subscription_expr(full_expr: str) -> str:
+    """What a subscription to ``full_expr`` declares: the expression and the batches below the
+    keys it names (``.../sensors/hall`` -> ``.../sensors/hall/**``; ``**`` has them already)."""
+    return full_expr if full_expr.endswith("**") else f"{full_expr}/**"
+
+
+def unbatch(full_key: str, payload: bytes, encoding: str) -> list[Message]:
+    """A received sample as its subscriber takes it: a batch (``<channel key>/batch``) as the
+    messages in it, each on its channel's key with the channel's encoding; anything else as is.
+    A batch that does not unpack is dropped (a node's batches come from ``pack_batch``)."""
+    inner = batched(full_key)
+    if inner is None:
+        return [Message(full_key, payload, encoding)]
+    try:
+        parts = unpack_batch(payload)
+        channel = BY_SUFFIX.get(split_key(inner)[1])
+    except ValueError:
+        return []
+    enc = encoding_of(channel) if channel is not None else encoding
+    return [Message(inner, p, enc) for p in parts]
 
 
 def key_expr(rig: str, expr: Channel | str) -> str:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from functools import partial
 
@@ -47,6 +48,8 @@ from positioner.bus.protocol import (
     Message,
     SessionBase,
     key_expr,
+    subscription_expr,
+    unbatch,
 )
 from positioner.bus.zenoh_config import (
     CLOSE_TIMEOUT_S,
@@ -60,7 +63,15 @@ from positioner.bus.zenoh_config import (
     tune_process,
     zenoh_config,
 )
-from positioner.datasets.channels import Channel, check_rig, key, node_token, nodes_expr, split_key
+from positioner.datasets.channels import (
+    Channel,
+    batched,
+    check_rig,
+    key,
+    node_token,
+    nodes_expr,
+    split_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +92,8 @@ __all__ = [
 def _zenoh_encoding(channel: Channel) -> zenoh.Encoding:
     if channel.message.startswith("json:"):
         return zenoh.Encoding.APPLICATION_JSON
+    if channel.message.startswith("batch:"):
+        return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema("positioner.v1.Batch")
     return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(f"positioner.v1.{channel.message}")
 
 
@@ -127,37 +140,52 @@ class ZenohSubscription:
         self._handler: zenoh.handlers.Handler[zenoh.Sample] | None = sub.handler
         self._liveliness = liveliness
         self._closed = False
+        self._unpacked: deque[Message] = deque()  # the rest of a batch, for the next recv
 
-    def _message(self, s: zenoh.Sample) -> Message:
+    def _message(self, s: zenoh.Sample) -> Message | None:
+        """The sample as a message; a batch's first message (the rest queued): None if empty."""
         if self._liveliness:
             kind = LIVELINESS_PUT if s.kind == zenoh.SampleKind.PUT else LIVELINESS_DELETE
             return Message(str(s.key_expr), b"", kind)
-        return Message(str(s.key_expr), s.payload.to_bytes(), str(s.encoding))
+        full_key = str(s.key_expr)
+        if batched(full_key) is None:
+            return Message(full_key, s.payload.to_bytes(), str(s.encoding))
+        msgs = unbatch(full_key, s.payload.to_bytes(), str(s.encoding))
+        self._unpacked.extend(msgs[1:])
+        return msgs[0] if msgs else None
 
-    def _try(self) -> zenoh.Sample | None:
-        if self._closed or self._handler is None:
-            return None
-        try:
-            sample: zenoh.Sample | None = self._handler.try_recv()
-        except zenoh.ZError:  # undeclared meanwhile
-            return None
-        return sample
+    def _try(self) -> Message | None:
+        if self._unpacked:
+            return self._unpacked.popleft()
+        while not self._closed and self._handler is not None:
+            try:
+                sample: zenoh.Sample | None = self._handler.try_recv()
+            except zenoh.ZError:  # undeclared meanwhile
+                return None
+            if sample is None:
+                return None
+            m = self._message(sample)
+            if m is not None:
+                return m
+        return None
 
     def recv(self, timeout: float | None = None) -> Message | None:
         """Next message; waits up to ``timeout`` s (None: forever, 0: poll). None if none/closed."""
         s = self._try()
         if s is not None:
-            return self._message(s)
+            return s
         if self._closed or (timeout is not None and timeout <= 0):
             return None
         if timeout is None:
             handler = self._handler
-            if handler is None:
-                return None
-            try:
-                return self._message(handler.recv())
-            except zenoh.ZError:  # closed while waiting
-                return None
+            while handler is not None and not self._closed:
+                try:
+                    m = self._message(handler.recv())
+                except zenoh.ZError:  # closed while waiting
+                    return None
+                if m is not None:
+                    return m
+            return None
         start = time.monotonic()
         deadline = start + timeout
         while True:
@@ -168,14 +196,14 @@ class ZenohSubscription:
             time.sleep(min(step, deadline - now))
             s = self._try()
             if s is not None:
-                return self._message(s)
+                return s
             if self._closed:
                 return None
 
     def drain(self) -> list[Message]:
         out = []
         while (s := self._try()) is not None:
-            out.append(self._message(s))
+            out.append(s)
         return out
 
     def close(self) -> None:
@@ -283,7 +311,7 @@ class ZenohBus(SessionBase[_Handle]):
         self._check_open()
         if capacity < 1:
             raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
-        expr_s = key_expr(self.rig, expr)
+        expr_s = subscription_expr(key_expr(self.rig, expr))
         handler: zenoh.handlers.RingChannel[zenoh.Sample] | \
             zenoh.handlers.FifoChannel[zenoh.Sample] = (
                 zenoh.handlers.RingChannel(capacity) if lossy

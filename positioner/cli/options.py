@@ -96,6 +96,11 @@ LoopSpinUs = Annotated[float | None, _option(
     "--loop-spin-us", "the unix link's wait: spin this long on a non-blocking receive before "
                       "sleeping (CPU for latency; default 0)")]
 
+PublishBatch = Annotated[int | None, _option(
+    "--publish-batch", "samples of each 1 kHz channel per put on the bus (one batch message on "
+                       "<channel>/batch, unpacked for every subscriber; 1: a message per sample "
+                       "on the channel's own key; default 20)")]
+
 # --wait-for: nodes (liveliness names) to wait for
 WaitForNode = Annotated[str | None, _option(
     "--wait-for", "comma-separated nodes this node waits for: the source before sample 0, the "

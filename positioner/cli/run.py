@@ -29,7 +29,7 @@ FLAGS = {
     "controller.tilt_gain": "--tilt-gain", "network.listen": "--listen",
     "network.connect": "--connect", "network.router_config": "--router-config",
     "network.loop_link": "--loop-link", "network.loop_spin_us": "--loop-spin-us",
-    "calibration.record": "--calibration",
+    "network.publish_batch": "--publish-batch", "calibration.record": "--calibration",
 }
 
 
@@ -57,6 +57,7 @@ def run(
     tilt_gain: opts.TiltGainRun = None,
     loop_link: opts.LoopLinkRun = "unix",
     loop_spin_us: opts.LoopSpinUs = None,
+    publish_batch: opts.PublishBatch = None,
 ) -> None:
     """Run the pipeline on the simulated stage, record the run to MCAP, print the summary.
 
@@ -75,7 +76,8 @@ def run(
         "source": {"watchdog_ms": watchdog_ms},
         "controller": {"tilt_gain": tilt_gain},
         "network": {"listen": listen, "connect": connect, "router_config": router_config,
-                    "loop_link": loop_link, "loop_spin_us": loop_spin_us},
+                    "loop_link": loop_link, "loop_spin_us": loop_spin_us,
+                    "publish_batch": publish_batch},
         "calibration": {"record": calibration},
     }, FLAGS)
     with user_errors():

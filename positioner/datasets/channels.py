@@ -90,5 +90,25 @@ def channel_of(full_key: str) -> Channel | None:
     return BY_SUFFIX.get(split_key(full_key)[1])
 
 
+# Batches on the bus: a node may put several samples of a 1 kHz channel in one message
+# (codec.pack_batch) on the key below the channel's, ``<channel key>/batch``; the bus
+# unpacks it for every subscriber, so receivers, recordings and analysis see one message per
+# sample on the channel's own key, as if each had come alone.
+BATCH = "batch"
+BATCHED: tuple[Channel, ...] = (HALL, LASER, TRUTH, ESTIMATE, SETPOINT, WRENCH, CURRENTS)
+
+
+def batch_of(channel: Channel) -> Channel:
+    """The batch channel below a sample channel (``sensors/hall`` -> ``sensors/hall/batch``)."""
+    return Channel(f"{channel.suffix}/{BATCH}", f"batch:{channel.message}", channel.rate_hz)
+
+
+def batched(full_key: str) -> str | None:
+    """For a batch's key, its channel's key; None for any other key."""
+    if full_key.endswith("/" + BATCH):
+        return full_key[:-len(BATCH) - 1]
+    return None
+
+
 # what a node's step returns: messages to publish, in order
 Out = list[tuple[Channel, bytes]]

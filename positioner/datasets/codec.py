@@ -291,6 +291,54 @@ def stamp_seq(payload: bytes) -> tuple[int, int]:
     return stamp, seq
 
 
+# A batch: several messages of one channel in one payload, for the bus (DESIGN.md section 3:
+# a put per sample costs more than the sample). Its wire form is that of the protobuf message
+# ``message Batch { repeated bytes messages = 1; }``: per message the tag 0x0A, its length as a
+# varint, its bytes, so any protobuf decoder reads it; the messages are the channel's own
+# payloads, unchanged. Receivers unpack it into those messages (the logger records them one by
+# one, as they would have come), so no recording ever holds a batch.
+_BATCH_TAG = 0x0A
+
+
+def pack_batch(payloads: Sequence[bytes]) -> bytes:
+    """One batch payload of several messages (each kept byte for byte)."""
+    out = bytearray()
+    for p in payloads:
+        n = len(p)
+        out.append(_BATCH_TAG)
+        if n < 0x80:  # every sample message (a varint of one byte)
+            out.append(n)
+        else:
+            out += _varint(n)
+        out += p
+    return bytes(out)
+
+
+def unpack_batch(payload: bytes) -> list[bytes]:
+    """The messages of a batch payload; a payload that is not one is a ValueError."""
+    out: list[bytes] = []
+    at, end = 0, len(payload)
+    while at < end:
+        if payload[at] != _BATCH_TAG:
+            raise ValueError(f"not a batch: byte {at} is {payload[at]:#04x}, not the tag 0x0a")
+        at += 1
+        n = shift = 0
+        while True:
+            if at >= end or shift > 28:
+                raise ValueError("not a batch: a length runs past its end")
+            b = payload[at]
+            at += 1
+            n |= (b & 0x7F) << shift
+            shift += 7
+            if not b & 0x80:
+                break
+        if at + n > end:
+            raise ValueError(f"not a batch: a message of {n} bytes runs past its end")
+        out.append(payload[at:at + n])
+        at += n
+    return out
+
+
 @cache
 def codec(name: str) -> Codec:
     """The codec of a message type, by short (``HallSample``) or full name."""

@@ -65,7 +65,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
     record, where = load_calibration(bus, bus.rig, cfg.calibration.record)
     calibration = record.params(decoder)
     config = ControllerConfig(decoder=decoder, tilt_gain=cfg.tilt_gain)
-    box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS))
+    box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS),
+                 batch=cfg.network.publish_batch)
     received = events.Counts()
     # the link's listening side exists before the token, so the source finds it
     listening = controller_listens(bus, cfg, credentials, box.counts)

@@ -21,8 +21,11 @@ from positioner.bus.protocol import Bus, BusError, Publisher
 from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
+from positioner.datasets.codec import pack_batch
 from positioner.nodes import realtime as rt
 from positioner.run.config import RunConfig
+
+_BATCHED = frozenset(ch.BATCHED)
 
 
 class Stop:
@@ -39,27 +42,74 @@ class Stop:
         self.reason = f"stopped by {signal.Signals(signum).name}"
 
 
+BATCH_AGE_NS = 20_000_000  # a batch goes out once its first sample is this old (wall time)
+
+
 class Outbox:
     """One publisher per channel, declared up front (a declaration costs a round trip to the
-    router, which the first samples of a realtime run cannot afford) or on first use."""
+    router, which the first samples of a realtime run cannot afford) or on first use.
 
-    def __init__(self, bus: Bus, channels: Iterable[ch.Channel] = ()) -> None:
+    With ``batch`` > 1 the 1 kHz channels' samples go out ``batch`` at a time, one put per
+    channel (``channels.batch_of``; the bus unpacks them for every subscriber): all pending
+    batches at once when one is full, when the oldest sample is ``BATCH_AGE_NS`` old, before
+    any other message (so an event never overtakes the samples before it) and at ``flush``.
+    A node that dies loses its pending batches (at most ``batch`` samples a channel)."""
+
+    def __init__(self, bus: Bus, channels: Iterable[ch.Channel] = (), batch: int = 1) -> None:
         self.bus = bus
-        self.pubs: dict[str, Publisher] = {c.suffix: bus.publisher(c) for c in channels}
+        self.batch = batch
+        wanted = list(channels)
+        if batch > 1:
+            wanted += [ch.batch_of(c) for c in wanted if c in ch.BATCHED]
+        self.pubs: dict[str, Publisher] = {c.suffix: bus.publisher(c) for c in wanted}
         self.counts = events.Counts()  # what this node put on the router, per channel
         self.busy_ns = 0  # the time its puts took (the loop's cost of logging every sample)
+        self._pending: dict[ch.Channel, list[bytes]] = {}
+        self._since_ns = 0  # when the oldest pending sample came
 
     def put(self, out: ch.Out) -> None:
         if not out:
             return
         t0 = time.perf_counter_ns()
+        full = False
         for channel, payload in out:
-            p = self.pubs.get(channel.suffix)
-            if p is None:
-                p = self.pubs[channel.suffix] = self.bus.publisher(channel)
-            p.put(payload)
+            if self.batch > 1 and channel in _BATCHED:
+                pending = self._pending.get(channel)
+                if pending is None:
+                    pending = self._pending[channel] = []
+                if not self._since_ns:
+                    self._since_ns = t0
+                pending.append(payload)
+                full = full or len(pending) >= self.batch
+            else:
+                if self._since_ns:
+                    self._put_batches()
+                self._publisher(channel).put(payload)
             self.counts.add(channel.suffix)
+        if full or (self._since_ns and t0 - self._since_ns >= BATCH_AGE_NS):
+            self._put_batches()
         self.busy_ns += time.perf_counter_ns() - t0
+
+    def flush(self) -> None:
+        """Put the pending batches now (a node's end, before it waits for anything)."""
+        if self._since_ns:
+            t0 = time.perf_counter_ns()
+            self._put_batches()
+            self.busy_ns += time.perf_counter_ns() - t0
+
+    def _publisher(self, channel: ch.Channel) -> Publisher:
+        p = self.pubs.get(channel.suffix)
+        if p is None:
+            p = self.pubs[channel.suffix] = self.bus.publisher(channel)
+        return p
+
+    def _put_batches(self) -> None:
+        pending, self._pending, self._since_ns = self._pending, {}, 0
+        for channel, payloads in pending.items():
+            if len(payloads) == 1:  # alone, a sample goes as itself
+                self._publisher(channel).put(payloads[0])
+            else:
+                self._publisher(ch.batch_of(channel)).put(pack_batch(payloads))
 
     def cost(self, samples: int, link: LoopEnd | None) -> dict[str, object]:
         """What publishing (and the loop's link) cost this node: for its end-of-run event."""
@@ -77,7 +127,8 @@ def realtime_setup(priority: int) -> str:
 
 def put_counts(box: Outbox, node: str, stamp_ns: int, received: events.Counts,
                extra: events.Detail | None = None) -> None:
-    """A node's ``node_counts`` at its end (best effort: the bus may be gone by then)."""
+    """A node's ``node_counts`` at its end, after its pending batches (best effort: the bus
+    may be gone by then)."""
     try:
         box.put([(ch.EVENTS, events.node_counts(stamp_ns, node, box.counts, received,
                                                 extra))])

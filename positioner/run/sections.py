@@ -208,6 +208,11 @@ class LoggerSettings(Section):
     rescue_dir: Path | None = field(default=None, metadata=checked(checks.optional(checks.path())))
 
 
+# a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19): 20 samples a
+# put (20 ms of the run) take lockstep past 8x and cost a viewer < 1/10 s of lag
+PUBLISH_BATCH = 20
+
+
 @dataclass(frozen=True)
 class NetworkSettings(Section):
     SECTION: ClassVar[str] = "network"
@@ -231,6 +236,9 @@ class NetworkSettings(Section):
     loop_socket: Path | None = field(default=None, metadata=checked(_SOME_PATH))
     # the unix link's wait: a non-blocking receive spun this long before sleeping in poll
     loop_spin_us: float = field(default=0.0, metadata=checked(checks.number(0.0, 1000.0)))
+    # samples of a 1 kHz channel per put on the bus (DESIGN.md section 3: a batch on
+    # <channel>/batch, unpacked for every subscriber); 1: a message per sample on the channel
+    publish_batch: int = field(default=PUBLISH_BATCH, metadata=checked(checks.integer(1, 1000)))
 
     def _cross(self) -> None:
         if self.loop is not None and self.loop_link != "zenoh":

@@ -43,6 +43,7 @@ from positioner.datasets.codec import decode_json
 from positioner.datasets.reader import Recording
 from positioner.launch.launcher import LaunchResult
 from positioner.nodes.logger import FLUSH_INTERVAL_S
+from positioner.run.sections import PUBLISH_BATCH
 
 pytestmark = pytest.mark.slow
 
@@ -349,13 +350,16 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     assert contiguous(k.hall_seq)
     got = k.received("source")[ch.CURRENTS.suffix]  # commands the source took
     extra = got - k.recorded(ch.CURRENTS.suffix)
-    assert 0 <= extra <= 5, (got, k.recorded(ch.CURRENTS.suffix))
+    # the killed controller's batch in progress died with it (fewer than PUBLISH_BATCH
+    # commands, DESIGN.md section 3), and a few were in flight
+    assert 0 <= extra < PUBLISH_BATCH + 5, (got, k.recorded(ch.CURRENTS.suffix))
     row(f"kill -9 controller ({link} link)", event_types(k),
         f"source: `safe_state` ({safe[0]['detail']['reason']}) {delay_ms:.1f} ms (source "
         f"clock) after the last command, logged {wall_ms:.0f} ms (wall) after the kill",
         f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
         f"source's channels 0; {extra} command(s) the source took that the logger did not "
-        "(the controller's own count died with it)")
+        f"(the controller's batch in progress, < {PUBLISH_BATCH}, and its own count died "
+        "with it)")
 
 
 def test_kill_calibrator_mid_run_stops_the_run_safely(tmp_path: Path,
