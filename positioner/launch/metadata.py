@@ -34,13 +34,16 @@ class RunResult:
 
 def run_metadata(spec: RunSpec, name: str, exps: list[Experiment],
                  calibration: CalibrationRecord, nodes: list[str],
-                 start_ns: int, loop_link: str | None = None) -> dict[str, dict[str, str]]:
+                 start_ns: int, loop_link: str | None = None,
+                 publish_batch: int | None = None) -> dict[str, dict[str, str]]:
     config = {"seed": str(spec.seed), "decoder": spec.decoder, "mode": spec.mode,
               "rig": spec.rig, "truth": str(spec.truth).lower(),
               "stage_seed": str(spec.stage_seed), "rig_driver": spec.rig_driver,
               "duration_s": "" if spec.duration_s is None else str(spec.duration_s)}
     if loop_link is not None:  # a run of node processes: the loop's link between them
         config["loop_link"] = loop_link
+    if publish_batch is not None:  # ... and the samples per put on the bus
+        config["publish_batch"] = str(publish_batch)
     return {
         "run": {"experiment": name, "experiments": json.dumps([e.name for e in exps]),
                 "package_version": __version__, "host": socket.gethostname(),
