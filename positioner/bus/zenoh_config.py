@@ -5,6 +5,7 @@ See ``zenoh_session`` for why each setting is what it is (DESIGN.md section 9)."
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import logging
 import os
@@ -103,6 +104,35 @@ def zenoh_config(
         except zenoh.ZError as e:
             raise BusError(f"zenoh config {path}={value!r}: {clean_error(e)}") from None
     return cfg
+
+
+# The pipeline's nodes take no loss (the logger records every sample, the calibrator fits
+# every scan sample, the loop's ends over the router answer every one); anyone else on a
+# router (a monitor, a view) may lose samples rather than slow the run. Zenoh's congestion
+# control is the publisher's, per message, so a router cannot tell them apart by it; it can by
+# the peer's zid (``qos/network`` rules, zenoh 1.x). So each node of a rig has a zid of its own,
+# known before it connects, and a router's egress rules are: DROP for every put under
+# ``positioner/**``, then BLOCK again towards the rig's nodes.
+LOSSLESS_NODES = ("source", "controller", "calibrator", "logger")
+
+
+def node_zid(rig: str, node: str) -> str:
+    """The zenoh id a node of ``rig`` opens its session with: 32 hex digits from the rig and
+    the node's name (no leading 0, which zenoh refuses). One such node per rig and router: a
+    second one is refused at connect."""
+    digest = hashlib.sha256(f"positioner/{rig}/{node}".encode()).hexdigest()[:32]
+    return ("8" + digest[1:]) if digest[0] == "0" else digest
+
+
+def lossless_egress(rigs: Iterable[str]) -> list[dict[str, object]]:
+    """A router's ``qos/network`` rules: samples are dropped rather than wait for a slow
+    subscriber, except towards the nodes of ``rigs`` (``node_zid``), which get them all."""
+    zids = [node_zid(r, n) for r in rigs for n in LOSSLESS_NODES]
+    return [{"id": "egress-drop", "flows": ["egress"], "messages": ["put", "delete"],
+             "key_exprs": ["positioner/**"], "overwrite": {"congestion_control": "drop"}},
+            {"id": "egress-block-to-nodes", "flows": ["egress"], "messages": ["put", "delete"],
+             "zids": zids, "key_exprs": ["positioner/**"],
+             "overwrite": {"congestion_control": "block"}}]
 
 
 def clean_error(err: BaseException) -> str:

@@ -86,7 +86,7 @@ def node(
     """Run one node of the pipeline in this process."""
 
     from positioner.bus.protocol import BusError
-    from positioner.bus.zenoh_config import tune_process
+    from positioner.bus.zenoh_config import node_zid, tune_process
     from positioner.bus.zenoh_session import ZenohBus
     from positioner.run.config import ConfigError, RunConfig
 
@@ -146,7 +146,15 @@ def node(
         login, password = (auth.get(f"transport/auth/usrpwd/{k}") for k in ("user", "password"))
         creds = Credentials(login, password) \
             if isinstance(login, str) and isinstance(password, str) else None
-        bus = ZenohBus(cfg.run.rig, connect=[net.endpoint], config_overrides=auth)
+        # the node's own zid: routers send it every sample, whoever else is slow
+        try:
+            bus = ZenohBus(cfg.run.rig, connect=[net.endpoint],
+                           config_overrides={**auth, "id": node_zid(cfg.run.rig, name)})
+        except BusError as e:
+            if "Unable to connect" not in str(e):
+                raise
+            raise BusError(f"{e}; or a {name} of rig {cfg.run.rig!r} is on that router "
+                           "already (one per rig and router)") from None
     try:
         with user_errors(BusError, RecordingError):
             if name == "source":

@@ -29,7 +29,8 @@ def router(
     from positioner.bus.protocol import BusError
     from positioner.bus.router import start_router
     from positioner.bus.security import RouterConfig
-    from positioner.bus.zenoh_config import tune_process
+    from positioner.bus.zenoh_config import lossless_egress, tune_process
+    from positioner.datasets.channels import DEFAULT_RIG
 
     tune_process()
     with user_errors(BusError, ValueError):
@@ -39,7 +40,11 @@ def router(
         if insecure:
             cfg = dataclasses.replace(cfg, insecure=True)
         cfg.check_exposure()
-        r = start_router(config=cfg)
+        # zenoh's queued transport (congestion control per message), and the rig's nodes
+        # (for a router of every rig: sim0's) the only peers a slow reader may hold up
+        rigs = [cfg.rig if cfg.rig != "*" else DEFAULT_RIG]
+        r = start_router(config=cfg, low_latency=False,
+                         config_overrides={"qos/network": lossless_egress(rigs)})
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

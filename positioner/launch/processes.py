@@ -15,6 +15,7 @@ from pathlib import Path
 from types import FrameType
 
 from positioner.bus.liveliness import Liveliness
+from positioner.bus.zenoh_config import lossless_egress
 
 START_TIMEOUT_S = 30.0
 GRACE_S = 5.0
@@ -22,12 +23,6 @@ CONFIG_FILE = "run.toml"  # the run's config in its scratch directory, read by e
 # the run's router: its nodes' puts stay BLOCK on its unix socket, what it sends over the
 # network is DROP (a subscriber that stops reading must not stall it; see launcher's doc)
 ROUTER_SOCKET = "router.sock"
-_NETWORK_EGRESS_DROP = [{"id": "network-egress-drop", "flows": ["egress"],
-                         "messages": ["put", "delete"],
-                         "link_protocols": ["tcp", "udp", "tls", "quic", "ws"],
-                         "overwrite": {"congestion_control": "drop"}}]
-
-
 class LaunchError(RuntimeError):
     """A run could not be started or did not finish; the message is one line."""
 
@@ -46,11 +41,12 @@ class NodeProcess:
         return lines[-1] if lines else ""
 
 
-def start_router(listen: list[str], config: Path | None, log: Path) -> subprocess.Popen[bytes]:
+def start_router(listen: list[str], config: Path | None, log: Path,
+                 rig: str) -> subprocess.Popen[bytes]:
     """The run's router in a process of its own (``python -m positioner.bus.router``), once it
-    listens."""
+    listens; a slow reader may hold up the rig's nodes only (``lossless_egress``)."""
     spec = {"listen": listen, "config": str(config) if config else None,
-            "overrides": {"qos/network": _NETWORK_EGRESS_DROP}}
+            "overrides": {"qos/network": lossless_egress([rig])}}
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     with open(log, "wb") as fh:
         p = subprocess.Popen([sys.executable, "-m", "positioner.bus.router",

@@ -643,24 +643,45 @@ _STALLED = textwrap.dedent("""
 """)
 
 
-def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers: str) -> None:
-    """A subscriber on the run's router that never reads: the router forwards over the
-    network with DROP and to its nodes (unix socket) with BLOCK, so nothing waits for it.
-    (Before: the router's lowlatency transport blocked on it, the logger starved after ~4 s
-    and the run ended in 'did not finish' errors with half the samples.)"""
-    p, out, endpoint = start(tmp_path, "stalled", "hold", "--duration", "6")
-    find_node(no_leftovers, "source")
-    wait_for_data(out, p, 0.3)
-    stalled = subprocess.Popen([sys.executable, "-c", _STALLED, endpoint],
-                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+@pytest.mark.parametrize("router", ["run's", "standalone"])
+def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers: str,
+                                                   router: str) -> None:
+    """A subscriber that never reads, on the run's own router or on a standalone `positioner
+    router` the run connects to: either router sends the rig's nodes (their zids) every sample
+    with BLOCK and everyone else DROP, so nothing waits for it. (Before: the run's router
+    blocked on it, the logger starved after ~4 s and the run ended in 'did not finish' errors
+    with half the samples; the standalone router did so until 2026-12-19.)"""
+    standalone = None
+    # a message per sample: the most a reader can fall behind by (batches fill its queue
+    # 20 times more slowly)
+    batch = ("--publish-batch", "1")
+    if router == "standalone":
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        standalone = subprocess.Popen([POSITIONER, "router", "--listen", endpoint],
+                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                      stderr=subprocess.STDOUT, text=True)
+        assert standalone.stdout is not None
+        assert "listening on" in standalone.stdout.readline()
     try:
-        assert stalled.stdout is not None and stalled.stdout.readline().strip() == "subscribed"
-        t0 = time.monotonic()
-        err = finish(p, timeout=60)
-        wall = time.monotonic() - t0
+        p, out, endpoint = start(tmp_path, "stalled", "hold", "--duration", "6", *batch,
+                                 connect=endpoint if standalone else None)
+        find_node(no_leftovers, "source")
+        wait_for_data(out, p, 0.3)
+        stalled = subprocess.Popen([sys.executable, "-c", _STALLED, endpoint],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
+        try:
+            assert stalled.stdout is not None
+            assert stalled.stdout.readline().strip() == "subscribed"
+            t0 = time.monotonic()
+            err = finish(p, timeout=60)
+            wall = time.monotonic() - t0
+        finally:
+            stalled.kill()
+            stalled.wait()
     finally:
-        stalled.kill()
-        stalled.wait()
+        if standalone is not None:
+            standalone.terminate()
+            standalone.communicate(timeout=20)
     assert p.returncode == 0, err
     k = kept(out)
     assert out.exists() and not k.truncated
@@ -669,7 +690,7 @@ def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers:
     assert k.nothing_lost("source", "controller", "calibrator"), k.lost()
     assert k.lost()[ch.EVENTS.suffix] == 0, k.lost()
     speed = " ".join(err.split()).split("real time", 1)[0].rsplit(": ", 1)[-1].strip()
-    row("a subscriber that never reads, on the run's router", event_types(k) or "none",
+    row(f"a subscriber that never reads, on the {router} router", event_types(k) or "none",
         "run finished under control: 0 misses, no safe state needed",
         f"finalised MCAP, all {k.recorded(HALL)} samples (the run at {speed} real time, "
         f"{wall:.1f} s wall after the subscriber came)",
