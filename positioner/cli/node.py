@@ -31,7 +31,7 @@ FLAGS = {
     "logger.epoch_ns": "--epoch-ns", "logger.metadata": "--metadata",
     "network.connect": "--connect", "network.loop": "--loop", "network.user": "--user",
     "network.loop_link": "--loop-link", "network.loop_socket": "--loop-socket",
-    "network.loop_spin_us": "--loop-spin-us",
+    "network.loop_spin_us": "--loop-spin-us", "network.publish_batch": "--publish-batch",
     "network.password_file": "--password-file", "network.tls_ca": "--tls-ca",
     "network.tls_cert": "--tls-cert", "network.tls_key": "--tls-key",
     "launch.parent": "--parent",
@@ -67,6 +67,7 @@ def node(
     loop_link: opts.LoopLinkNode = None,
     loop_socket: opts.LoopSocketNode = None,
     loop_spin_us: opts.LoopSpinUs = None,
+    publish_batch: opts.PublishBatch = None,
     records_dir: Annotated[Path | None, typer.Option(
         "--records-dir", help="where the calibrator writes the records it fits")] = None,
     recording: opts.RecordingNode = None,
@@ -85,7 +86,7 @@ def node(
     """Run one node of the pipeline in this process."""
 
     from positioner.bus.protocol import BusError
-    from positioner.bus.zenoh_config import tune_process
+    from positioner.bus.zenoh_config import node_zid, tune_process
     from positioner.bus.zenoh_session import ZenohBus
     from positioner.run.config import ConfigError, RunConfig
 
@@ -119,7 +120,8 @@ def node(
             "logger": {"epoch_ns": epoch_ns, "metadata": metadata},
             "network": {"connect": connect or opts.DEFAULT_CONNECT, "loop": loop,
                         "loop_link": loop_link or ("zenoh" if loop else None),
-                        "loop_socket": loop_socket, "loop_spin_us": loop_spin_us, "user": user,
+                        "loop_socket": loop_socket, "loop_spin_us": loop_spin_us,
+                        "publish_batch": publish_batch, "user": user,
                         "password_file": password_file, "tls_ca": tls_ca,
                         "tls_cert": tls_cert, "tls_key": tls_key},
             "launch": {"parent": parent},
@@ -144,7 +146,15 @@ def node(
         login, password = (auth.get(f"transport/auth/usrpwd/{k}") for k in ("user", "password"))
         creds = Credentials(login, password) \
             if isinstance(login, str) and isinstance(password, str) else None
-        bus = ZenohBus(cfg.run.rig, connect=[net.endpoint], config_overrides=auth)
+        # the node's own zid: routers send it every sample, whoever else is slow
+        try:
+            bus = ZenohBus(cfg.run.rig, connect=[net.endpoint],
+                           config_overrides={**auth, "id": node_zid(cfg.run.rig, name)})
+        except BusError as e:
+            if "Unable to connect" not in str(e):
+                raise
+            raise BusError(f"{e}; or a {name} of rig {cfg.run.rig!r} is on that router "
+                           "already (one per rig and router)") from None
     try:
         with user_errors(BusError, RecordingError):
             if name == "source":

@@ -196,7 +196,8 @@ def _prepare(plan: _Plan, workdir: Path, start_ns: int
     meta_file = workdir / "metadata.json"
     meta_file.write_text(json.dumps(run_metadata(cfg.run, plan.name, plan.exps,
                                                  plan.calibration, list(NODES), start_ns,
-                                                 cfg.network.loop_link)))
+                                                 cfg.network.loop_link,
+                                                 cfg.network.publish_batch)))
     net = cfg.network
     # the nodes reach a router of the run's own on its unix socket (see the module doc)
     inner = plan.endpoint if net.connect else f"unixsock-stream/{workdir / ROUTER_SOCKET}"
@@ -204,7 +205,7 @@ def _prepare(plan: _Plan, workdir: Path, start_ns: int
                               start_ns=start_ns, metadata=meta_file, login=plan.login,
                               ).write(workdir / CONFIG_FILE)
     router = None if net.connect else start_router(
-        [plan.endpoint, inner], net.router_config, workdir / "router.log")
+        [plan.endpoint, inner], net.router_config, workdir / "router.log", cfg.run.rig)
     return inner, config_file, router
 
 
