@@ -22,8 +22,9 @@ def recover(
 ) -> None:
     """Copy every intact record of IN into a complete, indexed MCAP at OUT.
 
-    Chunks that fail their CRC or do not decompress are skipped and counted; a torn tail is
-    dropped. OUT is written under a temporary name and renamed, so it is never half a file."""
+    A chunk that fails its CRC, does not decompress or is torn gives back the records that
+    can be vouched for (the blocks before the damage, each record checked) and the rest is
+    counted as lost. OUT is written under a temporary name and renamed, so it is never half a file."""
     from positioner.datasets.recover import recover as recover_file
 
     with user_errors():
@@ -51,6 +52,12 @@ def report_line(r: Recovered) -> str:
     if reasons:
         head += f" ({', '.join(reasons)})"
     notes = []
+    if r["salvaged"]:
+        notes.append(f"{r['salvaged']} of the saved messages salvaged from inside damaged "
+                     "chunks, each checked")
+    if r["repaired"]:
+        notes.append(f"{r['repaired']} chunk{'' if r['repaired'] == 1 else 's'} repaired "
+                     "(one wrong byte, located by its CRC, confirmed by recompression)")
     if r["lost_unknown_chunks"]:
         notes.append(f"{r['lost_unknown_chunks']} skipped without a readable index (their "
                      "messages uncounted)")

@@ -57,6 +57,7 @@ from positioner.datasets.mcap_records import (
     mmap_reader,
     parse_record,
 )
+from positioner.datasets.salvage import PAGE, RecordCheck, Salvaged, salvage_chunk
 from positioner.datasets.seq_stats import SeqCounts
 
 # records the resync looks for: they parse exactly, so garbage rarely passes for one
@@ -72,6 +73,7 @@ class _Skip:
     offset: int
     reason: str
     lost: int | None = None
+    kept: int = 0  # messages salvaged from it (a chunk salvaged in part)
 
 
 @dataclass
@@ -80,6 +82,7 @@ class _Salvage:
 
     messages: int = 0
     chunks: int = 0
+    repaired: int = 0  # chunks whose one wrong byte the CRC located and recompression confirmed
     skipped: list[_Skip] = field(default_factory=list)
     orphans: int = 0  # messages on a channel whose channel record is lost
     bad_records: int = 0  # schema/channel/metadata records that do not parse
@@ -96,6 +99,7 @@ class _Copier:
         self.writer = writer
         self.out = out
         self.schemas: dict[int, SchemaRecord] = {}
+        self.channels: dict[int, ChannelRecord] = {}
         self.ids: dict[int, int] = {}  # source channel id -> writer channel id
         self.top_level = 0  # messages found outside chunks (files of other writers)
 
@@ -109,6 +113,7 @@ class _Copier:
         if isinstance(parsed, SchemaRecord):
             self.schemas[parsed.id] = parsed
         elif isinstance(parsed, ChannelRecord):
+            self.channels.setdefault(parsed.id, parsed)
             if parsed.id not in self.ids:
                 s = self.schemas.get(parsed.schema_id)
                 try:
@@ -122,6 +127,14 @@ class _Copier:
             self.writer.metadata(parsed.name, parsed.metadata)
             self.out.metadata += 1
         return True
+
+    def check(self, chunk: Chunk) -> RecordCheck:
+        """The checks a salvaged record of ``chunk`` passes (salvage.RecordCheck)."""
+        c = RecordCheck({i: s.name for i, s in self.schemas.items()},
+                        {i: (ch.schema_id, ch.message_encoding)
+                         for i, ch in self.channels.items()})
+        c.span(chunk)
+        return c
 
     def message(self, raw: bytes | mmap.mmap, pos: int) -> None:
         cid, seq, log, pub, data = message_at(raw, pos)
@@ -207,6 +220,7 @@ class SkippedChunk(TypedDict):
     offset: int
     reason: str
     lost: int | None  # its messages, from the message indexes after it; None: unknown
+    kept: int  # its messages salvaged (a chunk salvaged in part)
 
 
 class Recovered(TypedDict):
@@ -222,6 +236,8 @@ class Recovered(TypedDict):
     chunks: int  # copied
     skipped_chunks: list[SkippedChunk]
     lost: int  # messages of skipped chunks, where their indexes said
+    salvaged: int  # messages kept of chunks salvaged in part
+    repaired: int  # chunks kept whole after their one wrong byte was changed back
     lost_unknown_chunks: int  # skipped chunks without a readable index
     orphans: int  # messages on a channel whose channel record is lost
     bad_records: int
@@ -250,9 +266,11 @@ def recover(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     return {"src": str(src), "dst": str(dst), "truncated": not out.complete,
             "messages": out.messages, "counts": {t: s["count"] for t, s in stats.items()},
             "stats": stats, "metadata": out.metadata, "chunks": out.chunks,
-            "skipped_chunks": [{"offset": k.offset, "reason": k.reason, "lost": k.lost}
-                               for k in out.skipped],
-            "lost": sum(k.lost or 0 for k in out.skipped),
+            "skipped_chunks": [{"offset": k.offset, "reason": k.reason,
+                                "lost": None if k.lost is None else max(0, k.lost - k.kept),
+                                "kept": k.kept} for k in out.skipped],
+            "lost": sum(max(0, (k.lost or 0) - k.kept) for k in out.skipped),
+            "salvaged": sum(k.kept for k in out.skipped), "repaired": out.repaired,
             "lost_unknown_chunks": sum(k.lost is None for k in out.skipped),
             "orphans": out.orphans, "bad_records": out.bad_records,
             "garbage_bytes": out.garbage_bytes, "tail_bytes": out.tail_bytes,
@@ -293,6 +311,14 @@ def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
             out.tail_bytes = size - pos
             return
         if op not in KNOWN_OPCODES or end > size:
+            if op == Opcode.CHUNK:  # torn, or its length altered: its data may still be whole
+                got = _rescue(mm, pos, length, size, copier, out)
+                if got is not None:
+                    nxt, skip = got
+                    if nxt >= size:
+                        return
+                    pos, prev = nxt, int(Opcode.CHUNK)
+                    continue
             if op == Opcode.CHUNK and _torn_chunk(mm, pos, length, size):
                 out.tail_bytes = size - pos
                 return
@@ -308,6 +334,13 @@ def _scan(mm: mmap.mmap, size: int, copier: _Copier, out: _Salvage,
         kind = _classify(mm, pos, op, length, prev)
         if kind == Opcode.CHUNK:
             chunk = _chunk_at(read, pos, length)
+            got = None if chunk is not None else _rescue(mm, pos, length, size, copier, out)
+            if got is not None:  # a length field altered: the chunk's data said where it ends
+                nxt, skip = got
+                if nxt >= size:
+                    return
+                pos, prev = nxt, int(Opcode.CHUNK)
+                continue
             if chunk is None:  # its length or header is damaged: find the next record
                 out.skipped.append(_Skip(pos, "damaged header"))
                 nxt = _resync(mm, pos + 1, size, copier)
@@ -366,21 +399,97 @@ def _classify(mm: mmap.mmap, pos: int, op: int, length: int, prev: int) -> int:
 
 
 def _copy_chunk(mm: mmap.mmap, chunk: Chunk, copier: _Copier, out: _Salvage) -> bool:
-    """Copy a chunk's records; False (and the chunk counted as skipped) when it is corrupt:
-    it does not decompress, its size or CRC differ, or a record inside breaks its framing."""
+    """Copy a chunk's records; when it is corrupt (it does not decompress, its size or CRC
+    differ, a record inside breaks its framing), copy what ``salvage`` vouches for instead.
+    False (the chunk listed as skipped, with what was kept of it) unless all was kept."""
+    data = mm[chunk.data_offset:chunk.data_offset + chunk.data_length]
     try:
-        raw = chunk_data(chunk, mm[chunk.data_offset:chunk.data_offset + chunk.data_length])
+        raw = chunk_data(chunk, data)
         records = list(chunk_records(chunk, raw))  # all or none: each is checked first
     except ChunkError as e:
-        out.skipped.append(_Skip(chunk.offset, e.reason))
-        return False
-    for op, p, length in records:
+        s = _salvage(mm, chunk, data, copier)
+        _copy_records(s.raw, copier, out)
+        return _account(chunk, s, e.reason, out)
+    _copy_records(raw, copier, out, records)
+    out.chunks += 1
+    return True
+
+
+def _salvage(mm: mmap.mmap, chunk: Chunk, data: bytes, copier: _Copier) -> Salvaged:
+    before = mm[max(0, chunk.data_offset - PAGE):chunk.data_offset]
+    return salvage_chunk(chunk, data, copier.check(chunk), before)
+
+
+def _copy_records(raw: bytes, copier: _Copier, out: _Salvage,
+                  records: list[tuple[int, int, int]] | None = None) -> int:
+    """Copy the messages, schemas and channels of a chunk's records; returns the messages."""
+    before = out.messages
+    for op, p, length in records if records is not None else chunk_records(Chunk(
+            0, 0, 0, "", 0, 0), raw):
         if op == Opcode.MESSAGE:
             copier.message(raw, p)
         elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
             copier.record(op, memoryview(raw)[p + HEAD:p + HEAD + length])
-    out.chunks += 1
-    return True
+    return out.messages - before
+
+
+def _account(chunk: Chunk, s: Salvaged, reason: str, out: _Salvage) -> bool:
+    """Count a salvaged chunk: whole (verified, perhaps repaired), or listed with what it
+    kept. True when nothing of it was lost."""
+    kept = sum(op == Opcode.MESSAGE for op, _, _ in chunk_records(chunk, s.raw))
+    if s.verified:
+        out.chunks += 1
+        out.repaired += s.repaired >= 0
+        return True
+    out.skipped.append(_Skip(chunk.offset, reason if not kept else f"{reason}, salvaged in part",
+                             kept=kept))
+    return False
+
+
+def _rescue(mm: mmap.mmap, pos: int, length: int, size: int, copier: _Copier,
+            out: _Salvage) -> tuple[int, _Skip | None] | None:
+    """A chunk record whose length fields disagree or that the file ends inside: its header
+    parsed from its own fields, its data taken to where its inner length, its record length
+    or the end of the file says, the first that the CRC verifies, else the one that gives
+    most. Returns where the scan goes on and the chunk's skip entry (None: kept whole), or
+    None when no chunk header is there."""
+    head = mm[pos + HEAD:min(size, pos + HEAD + CHUNK_HEAD.size + COMPRESSION_NAME_MAX + 8)]
+    if len(head) < CHUNK_HEAD.size + 8:
+        return None
+    start_ns, end_ns, usize, crc, clen = CHUNK_HEAD.unpack_from(head)
+    if clen > COMPRESSION_NAME_MAX or len(head) < CHUNK_HEAD.size + clen + 8:
+        return None
+    name = bytes(head[CHUNK_HEAD.size:CHUNK_HEAD.size + clen])
+    if name not in (b"zstd", b"lz4", b""):
+        return None
+    data_at = pos + HEAD + CHUNK_HEAD.size + clen + 8
+    inner = int.from_bytes(head[CHUNK_HEAD.size + clen:CHUNK_HEAD.size + clen + 8], "little")
+    extents = [e for e in dict.fromkeys((inner, pos + HEAD + length - data_at, size - data_at))
+               if 0 <= e <= size - data_at]
+    best: tuple[Chunk, Salvaged, int] | None = None
+    for extent in extents:
+        chunk = Chunk(pos, data_at, extent, name.decode(), usize, crc, start_ns=start_ns,
+                      end_ns=end_ns)
+        s = _salvage(mm, chunk, mm[data_at:data_at + extent], copier)
+        if s.verified:
+            best = (chunk, s, data_at + (s.frame_length or extent))
+            break
+        if best is None or len(s.raw) > len(best[1].raw):
+            best = (chunk, s, size)  # not verified: where it ends is not known
+    if best is None:
+        return None
+    chunk, s, nxt = best
+    _copy_records(s.raw, copier, out)
+    reason = "torn" if pos + HEAD + length > size else "damaged length"
+    whole = _account(chunk, s, s.reason if s.reason == "torn" else reason, out)
+    if not whole and nxt >= size:
+        if not s.raw:  # nothing of it: a torn tail, as before
+            out.skipped.pop()
+            out.tail_bytes = size - pos
+        elif pos + HEAD + length <= size:  # its end is unknown: find the next record
+            nxt = _resync(mm, data_at + 1, size, copier)
+            out.garbage_bytes += nxt - data_at
+    return nxt, (None if whole else out.skipped[-1] if out.skipped else None)
 
 
 __all__ = ["Recovered", "SkippedChunk", "recover"]

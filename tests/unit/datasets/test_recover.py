@@ -90,7 +90,8 @@ def test_a_chunk_failing_its_crc_is_skipped_and_its_messages_counted(tmp_path: P
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(blob))
     r = recover(bad, tmp_path / "out.mcap")
-    assert r["skipped_chunks"] == [{"offset": start, "reason": "CRC mismatch", "lost": n}]
+    assert r["skipped_chunks"] == [{"offset": start, "reason": "CRC mismatch", "lost": n,
+                                    "kept": 0}]  # uncompressed: the flip is not located
     assert r["messages"] == TOTAL - n and r["lost"] == n
     assert _read_back(tmp_path / "out.mcap") == TOTAL - n
     # the reader refuses the file (analyze says so in one line); the copy reads

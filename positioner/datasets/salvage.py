@@ -1,0 +1,394 @@
+"""Salvage inside a damaged chunk (DESIGN.md section 8): the records a torn or damaged chunk
+still holds intact, and nothing that is not.
+
+``mcap_records.chunk_data`` refuses a chunk whose data does not decompress or whose CRC
+differs. ``salvage_chunk`` then takes the same compressed bytes apart block by block (zstd and
+lz4 frames are sequences of blocks, each decoded as it comes) and keeps what it can vouch for:
+
+- the frame ends and the CRC matches (a length field of the chunk record was altered, not its
+  data): every record, verified;
+- the frame ends, the CRC differs, and the CRC's syndrome names one byte that, changed back,
+  makes the CRC match *and* makes the writer's compressor give back the file's compressed
+  bytes to within a few bytes (the flipped ones): the chunk repaired, verified twice over.
+  (Most bit flips in zstd's raw literals decode without any error into one wrong byte: no
+  check on the records could see them, so only the CRC can say where they are);
+- the decoder fails in block k: the output of the blocks before it (the block just before
+  too when it is a raw or RLE block, where damage reaching back into it decodes silently);
+- the data is cut short (a torn chunk, the file ends inside it): every block that came whole;
+- a 4 KiB page of zeros or a page equal to the one before it in the file (a lost or
+  misdirected write) bounds the trusted blocks from above as well.
+
+A CRC mismatch with no such place is damage that cannot be located: nothing of the chunk is
+trusted. The trusted bytes are then framed record by record, and each record is checked
+(``RecordCheck``): its framing, its channel known, its payload parsed by its channel's schema,
+stamp and seq increasing within its channel. The first record that fails ends the salvage.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import zstandard
+
+from positioner.datasets.codec import JSON_SCHEMAS, codec, stamp_seq
+from positioner.datasets.mcap_records import (
+    HEAD,
+    MESSAGE_FIXED,
+    MESSAGE_HEAD,
+    RECORD_HEAD,
+    ChannelRecord,
+    Chunk,
+    Opcode,
+    SchemaRecord,
+    parse_record,
+)
+from positioner.datasets.schema import SPECS
+
+PAGE = 4096  # a disk page: the unit a lost or misdirected write damages
+ZERO_RUN = 256  # zero bytes in a row that no zstd or lz4 stream of real data holds
+REPAIR_SLACK = 16  # compressed bytes a repaired chunk's recompression may differ in
+# the compressors whose output a repair is checked against: this package's writer
+# (zstd level -3, mcap_io) and the mcap library's (zstd level 3, lz4 frame defaults)
+ZSTD_LEVELS = (-3, 3)
+
+_SAMPLE_NAMES = {s.full_name: s.name for s in SPECS.values()} | {s.name: s.name
+                                                                 for s in SPECS.values()}
+_JSON_NAMES = {schema_name for schema_name, _ in JSON_SCHEMAS.values()}
+
+
+@dataclass
+class Salvaged:
+    """What ``salvage_chunk`` kept of a chunk: ``raw``, its records up to the end of the
+    last one it trusts (whole records only), and how far the trust goes."""
+
+    raw: bytes
+    verified: bool  # the chunk's CRC vouches for every record (``repaired``: after a repair)
+    reason: str  # what was wrong, in a few words ("torn", "CRC mismatch", ...)
+    where: str  # where trust ends, in words
+    frame_length: int | None = None  # compressed bytes of the frame, when it ended
+    repaired: int = -1  # the record byte a repair changed back (-1: none)
+    rejected: bool = False  # a record failed its checks; the salvage ends before it
+
+
+# -- decoding block by block --------------------------------------------------------------------
+@dataclass
+class _Decoded:
+    pieces: list[bytes]  # output of each whole block, in order
+    raw_blocks: list[bool]  # per piece: a raw or RLE block (decodes without checks)
+    starts: list[int]  # per piece: where its block starts in the compressed data
+    failed: bool = False  # the decoder refused a block (the one after the last piece)
+    ended: bool = False  # the frame's last block was decoded
+    length: int | None = None  # compressed bytes of the whole frame, when it ended
+
+
+def _zstd(data: bytes) -> _Decoded:
+    out = _Decoded([], [], [])
+    try:
+        params = zstandard.get_frame_parameters(data)
+        pos = zstandard.frame_header_size(data)
+    except zstandard.ZstdError:
+        out.failed = len(data) >= 18  # too short to hold a header: torn, not refused
+        return out
+    dec = zstandard.ZstdDecompressor().decompressobj()
+    try:
+        dec.decompress(data[:pos])
+    except zstandard.ZstdError:
+        out.failed = True
+        return out
+    while pos + 3 <= len(data):
+        head = int.from_bytes(data[pos:pos + 3], "little")
+        last, kind, size = head & 1, (head >> 1) & 3, head >> 3
+        end = pos + 3 + (1 if kind == 1 else size)
+        if kind == 3 or size > 1 << 17:
+            out.failed = True  # a reserved block type or a block over zstd's 128 KiB
+            return out
+        if end > len(data):
+            return out  # cut short inside this block
+        try:
+            piece = dec.decompress(data[pos:end])
+        except zstandard.ZstdError:
+            out.failed = True
+            return out
+        out.pieces.append(piece)
+        out.raw_blocks.append(kind != 2)
+        out.starts.append(pos)
+        pos = end
+        if last:
+            out.ended = True
+            out.length = pos + (4 if params.has_checksum else 0)
+            return out
+    return out
+
+
+def _lz4(data: bytes) -> _Decoded:
+    import lz4.frame  # type: ignore[import-untyped]  # only other writers' files
+
+    out = _Decoded([], [], [])
+    if len(data) < 7 or data[:4] != b"\x04\x22\x4d\x18":
+        out.failed = len(data) >= 7
+        return out
+    flg = data[4]
+    pos = 7 + (8 if flg & 0x08 else 0) + (4 if flg & 0x01 else 0)
+    block_sum, content_sum = 4 if flg & 0x10 else 0, 4 if flg & 0x04 else 0
+    dec = lz4.frame.LZ4FrameDecompressor()
+    try:
+        dec.decompress(data[:pos])
+    except RuntimeError:
+        out.failed = True
+        return out
+    while pos + 4 <= len(data):
+        size = int.from_bytes(data[pos:pos + 4], "little")
+        if size == 0:
+            out.ended = True
+            out.length = pos + 4 + content_sum
+            return out
+        end = pos + 4 + (size & 0x7FFFFFFF) + block_sum
+        if end > len(data):
+            return out
+        try:
+            piece = dec.decompress(data[pos:end])
+        except RuntimeError:  # lz4 raises RuntimeError on corrupt data
+            out.failed = True
+            return out
+        out.pieces.append(piece)
+        out.raw_blocks.append(bool(size & 0x80000000))
+        out.starts.append(pos)
+        pos = end
+    return out
+
+
+def _plain(data: bytes, size: int) -> _Decoded:
+    whole = len(data) >= size
+    return _Decoded([data[:size]], [True], [0], ended=whole, length=size if whole else None)
+
+
+# -- locating the damage --------------------------------------------------------------------------
+def _page_damage(data: bytes, offset: int, previous: bytes) -> int | None:
+    """Where in ``data`` (at file offset ``offset``; ``previous``: the file's page before it)
+    a zeroed page or a page equal to the one before it starts, if anywhere."""
+    first: int | None = None
+    z = data.find(bytes(ZERO_RUN))
+    if z >= 0:
+        first = z
+    blob = np.frombuffer(previous + data, dtype=np.uint8)
+    base = offset - len(previous)  # file offset of blob[0]
+    start = -base % PAGE  # blob index of the first whole page
+    n = (len(blob) - start) // PAGE
+    if n >= 2:
+        pages = blob[start:start + n * PAGE].reshape(n, PAGE)
+        same = np.flatnonzero((pages[1:] == pages[:-1]).all(axis=1))
+        if len(same):
+            at = start + (int(same[0]) + 1) * PAGE - len(previous)
+            first = max(0, at) if first is None else min(first, max(0, at))
+    return first
+
+
+# reflected CRC-32 (zlib's) table, and the inverse of one zero byte's step
+def _crc_tables() -> tuple[list[int], dict[int, int], dict[int, int]]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+        table.append(c)
+    return table, {t >> 24: i for i, t in enumerate(table)}, {t: i for i, t in enumerate(table)}
+
+
+_TABLE, _TOP, _SINGLE = _crc_tables()
+
+
+def _one_wrong_byte(raw: bytes, crc: int) -> tuple[int, int] | None:
+    """(position, xor) of the one byte of ``raw`` whose change back makes its CRC-32 ``crc``,
+    when exactly one position does (CRC-32's syndrome of a one-byte error names it)."""
+    y = zlib.crc32(raw) ^ crc  # the CRC, without init and final xor, of the error pattern
+    table, top, single = _TABLE, _TOP, _SINGLE
+    found: list[tuple[int, int]] = []
+    n = len(raw)
+    for back in range(n):  # the error's byte at n-1-back: undo `back` zero-byte steps
+        e = single.get(y)
+        if e is not None:
+            found.append((n - 1 - back, e))
+            if len(found) > 1:
+                return None
+        i = top[y >> 24]
+        y = (((y ^ table[i]) << 8) & 0xFFFFFFFF) | i
+    return found[0] if found else None
+
+
+def _recompresses(raw: bytes, data: bytes, compression: str) -> bool:
+    """Whether a known writer's compressor turns ``raw`` into ``data`` but for a few bytes."""
+    if compression == "zstd":
+        candidates = [zstandard.ZstdCompressor(level=lv).compress(raw) for lv in ZSTD_LEVELS]
+    elif compression == "lz4":
+        import lz4.frame
+
+        candidates = [lz4.frame.compress(raw)]
+    else:
+        return False
+    theirs = np.frombuffer(data, dtype=np.uint8)
+    for ours in candidates:
+        if len(ours) == len(data):
+            differ = int(np.count_nonzero(np.frombuffer(ours, dtype=np.uint8) != theirs))
+            if differ <= REPAIR_SLACK:
+                return True
+    return False
+
+
+# -- the records -----------------------------------------------------------------------------
+class RecordCheck:
+    """The checks a salvaged message record passes: its channel is known, the channel's schema
+    parses its payload, and (sample messages) stamp and seq rise within the channel. One
+    instance per chunk: the order it holds is that chunk's."""
+
+    def __init__(self, schemas: dict[int, str], channels: dict[int, tuple[int, str]]) -> None:
+        self._schemas = schemas  # schema id -> schema name
+        self._channels = channels  # channel id -> (schema id, message encoding)
+        self._last: dict[int, tuple[int, int, int]] = {}  # channel -> stamp, seq, log time
+        self.start_ns, self.end_ns = 0, 1 << 64  # the chunk's time span, when its header says
+
+    @classmethod
+    def like(cls, other: RecordCheck) -> RecordCheck:
+        """A fresh check of the same channels (the order a walk has seen is its own)."""
+        new = cls(dict(other._schemas), dict(other._channels))
+        new.start_ns, new.end_ns = other.start_ns, other.end_ns
+        return new
+
+    def span(self, chunk: Chunk) -> None:
+        """Check log times against the chunk header's span (when it holds one)."""
+        if chunk.end_ns >= chunk.start_ns and chunk.end_ns:
+            self.start_ns, self.end_ns = chunk.start_ns, chunk.end_ns
+
+    def record(self, op: int, body: bytes) -> None:
+        """A schema or channel record inside the chunk (other writers put them there)."""
+        try:
+            rec = parse_record(op, body)
+        except ValueError:
+            return
+        if isinstance(rec, SchemaRecord):
+            self._schemas.setdefault(rec.id, rec.name)
+        elif isinstance(rec, ChannelRecord):
+            self._channels.setdefault(rec.id, (rec.schema_id, rec.message_encoding))
+
+    def __call__(self, cid: int, seq32: int, log_ns: int, data: bytes) -> bool:
+        """Whether the message (channel ``cid``, the record's sequence and log time, its
+        payload) passes. A sample payload must be in the fixed layout this package writes
+        (in a salvage a payload off it is damage, not another serializer's)."""
+        ch = self._channels.get(cid)
+        if ch is None or not self.start_ns <= log_ns <= self.end_ns:
+            return False
+        name = self._schemas.get(ch[0], "")
+        sample = _SAMPLE_NAMES.get(name)
+        if sample is not None:
+            cdc = codec(sample)
+            if len(data) != cdc.size or cdc.off_layout(
+                    np.frombuffer(data, dtype=np.uint8).reshape(1, -1))[0]:
+                return False
+            stamp, seq = stamp_seq(data)
+            if seq32 and seq32 != seq & 0xFFFFFFFF:
+                return False
+            last = self._last.get(cid)
+            if last is not None and (stamp < last[0] or seq <= last[1] or log_ns < last[2]):
+                return False
+            self._last[cid] = (stamp, seq, log_ns)
+            return True
+        if ch[1] == "json" or name in _JSON_NAMES:
+            try:
+                json.loads(data)
+            except ValueError:
+                return False
+        return True  # a foreign schema: its framing is all there is to check
+
+
+def _whole_records(raw: bytes, check: RecordCheck | None) -> tuple[int, bool]:
+    """The end of the last whole record of ``raw`` that passes ``check`` (None: framing
+    only), and whether a record failed a check (rather than being cut short)."""
+    pos, size = 0, len(raw)
+    while pos + HEAD <= size:
+        op, length = RECORD_HEAD.unpack_from(raw, pos)
+        end = pos + HEAD + length
+        if end > size or op not in range(Opcode.HEADER, Opcode.DATA_END + 1):
+            return pos, end <= size
+        if op == Opcode.MESSAGE:
+            if length < MESSAGE_FIXED:
+                return pos, True
+            if check is not None:
+                cid, seq32, log, _ = MESSAGE_HEAD.unpack_from(raw, pos + HEAD)
+                if not check(cid, seq32, log, raw[pos + HEAD + MESSAGE_FIXED:end]):
+                    return pos, True
+        elif op in (Opcode.SCHEMA, Opcode.CHANNEL) and check is not None:
+            check.record(op, raw[pos + HEAD:end])
+        pos = end
+    return pos, False
+
+
+def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
+                  previous: bytes = b"") -> Salvaged:
+    """What of a chunk's records can be trusted (see the module doc). ``data``: the chunk's
+    compressed bytes from its data offset to where its data ends or the file does;
+    ``previous``: the file's bytes just before them (a page), to tell a duplicated page;
+    ``check``: a ``RecordCheck``."""
+    name = chunk.compression
+    if name == "zstd":
+        dec = _zstd(data)
+    elif name == "lz4":
+        dec = _lz4(data)
+    elif name == "":
+        dec = _plain(data, chunk.uncompressed_size)
+    else:
+        return Salvaged(b"", False, f"unsupported compression {name!r}", "nothing kept")
+    raw = b"".join(dec.pieces)
+    if dec.ended and (zlib.crc32(raw) == chunk.crc or
+                      (not chunk.crc and len(raw) == chunk.uncompressed_size)):
+        end, _ = _whole_records(raw, None)
+        return Salvaged(raw[:end], True, "length fields disagree", "every record",
+                        dec.length)
+    if dec.ended and chunk.crc and name != "":
+        fix = _one_wrong_byte(raw, chunk.crc)
+        if fix is not None:
+            fixed = bytearray(raw)
+            fixed[fix[0]] ^= fix[1]
+            if _recompresses(bytes(fixed), data[:dec.length], name):
+                end, _ = _whole_records(bytes(fixed), None)
+                return Salvaged(bytes(fixed[:end]), True, "CRC mismatch",
+                                f"every record, byte {fix[0]} repaired", dec.length, fix[0])
+    # how many whole blocks to trust
+    keep = len(dec.pieces)
+    if dec.ended:  # it all decoded, yet the CRC differs: only a page pattern says where
+        keep, reason = 0, "CRC mismatch"
+    elif dec.failed:
+        reason = "does not decompress"
+        if keep and dec.raw_blocks[keep - 1]:
+            keep -= 1
+    else:
+        reason = "torn"
+    page = _page_damage(data, chunk.data_offset, previous)
+    if name == "":  # no blocks: the records before the damaged page, or all of a torn one
+        limit = len(raw) if not dec.ended else 0
+        if page is not None:
+            limit = page if dec.ended else min(limit, page)
+        end, rejected = _whole_records(raw[:limit], check)
+        return Salvaged(raw[:end], False, reason, f"{end} of {chunk.uncompressed_size} bytes",
+                        rejected=rejected)
+    ends = [*dec.starts[1:], dec.length or len(data)]  # where each block ends, compressed
+    if page is None and dec.ended:
+        # a record failing its checks is the earliest sign of the damage; it began at most
+        # a page of compressed bytes before the block that record came from
+        x, rejected = _whole_records(raw, RecordCheck.like(check))
+        if rejected:
+            k = int(np.searchsorted(np.cumsum([len(p) for p in dec.pieces]), x, "right"))
+            page = dec.starts[min(k, len(dec.starts) - 1)] - PAGE
+    if page is not None:
+        if dec.ended:
+            keep = len(dec.pieces)
+        while keep and ends[keep - 1] > page:
+            keep -= 1
+    raw = b"".join(dec.pieces[:keep])
+    end, rejected = _whole_records(raw, check)
+    where = f"{keep} whole {name} block{'' if keep == 1 else 's'} of the chunk"
+    return Salvaged(raw[:end], False, reason, where, rejected=rejected)
+
+
+__all__ = ["PAGE", "RecordCheck", "Salvaged", "salvage_chunk"]
