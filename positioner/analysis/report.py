@@ -188,6 +188,8 @@ class Report:
     model_rows: list[Row]  # the loop design, from the model (not from the recording)
     truncated: bool = False
     undecodable: int = 0
+    # chunks salvaged in part (``Recording.damage``): what each kept and lost, per topic
+    damage: list[Json] | None = None
 
     @property
     def rig(self) -> str:
@@ -231,6 +233,8 @@ class Report:
             "passed": sum(r.ok is True for r in self.rows),
             "failed": sum(r.ok is False for r in self.rows),
         }
+        if self.damage:  # only a damaged recording has the key (docs/report-schema.md)
+            doc["damage"] = self.damage
         return {k: jsonable(v) for k, v in doc.items()}
 
     def render(self) -> Group:

@@ -25,6 +25,7 @@ from .errors import user_errors
 if TYPE_CHECKING:
     from rich.progress import Progress
 
+    from positioner.datasets.codec import Json
     from positioner.datasets.reader import Recording
 
 LARGE_BYTES = 32 * 1024 * 1024  # a progress bar from this size on (smaller files take < 1 s)
@@ -156,17 +157,23 @@ def analyze(
         if rec.truncated:
             # one line, before the work: the figures below are of what the file holds
             print(f"positioner: warning: {log} is truncated (a killed logger's file?): "
-                  f"analysing its complete chunks; `positioner recover {log} OUT.mcap` writes "
+                  f"analysing what it holds; `positioner recover {log} OUT.mcap` writes "
                   f"a finalised copy", file=sys.stderr)
         stages.stage("reading and measuring")
         with user_errors():
             try:
                 table = paper_table(rec)
             except ValueError as e:
+                _nothing_salvageable(log, rec)
                 if "corrupt" not in str(e):
                     raise
                 raise ValueError(f"{e}; `positioner recover {log} OUT.mcap` copies what is "
                                  "intact") from None
+            damage = _nothing_salvageable(log, rec)
+        if damage:
+            table.damage = damage
+            print(f"positioner: warning: {damage_line(log, damage, rec.start_ns())}",
+                  file=sys.stderr)
         if plot is not None:
             stages.stage("figures")
             files = _plots(log, plot, stages)
@@ -197,6 +204,35 @@ def analyze(
         Console(width=None if sys.stdout.isatty() else 120).print(table.render())
     for line in lines:
         print(f"positioner: {line}", file=sys.stderr)
+
+
+def _nothing_salvageable(log: Path, rec: Recording) -> list[Json]:
+    """The recording's damage; a ValueError when it is damaged and nothing of it is left."""
+    damage = rec.damage()
+    if damage and not any(rec.counts().values()):
+        reasons = ", ".join(sorted({d["reason"] for d in damage}))
+        raise ValueError(f"{log}: nothing salvageable: {len(damage)} damaged chunk"
+                         f"{'' if len(damage) == 1 else 's'} ({reasons}) gave back no message")
+    return damage
+
+
+def damage_line(log: Path, damage: list[Json], start_ns: int) -> str:
+    """``LOG: N damaged chunks salvaged in part: K messages kept, L lost (where, per topic)``;
+    times in s from the recording's first log time."""
+    kept = sum(d["kept"] for d in damage)
+    lost = [d["lost"] for d in damage]
+    lost_text = "an unknown number" if None in lost else str(sum(lost))
+    spans: dict[str, list[tuple[int, int]]] = {}
+    for d in damage:
+        for topic, t in d["topics"].items():
+            spans.setdefault(topic.split("/", 2)[-1], []).append((t["from_ns"], t["to_ns"]))
+    where = ", ".join(f"{name} " + " & ".join(f"{(a - start_ns) / 1e9:.3f}-{(b - start_ns) / 1e9:.3f} s"
+                                              for a, b in ranges)
+                      for name, ranges in spans.items())
+    n = len(damage)
+    return (f"{log}: {n} damaged chunk{'' if n == 1 else 's'} salvaged in part: {kept} "
+            f"messages kept, {lost_text} lost ({where}); `positioner recover {log} OUT.mcap` "
+            "writes a finalised copy")
 
 
 def _plots(log: Path, out_dir: Path, stages: Stages) -> list[Path]:

@@ -45,6 +45,7 @@ from positioner.datasets.mcap_records import (
     message_index,
     parse_record,
 )
+from positioner.datasets.salvage import PAGE, RecordCheck, Salvaged, locate_loose, salvage_chunk
 
 # (record offset, body length) of a message record outside any chunk (other writers' files)
 TopLevelMessage = tuple[int, int]
@@ -68,6 +69,10 @@ class McapFile:
             self.channels: dict[int, ChannelRecord] = {}
             self.metadata: dict[str, dict[str, str]] = {}
             self.blocks: list[Block] = []
+            # chunks salvaged in part: record offset -> what was kept, and why
+            self.damage: dict[int, tuple[Salvaged, str]] = {}
+            self.repaired: set[int] = set()  # chunks kept whole after a one-byte repair
+            self._salvaged: dict[int, Salvaged] = {}  # every chunk salvage took apart
             self._scan()
         except BaseException:
             self.close()
@@ -110,6 +115,15 @@ class McapFile:
         while pos + HEAD <= size:
             op, length = RECORD_HEAD.unpack(self.pread(HEAD, pos))
             end = pos + HEAD + length
+            if op == Opcode.CHUNK and end > size:  # a torn chunk: salvaged when first read
+                torn = locate_loose(self._short_read, pos, size)
+                if last_chunk is not None:
+                    last_chunk.indexed = bool(last_chunk.index)
+                    last_chunk = None
+                if torn is not None:
+                    self.blocks.append(torn)
+                self.truncated = True
+                break
             if op == 0 or end > size:  # zero fill or a record cut short: the end of the data
                 self.truncated = True
                 break
@@ -121,8 +135,14 @@ class McapFile:
                 try:
                     last_chunk = locate_chunk(self.pread, pos, length)
                 except ValueError as e:
-                    raise self.bad(str(e)) from None
+                    # its record length altered? its own data length says where it ends
+                    found = locate_loose(self._short_read, pos, size)
+                    if found is None:
+                        raise self.bad(str(e)) from None
+                    last_chunk = found
                 self.blocks.append(last_chunk)
+                # a chunk's data is its record's last field: where it ends, the next begins
+                end = last_chunk.data_offset + last_chunk.data_length
             elif op == Opcode.MESSAGE_INDEX:
                 if last_chunk is not None:
                     index = message_index(self.pread, pos, length)
@@ -197,10 +217,38 @@ class McapFile:
         return raw
 
     def decompress(self, c: Chunk) -> bytes:
+        """A chunk's records; of a damaged chunk, those ``salvage`` vouches for (its message
+        indexes are then no longer used, and ``damage`` says what was lost)."""
+        salvaged = self._salvaged.get(c.offset)
+        if salvaged is not None:
+            return salvaged.raw
+        data = self.pread(c.data_length, c.data_offset)
         try:
-            return chunk_data(c, self.pread(c.data_length, c.data_offset))
+            return chunk_data(c, data)
         except ChunkError as e:
-            raise self.bad(str(e)) from None
+            check = RecordCheck({i: s.name for i, s in self.schemas.items()},
+                                {i: (ch.schema_id, ch.message_encoding)
+                                 for i, ch in self.channels.items()})
+            check.span(c)
+            before = self.pread(min(PAGE, c.data_offset), max(0, c.data_offset - PAGE))
+            s = salvage_chunk(c, data, check, before)
+            self._salvaged[c.offset] = s
+            if not s.verified:
+                self.damage[c.offset] = (s, s.reason if s.reason != "CRC mismatch" else e.reason)
+            elif s.repaired >= 0:
+                self.repaired.add(c.offset)
+            return s.raw
+
+    def checked(self, c: Chunk) -> bool:
+        """Whether ``c`` was decompressed once (its CRC checked, or salvage run)."""
+        return c.verified or c.offset in self._salvaged
+
+    def damaged(self, c: Chunk) -> bool:
+        """Whether ``c`` was salvaged in part (its message indexes name records it lacks)."""
+        return c.offset in self.damage
+
+    def _short_read(self, n: int, offset: int) -> bytes:
+        return os.pread(self._fd, n, offset)
 
     def walk(self, c: Chunk, want: set[int] | None,
              raw: bytes | None = None) -> dict[int, list[int]]:
@@ -230,7 +278,7 @@ class McapFile:
 
     def counts(self, c: Chunk) -> dict[int, int]:
         """Messages per channel id in a chunk."""
-        if c.indexed:
+        if c.indexed and not self.damaged(c):
             return {cid: n // MESSAGE_INDEX_ENTRY for cid, (_, n) in c.index.items()}
         return {cid: len(p) for cid, p in self.walk(c, None).items()}
 

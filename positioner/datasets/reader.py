@@ -166,6 +166,7 @@ class Recording:
                for name in names}
         log = np.empty(n, np.uint64)
         bad: list[int] = []  # rows (of the output) whose payload does not decode
+        dropped: list[int] = []  # rows of records lost in a damaged chunk
         places: list[tuple[int, int]] = []  # and their (block, record) places
         at = 0
         # chunks still to decompress: every other one in a helper thread
@@ -182,7 +183,16 @@ class Recording:
                 else:
                     raw, where = self._file.pread(HEAD + block[1], block[0]), block[0]
                 k = len(offsets)
-                rows = slice(at, at + k)
+                if isinstance(block, Chunk) and self._file.damaged(block):
+                    # salvaged in part: its own records, not its message indexes, say which
+                    found = self._file.walk(block, ids, raw)
+                    got = np.array(sorted(p for ps in found.values() for p in ps), np.int64)
+                    dropped.extend(range(at + len(got), at + k))
+                    offsets = got
+                rows = slice(at, at + len(offsets))
+                if not len(offsets):
+                    at += k
+                    continue
                 try:
                     skipped = gather(np.frombuffer(raw, np.uint8), offsets, ids, cdc,
                                      f"chunk at offset {where}", names,
@@ -196,9 +206,9 @@ class Recording:
             if ahead is not None:
                 ahead.close()
         out["log_time_ns"] = log
-        if bad:  # payloads that are not this channel's message: skipped, and counted
-            keep = np.ones(n, dtype=bool)
-            keep[bad] = False
+        if bad or dropped:  # payloads that are not this channel's message: skipped, counted;
+            keep = np.ones(n, dtype=bool)  # and the rows a salvaged chunk did not give back
+            keep[bad + dropped] = False
             out = {k: v[keep] for k, v in out.items()}
             self._bad_records.update(places)
         return out
@@ -231,7 +241,7 @@ class Recording:
         if ids is not None and block.indexed and not ids & block.index.keys():
             return []
         raw = self._file.raw(block, keep=keep)
-        if not block.indexed:
+        if not block.indexed or self._file.damaged(block):
             found = self._file.walk(block, ids, raw)
             recs = [message_at(raw, pos) for pos in sorted(p for ps in found.values()
                                                              for p in ps)]
@@ -299,6 +309,53 @@ class Recording:
         # the same chunks (replay and recover, which stream whole files, keep none)
         return [decode_json(rec[4]) for block in self._blocks
                 for rec in self._block_records(block, ids, keep=True)]
+
+    def damage(self) -> list[Json]:
+        """The chunks salvaged in part, each with what it kept and lost per topic: ``kept``,
+        ``lost`` (from the chunk's message indexes; None when it had none, e.g. a torn chunk)
+        and the log-time span ``from_ns``-``to_ns`` of what was lost. Every chunk is checked
+        once for this: those no read has decompressed yet are decompressed now."""
+        f = self._file
+        for c in list(f.chunks()):
+            if not f.checked(c):
+                f.raw(c)
+        out: list[Json] = []
+        for c in f.chunks():
+            got = f.damage.get(c.offset)
+            if got is None:
+                continue
+            s, reason = got
+            found = f.walk(c, None, s.raw)
+            channels: dict[str, Json] = {}
+            for cid in sorted(set(found) | set(c.index) | set(self.channels)):
+                if cid not in self.channels:
+                    continue
+                kept = found.get(cid, [])
+                last = message_at(s.raw, kept[-1])[2] if kept else c.start_ns
+                if c.index:
+                    if cid not in c.index:
+                        continue
+                    entries = f.index_entries(c, cid)
+                    lost_at = entries[entries[:, 1] >= len(s.raw), 0]
+                    if not len(lost_at):
+                        continue
+                    lost: int | None = len(lost_at)
+                    span = (int(lost_at.min()), int(lost_at.max()))
+                else:  # no index (a torn chunk): the sample channels, up to its end time
+                    if last >= c.end_ns or self.topics()[self.channels[cid].topic] not in SPECS:
+                        continue
+                    lost, span = None, (int(last), int(c.end_ns))
+                channels[self.channels[cid].topic] = {"kept": len(kept), "lost": lost,
+                                                      "from_ns": span[0], "to_ns": span[1]}
+            losses = [ch["lost"] for ch in channels.values()]
+            out.append({"offset": c.offset, "reason": reason, "kept_until": s.where,
+                        "kept": sum(len(v) for v in found.values()),
+                        "lost": None if None in losses else sum(losses), "topics": channels})
+        return out
+
+    def start_ns(self) -> int:
+        """The earliest log time the chunk headers name (0 without chunks)."""
+        return min((c.start_ns for c in self._file.chunks()), default=0)
 
     def __repr__(self) -> str:
         state = "truncated" if self.truncated else "complete"

@@ -20,6 +20,7 @@ source stays mapped while the copy is written elsewhere.
 
 from __future__ import annotations
 
+import dataclasses
 import mmap
 import os
 from collections.abc import Callable
@@ -57,7 +58,13 @@ from positioner.datasets.mcap_records import (
     mmap_reader,
     parse_record,
 )
-from positioner.datasets.salvage import PAGE, RecordCheck, Salvaged, salvage_chunk
+from positioner.datasets.salvage import (
+    PAGE,
+    RecordCheck,
+    Salvaged,
+    locate_loose,
+    salvage_chunk,
+)
 from positioner.datasets.seq_stats import SeqCounts
 
 # records the resync looks for: they parse exactly, so garbage rarely passes for one
@@ -453,23 +460,16 @@ def _rescue(mm: mmap.mmap, pos: int, length: int, size: int, copier: _Copier,
     or the end of the file says, the first that the CRC verifies, else the one that gives
     most. Returns where the scan goes on and the chunk's skip entry (None: kept whole), or
     None when no chunk header is there."""
-    head = mm[pos + HEAD:min(size, pos + HEAD + CHUNK_HEAD.size + COMPRESSION_NAME_MAX + 8)]
-    if len(head) < CHUNK_HEAD.size + 8:
+    found = locate_loose(mmap_reader(mm), pos, size)
+    if found is None:
         return None
-    start_ns, end_ns, usize, crc, clen = CHUNK_HEAD.unpack_from(head)
-    if clen > COMPRESSION_NAME_MAX or len(head) < CHUNK_HEAD.size + clen + 8:
-        return None
-    name = bytes(head[CHUNK_HEAD.size:CHUNK_HEAD.size + clen])
-    if name not in (b"zstd", b"lz4", b""):
-        return None
-    data_at = pos + HEAD + CHUNK_HEAD.size + clen + 8
-    inner = int.from_bytes(head[CHUNK_HEAD.size + clen:CHUNK_HEAD.size + clen + 8], "little")
+    data_at = found.data_offset
+    inner = int.from_bytes(mm[data_at - 8:data_at], "little")
     extents = [e for e in dict.fromkeys((inner, pos + HEAD + length - data_at, size - data_at))
                if 0 <= e <= size - data_at]
     best: tuple[Chunk, Salvaged, int] | None = None
     for extent in extents:
-        chunk = Chunk(pos, data_at, extent, name.decode(), usize, crc, start_ns=start_ns,
-                      end_ns=end_ns)
+        chunk = dataclasses.replace(found, data_length=extent)
         s = _salvage(mm, chunk, mm[data_at:data_at + extent], copier)
         if s.verified:
             best = (chunk, s, data_at + (s.frame_length or extent))

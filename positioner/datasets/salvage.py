@@ -27,6 +27,7 @@ stamp and seq increasing within its channel. The first record that fails ends th
 from __future__ import annotations
 
 import json
+import struct
 import zlib
 from dataclasses import dataclass
 
@@ -35,6 +36,8 @@ import zstandard
 
 from positioner.datasets.codec import JSON_SCHEMAS, codec, stamp_seq
 from positioner.datasets.mcap_records import (
+    CHUNK_HEAD,
+    COMPRESSION_NAME_MAX,
     HEAD,
     MESSAGE_FIXED,
     MESSAGE_HEAD,
@@ -42,11 +45,13 @@ from positioner.datasets.mcap_records import (
     ChannelRecord,
     Chunk,
     Opcode,
+    Read,
     SchemaRecord,
     parse_record,
 )
 from positioner.datasets.schema import SPECS
 
+_U64 = struct.Struct("<Q")
 PAGE = 4096  # a disk page: the unit a lost or misdirected write damages
 ZERO_RUN = 256  # zero bytes in a row that no zstd or lz4 stream of real data holds
 REPAIR_SLACK = 16  # compressed bytes a repaired chunk's recompression may differ in
@@ -391,4 +396,26 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
     return Salvaged(raw[:end], False, reason, where, rejected=rejected)
 
 
-__all__ = ["PAGE", "RecordCheck", "Salvaged", "salvage_chunk"]
+
+
+def locate_loose(read: Read, pos: int, size: int) -> Chunk | None:
+    """The chunk record at file offset ``pos`` of a ``size``-byte file, from its own fields
+    alone: where its data starts and how long its inner length says it is (clipped to the
+    file), whatever its record length says. None when no chunk header is there (too short,
+    or a compression this package does not know)."""
+    head = read(CHUNK_HEAD.size + COMPRESSION_NAME_MAX + 8, pos + HEAD)
+    if len(head) < CHUNK_HEAD.size + 8:
+        return None
+    start_ns, end_ns, usize, crc, clen = CHUNK_HEAD.unpack_from(head)
+    if clen > COMPRESSION_NAME_MAX or len(head) < CHUNK_HEAD.size + clen + 8:
+        return None
+    name = bytes(head[CHUNK_HEAD.size:CHUNK_HEAD.size + clen])
+    if name not in (b"zstd", b"lz4", b""):
+        return None
+    data_at = pos + HEAD + CHUNK_HEAD.size + clen + 8
+    (inner,) = _U64.unpack_from(head, CHUNK_HEAD.size + clen)
+    return Chunk(pos, data_at, max(0, min(inner, size - data_at)), name.decode(), usize, crc,
+                 start_ns=start_ns, end_ns=end_ns)
+
+
+__all__ = ["PAGE", "RecordCheck", "Salvaged", "locate_loose", "salvage_chunk"]
