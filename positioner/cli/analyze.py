@@ -174,6 +174,12 @@ def analyze(
             table.damage = damage
             print(f"positioner: warning: {damage_line(log, damage, rec.start_ns())}",
                   file=sys.stderr)
+        if rec.repaired():
+            at = ", ".join(str(o) for o in rec.repaired())
+            print(f"positioner: warning: {log}: one wrong byte repaired in the chunk at offset "
+                  f"{at} (its CRC said where, recompression confirmed it); the file is "
+                  f"unchanged, `positioner recover {log} OUT.mcap` writes a mended copy",
+                  file=sys.stderr)
         if plot is not None:
             stages.stage("figures")
             files = _plots(log, plot, stages)

@@ -353,6 +353,11 @@ class Recording:
                         "lost": None if None in losses else sum(losses), "topics": channels})
         return out
 
+    def repaired(self) -> list[int]:
+        """Offsets of the chunks read whole after one wrong byte was changed back (its place
+        named by the chunk's CRC, the fix confirmed by recompressing it to the file's bytes)."""
+        return sorted(self._file.repaired)
+
     def start_ns(self) -> int:
         """The earliest log time the chunk headers name (0 without chunks)."""
         return min((c.start_ns for c in self._file.chunks()), default=0)

@@ -27,9 +27,12 @@ stamp and seq increasing within its channel. The first record that fails ends th
 from __future__ import annotations
 
 import json
+import operator
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 import zstandard
@@ -82,7 +85,10 @@ class Salvaged:
 @dataclass
 class _Decoded:
     pieces: list[bytes]  # output of each whole block, in order
-    raw_blocks: list[bool]  # per piece: a raw or RLE block (decodes without checks)
+    # per piece: whether damage at the block's end would decode without an error (a raw or
+    # RLE block, a zstd block without sequences, any lz4 block); a zstd block's sequences end
+    # it, and damage there fails their bitstream's end check
+    silent_tail: list[bool]
     starts: list[int]  # per piece: where its block starts in the compressed data
     failed: bool = False  # the decoder refused a block (the one after the last piece)
     ended: bool = False  # the frame's last block was decoded
@@ -118,7 +124,7 @@ def _zstd(data: bytes) -> _Decoded:
             out.failed = True
             return out
         out.pieces.append(piece)
-        out.raw_blocks.append(kind != 2)
+        out.silent_tail.append(kind != 2 or data[end - 1] == 0)  # (0: no sequences)
         out.starts.append(pos)
         pos = end
         if last:
@@ -159,7 +165,7 @@ def _lz4(data: bytes) -> _Decoded:
             out.failed = True
             return out
         out.pieces.append(piece)
-        out.raw_blocks.append(bool(size & 0x80000000))
+        out.silent_tail.append(True)  # lz4 checks nothing at a block's end
         out.starts.append(pos)
         pos = end
     return out
@@ -243,6 +249,16 @@ def _recompresses(raw: bytes, data: bytes, compression: str) -> bool:
 
 
 # -- the records -----------------------------------------------------------------------------
+@cache
+def _layout(name: str) -> tuple[int, Callable[[bytes], tuple[int, ...]], tuple[int, ...]]:
+    """A sample type's payload size, and its tag and length bytes (where its all-zero
+    template is not zero: values are zero there, tags and lengths never) with their values:
+    one C-level comparison per record instead of a numpy call."""
+    template = codec(name).template()
+    at = [int(i) for i in np.flatnonzero(template)]
+    return len(template), operator.itemgetter(*at), tuple(int(template[i]) for i in at)
+
+
 class RecordCheck:
     """The checks a salvaged message record passes: its channel is known, the channel's schema
     parses its payload, and (sample messages) stamp and seq rise within the channel. One
@@ -287,9 +303,8 @@ class RecordCheck:
         name = self._schemas.get(ch[0], "")
         sample = _SAMPLE_NAMES.get(name)
         if sample is not None:
-            cdc = codec(sample)
-            if len(data) != cdc.size or cdc.off_layout(
-                    np.frombuffer(data, dtype=np.uint8).reshape(1, -1))[0]:
+            size, tags, want = _layout(sample)
+            if len(data) != size or tags(data) != want:
                 return False
             stamp, seq = stamp_seq(data)
             if seq32 and seq32 != seq & 0xFFFFFFFF:
@@ -365,7 +380,7 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
         keep, reason = 0, "CRC mismatch"
     elif dec.failed:
         reason = "does not decompress"
-        if keep and dec.raw_blocks[keep - 1]:
+        if keep and dec.silent_tail[keep - 1]:
             keep -= 1
     else:
         reason = "torn"
@@ -379,14 +394,15 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
                         rejected=rejected)
     ends = [*dec.starts[1:], dec.length or len(data)]  # where each block ends, compressed
     if page is None and dec.ended:
-        # a record failing its checks is the earliest sign of the damage; it began at most
-        # a page of compressed bytes before the block that record came from
+        # a record failing its checks is the earliest sign of the damage: it began in the
+        # block that record came from, or in the one before when that one's tail is silent
         x, rejected = _whole_records(raw, RecordCheck.like(check))
         if rejected:
             k = int(np.searchsorted(np.cumsum([len(p) for p in dec.pieces]), x, "right"))
-            page = dec.starts[min(k, len(dec.starts) - 1)] - PAGE
+            k = min(k, len(dec.pieces) - 1)
+            keep = k - 1 if k and dec.silent_tail[k - 1] else k
     if page is not None:
-        if dec.ended:
+        if dec.ended:  # the page says where the damage is (a record check might say later)
             keep = len(dec.pieces)
         while keep and ends[keep - 1] > page:
             keep -= 1

@@ -101,11 +101,33 @@ def test_a_bad_recording_path_is_one_error_line(tmp_path: Path, make: Any, needl
     _one_error_line(_analyze(str(make(tmp_path))), needle)
 
 
-def test_a_corrupt_chunk_is_one_error_line_that_points_to_recover(tmp_path: Path) -> None:
+def test_a_corrupt_chunk_is_analysed_around_with_one_warning_that_points_to_recover(
+        tmp_path: Path) -> None:
+    blob = bytearray(GOLDEN.read_bytes())
+    blob[FIRST_CHUNK[0] + FIRST_CHUNK[1] // 2] ^= 0x40
+    blob[FIRST_CHUNK[0] + FIRST_CHUNK[1] // 2 + 100] ^= 0x40  # two bytes: not repairable
+    bad = _write(tmp_path / "bad.mcap", bytes(blob))
+    res = _analyze(str(bad), "--json")
+    assert res.exit_code == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("positioner: warning: "), lines
+    assert "1 damaged chunk" in lines[0] and "positioner recover" in lines[0]
+    doc = json.loads(res.stdout)
+    assert doc["damage"][0]["offset"] == FIRST_CHUNK[0] and doc["damage"][0]["kept"] == 0
+    with Recording(GOLDEN) as rec:
+        total = sum(rec.counts().values())
+    assert sum(c["messages"] for c in doc["channels"].values()) == total - doc["damage"][0]["lost"]
+
+
+def test_one_wrong_byte_is_repaired_and_said(tmp_path: Path) -> None:
     blob = bytearray(GOLDEN.read_bytes())
     blob[FIRST_CHUNK[0] + FIRST_CHUNK[1] // 2] ^= 0x40
     bad = _write(tmp_path / "bad.mcap", bytes(blob))
-    _one_error_line(_analyze(str(bad)), "bad.mcap", "corrupt", "positioner recover")
+    res, ref = _analyze(str(bad), "--json"), _analyze(str(GOLDEN), "--json")
+    assert res.exit_code == 0, res.stderr
+    assert "repaired" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    got, want = json.loads(res.stdout), json.loads(ref.stdout)
+    assert got["rows"] == want["rows"] and got["channels"] == want["channels"]
 
 
 def test_an_unusable_output_place_is_one_error_line_before_any_work(tmp_path: Path) -> None:

@@ -247,15 +247,19 @@ def test_garbage_files_get_a_one_line_error_naming_the_file(tmp_path: Path,
     assert "\n" not in str(e.value)
 
 
-def test_a_corrupt_chunk_is_reported_not_misread(tmp_path: Path) -> None:
+def test_a_corrupt_chunk_is_left_out_and_reported_not_misread(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     _write_run(path, n=100, compression="")
     blob = bytearray(path.read_bytes())
     i = blob.index(_hall(50))
-    blob[i + 30] ^= 0xFF
+    blob[i + 30] ^= 0xFF  # uncompressed: nothing says where in the chunk the flip is
     path.write_bytes(bytes(blob))
-    with Recording(path) as rec, pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
-        rec.read(HALL)
+    with Recording(path) as rec:
+        assert rec.read(HALL)["seq"].tolist() == list(range(51, 100))
+        (d,) = rec.damage()
+        assert d["reason"] == "CRC mismatch" and d["kept"] == 0 and d["lost"] == 2 * 51 + 1
+        assert d["topics"][HALL] == {"kept": 0, "lost": 51, "from_ns": 10,
+                                     "to_ns": 50_000_010}
 
 
 def test_unknown_topic_and_wrong_reader_are_one_line_errors(tmp_path: Path) -> None:
@@ -417,9 +421,8 @@ def test_stamps_of_an_empty_channel_and_of_a_corrupt_chunk(tmp_path: Path) -> No
     blob[blob.index(_hall(50)) + 30] ^= 0xFF
     path.write_bytes(bytes(blob))
     with Recording(path) as rec:
-        for _ in range(2):  # a failed check is not remembered as a pass
-            with pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
-                rec.stamps(HALL)
+        for _ in range(2):  # the damaged chunk is left out each time, not read as good
+            assert rec.stamps(HALL)["seq"].tolist() == list(range(51, 100))
 
 
 @pytest.mark.parametrize("cache_bytes", [0, 10_000, 1 << 30])
@@ -469,8 +472,8 @@ def test_chunks_decompressed_ahead_in_a_thread_read_the_same(tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch,
                                                              corrupt: int | None) -> None:
     """A first read decompresses every other chunk in a helper thread: the same columns as
-    without it, a corrupt chunk (the caller's or the helper's) is the same one-line error, and
-    no thread outlives the read."""
+    without it, a corrupt chunk (the caller's or the helper's) left out the same way, and no
+    thread outlives the read."""
     import threading
 
     from positioner.datasets import reader as reader_mod
@@ -492,18 +495,14 @@ def test_chunks_decompressed_ahead_in_a_thread_read_the_same(tmp_path: Path,
         monkeypatch.setattr(reader_mod, "PREFETCH_CHUNKS", ahead)
         with Recording(path) as rec:
             assert len(list(rec._chunks())) == 6
-            if corrupt is None:
-                got[ahead] = (rec.read(HALL), rec.stamps(EST))
-            else:
-                with pytest.raises(ValueError, match=r"chunk at offset \d+ is corrupt"):
-                    rec.read(HALL)
+            got[ahead] = (rec.read(HALL), rec.stamps(EST))
         assert not [t for t in threading.enumerate() if t.name == "positioner-decompress"]
-    if corrupt is None:
-        for k, v in got[0][0].items():
-            np.testing.assert_array_equal(got[3][0][k], v)
-        for k, v in got[0][1].items():
-            np.testing.assert_array_equal(got[3][1][k], v)
-        assert got[3][0]["seq"].tolist() == list(range(600))
+    for k, v in got[0][0].items():
+        np.testing.assert_array_equal(got[3][0][k], v)
+    for k, v in got[0][1].items():
+        np.testing.assert_array_equal(got[3][1][k], v)
+    lost = set() if corrupt is None else set(range(100 * corrupt, 100 * corrupt + 100))
+    assert got[3][0]["seq"].tolist() == [i for i in range(600) if i not in lost]
 
 
 # -- the record layer (mcap_records): what the reader and recover share ----------------------
