@@ -43,7 +43,8 @@ def recover(
 
 def report_line(r: Recovered) -> str:
     """``recovered IN -> OUT: N messages saved, M lost, K chunks skipped (...); ...``."""
-    skipped = r["skipped_chunks"]
+    skipped = [k for k in r["skipped_chunks"] if not k["kept"]]
+    partial = [k for k in r["skipped_chunks"] if k["kept"]]
     lost = r["lost"] + r["orphans"]
     lost_text = f"{lost}{'+' if r['lost_unknown_chunks'] else ''} lost"
     head = (f"recovered {r['src']} -> {r['dst']}: {r['messages']} messages saved, {lost_text}, "
@@ -52,15 +53,19 @@ def report_line(r: Recovered) -> str:
     if reasons:
         head += f" ({', '.join(reasons)})"
     notes = []
-    if r["salvaged"]:
-        notes.append(f"{r['salvaged']} of the saved messages salvaged from inside damaged "
-                     "chunks, each checked")
+    if partial:
+        why = ", ".join(sorted({k["reason"].removesuffix(", salvaged in part")
+                                for k in partial}))
+        notes.append(f"{len(partial)} damaged chunk{'' if len(partial) == 1 else 's'} ({why}) "
+                     f"salvaged in part: {r['salvaged']} of the saved messages from inside "
+                     f"{'it' if len(partial) == 1 else 'them'}, each checked")
     if r["repaired"]:
         notes.append(f"{r['repaired']} chunk{'' if r['repaired'] == 1 else 's'} repaired "
                      "(one wrong byte, located by its CRC, confirmed by recompression)")
     if r["lost_unknown_chunks"]:
-        notes.append(f"{r['lost_unknown_chunks']} skipped without a readable index (their "
-                     "messages uncounted)")
+        n = r["lost_unknown_chunks"]
+        notes.append(f"{n} damaged chunk{'s' if n > 1 else ''} without a readable index "
+                     f"(what {'they' if n > 1 else 'it'} lost is uncounted)")
     if r["orphans"]:
         notes.append(f"{r['orphans']} messages of channels whose record is lost")
     if r["bad_records"]:

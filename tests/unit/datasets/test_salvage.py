@@ -217,4 +217,4 @@ def test_recover_says_what_it_salvaged(run: tuple[Path, Counter[Any]], tmp_path:
     res = CliRunner().invoke(app, ["recover", str(bad), str(tmp_path / "out.mcap")])
     assert res.exit_code == 0, res.stderr
     line = res.stdout.strip()
-    assert "salvaged from inside damaged chunks" in line and "\n" not in line
+    assert "1 damaged chunk (" in line and "salvaged in part" in line and "\n" not in line
