@@ -18,6 +18,7 @@ keep none), and each chunk's CRC is checked once, the first time it is decompres
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections.abc import Iterator
@@ -28,6 +29,7 @@ import numpy as np
 from positioner.datasets.mcap_records import (
     FOOTER_LENGTH,
     HEAD,
+    KNOWN_OPCODES,
     MAGIC,
     MESSAGE_INDEX_ENTRY,
     RECORD_HEAD,
@@ -141,8 +143,12 @@ class McapFile:
                         raise self.bad(str(e)) from None
                     last_chunk = found
                 self.blocks.append(last_chunk)
-                # a chunk's data is its record's last field: where it ends, the next begins
-                end = last_chunk.data_offset + last_chunk.data_length
+                # its data is the record's last field (later fields may follow, so the record
+                # length is taken first): where the data ends, a record begins, if the
+                # record length points at none
+                data_end = last_chunk.data_offset + last_chunk.data_length
+                if end != data_end and not self._record_at(end) and self._record_at(data_end):
+                    end = data_end
             elif op == Opcode.MESSAGE_INDEX:
                 if last_chunk is not None:
                     index = message_index(self.pread, pos, length)
@@ -232,6 +238,14 @@ class McapFile:
             check.span(c)
             before = self.pread(min(PAGE, c.data_offset), max(0, c.data_offset - PAGE))
             s = salvage_chunk(c, data, check, before)
+            if not s.verified:  # its data length cut short? the record's length may say more
+                (_, length) = RECORD_HEAD.unpack(self._short_read(HEAD, c.offset).ljust(HEAD))
+                room = min(c.offset + HEAD + length, self.size) - c.data_offset
+                if room > c.data_length:
+                    wider = salvage_chunk(dataclasses.replace(c, data_length=room),
+                                          self.pread(room, c.data_offset),
+                                          RecordCheck.like(check), before)
+                    s = wider if wider.verified else s
             self._salvaged[c.offset] = s
             if not s.verified:
                 self.damage[c.offset] = (s, s.reason if s.reason != "CRC mismatch" else e.reason)
@@ -246,6 +260,12 @@ class McapFile:
     def damaged(self, c: Chunk) -> bool:
         """Whether ``c`` was salvaged in part (its message indexes name records it lacks)."""
         return c.offset in self.damage
+
+    def _record_at(self, pos: int) -> bool:
+        """Whether a known opcode is at ``pos`` (the end of the file counts as one)."""
+        if pos >= self.size:
+            return pos == self.size
+        return self._short_read(1, pos)[0] in KNOWN_OPCODES
 
     def _short_read(self, n: int, offset: int) -> bytes:
         return os.pread(self._fd, n, offset)

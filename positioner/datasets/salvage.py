@@ -211,22 +211,67 @@ def _crc_tables() -> tuple[list[int], dict[int, int], dict[int, int]]:
 _TABLE, _TOP, _SINGLE = _crc_tables()
 
 
-def _one_wrong_byte(raw: bytes, crc: int) -> tuple[int, int] | None:
-    """(position, xor) of the one byte of ``raw`` whose change back makes its CRC-32 ``crc``,
-    when exactly one position does (CRC-32's syndrome of a one-byte error names it)."""
-    y = zlib.crc32(raw) ^ crc  # the CRC, without init and final xor, of the error pattern
-    table, top, single = _TABLE, _TOP, _SINGLE
-    found: list[tuple[int, int]] = []
+def _back(y: int, steps: int) -> int:
+    """``y`` taken back ``steps`` zero bytes of CRC-32 (one step at a time)."""
+    for _ in range(steps):
+        i = _TOP[y >> 24]
+        y = (((y ^ _TABLE[i]) << 8) & 0xFFFFFFFF) | i
+    return y
+
+
+@cache
+def _back_jump(lane: int) -> tuple[np.ndarray, ...]:
+    """Four byte tables of the linear map that takes a state back ``lane`` zero bytes."""
+    basis = [_back(1 << b, lane) for b in range(32)]
+    tables = []
+    for byte in range(4):
+        t = np.zeros(256, dtype=np.uint32)
+        for v in range(1, 256):
+            low = v & -v
+            t[v] = t[v ^ low] ^ basis[8 * byte + low.bit_length() - 1]
+        tables.append(t)
+    return tuple(tables)
+
+
+_NP_TABLE = np.array(_TABLE, dtype=np.uint32)
+_NP_TOP = np.zeros(256, dtype=np.uint32)
+_NP_TOP[list(_TOP)] = list(_TOP.values())
+_IN_TABLE = np.zeros(1 << 16, dtype=bool)  # low 16 bits of a table value: a first sieve
+_IN_TABLE[_NP_TABLE & 0xFFFF] = True
+MAX_CANDIDATES = 4  # one-byte explanations of a CRC mismatch worth trying (more: give up)
+
+
+def wrong_byte_candidates(raw: bytes, crc: int) -> list[tuple[int, int]]:
+    """Every (position, xor) of one byte of ``raw`` whose change back makes its CRC-32
+    ``crc`` (CRC-32's syndrome of a one-byte error names its place: one true place, and by
+    chance about one false one per 2**32 / 255 bytes); [] when none or too many.
+
+    The error's CRC (``crc32(raw) ^ crc``: no init, no final xor), taken back n zero bytes,
+    is the CRC of the lone byte ``e`` at ``len(raw) - 1 - n``, a value of the CRC table. The
+    n are searched in lanes of about sqrt(len) steps: each lane's start by a precomputed
+    jump, then all lanes stepped together in numpy."""
     n = len(raw)
-    for back in range(n):  # the error's byte at n-1-back: undo `back` zero-byte steps
-        e = single.get(y)
-        if e is not None:
-            found.append((n - 1 - back, e))
-            if len(found) > 1:
-                return None
-        i = top[y >> 24]
-        y = (((y ^ table[i]) << 8) & 0xFFFFFFFF) | i
-    return found[0] if found else None
+    lane = 1 << max(4, (max(n, 1).bit_length() + 1) // 2)
+    t0, t1, t2, t3 = _back_jump(lane)
+    lanes = (n + lane - 1) // lane
+    starts = np.empty(lanes, dtype=np.uint32)
+    y = zlib.crc32(raw) ^ crc
+    for j in range(lanes):  # lane j starts at the state taken back j * lane bytes
+        starts[j] = y
+        y = int(t0[y & 0xFF] ^ t1[(y >> 8) & 0xFF] ^ t2[(y >> 16) & 0xFF] ^ t3[y >> 24])
+    found: list[tuple[int, int]] = []
+    ys = starts
+    for step in range(lane):
+        for j in np.flatnonzero(_IN_TABLE[ys & 0xFFFF]).tolist():
+            e = _SINGLE.get(int(ys[j]))
+            back = j * lane + step
+            if e is not None and back < n:
+                found.append((n - 1 - back, e))
+        if len(found) > MAX_CANDIDATES:
+            return []
+        i = _NP_TOP[ys >> 24]
+        ys = ((ys ^ _NP_TABLE[i]) << np.uint32(8)) | i
+    return sorted(found)
 
 
 def _recompresses(raw: bytes, data: bytes, compression: str) -> bool:
@@ -366,14 +411,13 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
         return Salvaged(raw[:end], True, "length fields disagree", "every record",
                         dec.length)
     if dec.ended and chunk.crc and name != "":
-        fix = _one_wrong_byte(raw, chunk.crc)
-        if fix is not None:
+        for at, xor in wrong_byte_candidates(raw, chunk.crc):
             fixed = bytearray(raw)
-            fixed[fix[0]] ^= fix[1]
+            fixed[at] ^= xor
             if _recompresses(bytes(fixed), data[:dec.length], name):
                 end, _ = _whole_records(bytes(fixed), None)
                 return Salvaged(bytes(fixed[:end]), True, "CRC mismatch",
-                                f"every record, byte {fix[0]} repaired", dec.length, fix[0])
+                                f"every record, byte {at} repaired", dec.length, at)
     # how many whole blocks to trust
     keep = len(dec.pieces)
     if dec.ended:  # it all decoded, yet the CRC differs: only a page pattern says where
@@ -434,4 +478,5 @@ def locate_loose(read: Read, pos: int, size: int) -> Chunk | None:
                  start_ns=start_ns, end_ns=end_ns)
 
 
-__all__ = ["PAGE", "RecordCheck", "Salvaged", "locate_loose", "salvage_chunk"]
+__all__ = ["PAGE", "RecordCheck", "Salvaged", "locate_loose", "salvage_chunk",
+           "wrong_byte_candidates"]

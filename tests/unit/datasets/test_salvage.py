@@ -159,6 +159,28 @@ def test_an_altered_length_field_loses_nothing(run: tuple[Path, Counter[Any]], t
 
 
 # -- the reader and analyze ----------------------------------------------------------------
+@pytest.mark.parametrize("delta", [-1234, 1234])
+@pytest.mark.parametrize("field", ["record length", "uncompressed size", "data length"])
+def test_the_reader_reads_a_chunk_whose_length_field_was_altered_whole(
+        run: tuple[Path, Counter[Any]], tmp_path: Path, field: str, delta: int) -> None:
+    path, _ = run
+    blob = bytearray(path.read_bytes())
+    start, data = _chunk(bytes(blob))
+    at = {"record length": start + 1, "uncompressed size": start + 9 + 16,
+          "data length": data - 8}[field]
+    (v,) = struct.unpack_from("<Q", blob, at)
+    struct.pack_into("<Q", blob, at, v + delta)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(blob))
+    with Recording(path) as rec:
+        want = {t: rec.read(t) for t in (HALL, EST)}
+    with Recording(bad) as rec:
+        for t, cols in want.items():
+            got = rec.read(t)
+            assert all(got[k].tolist() == v.tolist() for k, v in cols.items()), (field, t)
+        assert rec.damage() == [] and rec.json(EVENTS)
+
+
 def _flip_middle(path: Path, out: Path) -> Path:
     blob = bytearray(path.read_bytes())
     _, data = _chunk(bytes(blob))
