@@ -75,6 +75,7 @@ class McapFile:
             self.damage: dict[int, tuple[Salvaged, str]] = {}
             self.repaired: set[int] = set()  # chunks kept whole after a one-byte repair
             self._salvaged: dict[int, Salvaged] = {}  # every chunk salvage took apart
+            self._walked: dict[int, dict[int, list[int]]] = {}  # chunk -> walk (all channels)
             self._scan()
         except BaseException:
             self.close()
@@ -86,6 +87,7 @@ class McapFile:
             os.close(self._fd)
             self._fd = -1
         self.cache = {}
+        self._walked = {}
 
     def __del__(self) -> None:
         if getattr(self, "_fd", -1) >= 0:
@@ -273,20 +275,23 @@ class McapFile:
     def walk(self, c: Chunk, want: set[int] | None,
              raw: bytes | None = None) -> dict[int, list[int]]:
         """Record offsets of messages by channel in a chunk (of the channels ``want``, None:
-        all); registers the schemas and channels it holds."""
-        raw = self.raw(c) if raw is None else raw
-        out: dict[int, list[int]] = {}
-        try:
-            for op, pos, length in chunk_records(c, raw):
-                if op == Opcode.MESSAGE:
-                    cid = int.from_bytes(raw[pos + HEAD:pos + HEAD + 2], "little")
-                    if want is None or cid in want:
+        all); registers the schemas and channels it holds. A chunk without usable indexes
+        is walked once for all channels; later reads of its channels take that walk."""
+        out = self._walked.get(c.offset)
+        if out is None:
+            raw = self.raw(c) if raw is None else raw
+            out = {}
+            try:
+                for op, pos, length in chunk_records(c, raw):
+                    if op == Opcode.MESSAGE:
+                        cid = int.from_bytes(raw[pos + HEAD:pos + HEAD + 2], "little")
                         out.setdefault(cid, []).append(pos)
-                elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
-                    self._record(op, raw[pos + HEAD:pos + HEAD + length])
-        except ChunkError as e:
-            raise self.bad(str(e)) from None
-        return out
+                    elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                        self._record(op, raw[pos + HEAD:pos + HEAD + length])
+            except ChunkError as e:
+                raise self.bad(str(e)) from None
+            self._walked[c.offset] = out
+        return dict(out) if want is None else {k: v for k, v in out.items() if k in want}
 
     def index_entries(self, c: Chunk, cid: int) -> np.ndarray:
         """(log time, record offset) pairs of a chunk's message index for one channel."""

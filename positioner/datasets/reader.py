@@ -217,7 +217,12 @@ class Recording:
         arrays = [self._file.index_entries(c, cid)[:, 1].astype(np.int64)
                   for cid in ids & c.index.keys()]
         offsets = np.concatenate(arrays)
-        return offsets if len(arrays) == 1 and (np.diff(offsets) > 0).all() else np.sort(offsets)
+        offsets = offsets if len(arrays) == 1 and (np.diff(offsets) > 0).all() \
+            else np.sort(offsets)
+        if len(offsets) and offsets[0] < 0:  # past 2**63 as a u64: not an offset of this chunk
+            raise self._bad(f"chunk at offset {c.offset}: message index does not match its "
+                            "records")
+        return offsets
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
         """Every message (of the given topics) as (topic, log_time_ns, payload), file order."""
