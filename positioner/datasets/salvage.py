@@ -8,15 +8,19 @@ lz4 frames are sequences of blocks, each decoded as it comes) and keeps what it 
 - the frame ends and the CRC matches (a length field of the chunk record was altered, not its
   data): every record, verified;
 - the frame ends, the CRC differs, and the CRC's syndrome names one byte that, changed back,
-  makes the CRC match *and* makes the writer's compressor give back the file's compressed
-  bytes to within a few bytes (the flipped ones): the chunk repaired, verified twice over.
-  (Most bit flips in zstd's raw literals decode without any error into one wrong byte: no
-  check on the records could see them, so only the CRC can say where they are);
+  makes the CRC match, makes the writer's compressor give back the file's compressed bytes
+  but for one bit (the flip), and leaves every record passing its checks: the chunk
+  repaired (``REPAIR_MAX_BYTES`` says how likely a wrong repair is, and bounds it). Most bit
+  flips in zstd's raw literals decode without any error into one wrong byte: no check on the
+  records could see them, so only the CRC can say where they are;
 - the decoder fails in block k: the output of the blocks before it (the block just before
   too when it is a raw or RLE block, where damage reaching back into it decodes silently);
 - the data is cut short (a torn chunk, the file ends inside it): every block that came whole;
 - a 4 KiB page of zeros or a page equal to the one before it in the file (a lost or
-  misdirected write) bounds the trusted blocks from above as well.
+  misdirected write) bounds the trusted blocks from above as well;
+- it all decodes but the CRC differs, and a record fails its checks: the blocks before the
+  one that record came from (and before the one ahead of it, when that one's tail decodes
+  silently: damage reaching back into a zstd block's sequences fails their end check).
 
 A CRC mismatch with no such place is damage that cannot be located: nothing of the chunk is
 trusted. The trusted bytes are then framed record by record, and each record is checked
@@ -57,7 +61,13 @@ from positioner.datasets.schema import SPECS
 _U64 = struct.Struct("<Q")
 PAGE = 4096  # a disk page: the unit a lost or misdirected write damages
 ZERO_RUN = 256  # zero bytes in a row that no zstd or lz4 stream of real data holds
-REPAIR_SLACK = 16  # compressed bytes a repaired chunk's recompression may differ in
+# A repair changes back the one byte the CRC's syndrome names, when recompressing the result
+# differs from the file in one bit. When the damage is something else that decodes silently,
+# a wrong candidate turns up by chance (about 255 per 2**32 bytes of chunk), and passes the
+# recompression test only if it lands in a raw literal with a one-bit change (8 of 255): up
+# to 1 MiB at most about 1 in 1000 such chunks, before the record checks (measured: none in
+# the damage corpus). Larger chunks are not repaired.
+REPAIR_MAX_BYTES = 1 << 20
 # the compressors whose output a repair is checked against: this package's writer
 # (zstd level -3, mcap_io) and the mcap library's (zstd level 3, lz4 frame defaults)
 ZSTD_LEVELS = (-3, 3)
@@ -275,7 +285,8 @@ def wrong_byte_candidates(raw: bytes, crc: int) -> list[tuple[int, int]]:
 
 
 def _recompresses(raw: bytes, data: bytes, compression: str) -> bool:
-    """Whether a known writer's compressor turns ``raw`` into ``data`` but for a few bytes."""
+    """Whether a known writer's compressor turns ``raw`` into ``data`` but for one bit: the
+    repaired records compress back to the file's bytes, the flip undone."""
     if compression == "zstd":
         candidates = [zstandard.ZstdCompressor(level=lv).compress(raw) for lv in ZSTD_LEVELS]
     elif compression == "lz4":
@@ -287,9 +298,10 @@ def _recompresses(raw: bytes, data: bytes, compression: str) -> bool:
     theirs = np.frombuffer(data, dtype=np.uint8)
     for ours in candidates:
         if len(ours) == len(data):
-            differ = int(np.count_nonzero(np.frombuffer(ours, dtype=np.uint8) != theirs))
-            if differ <= REPAIR_SLACK:
-                return True
+            differ = np.flatnonzero(np.frombuffer(ours, dtype=np.uint8) != theirs)
+            if len(differ) == 1:
+                x = int(theirs[differ[0]]) ^ ours[int(differ[0])]
+                return not x & (x - 1)  # the file differs from it in one bit
     return False
 
 
@@ -408,15 +420,16 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
     if dec.ended and (zlib.crc32(raw) == chunk.crc or
                       (not chunk.crc and len(raw) == chunk.uncompressed_size)):
         end, _ = _whole_records(raw, None)
+        # it decompresses whole and its CRC vouches for it: a length field was wrong
         return Salvaged(raw[:end], True, "length fields disagree", "every record",
                         dec.length)
-    if dec.ended and chunk.crc and name != "":
+    if dec.ended and chunk.crc and name != "" and len(raw) <= REPAIR_MAX_BYTES:
         for at, xor in wrong_byte_candidates(raw, chunk.crc):
             fixed = bytearray(raw)
             fixed[at] ^= xor
-            if _recompresses(bytes(fixed), data[:dec.length], name):
-                end, _ = _whole_records(bytes(fixed), None)
-                return Salvaged(bytes(fixed[:end]), True, "CRC mismatch",
+            if _recompresses(bytes(fixed), data[:dec.length], name) and \
+                    _whole_records(bytes(fixed), RecordCheck.like(check)) == (len(raw), False):
+                return Salvaged(bytes(fixed), True, "CRC mismatch",
                                 f"every record, byte {at} repaired", dec.length, at)
     # how many whole blocks to trust
     keep = len(dec.pieces)
@@ -454,8 +467,6 @@ def salvage_chunk(chunk: Chunk, data: bytes, check: RecordCheck,
     end, rejected = _whole_records(raw, check)
     where = f"{keep} whole {name} block{'' if keep == 1 else 's'} of the chunk"
     return Salvaged(raw[:end], False, reason, where, rejected=rejected)
-
-
 
 
 def locate_loose(read: Read, pos: int, size: int) -> Chunk | None:
