@@ -240,3 +240,32 @@ def test_recover_says_what_it_salvaged(run: tuple[Path, Counter[Any]], tmp_path:
     assert res.exit_code == 0, res.stderr
     line = res.stdout.strip()
     assert "1 damaged chunk (" in line and "salvaged in part" in line and "\n" not in line
+
+
+def test_an_lz4_chunk_of_the_stock_writer_is_salvaged_the_same_way(tmp_path: Path) -> None:
+    """lz4 (the stock mcap writer's other compression) decodes block by block too: a torn
+    chunk gives back its whole blocks, flipped bits are repaired or cut, never passed."""
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "lz4.mcap"
+    rng = random.Random(1)
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.LZ4, chunk_size=1 << 22)
+        w.start()
+        cid = w.register_channel(HALL, "protobuf",
+                                 w.register_schema("positioner.HallSample", "protobuf", b""))
+        for i in range(3000):
+            t = 1_000_000 * (i + 1)
+            w.add_message(cid, t, codec("HallSample").pack(
+                t, i, [rng.gauss(0, 1) for _ in range(6)]), t, sequence=i)
+        w.finish()
+    original = _messages(path)
+    blob = path.read_bytes()
+    torn = [_salvaged(blob[:int(len(blob) * f)], tmp_path, original) for f in (0.2, 0.4, 0.6)]
+    assert 0 < torn[0] < torn[1] < torn[2] < 3000
+    flips = []
+    for _ in range(4):
+        b = bytearray(blob)
+        b[rng.randrange(200, len(b) * 3 // 4)] ^= 1 << rng.randrange(8)
+        flips.append(_salvaged(bytes(b), tmp_path, original))
+    assert 3000 in flips, flips
