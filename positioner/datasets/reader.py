@@ -12,6 +12,10 @@ gathers that channel's records straight into arrays allocated once at the channe
 record instead. ``stamps(topic)`` is the same pass keeping only each message's ``stamp_ns``,
 ``seq`` and log time. The chunks ``read``, ``stamps`` and ``json`` decompress are kept for
 the next channel read, up to ``cache_bytes`` of them.
+
+A chunk that is torn or fails its CRC is salvaged in memory (``salvage``): its reads give the
+records salvage vouches for, found by walking them (its message indexes name records it no
+longer has), and ``damage()`` says per chunk and topic what was kept and lost, and when.
 """
 
 from __future__ import annotations

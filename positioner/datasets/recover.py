@@ -7,11 +7,14 @@ indexed MCAP that every MCAP tool reads. It parses records with the reader's rec
 (``mcap_records``: the same framing, record and chunk parsers) but scans the file itself
 instead of going through ``Recording``, because it must go on where the reader rightly stops:
 
-- a chunk that does not decompress or fails its CRC is skipped and counted; the messages it
-  held are counted as lost from the message indexes that follow it, when they are readable;
+- a chunk that is torn, does not decompress or fails its CRC gives back what ``salvage``
+  vouches for (the blocks before the damage, each record checked; a chunk whose length
+  fields are wrong or whose one wrong byte the CRC locates, whole); what it held beyond is
+  counted as lost from the message indexes that follow it, when they are readable;
 - where a record is garbage (a flipped length or opcode), the scan looks for the next record
   that parses exactly and goes on from there; the bytes in between are counted;
-- a record cut short at the end of the file (a torn tail) ends the scan.
+- a record cut short at the end of the file (a torn tail) ends the scan, after what a torn
+  chunk there still gives back.
 
 The copy is written under ``<dst>.recovering`` and renamed into place, so ``dst`` is either
 the old file or the complete new one. Recovering in place (``dst == src``) is safe: the
