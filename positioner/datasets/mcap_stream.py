@@ -234,10 +234,7 @@ class McapFile:
         try:
             return chunk_data(c, data)
         except ChunkError as e:
-            check = RecordCheck({i: s.name for i, s in self.schemas.items()},
-                                {i: (ch.schema_id, ch.message_encoding)
-                                 for i, ch in self.channels.items()})
-            check.span(c)
+            check = RecordCheck.of(self.schemas, self.channels, c)
             before = self.pread(min(PAGE, c.data_offset), max(0, c.data_offset - PAGE))
             s = salvage_chunk(c, data, check, before)
             if not s.verified:  # its data length cut short? the record's length may say more

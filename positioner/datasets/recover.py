@@ -140,11 +140,7 @@ class _Copier:
 
     def check(self, chunk: Chunk) -> RecordCheck:
         """The checks a salvaged record of ``chunk`` passes (salvage.RecordCheck)."""
-        c = RecordCheck({i: s.name for i, s in self.schemas.items()},
-                        {i: (ch.schema_id, ch.message_encoding)
-                         for i, ch in self.channels.items()})
-        c.span(chunk)
-        return c
+        return RecordCheck.of(self.schemas, self.channels, chunk)
 
     def message(self, raw: bytes | mmap.mmap, pos: int) -> None:
         cid, seq, log, pub, data = message_at(raw, pos)

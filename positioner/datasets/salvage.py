@@ -328,6 +328,16 @@ class RecordCheck:
         self.start_ns, self.end_ns = 0, 1 << 64  # the chunk's time span, when its header says
 
     @classmethod
+    def of(cls, schemas: dict[int, SchemaRecord], channels: dict[int, ChannelRecord],
+           chunk: Chunk) -> RecordCheck:
+        """The checks of ``chunk``'s records, given the recording's schema and channel
+        records and the chunk's time span."""
+        check = cls({i: s.name for i, s in schemas.items()},
+                    {i: (ch.schema_id, ch.message_encoding) for i, ch in channels.items()})
+        check.span(chunk)
+        return check
+
+    @classmethod
     def like(cls, other: RecordCheck) -> RecordCheck:
         """A fresh check of the same channels (the order a walk has seen is its own)."""
         new = cls(dict(other._schemas), dict(other._channels))
