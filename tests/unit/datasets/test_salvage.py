@@ -26,6 +26,7 @@ HALL = channels.key("sim0", channels.HALL)
 EST = channels.key("sim0", channels.ESTIMATE)
 EVENTS = channels.key("sim0", channels.EVENTS)
 N = 1500  # samples per channel: one chunk of ~200 kB, several zstd blocks
+STEP_NS = 500_000  # 2 kHz: the whole run within one chunk's time bound (1 s)
 
 
 def _write(path: Path, n: int = N, chunk_size: int = 4 << 20) -> Path:
@@ -36,7 +37,7 @@ def _write(path: Path, n: int = N, chunk_size: int = 4 << 20) -> Path:
         w.write(ev, encode_json({"stamp_ns": 0, "node": "launcher",
                                  "type": "experiment_start", "detail": {}}), 0)
         for i in range(n):
-            t = 1_000_000 * (i + 1)
+            t = STEP_NS * (i + 1)
             w.write(h, codec("HallSample").pack(t, i, [rng.gauss(0, 1) for _ in range(6)]),
                     t + 10, sequence=i)
             w.write(e, codec("EstimatePose").pack(t, i, *[rng.gauss(0, 1e-6) for _ in range(6)],
@@ -208,7 +209,7 @@ def test_the_reader_reads_around_a_damaged_chunk_and_says_what_was_lost(
     assert len(damage) == 1 and damage[0]["lost"] == 2 * N + 1 - damage[0]["kept"]
     hall = damage[0]["topics"][HALL]
     assert hall["kept"] == n == counts[HALL] and hall["lost"] == N - n
-    assert hall["from_ns"] == 1_000_000 * (n + 1) + 10  # the first lost sample's log time
+    assert hall["from_ns"] == STEP_NS * (n + 1) + 10  # the first lost sample's log time
     assert damage[0]["topics"][EST]["kept"] == len(est["seq"])
 
 
