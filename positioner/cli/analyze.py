@@ -223,8 +223,8 @@ def _nothing_salvageable(log: Path, rec: Recording) -> list[Json]:
 
 
 def damage_line(log: Path, damage: list[Json], start_ns: int) -> str:
-    """``LOG: N damaged chunks salvaged in part: K messages kept, L lost (where, per topic)``;
-    times in s from the recording's first log time."""
+    """``LOG: N damaged chunks read around: K of their messages kept, L lost (where, per
+    topic)``; times in s from the recording's first log time."""
     kept = sum(d["kept"] for d in damage)
     lost = [d["lost"] for d in damage]
     lost_text = "an unknown number" if None in lost else str(sum(lost))
@@ -236,9 +236,10 @@ def damage_line(log: Path, damage: list[Json], start_ns: int) -> str:
                                               for a, b in ranges)
                       for name, ranges in spans.items())
     n = len(damage)
-    return (f"{log}: {n} damaged chunk{'' if n == 1 else 's'} salvaged in part: {kept} "
-            f"messages kept, {lost_text} lost ({where}); `positioner recover {log} OUT.mcap` "
-            "writes a finalised copy")
+    return (f"{log}: {n} damaged chunk{'' if n == 1 else 's'} read around: {kept} of "
+            f"{'its' if n == 1 else 'their'} messages kept (those salvage vouches for), "
+            f"{lost_text} lost ({where}); `positioner recover {log} OUT.mcap` writes a "
+            "finalised copy")
 
 
 def _plots(log: Path, out_dir: Path, stages: Stages) -> list[Path]:

@@ -221,7 +221,7 @@ def test_analyze_warns_in_one_line_and_a_file_with_nothing_left_is_an_error(
     assert res.exit_code == 0, res.stderr
     warn = [ln for ln in res.stderr.splitlines() if "damaged chunk" in ln]
     assert len(warn) == 1 and warn[0].startswith("positioner: warning: ")
-    assert "salvaged in part" in warn[0] and "sensors/hall 0." in warn[0]
+    assert "read around" in warn[0] and "sensors/hall 0." in warn[0]
     assert res.stdout.count('"damage"') == 1
     blob = bytearray(path.read_bytes())
     _, data = _chunk(bytes(blob))
