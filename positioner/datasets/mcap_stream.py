@@ -18,6 +18,7 @@ keep none), and each chunk's CRC is checked once, the first time it is decompres
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections.abc import Iterator
@@ -28,6 +29,7 @@ import numpy as np
 from positioner.datasets.mcap_records import (
     FOOTER_LENGTH,
     HEAD,
+    KNOWN_OPCODES,
     MAGIC,
     MESSAGE_INDEX_ENTRY,
     RECORD_HEAD,
@@ -45,6 +47,7 @@ from positioner.datasets.mcap_records import (
     message_index,
     parse_record,
 )
+from positioner.datasets.salvage import PAGE, RecordCheck, Salvaged, locate_loose, salvage_chunk
 
 # (record offset, body length) of a message record outside any chunk (other writers' files)
 TopLevelMessage = tuple[int, int]
@@ -68,6 +71,11 @@ class McapFile:
             self.channels: dict[int, ChannelRecord] = {}
             self.metadata: dict[str, dict[str, str]] = {}
             self.blocks: list[Block] = []
+            # chunks salvaged in part: record offset -> what was kept, and why
+            self.damage: dict[int, tuple[Salvaged, str]] = {}
+            self.repaired: set[int] = set()  # chunks kept whole after a one-byte repair
+            self._salvaged: dict[int, Salvaged] = {}  # every chunk salvage took apart
+            self._walked: dict[int, dict[int, list[int]]] = {}  # chunk -> walk (all channels)
             self._scan()
         except BaseException:
             self.close()
@@ -79,6 +87,7 @@ class McapFile:
             os.close(self._fd)
             self._fd = -1
         self.cache = {}
+        self._walked = {}
 
     def __del__(self) -> None:
         if getattr(self, "_fd", -1) >= 0:
@@ -110,6 +119,15 @@ class McapFile:
         while pos + HEAD <= size:
             op, length = RECORD_HEAD.unpack(self.pread(HEAD, pos))
             end = pos + HEAD + length
+            if op == Opcode.CHUNK and end > size:  # a torn chunk: salvaged when first read
+                torn = locate_loose(self._short_read, pos, size)
+                if last_chunk is not None:
+                    last_chunk.indexed = bool(last_chunk.index)
+                    last_chunk = None
+                if torn is not None:
+                    self.blocks.append(torn)
+                self.truncated = True
+                break
             if op == 0 or end > size:  # zero fill or a record cut short: the end of the data
                 self.truncated = True
                 break
@@ -121,8 +139,18 @@ class McapFile:
                 try:
                     last_chunk = locate_chunk(self.pread, pos, length)
                 except ValueError as e:
-                    raise self.bad(str(e)) from None
+                    # its record length altered? its own data length says where it ends
+                    found = locate_loose(self._short_read, pos, size)
+                    if found is None:
+                        raise self.bad(str(e)) from None
+                    last_chunk = found
                 self.blocks.append(last_chunk)
+                # its data is the record's last field (later fields may follow, so the record
+                # length is taken first): where the data ends, a record begins, if the
+                # record length points at none
+                data_end = last_chunk.data_offset + last_chunk.data_length
+                if end != data_end and not self._record_at(end) and self._record_at(data_end):
+                    end = data_end
             elif op == Opcode.MESSAGE_INDEX:
                 if last_chunk is not None:
                     index = message_index(self.pread, pos, length)
@@ -197,28 +225,70 @@ class McapFile:
         return raw
 
     def decompress(self, c: Chunk) -> bytes:
+        """A chunk's records; of a damaged chunk, those ``salvage`` vouches for (its message
+        indexes are then no longer used, and ``damage`` says what was lost)."""
+        salvaged = self._salvaged.get(c.offset)
+        if salvaged is not None:
+            return salvaged.raw
+        data = self.pread(c.data_length, c.data_offset)
         try:
-            return chunk_data(c, self.pread(c.data_length, c.data_offset))
+            return chunk_data(c, data)
         except ChunkError as e:
-            raise self.bad(str(e)) from None
+            check = RecordCheck.of(self.schemas, self.channels, c)
+            before = self.pread(min(PAGE, c.data_offset), max(0, c.data_offset - PAGE))
+            s = salvage_chunk(c, data, check, before)
+            if not s.verified:  # its data length cut short? the record's length may say more
+                (_, length) = RECORD_HEAD.unpack(self._short_read(HEAD, c.offset).ljust(HEAD))
+                room = min(c.offset + HEAD + length, self.size) - c.data_offset
+                if room > c.data_length:
+                    wider = salvage_chunk(dataclasses.replace(c, data_length=room),
+                                          self.pread(room, c.data_offset),
+                                          RecordCheck.like(check), before)
+                    s = wider if wider.verified else s
+            self._salvaged[c.offset] = s
+            if not s.verified:
+                self.damage[c.offset] = (s, s.reason if s.reason != "CRC mismatch" else e.reason)
+            elif s.repaired >= 0:
+                self.repaired.add(c.offset)
+            return s.raw
+
+    def checked(self, c: Chunk) -> bool:
+        """Whether ``c`` was decompressed once (its CRC checked, or salvage run)."""
+        return c.verified or c.offset in self._salvaged
+
+    def damaged(self, c: Chunk) -> bool:
+        """Whether ``c`` was salvaged in part (its message indexes name records it lacks)."""
+        return c.offset in self.damage
+
+    def _record_at(self, pos: int) -> bool:
+        """Whether a known opcode is at ``pos`` (the end of the file counts as one)."""
+        if pos >= self.size:
+            return pos == self.size
+        return self._short_read(1, pos)[0] in KNOWN_OPCODES
+
+    def _short_read(self, n: int, offset: int) -> bytes:
+        return os.pread(self._fd, n, offset)
 
     def walk(self, c: Chunk, want: set[int] | None,
              raw: bytes | None = None) -> dict[int, list[int]]:
         """Record offsets of messages by channel in a chunk (of the channels ``want``, None:
-        all); registers the schemas and channels it holds."""
-        raw = self.raw(c) if raw is None else raw
-        out: dict[int, list[int]] = {}
-        try:
-            for op, pos, length in chunk_records(c, raw):
-                if op == Opcode.MESSAGE:
-                    cid = int.from_bytes(raw[pos + HEAD:pos + HEAD + 2], "little")
-                    if want is None or cid in want:
+        all); registers the schemas and channels it holds. A chunk without usable indexes
+        is walked once for all channels; later reads of its channels take that walk."""
+        out = self._walked.get(c.offset)
+        if out is None:
+            raw = self.raw(c) if raw is None else raw
+            out = {}
+            try:
+                for op, pos, length in chunk_records(c, raw):
+                    if op == Opcode.MESSAGE:
+                        cid = int.from_bytes(raw[pos + HEAD:pos + HEAD + 2], "little")
                         out.setdefault(cid, []).append(pos)
-                elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
-                    self._record(op, raw[pos + HEAD:pos + HEAD + length])
-        except ChunkError as e:
-            raise self.bad(str(e)) from None
-        return out
+                    elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+                        self._record(op, raw[pos + HEAD:pos + HEAD + length])
+            except ChunkError as e:
+                raise self.bad(str(e)) from None
+            self._walked[c.offset] = out
+        return dict(out) if want is None else {k: v for k, v in out.items() if k in want}
 
     def index_entries(self, c: Chunk, cid: int) -> np.ndarray:
         """(log time, record offset) pairs of a chunk's message index for one channel."""
@@ -230,7 +300,7 @@ class McapFile:
 
     def counts(self, c: Chunk) -> dict[int, int]:
         """Messages per channel id in a chunk."""
-        if c.indexed:
+        if c.indexed and not self.damaged(c):
             return {cid: n // MESSAGE_INDEX_ENTRY for cid, (_, n) in c.index.items()}
         return {cid: len(p) for cid, p in self.walk(c, None).items()}
 
