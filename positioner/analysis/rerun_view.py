@@ -25,7 +25,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from importlib.util import find_spec
 from pathlib import Path
 from types import TracebackType
@@ -63,7 +63,7 @@ if TYPE_CHECKING:
     import rerun as rr
     from rerun.sinks import LogSinkLike
 
-    from .reading import Columns
+    from .reading import Channels, Columns
 
 APPLICATION_ID = "positioner"
 FRAME_RATE_HZ = 50.0  # platen transforms per second of source time (keeps files small)
@@ -98,7 +98,9 @@ class RerunSink:
     """One Rerun recording stream (never the global one) to a viewer, a file or both.
 
     ``spawn=True`` starts a local viewer and streams to it; ``connect=URL`` streams to a running
-    viewer (``rerun+http://host:9876/proxy``); ``save=PATH`` writes an ``.rrd``: the data goes
+    viewer (``rerun+http://host:9876/proxy``); ``relay=True`` hosts a Rerun relay on a free
+    loopback port (its URL in ``relay_url``) that web viewers read from, late joiners included
+    (``positioner view``); ``save=PATH`` writes an ``.rrd``: the data goes
     to ``<PATH>.part`` and ``close()`` renames it, so a half-written file never carries the
     final name (the ``.part`` of a killed monitor still opens in Rerun, up to its last write).
 
@@ -110,9 +112,12 @@ class RerunSink:
                  save: str | os.PathLike[str] | None = None, connect: str | None = None,
                  application_id: str = APPLICATION_ID, name: str | None = None,
                  frame_rate_hz: float = FRAME_RATE_HZ, batch_s: float = 0.5,
-                 port: int = 9876, blueprint: bool = True) -> None:
-        if not (spawn or save is not None or connect):
-            raise ValueError("RerunSink: give spawn=True, connect=URL or save=PATH")
+                 port: int = 9876, blueprint: bool = True, relay: bool = False,
+                 relay_memory: str = "512MiB") -> None:
+        if not (spawn or save is not None or connect or relay):
+            raise ValueError("RerunSink: give spawn=True, connect=URL, relay=True or save=PATH")
+        if relay and (spawn or save is not None or connect):
+            raise ValueError("RerunSink: relay=True hosts the stream; give no other sink")
         if not frame_rate_hz > 0:
             raise ValueError(f"frame_rate_hz must be > 0, got {frame_rate_hz}")
         self.path = Path(save) if save is not None else None
@@ -144,6 +149,14 @@ class RerunSink:
         self._closed = False
         self.counts: dict[str, int] = dict.fromkeys((*GROUPS, "platen_frames", EVENTS), 0)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        self.relay_url: str | None = None
+        if relay:  # the relay is the stream's sink; it buffers up to relay_memory for joiners
+            self.relay_url = self.rec.serve_relay(
+                bind_ip="127.0.0.1", grpc_port=0, server_memory_limit=relay_memory,
+                default_blueprint=default_blueprint() if blueprint else None)
+            if name:
+                self.rec.send_recording_name(name)
+            return
         sinks: list[LogSinkLike] = []
         try:
             if spawn:
@@ -372,7 +385,7 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
     from positioner.datasets.reader import Recording  # here: the live view needs no reader
     from positioner.datasets.segments import find_rig
 
-    from .reading import Channels, stamp_of
+    from .reading import Channels
 
     mcap_path, rrd_path = Path(mcap_path), Path(rrd_path)
     steps, done = 5.0, 0.0
@@ -386,30 +399,13 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
     with Recording(mcap_path) as rec:
         rig = find_rig(rec) if rig is None else ch.check_rig(rig)
         chans = Channels(rec, rig)
-        data = {group: d for group, c in ((TRUTH, ch.TRUTH), (ESTIMATE, ch.ESTIMATE),
-                                          (SETPOINT, ch.SETPOINT))
-                if (d := chans.read(c)) is not None}
+        data = read_poses(chans)
         events = chans.events()
         step()
         stem = mcap_path.name.removesuffix(".part").removesuffix(".mcap")
         sink = RerunSink(stem, save=rrd_path, name=stem)
         try:
-            sink.scene(params)
-            for group in (TRUTH, ESTIMATE, SETPOINT):
-                if group in data:
-                    sink._series(group, _stamps(data[group]), _poses(data[group]))
-                step()
-            ref = data.get(TRUTH, data.get(ESTIMATE))
-            if ref is not None and SETPOINT in data:
-                sp = data[SETPOINT]
-                _, i_sp, i_ref = np.intersect1d(sp["stamp_ns"], ref["stamp_ns"],
-                                                assume_unique=True, return_indices=True)
-                sink._series(ERROR, _stamps(sp)[i_sp], _poses(sp)[i_sp] - _poses(ref)[i_ref])
-            if ref is not None:
-                sink._frames(_stamps(ref), _poses(ref))
-            for ev in events:
-                text, level = event_text(ev)
-                sink.event(stamp_of(ev) * 1e-9, text, level)
+            send_recording(sink, data, events, params, step)
             sink.close()
         except BaseException:
             part = sink.abort()
@@ -420,9 +416,45 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
         return dict(sink.counts)
 
 
+def read_poses(chans: Channels) -> dict[str, Columns]:
+    """A recording's truth, estimate and setpoint channels by Rerun group (absent ones left
+    out)."""
+    return {group: d for group, c in ((TRUTH, ch.TRUTH), (ESTIMATE, ch.ESTIMATE),
+                                      (SETPOINT, ch.SETPOINT))
+            if (d := chans.read(c)) is not None}
+
+
+def send_recording(sink: RerunSink, data: Mapping[str, Columns],
+                   events: Sequence[Mapping[str, object]], params: RigParams = NOMINAL,
+                   step: Callable[[], None] | None = None) -> None:
+    """A whole recording's poses (``read_poses``), their error, the platen and the events,
+    into ``sink``: the scene, then one series per group. ``step()`` after each group."""
+    from .reading import stamp_of
+
+    sink.scene(params)
+    for group in (TRUTH, ESTIMATE, SETPOINT):
+        if group in data:
+            sink._series(group, _stamps(data[group]), _poses(data[group]))
+        if step is not None:
+            step()
+    ref = data.get(TRUTH, data.get(ESTIMATE))
+    if ref is not None and SETPOINT in data:
+        sp = data[SETPOINT]
+        _, i_sp, i_ref = np.intersect1d(sp["stamp_ns"], ref["stamp_ns"],
+                                        assume_unique=True, return_indices=True)
+        sink._series(ERROR, _stamps(sp)[i_sp], _poses(sp)[i_sp] - _poses(ref)[i_ref])
+    if ref is not None:
+        sink._frames(_stamps(ref), _poses(ref))
+    for ev in events:
+        text, level = event_text(ev)
+        sink.event(stamp_of(ev) * 1e-9, text, level)
+    sink.flush()
+
+
 def _stamps(data: Columns) -> np.ndarray:
     """A channel's ``stamp_ns`` as timedelta64[ns]: exact on the timeline (no float round)."""
     return data["stamp_ns"].astype(np.int64).astype("timedelta64[ns]")
 
 
-__all__ = ["APPLICATION_ID", "FRAME_RATE_HZ", "RerunSink", "ViewerError", "export_recording"]
+__all__ = ["APPLICATION_ID", "FRAME_RATE_HZ", "RerunSink", "ViewerError", "export_recording",
+           "read_poses", "send_recording"]

@@ -17,10 +17,8 @@ from . import options as opts
 from .errors import fail, user_errors
 
 if TYPE_CHECKING:  # the command imports them when it runs (a fast --help)
-    import numpy as np
     from rich.console import RenderableType
 
-    from positioner.analysis.rerun_view import RerunSink
     from positioner.datasets.events import Json
     from positioner.nodes.monitor import Monitor
 
@@ -95,6 +93,8 @@ def _live(mon: Monitor, connect: str, rate: float, seconds: float | None, rerun:
     from rich.console import Console
     from rich.live import Live
 
+    from positioner.nodes.monitor import stream_to_rerun
+
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -116,7 +116,7 @@ def _live(mon: Monitor, connect: str, rate: float, seconds: float | None, rerun:
                 snap = mon.snapshot()
                 live.update(_render(snap, connect))
                 if sink is not None:
-                    seen_events = _to_rerun(mon, sink, snap, seen_events)
+                    seen_events = stream_to_rerun(mon, sink, snap, seen_events)
                 if end is not None and time.monotonic() >= end:
                     break
     finally:
@@ -124,33 +124,6 @@ def _live(mon: Monitor, connect: str, rate: float, seconds: float | None, rerun:
             sink.close()
             if rerun_save is not None:
                 print(f"wrote {rerun_save}", file=sys.stderr)
-
-
-def _to_rerun(mon: Monitor, sink: RerunSink, snap: Json, seen: int) -> int:
-    """The samples buffered since the last refresh, per channel, and new events."""
-    import numpy as np
-
-    hist = mon.with_state(lambda st: {k: st.take_history(k) for k in st.history})
-    src = "truth/pose" if len(hist["truth/pose"][0]) else "estimate/pose"
-    t, pose = hist[src]
-    if len(t):
-        def at(key: str) -> np.ndarray | None:
-            ts, ps = hist[key]
-            if len(ts) == 0:
-                return None
-            idx = np.clip(np.searchsorted(ts, t), 0, len(ts) - 1)  # nearest newer sample
-            return ps[idx]
-        sink.samples(t, pose=pose, setpoint=at("setpoint/pose"),
-                     estimate=at("estimate/pose") if src != "estimate/pose" else None)
-    recent = snap["events"]
-    fresh = min(max(0, _count(snap) - seen), len(recent))
-    for e in recent[len(recent) - fresh:]:
-        sink.event(e["stamp_ns"] * 1e-9, f"{e['node']}: {e['type']} {json.dumps(e['detail'])}")
-    return _count(snap)
-
-
-def _count(snap: Json) -> int:
-    return int(snap["received"].get("events", 0))
 
 
 def _render(snap: Json, connect: str) -> RenderableType:

@@ -21,15 +21,19 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
+from positioner.analysis.rerun_layout import event_text
 from positioner.bus.liveliness import Liveliness
 from positioner.bus.protocol import Bus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
+
+if TYPE_CHECKING:
+    from positioner.analysis.rerun_view import RerunSink
 
 SCHEMA = "positioner.monitor/1"
 AXES = ("x", "y", "z", "theta", "phi", "psi")
@@ -39,6 +43,8 @@ UNITS = {"x": "um", "y": "um", "z": "um", "theta": "urad", "phi": "urad", "psi":
 POSE_CHANNELS = (ch.TRUTH, ch.ESTIMATE, ch.SETPOINT)
 RECENT_EVENTS = 12
 T = TypeVar("T")
+# the estimate's decoder state shown beside the pose (messages.proto, EstimatePose)
+HALL_FIELDS = ("section_x", "section_y", "pitch_x", "pitch_y", "residual")
 HISTORY = 2000  # samples of each pose channel kept for plots (2 s at 1 kHz)
 
 
@@ -68,6 +74,10 @@ class MonitorState:
         self.calibration: events.Json | None = None
         self.received: dict[str, int] = {}
         self.bad: int = 0
+        # the Hall decoder's section and pitch count of the newest estimate (section III)
+        self.hall: dict[str, float] | None = None
+        # wall clock (unix ns) when the newest pose sample arrived: how old a view's numbers are
+        self.received_unix_ns: int | None = None
         self._codecs = {c.suffix: codec(c.message) for c in (*POSE_CHANNELS, ch.LOOP)}
 
     # -- feeding
@@ -84,8 +94,11 @@ class MonitorState:
                 pose = _pose(v)
                 if not np.all(np.isfinite(pose)):
                     raise ValueError("non-finite pose")
-                self.latest[suffix] = _Latest(int(v["stamp_ns"]), int(v["seq"]), pose)
-                self.history[suffix].append((int(v["stamp_ns"]), pose))
+                self.set_latest(suffix, int(v["stamp_ns"]), int(v["seq"]), pose)
+                if suffix == ch.ESTIMATE.suffix:
+                    self.hall = {k: float(v[k]) if k == "residual" else int(v[k])
+                                 for k in HALL_FIELDS}
+                self.received_unix_ns = time.time_ns()
             elif suffix == ch.LOOP.suffix:
                 v = self._codecs[suffix].decode(payload)
                 self.loop = {k: int(v[k]) for k in ("stamp_ns", "samples", "misses",
@@ -97,6 +110,16 @@ class MonitorState:
                 self._record(decode_json(payload), in_use=False)
         except (ValueError, KeyError, TypeError):
             self.bad += 1
+
+    def set_latest(self, suffix: str, stamp_ns: int, seq: int, pose: np.ndarray) -> None:
+        """The newest sample of a pose channel (``feed`` decodes it; a recording's player
+        gives it straight from the file's columns)."""
+        self.latest[suffix] = _Latest(stamp_ns, seq, pose)
+        self.history[suffix].append((stamp_ns, pose))
+
+    def event(self, e: events.Json) -> None:
+        """One event message ({stamp_ns, node, type, detail}), decoded."""
+        self._event(e)
 
     def _event(self, e: events.Json) -> None:
         kind, detail = str(e.get("type", "")), e.get("detail") or {}
@@ -170,6 +193,7 @@ class MonitorState:
             "error": None, "decoder_error": None, "stamp_ns": None, "loop": None,
             "events": list(self.events), "calibration": self.calibration,
             "received": dict(sorted(self.received.items())), "undecodable": self.bad,
+            "hall": self.hall, "received_unix_ns": self.received_unix_ns,
         }
         for key, c in (("estimate", ch.ESTIMATE), ("setpoint", ch.SETPOINT)):
             if c.suffix in self.latest:
@@ -272,3 +296,28 @@ class Monitor:
         if self._thread.is_alive():
             self._thread.join(2.0)
         self.token.close()
+
+
+def stream_to_rerun(mon: Monitor, sink: RerunSink, snap: events.Json, seen: int) -> int:
+    """Send ``sink`` the pose samples buffered since the last call, per channel, and the events
+    after the first ``seen``; returns the events counted so far (the next call's ``seen``).
+    ``positioner monitor --rerun`` and ``positioner view`` stream a run this way."""
+    hist = mon.with_state(lambda st: {k: st.take_history(k) for k in st.history})
+    src = ch.TRUTH.suffix if len(hist[ch.TRUTH.suffix][0]) else ch.ESTIMATE.suffix
+    t, pose = hist[src]
+    if len(t):
+        def at(key: str) -> np.ndarray | None:
+            ts, ps = hist[key]
+            if len(ts) == 0:
+                return None
+            idx = np.clip(np.searchsorted(ts, t), 0, len(ts) - 1)  # nearest newer sample
+            return ps[idx]
+        sink.samples(t, pose=pose, setpoint=at(ch.SETPOINT.suffix),
+                     estimate=at(ch.ESTIMATE.suffix) if src != ch.ESTIMATE.suffix else None)
+    count = int(snap["received"].get(ch.EVENTS.suffix, 0))
+    recent = snap["events"]
+    fresh = min(max(0, count - seen), len(recent))
+    for e in recent[len(recent) - fresh:]:
+        text, level = event_text(e)
+        sink.event(e["stamp_ns"] * 1e-9, text, level)
+    return count

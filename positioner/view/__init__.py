@@ -1,0 +1,15 @@
+"""The browser view (DESIGN.md section 10): ``positioner view`` shows the running rig, or a
+recording, in a web page.
+
+The page is served here and needs nothing from the internet: a panel of text (the numbers of
+the six axes, the Hall decoder's section, loop timing, nodes, events: what a person watching the
+rig reads, and what a test in a browser can check) above Rerun's web viewer, which rerun-sdk
+serves from this machine and which plots the same data over time (setpoint, estimate, truth and
+their error per axis, the platen over the magnet matrix).
+
+- ``live``: a read-only monitor (``nodes.monitor``) on the bus, decimated to the page's rate,
+  and its samples streamed into a Rerun relay;
+- ``player``: a recording with a play clock and a time slider, the whole file in the relay;
+- ``server``: the HTTP server: the page, its status as JSON, and the Rerun viewer and relay
+  behind one port (so one login guards them when the page is served beyond loopback).
+"""

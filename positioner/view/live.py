@@ -1,0 +1,76 @@
+"""The live side of ``positioner view``: a read-only monitor on the bus, the status the page
+polls, and the same samples streamed into a Rerun relay for the viewer's plots.
+
+Decimation: the monitor keeps the newest samples of each 1 kHz pose channel in small rings; the
+page reads one snapshot per poll (10-20 Hz); the relay gets every sample the monitor buffered,
+sent in batches every ``batch_s`` (a browser is never sent 1 kHz message by message).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING
+
+from positioner.datasets.events import Json
+from positioner.nodes.monitor import Monitor, stream_to_rerun
+
+if TYPE_CHECKING:
+    from positioner.analysis.rerun_view import RerunSink
+    from positioner.bus.protocol import Bus
+
+SCHEMA = "positioner.view/1"
+
+
+class LiveView:
+    """A monitor on ``bus``; ``status()`` is what the page shows, ``rerun_url`` the relay its
+    viewer reads (None with ``rerun=False``)."""
+
+    mode = "live"
+
+    def __init__(self, bus: Bus, *, rerun: bool = True, rate_hz: float = 20.0,
+                 batch_s: float = 0.1) -> None:
+        self.monitor = Monitor(bus)
+        self.sink: RerunSink | None = None
+        if rerun:
+            from positioner.analysis.rerun_view import RerunSink
+            from positioner.stage.params import NOMINAL
+
+            self.sink = RerunSink(f"view-{bus.rig}-{time.strftime('%Y%m%dT%H%M%S')}",
+                                  relay=True, batch_s=batch_s, name=f"live: rig {bus.rig}")
+            self.sink.scene(NOMINAL)
+        self.rerun_url = None if self.sink is None else self.sink.relay_url
+        self.period_s = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="view-rerun", daemon=True)
+        self.errors = 0
+
+    def start(self) -> LiveView:
+        self.monitor.start()
+        if self.sink is not None:
+            self._thread.start()
+        return self
+
+    def status(self) -> Json:
+        """The monitor's snapshot (``positioner.monitor/1``) with the view's own fields."""
+        snap = self.monitor.snapshot()
+        snap["view"] = {"schema": SCHEMA, "mode": self.mode, "served_unix_ns": time.time_ns()}
+        return snap
+
+    def _run(self) -> None:
+        seen = 0
+        sink = self.sink
+        assert sink is not None
+        while not self._stop.wait(self.period_s):
+            try:
+                seen = stream_to_rerun(self.monitor, sink, self.monitor.snapshot(), seen)
+            except Exception:  # a plot that fails must not end the numbers' view: counted
+                self.errors += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self.monitor.close()
+        if self.sink is not None:
+            self.sink.close()
