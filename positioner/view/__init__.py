@@ -13,3 +13,12 @@ their error per axis, the platen over the magnet matrix).
 - ``server``: the HTTP server: the page, its status as JSON, and the Rerun viewer and relay
   behind one port (so one login guards them when the page is served beyond loopback).
 """
+
+# Debian's chromium, headless, as the tests and the benchmark drive it (playwright's
+# ``executable_path``): WebGL through the software rasterizer (WebGPU under swiftshader crashes
+# the viewer: a 32 MiB buffer is refused), and none of Chromium's background connections,
+# which a closed network refuses anyway. As root add --no-sandbox.
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run")
