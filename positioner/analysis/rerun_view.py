@@ -74,7 +74,7 @@ class ViewerError(OSError):
     """No Rerun viewer can be spawned here. An OSError, so the CLI prints it as one line."""
 
 
-def _viewer_executable() -> str | None:
+def viewer_executable() -> str | None:
     """The Rerun viewer binary: on PATH, else the one the rerun-sdk wheel ships."""
     found = shutil.which("rerun")
     if found:
@@ -98,9 +98,8 @@ class RerunSink:
     """One Rerun recording stream (never the global one) to a viewer, a file or both.
 
     ``spawn=True`` starts a local viewer and streams to it; ``connect=URL`` streams to a running
-    viewer (``rerun+http://host:9876/proxy``); ``relay=True`` hosts a Rerun relay on a free
-    loopback port (its URL in ``relay_url``) that web viewers read from, late joiners included
-    (``positioner view``); ``save=PATH`` writes an ``.rrd``: the data goes
+    viewer or relay (``rerun+http://host:9876/proxy``); ``save=PATH`` writes an ``.rrd``: the
+    data goes
     to ``<PATH>.part`` and ``close()`` renames it, so a half-written file never carries the
     final name (the ``.part`` of a killed monitor still opens in Rerun, up to its last write).
 
@@ -112,12 +111,9 @@ class RerunSink:
                  save: str | os.PathLike[str] | None = None, connect: str | None = None,
                  application_id: str = APPLICATION_ID, name: str | None = None,
                  frame_rate_hz: float = FRAME_RATE_HZ, batch_s: float = 0.5,
-                 port: int = 9876, blueprint: bool = True, relay: bool = False,
-                 relay_memory: str = "512MiB") -> None:
-        if not (spawn or save is not None or connect or relay):
-            raise ValueError("RerunSink: give spawn=True, connect=URL, relay=True or save=PATH")
-        if relay and (spawn or save is not None or connect):
-            raise ValueError("RerunSink: relay=True hosts the stream; give no other sink")
+                 port: int = 9876, blueprint: bool = True) -> None:
+        if not (spawn or save is not None or connect):
+            raise ValueError("RerunSink: give spawn=True, connect=URL or save=PATH")
         if not frame_rate_hz > 0:
             raise ValueError(f"frame_rate_hz must be > 0, got {frame_rate_hz}")
         self.path = Path(save) if save is not None else None
@@ -126,7 +122,7 @@ class RerunSink:
             _check_save_path(self.path)
         exe = None
         if spawn:
-            exe = _viewer_executable()
+            exe = viewer_executable()
             if exe is None:
                 raise ViewerError("cannot spawn a Rerun viewer: no `rerun` executable on PATH "
                                   "or in the rerun-sdk package; use --rerun-save FILE.rrd")
@@ -149,14 +145,6 @@ class RerunSink:
         self._closed = False
         self.counts: dict[str, int] = dict.fromkeys((*GROUPS, "platen_frames", EVENTS), 0)
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
-        self.relay_url: str | None = None
-        if relay:  # the relay is the stream's sink; it buffers up to relay_memory for joiners
-            self.relay_url = self.rec.serve_relay(
-                bind_ip="127.0.0.1", grpc_port=0, server_memory_limit=relay_memory,
-                default_blueprint=default_blueprint() if blueprint else None)
-            if name:
-                self.rec.send_recording_name(name)
-            return
         sinks: list[LogSinkLike] = []
         try:
             if spawn:
@@ -456,5 +444,13 @@ def _stamps(data: Columns) -> np.ndarray:
     return data["stamp_ns"].astype(np.int64).astype("timedelta64[ns]")
 
 
-__all__ = ["APPLICATION_ID", "FRAME_RATE_HZ", "RerunSink", "ViewerError", "export_recording",
-           "read_poses", "send_recording"]
+__all__ = [
+    "APPLICATION_ID",
+    "FRAME_RATE_HZ",
+    "RerunSink",
+    "ViewerError",
+    "export_recording",
+    "read_poses",
+    "send_recording",
+    "viewer_executable",
+]

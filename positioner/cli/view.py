@@ -44,7 +44,7 @@ def view(
     the page has a play button and a time slider. Everything is served from this machine."""
     from positioner.bus.protocol import BusError
     from positioner.bus.security import Credentials
-    from positioner.view.server import ViewServer, is_loopback, parse_listen, start_web_viewer
+    from positioner.view.server import ViewServer, is_loopback, parse_listen
 
     with user_errors():
         host, port = parse_listen(listen)
@@ -60,26 +60,35 @@ def view(
         with user_errors():
             cred = Credentials.from_file(user, password_file)
         login = (cred.user, cred.password)
-    source = bus = None
+    from positioner.view.live import LiveView
+    from positioner.view.player import RecordingView
+
+    source: LiveView | RecordingView | None = None
+    bus = relay = None
     try:
         with user_errors(BusError):
+            if rerun:
+                from positioner.view.rerun_server import RerunServer
+                relay = RerunServer()
+            url = None if relay is None else relay.url
             if recording is not None:
-                from positioner.view.player import RecordingView
-                source = RecordingView(recording, rerun=rerun)
+                source = RecordingView(recording, rerun_url=url)
                 what = f"recording {recording}"
             else:
                 from positioner.bus.security import client_overrides
                 from positioner.bus.zenoh_session import ZenohBus
-                from positioner.view.live import LiveView
-
                 auth = client_overrides(user, password_file, tls_ca, tls_cert, tls_key)
                 bus = ZenohBus(rig, connect=[connect], config_overrides=auth,
                                low_latency=False)
-                source = LiveView(bus, rerun=rerun).start()
+                source = LiveView(bus, rerun_url=url).start()
                 what = f"rig {rig} at {connect}"
-            web = start_web_viewer() if rerun else None
-            server = ViewServer(source, host, port, login=login, web_viewer_port=web).start()
+            server = ViewServer(source, host, port, login=login,
+                                web_viewer_port=None if relay is None else relay.web_port).start()
         print(f"positioner view: {server.url} ({what})", flush=True)
+        if relay is not None:
+            print(f"positioner view: Rerun's web viewer on 127.0.0.1:{relay.web_port}, its data "
+                  f"at {relay.url} (loopback; the page reaches both through its own port)",
+                  file=sys.stderr, flush=True)
         stop = threading.Event()
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
@@ -93,4 +102,6 @@ def view(
             source.close()
         if bus is not None:
             bus.close()
+        if relay is not None:
+            relay.close()
     print("positioner view: stopped", file=sys.stderr)

@@ -21,7 +21,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, TypeVar
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -31,9 +31,6 @@ from positioner.bus.protocol import Bus
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.codec import codec, decode_json
-
-if TYPE_CHECKING:
-    from positioner.analysis.rerun_view import RerunSink
 
 SCHEMA = "positioner.monitor/1"
 AXES = ("x", "y", "z", "theta", "phi", "psi")
@@ -298,7 +295,16 @@ class Monitor:
         self.token.close()
 
 
-def stream_to_rerun(mon: Monitor, sink: RerunSink, snap: events.Json, seen: int) -> int:
+class SampleSink(Protocol):
+    """Where ``stream_to_rerun`` sends: ``analysis.rerun_view.RerunSink``, or a proxy of one."""
+
+    def samples(self, t_s: np.ndarray, pose: np.ndarray | None = ...,
+                setpoint: np.ndarray | None = ..., estimate: np.ndarray | None = ...) -> None: ...
+
+    def event(self, t_s: float, text: str, level: str = ...) -> None: ...
+
+
+def stream_to_rerun(mon: Monitor, sink: SampleSink, snap: events.Json, seen: int) -> int:
     """Send ``sink`` the pose samples buffered since the last call, per channel, and the events
     after the first ``seen``; returns the events counted so far (the next call's ``seen``).
     ``positioner monitor --rerun`` and ``positioner view`` stream a run this way."""

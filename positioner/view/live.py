@@ -15,31 +15,29 @@ from typing import TYPE_CHECKING
 from positioner.datasets.events import Json
 from positioner.nodes.monitor import Monitor, stream_to_rerun
 
+from .rerun_feed import RerunFeed
+
 if TYPE_CHECKING:
-    from positioner.analysis.rerun_view import RerunSink
     from positioner.bus.protocol import Bus
 
 SCHEMA = "positioner.view/1"
 
 
 class LiveView:
-    """A monitor on ``bus``; ``status()`` is what the page shows, ``rerun_url`` the relay its
-    viewer reads (None with ``rerun=False``)."""
+    """A monitor on ``bus``; ``status()`` is what the page shows; with ``rerun_url`` (a relay,
+    ``RerunServer.url``) its samples are streamed there for the viewer."""
 
     mode = "live"
 
-    def __init__(self, bus: Bus, *, rerun: bool = True, rate_hz: float = 20.0,
+    def __init__(self, bus: Bus, *, rerun_url: str | None = None, rate_hz: float = 20.0,
                  batch_s: float = 0.1) -> None:
         self.monitor = Monitor(bus)
-        self.sink: RerunSink | None = None
-        if rerun:
-            from positioner.analysis.rerun_view import RerunSink
-            from positioner.stage.params import NOMINAL
-
-            self.sink = RerunSink(f"view-{bus.rig}-{time.strftime('%Y%m%dT%H%M%S')}",
-                                  relay=True, batch_s=batch_s, name=f"live: rig {bus.rig}")
-            self.sink.scene(NOMINAL)
-        self.rerun_url = None if self.sink is None else self.sink.relay_url
+        self.sink: RerunFeed | None = None
+        if rerun_url is not None:
+            self.sink = RerunFeed(rerun_url, f"view-{bus.rig}-{time.strftime('%Y%m%dT%H%M%S')}",
+                                  batch_s=batch_s, name=f"live: rig {bus.rig}")
+            self.sink.scene()
+        self.rerun_url = rerun_url
         self.period_s = 1.0 / rate_hz
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="view-rerun", daemon=True)
@@ -64,7 +62,7 @@ class LiveView:
         while not self._stop.wait(self.period_s):
             try:
                 seen = stream_to_rerun(self.monitor, sink, self.monitor.snapshot(), seen)
-            except Exception:  # a plot that fails must not end the numbers' view: counted
+            except (ValueError, OSError):  # the plots must not end the numbers: counted
                 self.errors += 1
 
     def close(self) -> None:

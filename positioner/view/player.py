@@ -25,8 +25,9 @@ from positioner.nodes.monitor import AXES, HALL_FIELDS, POSE_CHANNELS, MonitorSt
 from .live import SCHEMA
 
 if TYPE_CHECKING:
-    from positioner.analysis.rerun_view import RerunSink
     from positioner.analysis.reading import Columns
+
+    from .rerun_feed import RerunFeed
 
 _LOOP_FIELDS = ("samples", "misses", "latency_p50_ns", "latency_p99_ns", "latency_max_ns")
 
@@ -38,14 +39,13 @@ def _at(stamps: np.ndarray, t_ns: int) -> int:
 
 class RecordingView:
     """A recording opened for the page: ``status()`` at the clock's time, ``seek``, ``play``.
-    ``rerun=True`` sends the whole recording to a Rerun relay (``rerun_url``)."""
+    With ``rerun_url`` (a relay) the whole recording is sent there for the viewer."""
 
     mode = "recording"
 
-    def __init__(self, path: str | os.PathLike[str], *, rerun: bool = True,
+    def __init__(self, path: str | os.PathLike[str], *, rerun_url: str | None = None,
                  rig: str | None = None) -> None:
         from positioner.analysis.reading import Channels
-        from positioner.analysis.rerun_view import read_poses
         from positioner.datasets.reader import Recording
         from positioner.datasets.segments import find_rig
 
@@ -57,7 +57,6 @@ class RecordingView:
                 c.suffix: d for c in POSE_CHANNELS if (d := chans.read(c)) is not None}
             self.loop = chans.read(ch.LOOP)
             self.events = sorted(chans.events(), key=stamp_of)
-            by_group = read_poses(chans) if rerun else {}
         if not self.poses:
             raise ValueError(f"{self.path}: no pose channel (truth/pose, estimate/pose, "
                              f"setpoint/pose) of rig {self.rig!r} to show")
@@ -69,15 +68,14 @@ class RecordingView:
         self._t_ns = self.start_ns  # the clock, when paused; when playing, at _since
         self._since: float | None = None  # monotonic time the clock started playing
         self.speed = 1.0
-        self.sink: RerunSink | None = None
-        self.rerun_url: str | None = None
-        if rerun:
-            from positioner.analysis.rerun_view import RerunSink, send_recording
+        self.sink: RerunFeed | None = None
+        self.rerun_url = rerun_url
+        if rerun_url is not None:
+            from .rerun_feed import RerunFeed
 
             stem = self.path.name.removesuffix(".part").removesuffix(".mcap")
-            self.sink = RerunSink(stem, relay=True, name=stem)
-            send_recording(self.sink, by_group, self.events)
-            self.rerun_url = self.sink.relay_url
+            self.sink = RerunFeed(rerun_url, stem, name=stem)
+            self.sink.recording(self.path, self.rig)
 
     # -- the clock ---------------------------------------------------------------------------
     def now_ns(self) -> int:

@@ -4,7 +4,7 @@ Routes:
 
 - ``/`` the page (``page.html``), ``/status.json`` the status it polls (``LiveView`` or
   ``RecordingView``), ``POST /seek?t=S`` and ``POST /play?on=0|1&speed=X`` (recordings);
-- ``/rerun/...`` Rerun's web viewer, which rerun-sdk serves on a loopback port of its own; its
+- ``/rerun/...`` Rerun's web viewer, which ``rerun_server`` serves on a loopback port; its
   ``index.html`` asks Google for a font, so that link is cut here and the page loads nothing
   from the internet (the viewer falls back to its built-in font);
 - every ``/rerun.*`` path (the viewer's gRPC-web calls) goes to the Rerun relay, also on
@@ -24,7 +24,6 @@ import http.client
 import ipaddress
 import json
 import re
-import socket
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib.resources import files
@@ -33,12 +32,14 @@ from urllib.parse import parse_qs, urlsplit
 
 from positioner.datasets.events import Json
 
+from .player import RecordingView
+
 # headers that belong to one hop, never forwarded
 _HOP = {"connection", "keep-alive", "proxy-authenticate", "proxy-authorization", "te",
         "trailers", "transfer-encoding", "upgrade", "host", "authorization", "content-length"}
 # the web viewer's links to fonts.googleapis.com / fonts.gstatic.com (preconnect, stylesheet)
 _EXTERNAL_LINK = re.compile(r"<link\b[^>]*https://fonts\.(?:googleapis|gstatic)\.com[^>]*>",
-                            re.S)
+                            re.DOTALL)
 
 
 class Source(Protocol):
@@ -66,21 +67,6 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False  # a name: it may resolve anywhere
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_web_viewer() -> int:
-    """rerun-sdk's web viewer on a free loopback port (it serves until the process ends)."""
-    import rerun as rr
-
-    port = _free_port()
-    rr.serve_web_viewer(bind_ip="127.0.0.1", web_port=port, open_browser=False)
-    return port
 
 
 class ViewServer:
@@ -193,15 +179,15 @@ class _Handler(BaseHTTPRequestHandler):
         if url.path not in ("/seek", "/play"):
             self._error(404, f"no {url.path} here")
             return
-        if src.mode != "recording":
+        if not isinstance(src, RecordingView):
             self._error(409, f"{url.path[1:]}: only a recording has a clock")
             return
         try:
             if url.path == "/seek":
-                src.seek(float(q.get("t", "nan")))  # type: ignore[attr-defined]
+                src.seek(float(q.get("t", "nan")))
             else:
                 speed = q.get("speed")
-                src.play(q.get("on", "1") not in ("0", "false"),  # type: ignore[attr-defined]
+                src.play(q.get("on", "1") not in ("0", "false"),
                          None if speed is None else float(speed))
         except ValueError as e:
             self._error(400, str(e))

@@ -24,8 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
-from conftest import POSITIONER, assert_one_line_error, find_node, run_cli, start_run, \
-    wait_for_data
+from conftest import POSITIONER, assert_one_line_error, find_node, run_cli, start_run, wait_for_data
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
@@ -58,7 +57,7 @@ def browser_page() -> Iterator[Page]:
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
         try:
-            yield browser.new_page(viewport={"width": 1200, "height": 800})
+            yield browser.new_page(viewport={"width": 1000, "height": 700})
         finally:
             browser.close()
 
@@ -98,10 +97,21 @@ def shown(page: Page) -> dict[str, float | None]:
     return {k: None if v in ("-", "", None) else float(v) for k, v in got.items()}
 
 
-def pixel_spread(png: bytes) -> float:
+def screenshots(page: Page) -> tuple[np.ndarray, np.ndarray]:
+    """One screenshot (grey levels) of the page, and its part where the Rerun viewer is (one
+    shot: under the software rasterizer each one costs seconds)."""
     from PIL import Image
 
-    return float(np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=float).std())
+    png = page.screenshot(timeout=60_000)
+    grey = np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=float)
+    box = page.locator("#rerun").bounding_box()
+    assert box is not None, "no Rerun viewer on the page"
+    top, left = int(box["y"]), int(box["x"])
+    return grey, grey[top:top + int(box["height"]), left:left + int(box["width"])]
+
+
+def pixel_spread(grey: np.ndarray) -> float:
+    return float(grey.std())
 
 
 def wait_for_viewer(page: Page, timeout_s: float = 30.0) -> None:
@@ -144,8 +154,7 @@ def test_the_page_shows_a_live_run_as_it_goes_and_agrees_with_the_bus(
             run.communicate(timeout=30)
             wait_for_viewer(page)
             time.sleep(1.0)
-            shot = page.screenshot(timeout=60_000)
-            canvas = page.locator("#rerun").screenshot(timeout=60_000)
+            shot, canvas = screenshots(page)
     finally:
         if run.poll() is None:
             run.send_signal(signal.SIGINT)
@@ -201,7 +210,8 @@ def test_a_recording_plays_and_seeks_to_the_recorded_values(tmp_path: Path) -> N
         page.wait_for_function("() => !window.viewStats.last.player.playing", timeout=5_000)
         wait_for_viewer(page)
         time.sleep(1.0)
-        assert pixel_spread(page.screenshot()) > 10
+        shot, canvas = screenshots(page)
+        assert pixel_spread(shot) > 10 and pixel_spread(canvas) > 5, "a blank page or viewer"
 
 
 @pytest.mark.no_kernels

@@ -214,7 +214,7 @@ def test_bad_sample_shapes_are_refused(tmp_path: Path) -> None:
 
 def test_spawn_without_a_viewer_binary_is_a_one_line_error(monkeypatch: pytest.MonkeyPatch
                                                             ) -> None:
-    monkeypatch.setattr(rv, "_viewer_executable", lambda: None)
+    monkeypatch.setattr(rv, "viewer_executable", lambda: None)
     with pytest.raises(rv.ViewerError, match="no `rerun` executable") as e:
         rv.RerunSink("x", spawn=True)
     assert "\n" not in str(e.value) and isinstance(e.value, OSError)
@@ -222,7 +222,7 @@ def test_spawn_without_a_viewer_binary_is_a_one_line_error(monkeypatch: pytest.M
 
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="X11/Wayland")
 def test_spawn_without_a_display_is_a_one_line_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(rv, "_viewer_executable", lambda: "/usr/bin/true")
+    monkeypatch.setattr(rv, "viewer_executable", lambda: "/usr/bin/true")
     for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(var, raising=False)
     with pytest.raises(rv.ViewerError, match="no display.*--rerun-save") as e:

@@ -1,0 +1,333 @@
+"""How far behind the bus a browser shows the rig (issue 18): ``positioner view`` (a status
+panel above Rerun's web viewer) beside the Foxglove SDK's WebSocket server, in one run.
+
+The bus carries truth, estimate and setpoint poses at 1 kHz through a real router, from a
+publisher here whose ``stamp_ns`` is the wall clock (time.time_ns), so the lag of anything a
+browser shows is the browser's clock minus the stamp it shows (one host, one clock).
+
+- ``view``: the real ``positioner view --connect`` process; headless Debian chromium opens its
+  page for ``--seconds`` (default 60); the page notes each update's wall time and the stamp it
+  shows (``window.viewStats.shown``). Printed: updates per second, the lag's p50/p99/max, the
+  view process's CPU, and the Rerun viewer's own time cursor behind the wall clock (its
+  ``viewer_state()``, the Viewer Control API's GetStateResponse, read from the page).
+- ``foxglove``: the same monitor (``nodes.monitor``) in this process feeding the Foxglove SDK's
+  WebSocket server at the view's rate (20 snapshots/s, JSON); a minimal page here speaks its
+  protocol (``foxglove.sdk.v1``: subscribe, binary message frames) and notes the same. The SDK
+  bundles no viewer: its notebook widget loads https://embed.foxglove.dev/, which this closed
+  network cannot reach, so only its transport is measured, not a Foxglove panel.
+
+    .venv/bin/python benchmarks/bench_view.py [--seconds 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from positioner.bus.zenoh_config import free_port
+from positioner.bus.zenoh_session import ZenohBus
+from positioner.datasets import channels as ch
+from positioner.datasets.codec import codec
+from positioner.view import CHROMIUM, CHROMIUM_ARGS
+
+POSITIONER = str(Path(sys.executable).parent / "positioner")
+
+
+def publish(ep: str, stop: threading.Event, counts: list[int]) -> None:
+    """Truth, estimate and setpoint at 1 kHz (paced by the wall clock), stamped with it (in a
+    process of its own: beside playwright's driver in this one it fell behind)."""
+    bus = ZenohBus("sim0", connect=[ep], low_latency=False)
+    pubs = {c.suffix: bus.publisher(c, block=False) for c in (ch.TRUTH, ch.ESTIMATE,
+                                                               ch.SETPOINT)}
+    cod = {c.suffix: codec(c.message) for c in (ch.TRUTH, ch.ESTIMATE, ch.SETPOINT)}
+    extra: dict[str, tuple[Any, ...]] = {ch.TRUTH.suffix: ([0.0] * 6,),
+                                         ch.ESTIMATE.suffix: (3, 5, 0, 0, 0.01),
+                                         ch.SETPOINT.suffix: ()}
+    k, t_next = 0, time.monotonic()
+    try:
+        while not stop.is_set():
+            stamp = time.time_ns()
+            x = 100e-6 * np.sin(2 * np.pi * 0.5 * k * 1e-3)
+            for suffix, pub in pubs.items():
+                pub.put(cod[suffix].pack(stamp, k, x, 0.0, 0.0, 0.0, 0.0, 0.0, *extra[suffix]))
+            k += 1
+            t_next += 1e-3
+            delay = t_next - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    finally:
+        counts.append(k)
+        bus.close()
+
+
+def lags(shown: list[list[float]]) -> dict[str, float]:
+    """From [wall ms, stamp ns] pairs: the rate of updates and how old what they showed was."""
+    arr = np.array([(w, s) for w, s in shown if s is not None], dtype=float)
+    if len(arr) < 2:
+        return {"updates": float(len(arr))}
+    lag = arr[:, 0] - arr[:, 1] / 1e6
+    span = (arr[-1, 0] - arr[0, 0]) / 1e3
+    return {"updates": float(len(arr)), "rate_hz": (len(arr) - 1) / span,
+            "lag_p50_ms": float(np.percentile(lag, 50)),
+            "lag_p99_ms": float(np.percentile(lag, 99)), "lag_max_ms": float(lag.max())}
+
+
+def _varints(buf: bytes) -> list[int]:
+    """Every varint / fixed64 value of a protobuf message, nested messages included (the
+    viewer's state message is read without its schema: its time cursor is the one value
+    within an hour of now, in ns, since the benchmark's timeline is the wall clock)."""
+    out: list[int] = []
+
+    def walk(b: bytes, depth: int) -> bool:
+        i = 0
+        while i < len(b):
+            key, i = _varint(b, i)
+            if key is None:
+                return False
+            wire = key & 7
+            if wire == 0:
+                v, i = _varint(b, i)
+                if v is None:
+                    return False
+                out.append(v)
+            elif wire == 1:
+                if i + 8 > len(b):
+                    return False
+                out.append(int.from_bytes(b[i:i + 8], "little", signed=True))
+                i += 8
+            elif wire == 2:
+                n, i = _varint(b, i)
+                if n is None or i + n > len(b):
+                    return False
+                if depth < 8:
+                    walk(b[i:i + n], depth + 1)
+                i += n
+            elif wire == 5:
+                i += 4
+            else:
+                return False
+        return True
+
+    walk(buf, 0)
+    return out
+
+
+def _varint(b: bytes, i: int) -> tuple[int | None, int]:
+    v = shift = 0
+    while i < len(b):
+        c = b[i]
+        i += 1
+        v |= (c & 0x7F) << shift
+        if not c & 0x80:
+            return v, i
+        shift += 7
+    return None, i
+
+
+def rerun_cursor_lag(page: Any) -> float | None:
+    """The Rerun viewer's time cursor behind the wall clock, ms (None if not readable)."""
+    frame = next((f for f in page.frames if "/rerun/" in f.url), None)
+    if frame is None:
+        return None
+    got = frame.evaluate("() => { try { return [Date.now(), "
+                         "Array.from(window._handle.viewer_state())]; } catch (e) { "
+                         "return String(e); } }")
+    if isinstance(got, str):
+        print(f"  (viewer_state: {got[:120]})", file=sys.stderr)
+        return None
+    if not got:
+        return None
+    now_ms, state = got
+    now_ns = now_ms * 1e6
+    near = [v for v in _varints(bytes(state)) if abs(v - now_ns) < 3.6e12]
+    return (now_ns - max(near)) / 1e6 if near else None
+
+
+def browser() -> tuple[Any, Any]:
+    from playwright.sync_api import sync_playwright
+
+    pw = sync_playwright().start()
+    args = [*CHROMIUM_ARGS, *(["--no-sandbox"] if os.geteuid() == 0 else [])]
+    return pw, pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
+
+
+def bench_view(ep: str, seconds: float, rerun: bool = True) -> dict[str, Any]:
+    import psutil
+
+    p = subprocess.Popen([POSITIONER, "view", "--connect", ep, "--listen", "127.0.0.1:0",
+                          "--rerun" if rerun else "--no-rerun"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         stdin=subprocess.DEVNULL)
+    pw = b = None
+    try:
+        assert p.stdout is not None
+        url = p.stdout.readline().split()[2]
+        pw, b = browser()
+        page = b.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(url)
+        page.wait_for_function("() => window.viewStats.updates > 3", timeout=60_000)
+        if rerun:  # measured once the viewer runs (its 49 MB of wasm compiled) with data
+            deadline = time.monotonic() + 120
+            while rerun_cursor_lag(page) is None and time.monotonic() < deadline:
+                time.sleep(1.0)
+        page.evaluate("() => { window.viewStats.shown = []; }")
+        proc = psutil.Process(p.pid)
+        cpu0, t0 = proc.cpu_times(), time.monotonic()
+        cursor: list[float] = []
+        while time.monotonic() - t0 < seconds:
+            time.sleep(1.0)
+            lag = rerun_cursor_lag(page)
+            if lag is not None:
+                cursor.append(lag)
+        cpu1, t1 = proc.cpu_times(), time.monotonic()
+        out = lags(page.evaluate("() => window.viewStats.shown"))
+        out["view_cpu_pct"] = 100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (
+            t1 - t0)
+        if cursor:
+            out["rerun_cursor_lag_p50_ms"] = float(np.percentile(cursor, 50))
+            out["rerun_cursor_lag_max_ms"] = float(np.max(cursor))
+            out["rerun_cursor_reads"] = float(len(cursor))
+        return out
+    finally:
+        if b is not None:
+            b.close()
+        if pw is not None:
+            pw.stop()
+        p.terminate()
+        p.communicate(timeout=20)
+
+
+FOXGLOVE_PAGE = """<!doctype html><meta charset="utf-8"><title>foxglove ws</title><script>
+window.shown = [];
+const ws = new WebSocket(`ws://127.0.0.1:${new URLSearchParams(location.search).get("port")}`,
+                         ["foxglove.sdk.v1"]);
+ws.binaryType = "arraybuffer";
+ws.onmessage = (m) => {
+  if (typeof m.data === "string") {
+    const j = JSON.parse(m.data);
+    if (j.op === "advertise")
+      ws.send(JSON.stringify({op: "subscribe", subscriptions: j.channels.map(
+        (c, i) => ({id: i + 1, channelId: c.id}))}));
+    return;
+  }
+  const v = new DataView(m.data);
+  if (v.getUint8(0) !== 1) return;  // 1: message data [op][sub u32][time u64][payload]
+  const s = JSON.parse(new TextDecoder().decode(new Uint8Array(m.data, 13)));
+  window.shown.push([Date.now(), s.stamp_ns]);
+};
+</script>"""
+
+
+def bench_foxglove(ep: str, seconds: float) -> dict[str, Any]:
+    import foxglove
+
+    from positioner.nodes.monitor import Monitor
+
+    port = free_port()
+    server = foxglove.start_server(name="positioner", host="127.0.0.1", port=port)
+    channel = foxglove.Channel("/positioner/status", message_encoding="json")
+    bus = ZenohBus("sim0", connect=[ep], low_latency=False)
+    mon = Monitor(bus).start()
+    stop = threading.Event()
+
+    def bridge() -> None:  # the view's decimation: 20 snapshots a second
+        while not stop.wait(0.05):
+            channel.log(json.dumps(mon.snapshot()).encode())
+
+    class Page(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            body = FOXGLOVE_PAGE.encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    th = threading.Thread(target=bridge, daemon=True)
+    th.start()
+    pw = b = None
+    try:
+        pw, b = browser()
+        page = b.new_page()
+        page.goto(f"http://127.0.0.1:{httpd.server_address[1]}/?port={port}")
+        page.wait_for_function("() => window.shown.length > 3", timeout=60_000)
+        page.evaluate("() => { window.shown = []; }")
+        time.sleep(seconds)
+        return lags(page.evaluate("() => window.shown"))
+    finally:
+        stop.set()
+        th.join(2)
+        if b is not None:
+            b.close()
+        if pw is not None:
+            pw.stop()
+        httpd.shutdown()
+        mon.close()
+        bus.close()
+        server.stop()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--publish", help=argparse.SUPPRESS)  # the publisher process's endpoint
+    args = ap.parse_args()
+    if args.publish:
+        stop, counts = threading.Event(), []
+        threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+        publish(args.publish, stop, counts)
+        print(counts[0], flush=True)
+        return
+    if not Path(CHROMIUM).is_file():
+        sys.exit(f"{CHROMIUM} not found: apt-get install chromium")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([POSITIONER, "router", "--listen", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              stdin=subprocess.DEVNULL)
+    pub = None
+    try:
+        time.sleep(3.0)
+        pub = subprocess.Popen([sys.executable, __file__, "--publish", ep], text=True,
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        print(f"bench_view {dt.date.today()} ({os.cpu_count()} cores, load "
+              f"{os.getloadavg()[0]:.1f}): {args.seconds:g} s each, 3 pose channels at "
+              "1 kHz on the bus", flush=True)
+        results = {"view (Rerun web viewer + status panel)": bench_view(ep, args.seconds),
+                   "view --no-rerun (status panel only)": bench_view(ep, args.seconds,
+                                                                      rerun=False),
+                   "foxglove-sdk WebSocket server": bench_foxglove(ep, args.seconds)}
+    finally:
+        if pub is not None:
+            sent = pub.communicate("", timeout=20)[0].strip()
+            print(f"published {sent} samples per channel", flush=True)
+        router.terminate()
+        router.wait(10)
+    for name, r in results.items():
+        print(f"{name}:")
+        for k, v in r.items():
+            print(f"  {k:26s} {v:10.1f}")
+    f = results["foxglove-sdk WebSocket server"]
+    for name, r in results.items():
+        if r is not f and "lag_p99_ms" in r and "lag_p99_ms" in f:
+            print(f"{name} / foxglove: lag p99 {r['lag_p99_ms'] / f['lag_p99_ms']:.2f}x, "
+                  f"rate {r['rate_hz'] / f['rate_hz']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
