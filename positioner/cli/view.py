@@ -31,9 +31,12 @@ def view(
     tls_ca: opts.TlsCa = None,
     tls_cert: opts.TlsCertMonitor = None,
     tls_key: opts.TlsKey = None,
-    rerun: Annotated[bool, typer.Option(
+    rerun: Annotated[bool | None, typer.Option(
         "--rerun/--no-rerun", help="Rerun's web viewer under the numbers (plots of every "
-                                   "axis, the platen over the magnet matrix)")] = True,
+                                   "axis, the platen over the magnet matrix); default: on for "
+                                   "a recording, off live (see the README: with a "
+                                   "software-rendered viewer following a live run the bus "
+                                   "stalled here)")] = None,
     seconds: Annotated[float | None, typer.Option(
         "--seconds", help="stop after this long (default: until Ctrl-C)")] = None,
 ) -> None:
@@ -63,6 +66,8 @@ def view(
     from positioner.view.live import LiveView
     from positioner.view.player import RecordingView
 
+    if rerun is None:
+        rerun = recording is not None
     source: LiveView | RecordingView | None = None
     bus = relay = None
     try:

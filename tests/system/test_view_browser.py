@@ -136,7 +136,7 @@ def test_the_page_shows_a_live_run_as_it_goes_and_agrees_with_the_bus(
         find_node(no_leftovers, "source")
         wait_for_data(out, run, 0.2)
         ep = next(a for a in run.args if str(a).startswith("tcp/"))  # type: ignore[union-attr]
-        with view("--connect", str(ep)) as url, browser_page() as page:
+        with view("--connect", str(ep), "--rerun") as url, browser_page() as page:
             page.goto(url)
             page.wait_for_function("() => window.viewStats.updates > 3 && "
                                    "window.viewStats.last.stamp_ns !== null", timeout=20_000)
