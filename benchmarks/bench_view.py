@@ -44,7 +44,7 @@ from positioner.view import CHROMIUM, CHROMIUM_ARGS
 POSITIONER = str(Path(sys.executable).parent / "positioner")
 
 
-def publish(ep: str, stop: threading.Event, counts: list[int]) -> None:
+def publish(ep: str, stop: threading.Event, counts: list[int], t0_ns: int = 0) -> None:
     """Truth, estimate and setpoint at 1 kHz (paced by the wall clock), stamped with it (in a
     process of its own: beside playwright's driver in this one it fell behind)."""
     bus = ZenohBus("sim0", connect=[ep], low_latency=False)
@@ -57,7 +57,7 @@ def publish(ep: str, stop: threading.Event, counts: list[int]) -> None:
     k, t_next = 0, time.monotonic()
     try:
         while not stop.is_set():
-            stamp = time.time_ns()
+            stamp = time.time_ns() - t0_ns
             x = 100e-6 * np.sin(2 * np.pi * 0.5 * k * 1e-3)
             for suffix, pub in pubs.items():
                 pub.put(cod[suffix].pack(stamp, k, x, 0.0, 0.0, 0.0, 0.0, 0.0, *extra[suffix]))
@@ -71,9 +71,10 @@ def publish(ep: str, stop: threading.Event, counts: list[int]) -> None:
         bus.close()
 
 
-def lags(shown: list[list[float]]) -> dict[str, float]:
-    """From [wall ms, stamp ns] pairs: the rate of updates and how old what they showed was."""
-    arr = np.array([(w, s) for w, s in shown if s is not None], dtype=float)
+def lags(shown: list[list[float]], t0_ns: int) -> dict[str, float]:
+    """From [wall ms, stamp ns] pairs: the rate of updates and how old what they showed was
+    (the stamps are the wall clock less ``t0_ns``)."""
+    arr = np.array([(w, s + t0_ns) for w, s in shown if s is not None], dtype=float)
     if len(arr) < 2:
         return {"updates": float(len(arr))}
     lag = arr[:, 0] - arr[:, 1] / 1e6
@@ -135,7 +136,7 @@ def _varint(b: bytes, i: int) -> tuple[int | None, int]:
     return None, i
 
 
-def rerun_cursor_lag(page: Any) -> float | None:
+def rerun_cursor_lag(page: Any, t0_ns: int) -> float | None:
     """The Rerun viewer's time cursor behind the wall clock, ms (None if not readable)."""
     frame = next((f for f in page.frames if "/rerun/" in f.url), None)
     if frame is None:
@@ -149,7 +150,7 @@ def rerun_cursor_lag(page: Any) -> float | None:
     if not got:
         return None
     now_ms, state = got
-    now_ns = now_ms * 1e6
+    now_ns = now_ms * 1e6 - t0_ns
     near = [v for v in _varints(bytes(state)) if abs(v - now_ns) < 3.6e12]
     return (now_ns - max(near)) / 1e6 if near else None
 
@@ -162,7 +163,7 @@ def browser() -> tuple[Any, Any]:
     return pw, pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
 
 
-def bench_view(ep: str, seconds: float, rerun: bool = True) -> dict[str, Any]:
+def bench_view(ep: str, seconds: float, t0_ns: int, rerun: bool = True) -> dict[str, Any]:
     import psutil
 
     p = subprocess.Popen([POSITIONER, "view", "--connect", ep, "--listen", "127.0.0.1:0",
@@ -179,7 +180,7 @@ def bench_view(ep: str, seconds: float, rerun: bool = True) -> dict[str, Any]:
         page.wait_for_function("() => window.viewStats.updates > 3", timeout=60_000)
         if rerun:  # measured once the viewer runs (its 49 MB of wasm compiled) with data
             deadline = time.monotonic() + 120
-            while rerun_cursor_lag(page) is None and time.monotonic() < deadline:
+            while rerun_cursor_lag(page, t0_ns) is None and time.monotonic() < deadline:
                 time.sleep(1.0)
         page.evaluate("() => { window.viewStats.shown = []; }")
         proc = psutil.Process(p.pid)
@@ -187,11 +188,11 @@ def bench_view(ep: str, seconds: float, rerun: bool = True) -> dict[str, Any]:
         cursor: list[float] = []
         while time.monotonic() - t0 < seconds:
             time.sleep(1.0)
-            lag = rerun_cursor_lag(page)
+            lag = rerun_cursor_lag(page, t0_ns)
             if lag is not None:
                 cursor.append(lag)
         cpu1, t1 = proc.cpu_times(), time.monotonic()
-        out = lags(page.evaluate("() => window.viewStats.shown"))
+        out = lags(page.evaluate("() => window.viewStats.shown"), t0_ns)
         out["view_cpu_pct"] = 100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (
             t1 - t0)
         if cursor:
@@ -229,7 +230,7 @@ ws.onmessage = (m) => {
 </script>"""
 
 
-def bench_foxglove(ep: str, seconds: float) -> dict[str, Any]:
+def bench_foxglove(ep: str, seconds: float, t0_ns: int) -> dict[str, Any]:
     import foxglove
 
     from positioner.nodes.monitor import Monitor
@@ -269,7 +270,7 @@ def bench_foxglove(ep: str, seconds: float) -> dict[str, Any]:
         page.wait_for_function("() => window.shown.length > 3", timeout=60_000)
         page.evaluate("() => { window.shown = []; }")
         time.sleep(seconds)
-        return lags(page.evaluate("() => window.shown"))
+        return lags(page.evaluate("() => window.shown"), t0_ns)
     finally:
         stop.set()
         th.join(2)
@@ -286,12 +287,15 @@ def bench_foxglove(ep: str, seconds: float) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--stamps", choices=("run", "wall"), default="run",
+                    help="run: stamps from 0 at the start, as a run's; wall: the wall clock")
     ap.add_argument("--publish", help=argparse.SUPPRESS)  # the publisher process's endpoint
+    ap.add_argument("--t0", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.publish:
         stop, counts = threading.Event(), []
         threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
-        publish(args.publish, stop, counts)
+        publish(args.publish, stop, counts, args.t0)
         print(counts[0], flush=True)
         return
     if not Path(CHROMIUM).is_file():
@@ -303,15 +307,18 @@ def main() -> None:
     pub = None
     try:
         time.sleep(3.0)
-        pub = subprocess.Popen([sys.executable, __file__, "--publish", ep], text=True,
+        t0 = time.time_ns() if args.stamps == "run" else 0
+        pub = subprocess.Popen([sys.executable, __file__, "--publish", ep, "--t0", str(t0)],
+                               text=True,
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         print(f"bench_view {dt.date.today()} ({os.cpu_count()} cores, load "
               f"{os.getloadavg()[0]:.1f}): {args.seconds:g} s each, 3 pose channels at "
               "1 kHz on the bus", flush=True)
-        results = {"view (Rerun web viewer + status panel)": bench_view(ep, args.seconds),
-                   "view --no-rerun (status panel only)": bench_view(ep, args.seconds,
+        results = {"view --no-rerun (status panel only)": bench_view(ep, args.seconds, t0,
                                                                       rerun=False),
-                   "foxglove-sdk WebSocket server": bench_foxglove(ep, args.seconds)}
+                   "foxglove-sdk WebSocket server": bench_foxglove(ep, args.seconds, t0),
+                   "view --rerun (status panel + Rerun web viewer)": bench_view(
+                       ep, args.seconds, t0)}
     finally:
         if pub is not None:
             sent = pub.communicate("", timeout=20)[0].strip()

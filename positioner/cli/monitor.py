@@ -40,8 +40,7 @@ def monitor(
     as_json: opts.JsonMonitor = False,
     wait: Annotated[float, typer.Option(
         "--wait", help="--once: wait up to this long for a pose, s")] = 5.0,
-    seconds: Annotated[float | None, typer.Option(
-        "--seconds", help="stop after this long (default: until Ctrl-C)")] = None,
+    seconds: opts.Seconds = None,
     rate: Annotated[float, typer.Option(
         "--rate", help="dashboard refreshes per second")] = 4.0,
 ) -> None:

@@ -44,6 +44,9 @@ ListenRun = Annotated[str | None, _option(
     "--listen", "endpoint of the router this run starts (default: a free loopback port)")]
 ListenReplay = Annotated[str | None, _option(
     "--listen", f"endpoint of the router replay starts (default {DEFAULT_LISTEN})")]
+ListenView = Annotated[str, _option(
+    "--listen", "HOST:PORT the page is served on (port 0: a free one); beyond loopback it asks "
+                "for --user and the password of --password-file")]
 ListenRouter = Annotated[list[str] | None, _option(
     "--listen", f"endpoint to listen on (repeatable); default: the config's, else "
                 f"{DEFAULT_LISTEN}")]
@@ -200,3 +203,7 @@ RerunAnalyze = Annotated[Path | None, _option(
     "--rerun", "write the poses, their error and the events to this .rrd file (open with "
                "`rerun FILE.rrd`)")]
 RerunMonitor = Annotated[bool, _option("--rerun", "stream to a spawned Rerun viewer as well")]
+
+# --seconds: how long a watching command runs
+Seconds = Annotated[float | None, _option(
+    "--seconds", "stop after this long (default: until Ctrl-C)")]  # monitor, view

@@ -20,10 +20,7 @@ DEFAULT_LISTEN = "127.0.0.1:8765"
 def view(
     recording: Annotated[Path | None, typer.Argument(
         help="a recording (.mcap) to play in the page instead of the live bus")] = None,
-    listen: Annotated[str, typer.Option(
-        "--listen", help="HOST:PORT the page is served on (port 0: a free one); beyond "
-                         "loopback it asks for --user and the password of --password-file")] =
-        DEFAULT_LISTEN,
+    listen: opts.ListenView = DEFAULT_LISTEN,
     connect: opts.ConnectMonitor = opts.DEFAULT_CONNECT,
     rig: opts.Rig = opts.DEFAULT_RIG,
     user: opts.UserMonitor = None,
@@ -37,8 +34,7 @@ def view(
                                    "a recording, off live (see the README: with a "
                                    "software-rendered viewer following a live run the bus "
                                    "stalled here)")] = None,
-    seconds: Annotated[float | None, typer.Option(
-        "--seconds", help="stop after this long (default: until Ctrl-C)")] = None,
+    seconds: opts.Seconds = None,
 ) -> None:
     """Serve a web page of a run: x, y, z, theta, phi, psi (setpoint, estimate and, on the
     simulator, truth), the tracking and decoder errors, the Hall decoder's section, loop
