@@ -2,8 +2,10 @@
 panel above Rerun's web viewer) beside the Foxglove SDK's WebSocket server, in one run.
 
 The bus carries truth, estimate and setpoint poses at 1 kHz through a real router, from a
-publisher here whose ``stamp_ns`` is the wall clock (time.time_ns), so the lag of anything a
-browser shows is the browser's clock minus the stamp it shows (one host, one clock).
+publisher process whose ``stamp_ns`` is the wall clock less the start (``--stamps run``, as a
+run's stamps start at 0) or the wall clock itself (``--stamps wall``), so the lag of anything a
+browser shows is the browser's clock minus the stamp it shows (one host, one clock). The Rerun
+case runs last: on this machine it stalled the bus (README, Watching in a browser).
 
 - ``view``: the real ``positioner view --connect`` process; headless Debian chromium opens its
   page for ``--seconds`` (default 60); the page notes each update's wall time and the stamp it
@@ -16,7 +18,7 @@ browser shows is the browser's clock minus the stamp it shows (one host, one clo
   bundles no viewer: its notebook widget loads https://embed.foxglove.dev/, which this closed
   network cannot reach, so only its transport is measured, not a Foxglove panel.
 
-    .venv/bin/python benchmarks/bench_view.py [--seconds 60]
+    .venv/bin/python benchmarks/bench_view.py [--seconds 60] [--stamps run|wall]
 """
 
 from __future__ import annotations
