@@ -5,8 +5,8 @@ Why a process: the numbers are served by a process that holds the bus and nothin
 (its SDK's threads, batching and encoding run in the child), so a viewer that falls behind or a
 child that dies costs the plots, never the numbers. (It did not cure the stall that
 benchmarks/bench_view.py shows with a software-rendered viewer following live data on this
-2-core machine, 2026-12-19: there the publisher itself stopped, whatever process the relay and
-the SDK were in; see the README's Benchmarks.)
+2-core machine, 2026-12-19, whatever process the relay and the SDK were in: README, Watching
+in a browser.)
 """
 
 from __future__ import annotations
