@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("replay", "replay"),
     "recover": ("recover", "recover"),
     "runs": ("runs", "app"),  # a group: runs [DIR], runs index, runs compare, runs sql
+    "view": ("view", "view"),
 }
 HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
         "record, analyse.")
