@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "monitor": ("monitor", "monitor"),
     "replay": ("replay", "replay"),
     "recover": ("recover", "recover"),
+    "study": ("study", "study"),
 }
 HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
         "record, analyse.")

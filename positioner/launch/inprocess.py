@@ -14,6 +14,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ from positioner.nodes.calibrator_logic import CalibratorLogic
 from positioner.nodes.controller_logic import fault_event
 from positioner.nodes.encoders import ENCODERS
 from positioner.nodes.logger_logic import LoggerLogic
-from positioner.nodes.rig import RigSetup, close_rig, open_rig
+from positioner.nodes.rig import RigFactory, RigSetup, close_rig, open_rig
 from positioner.nodes.source_logic import Block, SourceConfig, SourceLogic
 from positioner.run.config import RunSpec
 from positioner.run.experiments import Experiment
@@ -141,7 +142,9 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                    calibration: CalibrationRecord | None = None,
                    record_out: Path | None = None, records_dir: Path | None = None,
                    progress: Callable[[float, float], None] | None = None,
-                   status: Callable[[str], None] | None = None) -> RunResult:
+                   status: Callable[[str], None] | None = None,
+                   controller: ControllerConfig | None = None,
+                   rig_factory: RigFactory | None = None) -> RunResult:
     """Source, controller, calibrator and logger in this process, in lockstep: each
     experiment runs in blocks of samples through the compiled loop (``lockstep``) and is
     written to the recording in bulk.
@@ -152,16 +155,21 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     one is given). A calibration scan in the run is fitted when it ends, and the experiments
     after it run on the fit (written to ``record_out``, or into ``records_dir``).
 
+    ``controller`` sets the loops (gains, estimator; its decoder is ``spec.decoder``'s), by
+    default the paper's; ``rig_factory`` opens the rig instead of ``spec.rig_driver``'s
+    driver (a study's simulator built with its own tolerances and noise).
+
     The recording's accounting is a Zenoh run's: the source's ``run_end`` says what it
     published and received per channel, then the controller's and the calibrator's
     ``node_counts``."""
     name, exps = spec.experiments()
     period_ns = int(round(design.sample_period_s * 1e9))
-    rig = open_rig(spec.rig_driver, RigSetup(spec.seed, spec.stage_seed,
-                                             tuple(exps[0].start), period_ns))
+    setup = RigSetup(spec.seed, spec.stage_seed, tuple(exps[0].start), period_ns)
+    rig = open_rig(spec.rig_driver, setup) if rig_factory is None else rig_factory(setup)
+    config = replace(controller or ControllerConfig(), decoder=spec.decoder)
     try:
         return _run(spec, name, exps, SourceLogic(rig, SourceConfig(truth=spec.truth), design),
-                    design, calibration, record_out, records_dir, progress, status)
+                    design, calibration, record_out, records_dir, progress, status, config)
     finally:
         close_rig(rig)
 
@@ -169,7 +177,7 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
 def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
          design: RigParams, calibration: CalibrationRecord | None, record_out: Path | None,
          records_dir: Path | None, progress: Callable[[float, float], None] | None,
-         status: Callable[[str], None] | None) -> RunResult:
+         status: Callable[[str], None] | None, config: ControllerConfig) -> RunResult:
     record = calibration or datasheet_record(spec.rig, design)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -187,7 +195,6 @@ def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
     wall0 = time.perf_counter()
     counts = _Accounts(source.truth)
     log.put(counts.cal_pub.out([(ch.CALIBRATION, calibrator.record_payload())]))
-    config = ControllerConfig(decoder=spec.decoder)
     done = 0.0
     try:
         for slot in schedule.slots:

@@ -1,0 +1,114 @@
+"""A study's runs on Dask distributed (DESIGN.md section 10): a ``LocalCluster`` of worker
+processes on this machine (one per core by default), or an existing cluster's scheduler.
+
+A task is a whole run (``task.run_study_task``): the scheduler hands each to a worker, and a
+worker that dies takes nothing with it, since the scheduler gives its runs to another one.
+The client writes each row as its run completes (``results.ResultsTable``), keyed by the run's
+identity, so a run done twice is counted once and a study that stopped resumes where it did.
+Runs are seeded: the same spec gives the same rows wherever they ran.
+
+This module and the CLI are the only ones that import Dask.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .results import ResultsTable
+from .spec import StudySpec
+from .task import Row, run_study_task
+
+SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
+
+
+class StudyError(RuntimeError):
+    """A study that could not start (no scheduler there, a cluster that would not start);
+    the message is one line."""
+
+
+@dataclass
+class StudyOutcome:
+    table: Path
+    rows: list[Row]  # the spec's rows, in the spec's order
+    skipped: int  # done already (resumed)
+    ran: int  # completed by this call
+    failed: int  # of the spec's rows, those whose run did not complete (``ok`` False)
+    lost: list[str] = field(default_factory=list)  # runs Dask gave up on (not written)
+    where: str = ""  # the cluster
+
+
+def _env() -> dict[str, str]:
+    """What a local worker process must share with this one: the compile cache (so no task
+    recompiles the kernels) and the import path."""
+    keep = ("NUMBA_CACHE_DIR", "PYTHONPATH")
+    return {k: os.environ[k] for k in keep if k in os.environ}
+
+
+def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = None,
+              scheduler: str | None = None,
+              progress: Callable[[int, int, Row | None], None] | None = None,
+              status: Callable[[str], None] | None = None) -> StudyOutcome:
+    """Run the spec's runs not in ``table`` yet, each row written to it as it completes.
+    ``progress(done, total, row)`` hears of each (``row`` None at the start)."""
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    todo = [r for r in spec.runs if r.run_id not in table]
+    skipped = len(spec.runs) - len(todo)
+    total = len(spec.runs)
+    if progress is not None:
+        progress(skipped, total, None)
+    cluster: LocalCluster | None = None
+    lost: list[str] = []
+    ran = 0
+    try:
+        if scheduler is not None:
+            if status:
+                status(f"connecting to the scheduler at {scheduler}")
+            try:
+                client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+            except (OSError, TimeoutError) as e:
+                raise StudyError(f"no Dask scheduler at {scheduler} "
+                                 f"({' '.join(str(e).split()) or type(e).__name__})") from None
+            where = f"the cluster at {scheduler}"
+        else:
+            n = workers or os.cpu_count() or 1
+            if status:
+                status(f"starting a local cluster of {n} worker processes")
+            logging.getLogger("distributed").setLevel(logging.ERROR)
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None,
+                                   silence_logs=logging.ERROR, env=_env())
+            client = Client(cluster)
+            where = f"a local cluster of {n} worker processes"
+        with client:
+            if status:
+                status(f"{len(todo)} runs on {where}")
+            futures = [client.submit(run_study_task, r, key=f"positioner-study-{r.run_id}",
+                                     pure=False) for r in todo]
+            names = {f.key: r.run_id for f, r in zip(futures, todo)}
+            done = skipped
+            for fut in as_completed(futures):
+                try:
+                    row = fut.result()
+                except Exception as e:  # noqa: BLE001 - Dask gave up on it (KilledWorker)
+                    lost.append(f"{names[fut.key]}: {type(e).__name__}: "
+                                f"{' '.join(str(e).split())}"[:300])
+                    continue
+                finally:
+                    fut.release()
+                if table.add(row):
+                    ran += 1
+                    done += 1
+                if progress is not None:
+                    progress(done, total, row)
+    finally:
+        if cluster is not None:
+            cluster.close()
+    rows = table.rows_of([r.run_id for r in spec.runs])
+    table.write(order=[r.run_id for r in spec.runs])
+    return StudyOutcome(table.path, rows, skipped, ran,
+                        sum(1 for r in rows if not r["ok"]), lost, where)
