@@ -28,6 +28,10 @@ if TYPE_CHECKING:
     from positioner.study.task import Row
 
 SHORTCUT = "tolerance"
+# the shortcut's spec key -> its option, for errors
+FLAGS = {"params.decoder": "--decoder", "params.duration_s": "--duration",
+         "params.seed": "--seed", "experiments": "--experiment",
+         "stage_seeds": "--rigs/--first-seed"}
 SCHEDULER_RE = re.compile(r"(tcp|tls)://[A-Za-z0-9_.\-\[\]:]+:\d{1,5}")
 STUDIES_DIR = Path("studies")
 
@@ -85,7 +89,10 @@ def study(
 def _spec(target: str, rigs: int | None, experiment: list[str] | None,
           first_seed: int | None, duration: float | None, decoder: str | None,
           seed: int | None) -> StudySpec:
+    from positioner.run.config import ConfigError
     from positioner.study.spec import load_spec, tolerance_spec
+
+    from .run_config import refused
 
     shortcut = {"--rigs": rigs, "--experiment": experiment, "--first-seed": first_seed,
                 "--duration": duration, "--decoder": decoder, "--seed": seed}
@@ -105,8 +112,11 @@ def _spec(target: str, rigs: int | None, experiment: list[str] | None,
             raise ValueError(f"--rigs {rigs}: must be 1 to 100000")
         params = {k: v for k, v in (("duration_s", duration), ("decoder", decoder),
                                     ("seed", seed)) if v is not None}
-        return tolerance_spec(rigs, experiment or ["step-x"], 1 if first_seed is None
-                              else first_seed, params)
+        try:
+            return tolerance_spec(rigs, experiment or ["step-x"], 1 if first_seed is None
+                                  else first_seed, params)
+        except ConfigError as e:
+            raise refused(e, FLAGS) from None
 
 
 def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: str | None,
@@ -115,9 +125,12 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
     from positioner.study.driver import StudyError, run_study
 
     failed = 0
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("runs{task.fields[failed]}"), TimeElapsedColumn(),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+    # an error is said once the bar has gone (user_errors outside it)
+    with user_errors(warm.WarmError, StudyError), Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("runs{task.fields[failed]}"), TimeElapsedColumn(),
+            TimeRemainingColumn(), console=console, transient=True,
+            disable=not console.is_terminal) as bar:  # on a terminal (a log gets the lines)
         task = bar.add_task(spec.name, total=len(spec), failed="")
 
         def progress(done: int, total: int, row: Row | None) -> None:
@@ -131,11 +144,9 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
             bar.update(task, description=text)
 
         if scheduler is None:  # the local workers load this machine's cache
-            with user_errors(warm.WarmError):
-                warm.ensure(status)
-        with user_errors(StudyError):
-            res = run_study(spec, table, workers=workers, scheduler=scheduler,
-                            progress=progress, status=status)
+            warm.ensure(status)
+        res = run_study(spec, table, workers=workers, scheduler=scheduler,
+                        progress=progress, status=status)
     head = f"{spec.name}: {len(res.rows)} of {len(spec)} runs in {res.table}"
     if res.skipped:
         head += f" ({res.skipped} done before, resumed)"

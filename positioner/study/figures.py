@@ -40,9 +40,9 @@ def cdf_cyclic(frame: pd.DataFrame, out: Path, by: Sequence[str] = ()) -> Path |
                 v = v[np.isfinite(v)]
                 if not v.size:
                     continue
-                p = np.arange(1, v.size + 1) / v.size
+                p = np.arange(0, v.size + 1) / v.size  # from 0 below the smallest
                 p95 = float(np.percentile(v, 95))
-                line, = ax.step(v, p, where="post",
+                line, = ax.step(np.concatenate([v[:1], v]), p, where="post",
                                 label=f"{label + ': ' if label else ''}p95 {p95:.2f} um "
                                       f"({v.size} rigs)")
                 ax.axvline(p95, color=line.get_color(), linestyle=":", linewidth=0.8)
@@ -78,12 +78,12 @@ def overshoot_against(frame: pd.DataFrame, param: str, out: Path) -> Path | None
             ax.plot(x, yt, "x", color="C1", alpha=0.45, markersize=4,
                     label="each run, platen (truth: simulation only)")
         values = np.unique(x)
-        if values.size <= 30:
+        if param != "stage_seed" and values.size <= 30:  # the rigs are a population
             med = [float(np.median(y[x == v])) for v in values]
             lo = [float(np.percentile(y[x == v], 5)) for v in values]
             hi = [float(np.percentile(y[x == v], 95)) for v in values]
-            ax.plot(values, med, "-", color="k", label="median")
-            ax.fill_between(values, lo, hi, color="0.6", alpha=0.3, label="5-95 %")
+            ax.plot(values, med, "-", color="k", label="median (estimate)")
+            ax.fill_between(values, lo, hi, color="0.6", alpha=0.3, label="5-95 % (estimate)")
         ax.axhline(20.0, color="0.4", linestyle="--", linewidth=0.8,
                    label="Section V: about 20 %")
         ax.set_xlabel(param.replace("_", " "))
