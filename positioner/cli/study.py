@@ -25,7 +25,7 @@ from .errors import fail, user_errors
 if TYPE_CHECKING:
     from positioner.study.results import ResultsTable
     from positioner.study.spec import StudySpec
-    from positioner.study.task import Row
+    from positioner.study.columns import Row
 
 SHORTCUT = "tolerance"
 # the shortcut's spec key -> its option, for errors
@@ -150,11 +150,12 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
     head = f"{spec.name}: {len(res.rows)} of {len(spec)} runs in {res.table}"
     if res.skipped:
         head += f" ({res.skipped} done before, resumed)"
-    console.print(f"{head}; {res.ran} ran on {res.where}")
+    console.print(f"{head}; {res.ran} ran on {res.where}", soft_wrap=True)
     if res.failed:
         first = next(r for r in res.rows if not r["ok"])
         console.print(f"[yellow]{res.failed} runs did not complete (their rows say why; "
-                      f"the first: stage seed {first['stage_seed']}: {first['error']})[/yellow]")
+                      f"the first: stage seed {first['stage_seed']}: {first['error']})[/yellow]",
+                      soft_wrap=True)
     if res.lost:
         for line in res.lost:
             print(f"positioner: error: run {line}", file=sys.stderr)

@@ -1,7 +1,7 @@
 """A study's runs on Dask distributed (DESIGN.md section 10): a ``LocalCluster`` of worker
 processes on this machine (one per core by default), or an existing cluster's scheduler.
 
-A task is a whole run (``task.run_study_task``): the scheduler hands each to a worker, and a
+A task is a whole run (``run_task``): the scheduler hands each to a worker, and a
 worker that dies takes nothing with it, since the scheduler gives its runs to another one.
 The client writes each row as its run completes (``results.ResultsTable``), keyed by the run's
 identity, so a run done twice is counted once and a study that stopped resumes where it did.
@@ -18,9 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .columns import Row
 from .results import ResultsTable
-from .spec import StudySpec
-from .task import Row, run_study_task
+from .spec import RunInputs, StudySpec
 
 SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 
@@ -39,6 +39,14 @@ class StudyOutcome:
     failed: int  # of the spec's rows, those whose run did not complete (``ok`` False)
     lost: list[str] = field(default_factory=list)  # runs Dask gave up on (not written)
     where: str = ""  # the cluster
+
+
+def run_task(inputs: RunInputs) -> Row:
+    """The task of one run, as a worker runs it: the run's modules (the simulator, the
+    compiled kernels) are loaded there, never in the client."""
+    from .task import run_study_task
+
+    return run_study_task(inputs)
 
 
 def _env() -> dict[str, str]:
@@ -77,17 +85,17 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
         else:
             n = workers or os.cpu_count() or 1
             if status:
-                status(f"starting a local cluster of {n} worker processes")
+                status(f"starting a local cluster of {n} worker process{'es' if n > 1 else ''}")
             logging.getLogger("distributed").setLevel(logging.ERROR)
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address=None,
                                    silence_logs=logging.ERROR, env=_env())
             client = Client(cluster)
-            where = f"a local cluster of {n} worker processes"
+            where = f"a local cluster of {n} worker process{'es' if n > 1 else ''}"
         with client:
             if status:
                 status(f"{len(todo)} runs on {where}")
-            futures = [client.submit(run_study_task, r, key=f"positioner-study-{r.run_id}",
+            futures = [client.submit(run_task, r, key=f"positioner-study-{r.run_id}",
                                      pure=False) for r in todo]
             names = {f.key: r.run_id for f, r in zip(futures, todo)}
             done = skipped

@@ -20,7 +20,7 @@ import pandas as pd
 
 from positioner.atomic import write_text
 
-from .task import METRICS, STATUS, TIMINGS, Row
+from .columns import METRICS, STATUS, TIMINGS, Row
 
 TABLE = "runs.parquet"
 PERCENTILES = (5, 50, 90, 95)

@@ -42,33 +42,9 @@ from positioner.nodes.sim_rig import SimRig
 from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL, RigParams
 
+from .columns import METRICS, Row
 from .spec import RunInputs, StudyParams
 
-Row = dict[str, object]
-# the metric columns of a row, in order (inputs first: ``RunInputs.inputs``); NaN where a run
-# did not measure one. "_truth": against the simulator's truth (simulation only)
-METRICS: dict[str, str] = {
-    "fit_residual_uv": "rich model's residual, rms over the six Hall channels (uV)",
-    "fit_noise_uv": "the fit's estimate of the Hall noise (uV)",
-    "step_axis": "the axis whose steps were measured",
-    "steps": "steps in the ensemble",
-    "rise_ms": "rise time 10-90 %, estimate (ms)",
-    "overshoot_pct": "overshoot, estimate (%)",
-    "settling_ms": "settling time, estimate (ms)",
-    "steady_state_error": "steady-state error, estimate (um; urad for angles)",
-    "noise_x_um": "hold: x noise of the estimate, rms (um)",
-    "noise_y_um": "hold: y noise of the estimate, rms (um)",
-    "noise_psi_urad": "hold: psi noise of the estimate, rms (urad)",
-    "faults": "the controller's faults in the experiment",
-    "cyclic_x_um_truth": "cyclic decoding error in x over the scan after the fit, against "
-                         "truth (simulation only) (um rms)",
-    "cyclic_y_um_truth": "the same in y (um rms)",
-    "cyclic_psi_urad_truth": "the same in psi (urad rms)",
-    "overshoot_pct_truth": "overshoot of the platen, truth (simulation only) (%)",
-    "settling_ms_truth": "settling time of the platen, truth (simulation only) (ms)",
-}
-STATUS = ("ok", "error")  # whether the run completed; what stopped it ("" when it did)
-TIMINGS = ("wall_s", "worker")  # where and how long: not results (they differ run to run)
 
 
 def built(inputs: RunInputs, design: RigParams = NOMINAL) -> RigParams:

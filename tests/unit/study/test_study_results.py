@@ -16,7 +16,8 @@ from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL
 from positioner.study.results import ResultsTable, percentiles
 from positioner.study.spec import tolerance_spec
-from positioner.study.task import METRICS, built, controller_config, empty_row
+from positioner.study.columns import METRICS
+from positioner.study.task import built, controller_config, empty_row
 
 
 def _rows(n: int) -> list[dict[str, object]]:
