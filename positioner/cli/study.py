@@ -23,15 +23,15 @@ from . import options as opts
 from .errors import fail, user_errors
 
 if TYPE_CHECKING:
+    from positioner.study.columns import Row
     from positioner.study.results import ResultsTable
     from positioner.study.spec import StudySpec
-    from positioner.study.columns import Row
 
 SHORTCUT = "tolerance"
 # the shortcut's spec key -> its option, for errors
 FLAGS = {"params.decoder": "--decoder", "params.duration_s": "--duration",
          "params.seed": "--seed", "experiments": "--experiment",
-         "stage_seeds": "--rigs/--first-seed"}
+         "stage_seeds": "--rigs/--first-seed", "scan": "--scan"}
 SCHEDULER_RE = re.compile(r"(tcp|tls)://[A-Za-z0-9_.\-\[\]:]+:\d{1,5}")
 STUDIES_DIR = Path("studies")
 
@@ -52,6 +52,9 @@ def study(
         "--decoder", help="tolerance: Hall decoder, paper or quadrature (default)")] = None,
     seed: Annotated[int | None, typer.Option(
         "--seed", help="tolerance: the noise seed of every run (default 0)")] = None,
+    scan: Annotated[str | None, typer.Option(
+        "--scan", help="tolerance: the calibration scan (name or TOML with figures = "
+                       "[\"calibration\"]; default calibration-scan)")] = None,
     out: Annotated[Path | None, typer.Option(
         "--out", help="the study's directory: runs.parquet, percentiles.csv, PNGs (default "
                       "studies/<name>); a study there already resumes")] = None,
@@ -67,7 +70,7 @@ def study(
     Parquet row per run, a percentile table and figures. Runs go to a local Dask cluster or to
     --scheduler; an interrupted study resumes where it stopped."""
     console = Console(stderr=True)
-    spec = _spec(target, rigs, experiment, first_seed, duration, decoder, seed)
+    spec = _spec(target, rigs, experiment, first_seed, duration, decoder, seed, scan)
     if workers is not None and scheduler is not None:
         raise fail("--workers sizes the local cluster: drop it with --scheduler")
     if workers is not None and not 1 <= workers <= 1024:
@@ -88,14 +91,14 @@ def study(
 
 def _spec(target: str, rigs: int | None, experiment: list[str] | None,
           first_seed: int | None, duration: float | None, decoder: str | None,
-          seed: int | None) -> StudySpec:
+          seed: int | None, scan: str | None) -> StudySpec:
     from positioner.run.config import ConfigError
-    from positioner.study.spec import load_spec, tolerance_spec
+    from positioner.study.spec import DEFAULT_SCAN, load_spec, tolerance_spec
 
     from .run_config import refused
 
     shortcut = {"--rigs": rigs, "--experiment": experiment, "--first-seed": first_seed,
-                "--duration": duration, "--decoder": decoder, "--seed": seed}
+                "--duration": duration, "--decoder": decoder, "--seed": seed, "--scan": scan}
     with user_errors():
         if target != SHORTCUT:
             given = [k for k, v in shortcut.items() if v is not None]
@@ -114,7 +117,7 @@ def _spec(target: str, rigs: int | None, experiment: list[str] | None,
                                     ("seed", seed)) if v is not None}
         try:
             return tolerance_spec(rigs, experiment or ["step-x"], 1 if first_seed is None
-                                  else first_seed, params)
+                                  else first_seed, params, scan or DEFAULT_SCAN)
         except ConfigError as e:
             raise refused(e, FLAGS) from None
 
@@ -150,7 +153,9 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
     head = f"{spec.name}: {len(res.rows)} of {len(spec)} runs in {res.table}"
     if res.skipped:
         head += f" ({res.skipped} done before, resumed)"
-    console.print(f"{head}; {res.ran} ran on {res.where}", soft_wrap=True)
+    if res.ran or not res.skipped:
+        head += f"; {res.ran} ran on {res.where}"
+    console.print(head, soft_wrap=True)
     if res.failed:
         first = next(r for r in res.rows if not r["ok"])
         console.print(f"[yellow]{res.failed} runs did not complete (their rows say why; "

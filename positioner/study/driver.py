@@ -14,13 +14,18 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .columns import Row
 from .results import ResultsTable
 from .spec import RunInputs, StudySpec
+
+if TYPE_CHECKING:
+    from dask.distributed import Client
 
 SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 
@@ -62,43 +67,22 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
               status: Callable[[str], None] | None = None) -> StudyOutcome:
     """Run the spec's runs not in ``table`` yet, each row written to it as it completes.
     ``progress(done, total, row)`` hears of each (``row`` None at the start)."""
-    from dask.distributed import Client, LocalCluster, as_completed
-
     todo = [r for r in spec.runs if r.run_id not in table]
     skipped = len(spec.runs) - len(todo)
-    total = len(spec.runs)
+    done, total = skipped, len(spec.runs)
     if progress is not None:
-        progress(skipped, total, None)
-    cluster: LocalCluster | None = None
+        progress(done, total, None)
     lost: list[str] = []
-    ran = 0
-    try:
-        if scheduler is not None:
-            if status:
-                status(f"connecting to the scheduler at {scheduler}")
-            try:
-                client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
-            except (OSError, TimeoutError) as e:
-                raise StudyError(f"no Dask scheduler at {scheduler} "
-                                 f"({' '.join(str(e).split()) or type(e).__name__})") from None
-            where = f"the cluster at {scheduler}"
-        else:
-            n = workers or os.cpu_count() or 1
-            if status:
-                status(f"starting a local cluster of {n} worker process{'es' if n > 1 else ''}")
-            logging.getLogger("distributed").setLevel(logging.ERROR)
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address=None,
-                                   silence_logs=logging.ERROR, env=_env())
-            client = Client(cluster)
-            where = f"a local cluster of {n} worker process{'es' if n > 1 else ''}"
-        with client:
+    where = "no cluster (every run was done before)"
+    if todo:
+        from dask.distributed import as_completed
+
+        with _cluster(workers, scheduler, status) as (client, where):
             if status:
                 status(f"{len(todo)} runs on {where}")
             futures = [client.submit(run_task, r, key=f"positioner-study-{r.run_id}",
                                      pure=False) for r in todo]
             names = {f.key: r.run_id for f, r in zip(futures, todo)}
-            done = skipped
             for fut in as_completed(futures):
                 try:
                     row = fut.result()
@@ -108,15 +92,41 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
                     continue
                 finally:
                     fut.release()
-                if table.add(row):
-                    ran += 1
+                if table.add(row):  # False: a row of this run is in already
                     done += 1
                 if progress is not None:
                     progress(done, total, row)
-    finally:
-        if cluster is not None:
-            cluster.close()
-    rows = table.rows_of([r.run_id for r in spec.runs])
-    table.write(order=[r.run_id for r in spec.runs])
-    return StudyOutcome(table.path, rows, skipped, ran,
+    order = [r.run_id for r in spec.runs]
+    rows = table.rows_of(order)
+    table.write(order=order)
+    return StudyOutcome(table.path, rows, skipped, done - skipped,
                         sum(1 for r in rows if not r["ok"]), lost, where)
+
+
+@contextmanager
+def _cluster(workers: int | None, scheduler: str | None,
+             status: Callable[[str], None] | None) -> Iterator[tuple[Client, str]]:
+    """A client of the scheduler at ``scheduler``, or of a local cluster of ``workers``
+    processes (one per core by default), closed after."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        if status:
+            status(f"connecting to the scheduler at {scheduler}")
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError) as e:
+            raise StudyError(f"no Dask scheduler at {scheduler} "
+                             f"({' '.join(str(e).split()) or type(e).__name__})") from None
+        with client:
+            yield client, f"the cluster at {scheduler}"
+        return
+    n = workers or os.cpu_count() or 1
+    where = f"a local cluster of {n} worker process{'es' if n > 1 else ''}"
+    if status:
+        status(f"starting {where}")
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=logging.ERROR, env=_env()) as cluster, \
+            Client(cluster) as client:
+        yield client, where

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
+import pandas as pd  # type: ignore[import-untyped]  # (no pandas-stubs among the dependencies)
 
 from positioner.analysis.figures_style import STYLE
 from positioner.figure_io import pyplot, save_png

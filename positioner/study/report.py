@@ -7,7 +7,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-import pandas as pd
+import pandas as pd  # type: ignore[import-untyped]  # (no pandas-stubs among the dependencies)
 from rich.table import Table
 
 from .figures import cdf_cyclic, overshoot_against

@@ -324,11 +324,12 @@ def load_spec(path: str | Path) -> StudySpec:
 
 
 def tolerance_spec(rigs: int, experiments: list[str], first_seed: int = 1,
-                   params: Mapping[str, object] | None = None) -> StudySpec:
+                   params: Mapping[str, object] | None = None, scan: str = DEFAULT_SCAN
+                   ) -> StudySpec:
     """The ``tolerance`` shortcut: ``rigs`` drawn rigs (stage seeds ``first_seed`` on), each
-    calibrated and run through ``experiments``."""
+    calibrated on ``scan`` and run through ``experiments``."""
     doc = {"name": "tolerance", "description": f"{rigs} drawn rigs",
-           "experiments": list(experiments),
+           "experiments": list(experiments), "scan": scan,
            "stage_seeds": {"first": first_seed, "count": rigs},
            "params": dict(params or {})}
     return build_spec(doc, "study tolerance", Path.cwd(), "tolerance")

@@ -46,7 +46,6 @@ from .columns import METRICS, Row
 from .spec import RunInputs, StudyParams
 
 
-
 def built(inputs: RunInputs, design: RigParams = NOMINAL) -> RigParams:
     """The simulated rig of a run: its stage seed's build, tolerances and sensor noise scaled
     (the simulator's truth: only the simulator is given it)."""

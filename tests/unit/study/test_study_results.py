@@ -14,9 +14,9 @@ import pytest
 from positioner.control.designs import PAPER_DESIGNS
 from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL
+from positioner.study.columns import METRICS
 from positioner.study.results import ResultsTable, percentiles
 from positioner.study.spec import tolerance_spec
-from positioner.study.columns import METRICS
 from positioner.study.task import built, controller_config, empty_row
 
 
