@@ -164,16 +164,8 @@ class RunConfig:
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> RunConfig:
-        path = Path(path)
         where = f"run config {path}"
-        try:
-            with open(path, "rb") as f:
-                doc = tomllib.load(f)
-        except OSError as e:
-            raise ValueError(f"{where}: {e.strerror or e}") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{where}: not TOML ({' '.join(str(e).split())})") from None
-        return cls.from_mapping(doc, where)
+        return cls.from_mapping(read_toml(path, where), where)
 
     # ------------------------------------------------------------ what the values imply
 
@@ -199,6 +191,18 @@ class RunConfig:
             raise ConfigError("network.connect", "a node needs the router's endpoint")
         if name == "logger" and self.run.out is None:
             raise ConfigError("run.out", "the logger needs the recording's path")
+
+
+def read_toml(path: str | os.PathLike[str], where: str) -> dict[str, object]:
+    """A TOML file's document; a file that cannot be read or is not TOML is a one-line
+    ValueError that begins with ``where``."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as e:
+        raise ValueError(f"{where}: {e.strerror or e}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{where}: not TOML ({' '.join(str(e).split())})") from None
 
 
 def _sections(doc: object) -> dict[str, Section]:

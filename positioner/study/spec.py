@@ -38,7 +38,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ from typing import ClassVar
 
 from positioner.control.settings import TILT_GAIN_RANGE
 from positioner.run import checks
-from positioner.run.config import ConfigError, RunConfig, RunSpec
+from positioner.run.config import ConfigError, RunConfig, RunSpec, read_toml
 from positioner.run.schedule import is_scan
 from positioner.run.sections import Section, checked
 from positioner.stage.build import TOLERANCES, Tolerances
@@ -313,14 +312,7 @@ def load_spec(path: str | Path) -> StudySpec:
     """The study of a TOML file (every run built and checked)."""
     path = Path(path)
     where = f"study spec {path}"
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except OSError as e:
-        raise ValueError(f"{where}: {e.strerror or e}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{where}: not TOML ({' '.join(str(e).split())})") from None
-    return build_spec(doc, where, path.parent, path.stem)
+    return build_spec(read_toml(path, where), where, path.parent, path.stem)
 
 
 def tolerance_spec(rigs: int, experiments: list[str], first_seed: int = 1,
