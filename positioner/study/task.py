@@ -26,6 +26,7 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from positioner.analysis.cyclic import decoding_errors
 from positioner.analysis.measure import MeasuredExperiment, measure
@@ -82,7 +83,11 @@ def run_study_task(inputs: RunInputs) -> Row:
     row = empty_row(inputs)
     try:
         warm.ensure()  # a no-op once this machine's cache holds this version's kernels
-        with tempfile.TemporaryDirectory(prefix="positioner-study-") as tmp:
+        # one BLAS thread: the fit's least squares gives other last bits on another count of
+        # BLAS threads (the default is one per core), and the closed loop carries them into
+        # every figure; a Dask nanny sets one, a plain process or a --no-nanny worker does not
+        with threadpool_limits(limits=1, user_api="blas"), \
+                tempfile.TemporaryDirectory(prefix="positioner-study-") as tmp:
             _run(inputs, Path(tmp), row)
         row["ok"] = True
     except Exception as e:  # noqa: BLE001 - a run that fails is a row that says why
