@@ -158,7 +158,8 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
     console.print(head, soft_wrap=True)
     if res.failed:
         first = next(r for r in res.rows if not r["ok"])
-        console.print(f"[yellow]{res.failed} runs did not complete (their rows say why; "
+        runs = "run did" if res.failed == 1 else "runs did"
+        console.print(f"[yellow]{res.failed} {runs} not complete (their rows say why; "
                       f"the first: stage seed {first['stage_seed']}: {first['error']})[/yellow]",
                       soft_wrap=True)
     if res.lost:

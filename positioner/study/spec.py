@@ -60,6 +60,7 @@ NOISE_SCALE_RANGE = (0.0, 20.0)  # 0: noise-free sensors; 20x the rig's is far p
 TOLERANCE_SCALE_RANGE = (0.0, 10.0)  # 0: the rig as drawn on paper; 10x Table II's +-3 mV
 MAX_RUNS = 100_000  # a study of more runs than this is a typo
 DEFAULT_SCAN = "calibration-scan"
+SCAN_DECODER = "quadrature"  # the decoder that drives every run's scan
 TOP = ("name", "description", "experiments", "stage_seeds", "scan", "params", "sweep")
 
 
@@ -126,9 +127,13 @@ class RunInputs:
         """The run config's ``[run]`` of this run's ``target`` (the scan, or the experiment),
         in process, recorded to ``out``."""
         p = self.params
-        duration = p.duration_s if target == self.experiment else None
+        experiment = target == self.experiment
+        duration = p.duration_s if experiment else None
+        # the scan is driven as `positioner calibrate` drives it by default; the decoder under
+        # study decodes the experiment, on the fit's model for it
+        decoder = p.decoder if experiment else SCAN_DECODER
         return RunConfig.from_mapping({"run": {
-            "target": target, "seed": p.seed, "decoder": p.decoder, "stage_seed": self.stage_seed,
+            "target": target, "seed": p.seed, "decoder": decoder, "stage_seed": self.stage_seed,
             "mode": "in-process", "out": str(out),
             **({} if duration is None else {"duration_s": duration})}}).run
 

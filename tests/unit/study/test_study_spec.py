@@ -162,3 +162,6 @@ def test_a_runs_config_is_the_validated_in_process_run_config(tmp_path: Path) ->
     assert (spec.mode, spec.stage_seed, spec.seed, spec.duration_s) == ("in-process", 7, 4, 1.0)
     scan = run.run_spec(run.scan, tmp_path / "s.mcap")
     assert scan.target == "calibration-scan" and scan.duration_s is None  # the scan is whole
+    paper = tolerance_spec(1, ["step-x"], params={"decoder": "paper"}).runs[0]
+    assert paper.run_spec("step-x", tmp_path / "x.mcap").decoder == "paper"
+    assert paper.run_spec(paper.scan, tmp_path / "s.mcap").decoder == "quadrature"
