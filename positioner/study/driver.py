@@ -54,6 +54,12 @@ def run_task(inputs: RunInputs) -> Row:
     return run_study_task(inputs)
 
 
+def load_task_modules() -> None:
+    """What a run needs, imported (the compiled kernels loaded from the cache), so a worker's
+    first run is timed like the others."""
+    from . import task  # noqa: F401
+
+
 def _env() -> dict[str, str]:
     """What a local worker process must share with this one: the compile cache (so no task
     recompiles the kernels) and the import path."""
@@ -79,6 +85,9 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
 
         with _cluster(workers, scheduler, status) as (client, where):
             if status:
+                status(f"loading the runs' modules on {where}")
+            client.run(load_task_modules)  # the workers there now; one that joins later does
+            if status:  # it on its first run
                 status(f"{len(todo)} runs on {where}")
             futures = [client.submit(run_task, r, key=f"positioner-study-{r.run_id}",
                                      pure=False) for r in todo]
