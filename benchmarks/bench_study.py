@@ -2,16 +2,18 @@
 worker processes (aim: parallel efficiency >= 85 % on 2 cores), and the cluster path's
 overhead per run against a plain loop of the same runs in this one process (aim <= 5 %).
 
-The runs are a ``tolerance`` study's: drawn rigs (stage seeds 1..), each calibrated on the
+The runs are a ``tolerance`` study's: drawn rigs (stage seeds 1..N), each calibrated on the
 scan and run through ``step-x`` (shortened with --duration), analysed as ``positioner study``
 does. The plain loop calls the task function (``study.task.run_study_task``) one run after
 another, this process's imports and kernels loaded before its clock starts. The cluster path
-is ``study.driver.run_study`` whole: starting the cluster, loading the runs' modules on each
-worker, the runs, the table written after each. Its cost per run is the slope between N and
-2N runs on one worker (what a run adds), the fixed cost the rest; the rows of the loop and of
-both clusters are compared (they must be equal).
+is ``study.driver.run_study``, timed in its phases from its own status and progress calls:
+the fixed part (starting the cluster, loading the runs' modules on each worker), then the
+runs, from the first submit to the last row written. Each row carries its run's own time in
+the worker (``wall_s``), so what Dask and the table add per run is the runs' phase less those
+(on one worker), whatever the machine's load does to the runs themselves. The rows of the
+loop and of both clusters are compared (they must be equal).
 
-    .venv/bin/python benchmarks/bench_study.py [--runs 4] [--duration 1] [--scan NAME]
+    .venv/bin/python benchmarks/bench_study.py [--runs 6] [--duration 1] [--scan NAME]
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import datetime as dt
 import os
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -36,16 +39,38 @@ def _frame(rows: list[Row]) -> pd.DataFrame:
     return f.sort_values("run_id").reset_index(drop=True)
 
 
-def _cluster(spec: StudySpec, workers: int) -> tuple[float, list[Row]]:
+@dataclass
+class Timed:
+    total_s: float
+    fixed_s: float  # start to the first submit
+    runs_s: float  # the first submit to the last row
+    task_s: float  # the runs' own times in the workers, summed
+    rows: list[Row]
+
+
+def _cluster(spec: StudySpec, workers: int) -> Timed:
+    marks: dict[str, float] = {}
+
+    def status(text: str) -> None:
+        if " runs on " in text:
+            marks["submit"] = time.perf_counter()
+
+    def progress(done: int, total: int, row: Row | None) -> None:
+        if row is not None:
+            marks["last"] = time.perf_counter()
+
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        res = run_study(spec, ResultsTable(Path(tmp) / "runs.parquet"), workers=workers)
-        return time.perf_counter() - t0, res.rows
+        res = run_study(spec, ResultsTable(Path(tmp) / "runs.parquet"), workers=workers,
+                        status=status, progress=progress)
+        total = time.perf_counter() - t0
+    return Timed(total, marks["submit"] - t0, marks["last"] - marks["submit"],
+                 sum(float(r["wall_s"]) for r in res.rows), res.rows)  # type: ignore[arg-type]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=int, default=4, help="N (the cluster runs N and 2N)")
+    ap.add_argument("--runs", type=int, default=6)
     ap.add_argument("--duration", type=float, default=1.0, help="step-x's length, s")
     ap.add_argument("--scan", default=DEFAULT_SCAN, help="the calibration scan (name or TOML)")
     args = ap.parse_args()
@@ -54,35 +79,33 @@ def main() -> None:
 
     warm.ensure()
     n = args.runs
-
-    def spec(k: int) -> StudySpec:
-        return tolerance_spec(k, ["step-x"], params={"duration_s": args.duration},
-                              scan=args.scan)
-
-    print(f"bench_study {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC: runs of {args.scan} + "
-          f"{args.duration:g} s of step-x, N = {n}; {os.cpu_count()} CPUs, load "
+    spec = tolerance_spec(n, ["step-x"], params={"duration_s": args.duration}, scan=args.scan)
+    print(f"bench_study {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC: {n} runs of {args.scan} "
+          f"+ {args.duration:g} s of step-x; {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.1f}")
-    run_study_task(spec(1).runs[0])  # this process's imports and kernels, off the clock
+    run_study_task(spec.runs[0])  # this process's imports and kernels, off the clock
     t0 = time.perf_counter()
-    loop = [run_study_task(r) for r in spec(n).runs]
-    per_run = (time.perf_counter() - t0) / n
-    print(f"plain loop, one process, N runs: {per_run:.2f} s per run, "
-          f"{60 / per_run:.1f} runs/min")
-    t1n, rows1n = _cluster(spec(n), 1)
-    t12n, rows12n = _cluster(spec(2 * n), 1)
-    t22n, rows22n = _cluster(spec(2 * n), 2)
-    slope = (t12n - t1n) / n
-    fixed = t1n - n * slope
-    same = _frame(rows1n).equals(_frame(loop)) and _frame(rows12n).equals(_frame(rows22n))
-    print(f"local cluster, 1 worker: N runs {t1n:.1f} s, 2N runs {t12n:.1f} s: "
-          f"{60 * 2 * n / t12n:.1f} runs/min; per run {slope:.2f} s, fixed (cluster start, "
-          f"modules loaded) {fixed:.1f} s")
-    print(f"local cluster, 2 workers: 2N runs {t22n:.1f} s: {60 * 2 * n / t22n:.1f} runs/min")
-    print(f"cluster path overhead per run against the loop: {slope - per_run:+.2f} s = "
-          f"{100 * (slope - per_run) / per_run:+.1f} % (aim <= 5 %); with the fixed cost "
-          f"spread over 2N runs: {100 * (t12n / (2 * n) - per_run) / per_run:+.1f} %")
-    print(f"parallel efficiency, 2 workers vs 1 on 2N runs: {100 * t12n / (2 * t22n):.0f} % "
-          f"(aim >= 85 %); rows of the loop and the clusters equal: {same}; load "
+    loop = [run_study_task(r) for r in spec.runs]
+    t_loop = time.perf_counter() - t0
+    print(f"plain loop, one process: {t_loop:.1f} s, {t_loop / n:.2f} s per run, "
+          f"{60 * n / t_loop:.1f} runs/min")
+    one = _cluster(spec, 1)
+    two = _cluster(spec, 2)
+    for k, t in ((1, one), (2, two)):
+        print(f"local cluster, {k} worker{'s' if k > 1 else ''}: {t.total_s:.1f} s in all, "
+              f"fixed {t.fixed_s:.1f} s (cluster start, modules loaded), runs {t.runs_s:.1f} s: "
+              f"{60 * n / t.runs_s:.1f} runs/min ({60 * n / t.total_s:.1f} with the fixed part); "
+              f"a run's own time in a worker {t.task_s / n:.2f} s")
+    dask_over = (one.runs_s - one.task_s) / n
+    print(f"cluster path overhead per run: Dask and the table {dask_over * 1e3:+.0f} ms = "
+          f"{100 * dask_over / (one.task_s / n):+.1f} % of a run (aim <= 5 %); the runs' phase "
+          f"on 1 worker against the plain loop {100 * (one.runs_s - t_loop) / t_loop:+.1f} %, "
+          f"with the fixed part {100 * (one.total_s - t_loop) / t_loop:+.1f} %")
+    print(f"parallel efficiency, 2 workers vs 1 (runs' phase): "
+          f"{100 * one.runs_s / (2 * two.runs_s):.0f} % (aim >= 85 %); a run's own time on 2 "
+          f"workers / on 1: {two.task_s / one.task_s:.2f}")
+    same = _frame(one.rows).equals(_frame(loop)) and _frame(two.rows).equals(_frame(loop))
+    print(f"rows of the loop and of both clusters equal: {same}; load "
           f"{os.getloadavg()[0]:.1f} at the end")
 
 

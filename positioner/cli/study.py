@@ -148,8 +148,14 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
 
         if scheduler is None:  # the local workers load this machine's cache
             warm.ensure(status)
-        res = run_study(spec, table, workers=workers, scheduler=scheduler,
-                        progress=progress, status=status)
+        try:
+            res = run_study(spec, table, workers=workers, scheduler=scheduler,
+                            progress=progress, status=status)
+        except KeyboardInterrupt:
+            bar.stop()
+            print(f"positioner: interrupted: {len(table)} runs are in {table.path}; the same "
+                  "command resumes the study", file=sys.stderr)
+            raise typer.Exit(130) from None
     head = f"{spec.name}: {len(res.rows)} of {len(spec)} runs in {res.table}"
     if res.skipped:
         head += f" ({res.skipped} done before, resumed)"
