@@ -36,9 +36,7 @@ def calibrate(
     truth: opts.TruthCalibrate = "on",
     in_process: opts.InProcessCalibrate = False,
     plot: opts.PlotCalibrate = None,
-    scan: Annotated[str, typer.Option(
-        "--scan", help="the scan experiment (name or TOML with figures = "
-                       "[\"calibration\"])")] = "calibration-scan",
+    scan: opts.ScanCalibrate = "calibration-scan",
     decoder: opts.DecoderCalibrate = "quadrature",
     seed: opts.SeedCalibrate = 0,
     recording: opts.RecordingCalibrate = None,

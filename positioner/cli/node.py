@@ -45,8 +45,7 @@ def node(
     rig: opts.RigNode = None,
     rig_driver: opts.RigDriverNode = None,
     connect: opts.ConnectNode = None,
-    experiment: Annotated[str | None, typer.Option(
-        "--experiment", help="experiment or suite (source, controller; default paper)")] = None,
+    experiment: opts.ExperimentNode = None,
     duration: opts.DurationNode = None,
     seed: opts.SeedNode = None,
     stage_seed: opts.StageSeedNode = None,

@@ -114,6 +114,8 @@ InProcessCalibrate = Annotated[bool, _option(
 SeedRun = Annotated[int, _option("--seed", "noise seed (same seed, same run)")]
 SeedCalibrate = Annotated[int, _option("--seed", "noise seed of the simulated scan")]
 SeedNode = Annotated[int | None, _option("--seed", "noise seed (source)")]
+SeedStudy = Annotated[int | None, _option(
+    "--seed", "tolerance: the noise seed of every run (default 0)")]
 
 StageSeedRun = Annotated[int, _option(
     "--stage-seed", "the simulated build: Hall offsets, gains, sensor places, rotations and "
@@ -132,6 +134,21 @@ DecoderCalibrate = Annotated[str, _option(
     "--decoder", "decoder that drives the scan on the datasheet record")]
 DecoderNode = Annotated[str | None, _option(
     "--decoder", "paper or quadrature (controller; default quadrature)")]
+DecoderStudy = Annotated[str | None, _option(
+    "--decoder", "tolerance: the Hall decoder under study, paper or quadrature (default); "
+                 "every run's scan is driven by quadrature")]
+
+ExperimentNode = Annotated[str | None, _option(
+    "--experiment", "experiment or suite (source, controller; default paper)")]
+ExperimentStudy = Annotated[list[str] | None, _option(
+    "--experiment", "tolerance: the experiment each rig runs after its calibration (repeat "
+                    "for several; default step-x)")]
+
+ScanCalibrate = Annotated[str, _option(
+    "--scan", "the scan experiment (name or TOML with figures = [\"calibration\"])")]
+ScanStudy = Annotated[str | None, _option(
+    "--scan", "tolerance: the calibration scan of every run (name or TOML with figures = "
+              "[\"calibration\"]; default calibration-scan)")]
 
 DurationRun = Annotated[float | None, _option("--duration", "override the experiment's duration, s")]
 DurationNode = Annotated[float | None, _option("--duration", "override, s")]
@@ -179,6 +196,9 @@ OutRun = Annotated[Path | None, _option(
     "--out", "MCAP file to write (default runs/<name>-<UTC time>.mcap)")]
 OutCalibrate = Annotated[Path | None, _option(
     "--out", "record to write (default calibrations/<rig>-<UTC time>.toml)")]
+OutStudy = Annotated[Path | None, _option(
+    "--out", "the study's directory: runs.parquet, percentiles.csv, PNGs (default "
+             "studies/<name>); a study there already resumes")]
 OutNode = Annotated[Path | None, _option(
     "--out", "MCAP file (logger); calibration record TOML (calibrator)")]
 

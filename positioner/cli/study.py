@@ -42,22 +42,14 @@ def study(
              "README), or `tolerance`: --rigs drawn rigs through --experiment")],
     rigs: Annotated[int | None, typer.Option(
         "--rigs", help="tolerance: how many rigs to draw (stage seeds --first-seed on)")] = None,
-    experiment: Annotated[list[str] | None, typer.Option(
-        "--experiment", help="tolerance: the experiment each rig runs after its calibration "
-                             "(repeat for several; default step-x)")] = None,
+    experiment: opts.ExperimentStudy = None,
     first_seed: Annotated[int | None, typer.Option(
         "--first-seed", help="tolerance: the first stage seed (default 1)")] = None,
     duration: opts.DurationRun = None,
-    decoder: Annotated[str | None, typer.Option(
-        "--decoder", help="tolerance: Hall decoder, paper or quadrature (default)")] = None,
-    seed: Annotated[int | None, typer.Option(
-        "--seed", help="tolerance: the noise seed of every run (default 0)")] = None,
-    scan: Annotated[str | None, typer.Option(
-        "--scan", help="tolerance: the calibration scan (name or TOML with figures = "
-                       "[\"calibration\"]; default calibration-scan)")] = None,
-    out: Annotated[Path | None, typer.Option(
-        "--out", help="the study's directory: runs.parquet, percentiles.csv, PNGs (default "
-                      "studies/<name>); a study there already resumes")] = None,
+    decoder: opts.DecoderStudy = None,
+    seed: opts.SeedStudy = None,
+    scan: opts.ScanStudy = None,
+    out: opts.OutStudy = None,
     workers: Annotated[int | None, typer.Option(
         "--workers", help="worker processes of the local cluster (default: one per core)")
     ] = None,
