@@ -11,7 +11,9 @@ the fixed part (starting the cluster, loading the runs' modules on each worker),
 runs, from the first submit to the last row written. Each row carries its run's own time in
 the worker (``wall_s``), so what Dask and the table add per run is the runs' phase less those
 (on one worker), whatever the machine's load does to the runs themselves. The rows of the
-loop and of both clusters are compared (they must be equal).
+loop and of both clusters are compared (they must be equal). Last, since this shared machine's
+load moves a run's time by 2x from minute to minute, the same runs alternately in this process
+and on a one-worker cluster, one at a time: the median ratio of a run's time there to here.
 
     .venv/bin/python benchmarks/bench_study.py [--runs 6] [--duration 1] [--scan NAME]
 """
@@ -26,10 +28,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from positioner.study.columns import TIMINGS, Row
-from positioner.study.driver import run_study
+from positioner.study.driver import _env, load_task_modules, run_study, run_task
 from positioner.study.results import ResultsTable
 from positioner.study.spec import DEFAULT_SCAN, StudySpec, tolerance_spec
 
@@ -105,8 +108,33 @@ def main() -> None:
           f"{100 * one.runs_s / (2 * two.runs_s):.0f} % (aim >= 85 %); a run's own time on 2 "
           f"workers / on 1: {two.task_s / one.task_s:.2f}")
     same = _frame(one.rows).equals(_frame(loop)) and _frame(two.rows).equals(_frame(loop))
-    print(f"rows of the loop and of both clusters equal: {same}; load "
-          f"{os.getloadavg()[0]:.1f} at the end")
+    print(f"rows of the loop and of both clusters equal: {same}")
+    here, there = _alternating(spec, run_study_task)
+    ratio = np.median(np.asarray(there) / np.asarray(here))
+    print(f"alternating, run by run: here {np.median(here):.2f} s, in a worker (submit to "
+          f"result) {np.median(there):.2f} s: median ratio {ratio:.2f} ({100 * (ratio - 1):+.0f} "
+          f"% a run); load {os.getloadavg()[0]:.1f} at the end")
+
+
+def _alternating(spec: StudySpec, here_task: object) -> tuple[list[float], list[float]]:
+    """Each run here, then on a one-worker local cluster (submit to result)."""
+    from dask.distributed import Client, LocalCluster
+
+    assert callable(here_task)
+    here, there = [], []
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=40, env=_env()) as c, \
+            Client(c) as client:
+        client.run(load_task_modules)
+        client.submit(run_task, spec.runs[0], pure=False).result()  # the worker's first
+        for r in spec.runs:
+            t0 = time.perf_counter()
+            here_task(r)
+            here.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            client.submit(run_task, r, pure=False).result()
+            there.append(time.perf_counter() - t0)
+    return here, there
 
 
 if __name__ == "__main__":  # the local cluster's worker processes import this file (spawn)
