@@ -145,8 +145,9 @@ def _run(spec: StudySpec, table: ResultsTable, workers: int | None, scheduler: s
                             progress=progress, status=status)
         except KeyboardInterrupt:
             bar.stop()
-            print(f"positioner: interrupted: {len(table)} runs are in {table.path}; the same "
-                  "command resumes the study", file=sys.stderr)
+            runs = "1 run is" if len(table) == 1 else f"{len(table)} runs are"
+            print(f"positioner: interrupted: {runs} in {table.path}; the same command resumes "
+                  "the study", file=sys.stderr)
             raise typer.Exit(130) from None
     head = f"{spec.name}: {len(res.rows)} of {len(spec)} runs in {res.table}"
     if res.skipped:
