@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "recover": ("recover", "recover"),
     "runs": ("runs", "app"),  # a group: runs [DIR], runs index, runs compare, runs sql
     "view": ("view", "view"),
+    "study": ("study", "study"),
 }
 HELP = ("Hall-effect-sensing 6-DOF maglev positioner (Yu & Kim 2010): simulate, control, "
         "record, analyse.")

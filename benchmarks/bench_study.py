@@ -1,0 +1,141 @@
+"""Study throughput on Dask (issue 19): runs per minute on a local cluster of 1 and of 2
+worker processes (aim: parallel efficiency >= 85 % on 2 cores), and the cluster path's
+overhead per run against a plain loop of the same runs in this one process (aim <= 5 %).
+
+The runs are a ``tolerance`` study's: drawn rigs (stage seeds 1..N), each calibrated on the
+scan and run through ``step-x`` (shortened with --duration), analysed as ``positioner study``
+does. The plain loop calls the task function (``study.task.run_study_task``) one run after
+another, this process's imports and kernels loaded before its clock starts. The cluster path
+is ``study.driver.run_study``, timed in its phases from its own status and progress calls:
+the fixed part (starting the cluster, loading the runs' modules on each worker), then the
+runs, from the first submit to the last row written. Each row carries its run's own time in
+the worker (``wall_s``), so what Dask and the table add per run is the runs' phase less those
+(on one worker), whatever the machine's load does to the runs themselves. The rows of the
+loop and of both clusters are compared (they must be equal). Last, since this shared machine's
+load moves a run's time by 2x from minute to minute, the same runs alternately in this process
+and on a one-worker cluster, one at a time: the median ratio of a run's time there to here.
+
+    .venv/bin/python benchmarks/bench_study.py [--runs 6] [--duration 1] [--scan NAME]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from positioner.study.columns import TIMINGS, Row
+from positioner.study.driver import _env, load_task_modules, run_study, run_task
+from positioner.study.results import ResultsTable
+from positioner.study.spec import DEFAULT_SCAN, StudySpec, tolerance_spec
+
+
+def _frame(rows: list[Row]) -> pd.DataFrame:
+    f = pd.DataFrame(rows).drop(columns=list(TIMINGS))
+    return f.sort_values("run_id").reset_index(drop=True)
+
+
+@dataclass
+class Timed:
+    total_s: float
+    fixed_s: float  # start to the first submit
+    runs_s: float  # the first submit to the last row
+    task_s: float  # the runs' own times in the workers, summed
+    rows: list[Row]
+
+
+def _cluster(spec: StudySpec, workers: int) -> Timed:
+    marks: dict[str, float] = {}
+
+    def status(text: str) -> None:
+        if " runs on " in text:
+            marks["submit"] = time.perf_counter()
+
+    def progress(done: int, total: int, row: Row | None) -> None:
+        if row is not None:
+            marks["last"] = time.perf_counter()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = run_study(spec, ResultsTable(Path(tmp) / "runs.parquet"), workers=workers,
+                        status=status, progress=progress)
+        total = time.perf_counter() - t0
+    return Timed(total, marks["submit"] - t0, marks["last"] - marks["submit"],
+                 sum(float(r["wall_s"]) for r in res.rows), res.rows)  # type: ignore[arg-type]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=6)
+    ap.add_argument("--duration", type=float, default=1.0, help="step-x's length, s")
+    ap.add_argument("--scan", default=DEFAULT_SCAN, help="the calibration scan (name or TOML)")
+    args = ap.parse_args()
+    from positioner.launch import warm
+    from positioner.study.task import run_study_task
+
+    warm.ensure()
+    n = args.runs
+    spec = tolerance_spec(n, ["step-x"], params={"duration_s": args.duration}, scan=args.scan)
+    print(f"bench_study {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC: {n} runs of {args.scan} "
+          f"+ {args.duration:g} s of step-x; {os.cpu_count()} CPUs, load "
+          f"{os.getloadavg()[0]:.1f}")
+    run_study_task(spec.runs[0])  # this process's imports and kernels, off the clock
+    t0 = time.perf_counter()
+    loop = [run_study_task(r) for r in spec.runs]
+    t_loop = time.perf_counter() - t0
+    print(f"plain loop, one process: {t_loop:.1f} s, {t_loop / n:.2f} s per run, "
+          f"{60 * n / t_loop:.1f} runs/min")
+    one = _cluster(spec, 1)
+    two = _cluster(spec, 2)
+    for k, t in ((1, one), (2, two)):
+        print(f"local cluster, {k} worker{'s' if k > 1 else ''}: {t.total_s:.1f} s in all, "
+              f"fixed {t.fixed_s:.1f} s (cluster start, modules loaded), runs {t.runs_s:.1f} s: "
+              f"{60 * n / t.runs_s:.1f} runs/min ({60 * n / t.total_s:.1f} with the fixed part); "
+              f"a run's own time in a worker {t.task_s / n:.2f} s")
+    dask_over = (one.runs_s - one.task_s) / n
+    print(f"cluster path overhead per run: Dask and the table {dask_over * 1e3:+.0f} ms = "
+          f"{100 * dask_over / (one.task_s / n):+.1f} % of a run (aim <= 5 %); the runs' phase "
+          f"on 1 worker against the plain loop {100 * (one.runs_s - t_loop) / t_loop:+.1f} %, "
+          f"with the fixed part {100 * (one.total_s - t_loop) / t_loop:+.1f} %")
+    print(f"parallel efficiency, 2 workers vs 1 (runs' phase): "
+          f"{100 * one.runs_s / (2 * two.runs_s):.0f} % (aim >= 85 %); a run's own time on 2 "
+          f"workers / on 1: {two.task_s / one.task_s:.2f}")
+    same = _frame(one.rows).equals(_frame(loop)) and _frame(two.rows).equals(_frame(loop))
+    print(f"rows of the loop and of both clusters equal: {same}")
+    here, there = _alternating(spec, run_study_task)
+    ratio = np.median(np.asarray(there) / np.asarray(here))
+    print(f"alternating, run by run: here {np.median(here):.2f} s, in a worker (submit to "
+          f"result) {np.median(there):.2f} s: median ratio {ratio:.2f} ({100 * (ratio - 1):+.0f} "
+          f"% a run); load {os.getloadavg()[0]:.1f} at the end")
+
+
+def _alternating(spec: StudySpec, here_task: object) -> tuple[list[float], list[float]]:
+    """Each run here, then on a one-worker local cluster (submit to result)."""
+    from dask.distributed import Client, LocalCluster
+
+    assert callable(here_task)
+    here, there = [], []
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=40, env=_env()) as c, \
+            Client(c) as client:
+        client.run(load_task_modules)
+        client.submit(run_task, spec.runs[0], pure=False).result()  # the worker's first
+        for r in spec.runs:
+            t0 = time.perf_counter()
+            here_task(r)
+            here.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            client.submit(run_task, r, pure=False).result()
+            there.append(time.perf_counter() - t0)
+    return here, there
+
+
+if __name__ == "__main__":  # the local cluster's worker processes import this file (spawn)
+    main()
