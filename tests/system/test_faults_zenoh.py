@@ -332,10 +332,13 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     assert f"node logs: {logs}" in errs[0] and (logs / "source.log").is_file(), err
     k = kept(out)
     assert out.exists() and not k.truncated
-    with Recording(k.path) as r:
-        last_cmd = int(r.read(ch.key(RIG, ch.CURRENTS))["stamp_ns"][-1])
     safe = [e for e in k.of(events.Kind.SAFE_STATE, "source") if e["stamp_ns"] > 0]
     assert safe, f"no safe_state event; events: {event_types(k)}"
+    # from the last command the source applied, by its own clock (the recording lacks the
+    # killed controller's batch in progress: its last commands died with it)
+    last_cmd = int(safe[0]["detail"]["last_command_ns"])
+    with Recording(k.path) as r:
+        assert last_cmd >= int(r.read(ch.key(RIG, ch.CURRENTS))["stamp_ns"][-1])
     delay_ms = (safe[0]["stamp_ns"] - last_cmd) / 1e6
     wall_ms = (k.rx_ns(safe[0]) - killed_ns) / 1e6  # as the logger received it
     if link == "unix":
@@ -512,7 +515,9 @@ def test_router_killed_and_restarted_the_run_holds_and_goes_on(tmp_path: Path,
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = _router(endpoint)
     try:
-        p, out, _ = start(tmp_path, "router", "hold", "--duration", "6", connect=endpoint)
+        # long enough that every session is back before the end (zenoh retries after 1 s,
+        # then 2 s more; the launcher's warning comes when its own is back)
+        p, out, _ = start(tmp_path, "router", "hold", "--duration", "12", connect=endpoint)
         find_node(no_leftovers, "source")
         wait_for_data(out, p, 1.0)
         router.kill()
@@ -702,7 +707,7 @@ def test_stalled_subscriber_does_not_stall_the_run(tmp_path: Path, no_leftovers:
 
 def test_calibrator_dies_during_a_calibration_scan(tmp_path: Path, no_leftovers: str) -> None:
     p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "calibrator", "scan",
-                                   "calibration-scan", "--duration", "10", data_s=1.5,
+                                   "calibration-scan", "--duration", "30", data_s=1.5,
                                    cwd=tmp_path)
     assert p.returncode != 0
     errs = error_lines(err)
