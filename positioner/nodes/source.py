@@ -135,6 +135,11 @@ def run_source(bus: Bus, cfg: RunConfig,
                         wall0 = time.monotonic_ns() - src.t_ns  # the clock starts now
                     if realtime:
                         box.put(log_out)
+                    elif controller_gone or sup.gone("controller"):
+                        # lockstep with nobody to wait for: the stage in its safe state
+                        # until the launcher stops the run, paced at real time rather than
+                        # flooding the logger with samples at the simulator's speed
+                        time.sleep(period * 1e-9)
                     box.put(src.advance())
                 box.put(src.end(slot))
                 if evs is not None and is_scan(slot.experiment):

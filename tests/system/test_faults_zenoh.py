@@ -73,12 +73,13 @@ def row(case: str, seen: str, safe: str, kept: str, lost: str) -> None:
 def start(tmp: Path, name: str, *args: str, connect: str | None = None,
           cwd: Path | None = None, out: Path | None = None
           ) -> tuple[subprocess.Popen[str], Path, str]:
-    """``positioner run ARGS`` in the background (default ``hold --duration 20``): its
-    process, recording and router endpoint (a free loopback port, or ``connect``)."""
+    """``positioner run ARGS`` in the background (default ``hold --duration 60``: long
+    enough, at lockstep's speed, to be mid-run when the fault comes): its process, recording
+    and router endpoint (a free loopback port, or ``connect``)."""
     out = out or tmp / f"{name}.mcap"
     endpoint = connect or f"tcp/127.0.0.1:{free_port()}"
     net = ["--connect", endpoint] if connect else ["--listen", endpoint]
-    p = subprocess.Popen([POSITIONER, "run", *(args or ("hold", "--duration", "20")),
+    p = subprocess.Popen([POSITIONER, "run", *(args or ("hold", "--duration", "60")),
                           "--out", str(out), *net],
                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, cwd=cwd)
@@ -259,7 +260,7 @@ def test_a_clean_run_accounts_for_every_message_in_process_and_over_zenoh(
 def _kill_mid_run(tmp: Path, tag: str, node: str, name: str, *args: str,
                   data_s: float = 1.0, cwd: Path | None = None
                   ) -> tuple[subprocess.Popen[str], str, Path, int]:
-    """``positioner run ARGS`` (default ``hold --duration 20``), ``node`` killed (-9) once
+    """``positioner run ARGS`` (default ``hold --duration 60``), ``node`` killed (-9) once
     ``data_s`` of samples are recorded: the run, its stderr, its recording and the wall time
     of the kill."""
     p, out, _ = start(tmp, name, *args, cwd=cwd)
@@ -279,7 +280,7 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftover
     """The controller stops commanding: at once over the unix link (the source's end of it
     closed), after SENSOR_TIMEOUT_MS of silence over the zenoh link."""
     p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "source", f"killsrc-{link}",
-                                   "hold", "--duration", "20", "--loop-link", link)
+                                   "hold", "--duration", "60", "--loop-link", link)
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
@@ -322,7 +323,7 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     zenoh link the launched run keeps the source going long enough for its watchdog:
     safe_state within 50 ms. The error is one line naming the node and the kept logs."""
     p, err, out, killed_ns = _kill_mid_run(tmp_path, no_leftovers, "controller",
-                                           f"killctl-{link}", "hold", "--duration", "20",
+                                           f"killctl-{link}", "hold", "--duration", "60",
                                            "--loop-link", link)
     assert p.returncode != 0
     errs = error_lines(err)
