@@ -102,7 +102,7 @@ LoopSpinUs = Annotated[float | None, _option(
 PublishBatch = Annotated[int | None, _option(
     "--publish-batch", "samples of each 1 kHz channel per put on the bus (one batch message on "
                        "<channel>/batch, unpacked for every subscriber; 1: a message per sample "
-                       "on the channel's own key; default 20)")]
+                       "on the channel's own key, the default; 20 runs lockstep ~3.6x faster)")]
 
 # --wait-for: nodes (liveliness names) to wait for
 WaitForNode = Annotated[str | None, _option(

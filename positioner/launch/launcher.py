@@ -205,7 +205,7 @@ def _prepare(plan: _Plan, workdir: Path, start_ns: int
                               start_ns=start_ns, metadata=meta_file, login=plan.login,
                               ).write(workdir / CONFIG_FILE)
     router = None if net.connect else start_router(
-        [plan.endpoint, inner], net.router_config, workdir / "router.log", cfg.run.rig)
+        [plan.endpoint, inner], net.router_config, workdir / "router.log")
     return inner, config_file, router
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 from types import FrameType
 
 from positioner.bus.liveliness import Liveliness
-from positioner.bus.zenoh_config import lossless_egress
 
 START_TIMEOUT_S = 30.0
 GRACE_S = 5.0
@@ -41,12 +40,20 @@ class NodeProcess:
         return lines[-1] if lines else ""
 
 
-def start_router(listen: list[str], config: Path | None, log: Path,
-                 rig: str) -> subprocess.Popen[bytes]:
+# The run's nodes reach its router on a unix socket, everyone else over the network: what goes
+# out over the network is DROP, so a slow reader there holds up nobody. (A standalone router,
+# whose nodes come over the network too, tells them by their zids: ``lossless_egress``.)
+_NETWORK_EGRESS_DROP = [{"id": "network-egress-drop", "flows": ["egress"],
+                         "messages": ["put", "delete"],
+                         "link_protocols": ["tcp", "udp", "tls", "quic", "ws"],
+                         "overwrite": {"congestion_control": "drop"}}]
+
+
+def start_router(listen: list[str], config: Path | None, log: Path) -> subprocess.Popen[bytes]:
     """The run's router in a process of its own (``python -m positioner.bus.router``), once it
-    listens; a slow reader may hold up the rig's nodes only (``lossless_egress``)."""
+    listens."""
     spec = {"listen": listen, "config": str(config) if config else None,
-            "overrides": {"qos/network": lossless_egress([rig])}}
+            "overrides": {"qos/network": _NETWORK_EGRESS_DROP}}
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     with open(log, "wb") as fh:
         p = subprocess.Popen([sys.executable, "-m", "positioner.bus.router",

@@ -209,9 +209,12 @@ class LoggerSettings(Section):
     rescue_dir: Path | None = field(default=None, metadata=checked(checks.optional(checks.path())))
 
 
-# a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19): 20 samples a
-# put (20 ms of the run) take lockstep past 8x and cost a viewer < 1/10 s of lag
-PUBLISH_BATCH = 20
+# a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19); 20 samples a
+# put take lockstep over the unix link from 1.8x to 6.6x. Not the default yet: with batches,
+# a monitor across a network namespace could not connect to the run's router while it ran
+# (its DROP rule towards the network; 2026-12-19, not understood; tests/system/
+# test_security_zenoh.py::test_a_monitor_on_another_host_...). So --publish-batch 20 is asked for.
+PUBLISH_BATCH = 1
 
 
 @dataclass(frozen=True)
