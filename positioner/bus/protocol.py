@@ -15,12 +15,11 @@ from types import TracebackType
 from typing import Generic, Protocol, Self, TypeVar
 
 from positioner.datasets.channels import (
-    BY_SUFFIX,
     ROOT,
     Channel,
     batched,
+    channel_of,
     key,
-    split_key,
 )
 from positioner.datasets.codec import unpack_batch
 
@@ -79,7 +78,7 @@ def unbatch(full_key: str, payload: bytes, encoding: str) -> list[Message]:
         return [Message(full_key, payload, encoding)]
     try:
         parts = unpack_batch(payload)
-        channel = BY_SUFFIX.get(split_key(inner)[1])
+        channel = channel_of(inner)
     except ValueError:
         return []
     enc = encoding_of(channel) if channel is not None else encoding

@@ -95,7 +95,8 @@ def channel_of(full_key: str) -> Channel | None:
 # unpacks it for every subscriber, so receivers, recordings and analysis see one message per
 # sample on the channel's own key, as if each had come alone.
 BATCH = "batch"
-BATCHED: tuple[Channel, ...] = (HALL, LASER, TRUTH, ESTIMATE, SETPOINT, WRENCH, CURRENTS)
+BATCHED: frozenset[Channel] = frozenset((HALL, LASER, TRUTH, ESTIMATE, SETPOINT, WRENCH,
+                                          CURRENTS))
 
 
 def batch_of(channel: Channel) -> Channel:

@@ -104,7 +104,7 @@ def _cannot_write(bus: Bus, logic: LoggerLogic, e: OSError,
     rescued = ""
     if writer.pending():
         where = Path(rescue_dir or tempfile.gettempdir())
-        name = part.name.removesuffix(".part").removesuffix(".mcap") + ".rescued.mcap"
+        name = writer.path.stem + ".rescued.mcap"
         try:
             path, n = writer.rescue(where / name, {"rescued": {
                 "recording": str(writer.path), "reason": why,

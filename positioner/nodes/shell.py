@@ -25,8 +25,6 @@ from positioner.datasets.codec import pack_batch
 from positioner.nodes import realtime as rt
 from positioner.run.config import RunConfig
 
-_BATCHED = frozenset(ch.BATCHED)
-
 
 class Stop:
     """Set by SIGTERM/SIGINT; the loops look at it between samples."""
@@ -52,7 +50,8 @@ class Outbox:
     With ``batch`` > 1 the 1 kHz channels' samples go out ``batch`` at a time, one put per
     channel (``channels.batch_of``; the bus unpacks them for every subscriber): all pending
     batches at once when one is full, when the oldest sample is ``BATCH_AGE_NS`` old, before
-    any other message (so an event never overtakes the samples before it) and at ``flush``.
+    any other message (so an event never overtakes the samples before it, and a node's
+    ``node_counts`` at its end takes what waits).
     A node that dies loses its pending batches (at most ``batch`` samples a channel)."""
 
     def __init__(self, bus: Bus, channels: Iterable[ch.Channel] = (), batch: int = 1) -> None:
@@ -73,7 +72,7 @@ class Outbox:
         t0 = time.perf_counter_ns()
         full = False
         for channel, payload in out:
-            if self.batch > 1 and channel in _BATCHED:
+            if self.batch > 1 and channel in ch.BATCHED:
                 pending = self._pending.get(channel)
                 if pending is None:
                     pending = self._pending[channel] = []
@@ -89,13 +88,6 @@ class Outbox:
         if full or (self._since_ns and t0 - self._since_ns >= BATCH_AGE_NS):
             self._put_batches()
         self.busy_ns += time.perf_counter_ns() - t0
-
-    def flush(self) -> None:
-        """Put the pending batches now (a node's end, before it waits for anything)."""
-        if self._since_ns:
-            t0 = time.perf_counter_ns()
-            self._put_batches()
-            self.busy_ns += time.perf_counter_ns() - t0
 
     def _publisher(self, channel: ch.Channel) -> Publisher:
         p = self.pubs.get(channel.suffix)

@@ -113,10 +113,11 @@ def test_a_batch_goes_out_when_its_first_sample_is_old(monkeypatch: pytest.Monke
         box.put([(ch.HALL, _hall(1))])
         assert [stamp_seq(m.payload)[1] for m in sub.drain()] == [0, 1]
         box.put([(ch.HALL, _hall(2))])
-        box.flush()  # a node's end: what waits goes (alone, a sample goes as itself)
+        # a node's end (its node_counts): what waits goes first, alone a sample as itself
+        box.put([(ch.EVENTS, events.event(3_000_000, "source", events.Kind.RUN_END, {}))])
         assert [stamp_seq(m.payload)[1] for m in sub.drain()] == [2]
         hall_key = ch.key("sim0", ch.HALL)
-        assert wire == [hall_key + "/batch", hall_key]
+        assert wire == [hall_key + "/batch", hall_key, ch.key("sim0", ch.EVENTS)]
         single = Outbox(bus, (ch.HALL,), batch=1)
         single.put([(ch.HALL, _hall(3))])
         assert wire[-1] == hall_key and len(sub.drain()) == 1
