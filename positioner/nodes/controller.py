@@ -176,6 +176,9 @@ def _accept(listening: UnixListening | LoopEnd, stop: Stop, sup: Supervision) ->
         raise
 
 
+GONE_GRACE_S = 0.1  # see _ControllerWatch.source_gone
+
+
 class _ControllerWatch(threading.Thread):
     """Beside the controller's blocking receive: ends the loop on run_end, on SIGTERM or when
     the launcher goes away, and raises ``sensor_timeout`` once when samples stop (the
@@ -196,6 +199,7 @@ class _ControllerWatch(threading.Thread):
         self.last_stamp = 0
         self.wake: Callable[[], None] = lambda: None  # ends the loop's blocking receive
         self._source_gone = False
+        self._gone_at = 0.0
         self._events = bus.publisher(ch.EVENTS)
         self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
         self.known = record.name
@@ -262,7 +266,7 @@ class _ControllerWatch(threading.Thread):
             quiet = time.monotonic() - max(self.last_rx, thawed) > self.timeout_s
             if self.paused_at is not None and self.last_rx > self.paused_at:
                 self.paused_at = None  # samples again
-            if self._source_gone and not timed_out:
+            if self._source_gone and not timed_out and now - self._gone_at >= GONE_GRACE_S:
                 timed_out = True  # its end of the link closed: no waiting for the silence
                 self._put(events.event(self.last_stamp, "controller", events.Kind.SENSOR_TIMEOUT,
                                        {"after_ms": 0, "action": "stopped commanding",
@@ -276,7 +280,10 @@ class _ControllerWatch(threading.Thread):
                 timed_out = False
 
     def source_gone(self) -> None:
-        """The source's end of the link closed: said at once (``sensor_timeout``)."""
+        """The source's end of the link closed: said (``sensor_timeout``) unless the run's
+        end comes within GONE_GRACE_S (a source that finished closes its end right after its
+        ``run_end``, which comes the slower way, through the router)."""
+        self._gone_at = time.monotonic()
         self._source_gone = True
 
 
