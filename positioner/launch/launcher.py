@@ -197,7 +197,7 @@ def _prepare(plan: _Plan, workdir: Path, start_ns: int
     meta_file.write_text(json.dumps(run_metadata(cfg.run, plan.name, plan.exps,
                                                  plan.calibration, list(NODES), start_ns,
                                                  cfg.network.loop_link,
-                                                 cfg.network.publish_batch)))
+                                                 cfg.publish_batch)))
     net = cfg.network
     # the nodes reach a router of the run's own on its unix socket (see the module doc)
     inner = plan.endpoint if net.connect else f"unixsock-stream/{workdir / ROUTER_SOCKET}"

@@ -66,7 +66,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
     calibration = record.params(decoder)
     config = ControllerConfig(decoder=decoder, tilt_gain=cfg.tilt_gain)
     box = Outbox(bus, (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH, ch.EVENTS),
-                 batch=cfg.network.publish_batch)
+                 batch=cfg.publish_batch)
     received = events.Counts()
     # the link's listening side exists before the token, so the source finds it
     listening = controller_listens(bus, cfg, credentials, box.counts)

@@ -50,7 +50,7 @@ def run_source(bus: Bus, cfg: RunConfig,
         src = SourceLogic(rig, SourceConfig(truth=spec.truth,
                                             watchdog_ns=int(cfg.source.watchdog_ms * 1e6)))
         box = Outbox(bus, (ch.HALL, ch.LASER, ch.TRUTH, ch.EVENTS, ch.LOOP),
-                     batch=cfg.network.publish_batch)
+                     batch=cfg.publish_batch)
         received = events.Counts()  # commands
         realtime = spec.mode == "realtime"
         if realtime:  # said once the logger is there (below), with the CPU's wake-up latency

@@ -48,6 +48,7 @@ The file (every key optional; a missing key takes its default)::
     password_file = "rig.pw"
     tls_ca = "ca.pem"               # tls/ endpoints, with tls_cert and tls_key for mTLS
     loop = "unixsock-stream//tmp/x/loop.sock"  # the direct source-controller link
+    publish_batch = 20              # samples per put; default: 20 lockstep, 1 realtime
     [launch]
     parent = "launcher"          # nodes exit when this liveliness token goes away
     direct = true                # the launcher puts the loop on a unix socket of the run
@@ -68,6 +69,7 @@ from positioner.atomic import write_text
 from positioner.calibration.record import dumps_toml
 from positioner.run.sections import (
     MODES,
+    PUBLISH_BATCH,
     REALTIME_TILT_GAIN,
     CalibrationSettings,
     ConfigError,
@@ -175,6 +177,13 @@ class RunConfig:
         if self.controller.tilt_gain is not None:
             return self.controller.tilt_gain
         return REALTIME_TILT_GAIN if self.run.mode == "realtime" else 1.0
+
+    @property
+    def publish_batch(self) -> int:
+        """Samples of a 1 kHz channel per put on the bus (its default depends on the mode)."""
+        if self.network.publish_batch is not None:
+            return self.network.publish_batch
+        return PUBLISH_BATCH.get(self.run.mode, 1)
 
     def require_pipeline(self) -> None:
         """Refuses a config the Zenoh pipeline (the launcher, a node process) cannot run."""

@@ -210,11 +210,11 @@ class LoggerSettings(Section):
 
 
 # a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19); 20 samples a
-# put take lockstep over the unix link from 1.8x to 6.6x. Not the default yet: with batches,
-# a monitor across a network namespace could not connect to the run's router while it ran
-# (its DROP rule towards the network; 2026-12-19, not understood; tests/system/
-# test_security_zenoh.py::test_a_monitor_on_another_host_...). So --publish-batch 20 is asked for.
-PUBLISH_BATCH = 1
+# put take lockstep over the unix link from 1.8x to 6.6x. The default by mode: lockstep, a
+# simulation run for its speed, batches; realtime, the rig that people and their scripts watch
+# live, keeps a message per sample on each channel's own key (DESIGN.md section 3), at a cost
+# the 1 ms tick can carry. A batch waits at most 20 ms (nodes.shell.Outbox).
+PUBLISH_BATCH = {"lockstep": 20, "realtime": 1}
 
 
 @dataclass(frozen=True)
@@ -241,8 +241,10 @@ class NetworkSettings(Section):
     # the unix link's wait: a non-blocking receive spun this long before sleeping in poll
     loop_spin_us: float = field(default=0.0, metadata=checked(checks.number(0.0, 1000.0)))
     # samples of a 1 kHz channel per put on the bus (DESIGN.md section 3: a batch on
-    # <channel>/batch, unpacked for every subscriber); 1: a message per sample on the channel
-    publish_batch: int = field(default=PUBLISH_BATCH, metadata=checked(checks.integer(1, 1000)))
+    # <channel>/batch, unpacked for every subscriber); 1: a message per sample on the channel;
+    # None: by the run's mode (PUBLISH_BATCH; RunConfig.publish_batch)
+    publish_batch: int | None = field(default=None, metadata=checked(
+        checks.optional(checks.integer(1, 1000))))
 
     def _cross(self) -> None:
         if self.loop is not None and self.loop_link != "zenoh":

@@ -42,8 +42,9 @@ from positioner.datasets import events
 from positioner.datasets.codec import decode_json
 from positioner.datasets.reader import Recording
 from positioner.launch.launcher import LaunchResult
+from positioner.nodes.controller import GONE_GRACE_S
 from positioner.nodes.logger import FLUSH_INTERVAL_S
-from positioner.run.sections import PUBLISH_BATCH
+from positioner.run.sections import PUBLISH_BATCH as _BATCHES
 
 pytestmark = pytest.mark.slow
 
@@ -271,6 +272,7 @@ def _kill_mid_run(tmp: Path, tag: str, node: str, name: str, *args: str,
     return p, finish(p), out, killed_ns
 
 
+PUBLISH_BATCH = _BATCHES["lockstep"]  # these runs are lockstep
 LINKS = pytest.mark.parametrize("link", ["unix", "zenoh"])  # issue 16: the loop's links
 
 
@@ -279,8 +281,8 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftover
                                                      link: str) -> None:
     """The controller stops commanding: at once over the unix link (the source's end of it
     closed), after SENSOR_TIMEOUT_MS of silence over the zenoh link."""
-    p, err, out, _ = _kill_mid_run(tmp_path, no_leftovers, "source", f"killsrc-{link}",
-                                   "hold", "--duration", "60", "--loop-link", link)
+    p, err, out, killed_ns = _kill_mid_run(tmp_path, no_leftovers, "source", f"killsrc-{link}",
+                                           "hold", "--duration", "60", "--loop-link", link)
     assert p.returncode != 0
     errs = error_lines(err)
     assert len(errs) == 1 and "node source was killed by SIGKILL at " in errs[0], err
@@ -294,10 +296,12 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftover
     got = k.received("controller")[HALL]
     assert k.recorded(ch.CURRENTS.suffix) <= got
     delay_ms = (k.rx_ns(timeout[0]) - int(k.hall_rx_ns.max())) / 1e6
-    if link == "unix":  # the watch thread says it at its next look (every 20 ms)
+    if link == "unix":  # it stops at once (no samples come); the watch thread says so at its
+        # next look (every 20 ms) once GONE_GRACE_S passed without the run's end
         assert timeout[0]["detail"]["after_ms"] == 0, timeout[0]
         assert "loop link closed" in timeout[0]["detail"]["reason"], timeout[0]
-        assert 0 <= delay_ms <= 150, delay_ms
+        said_ms = (k.rx_ns(timeout[0]) - killed_ns) / 1e6  # from the kill, to the logger
+        assert GONE_GRACE_S * 1e3 <= said_ms <= GONE_GRACE_S * 1e3 + 100, said_ms
     else:
         assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
     assert contiguous(k.hall_seq) and k.stats[HALL]["gaps"] == 0

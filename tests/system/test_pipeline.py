@@ -112,7 +112,7 @@ def test_full_lockstep_run(clean_hold: tuple[LaunchResult, Path]) -> None:
         assert set(json.loads(run["nodes"])) == {"calibrator", "logger", "controller", "source"}
         assert md["config"]["seed"] == "0" and md["config"]["mode"] == "lockstep"
         assert md["config"]["loop_link"] == "unix"  # issue 16: the default link, recorded
-        assert md["config"]["publish_batch"] == str(PUBLISH_BATCH)  # and the batch
+        assert md["config"]["publish_batch"] == str(PUBLISH_BATCH["lockstep"])  # batch
         assert json.loads(md["calibration"]["record"])
         stats = {t: json.loads(s) for t, s in md["logger_stats"].items()}
         for c in KHZ:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import time
 import uuid
@@ -219,8 +220,11 @@ def test_a_monitor_on_another_host_sees_the_run_and_strangers_are_kept_out(
     ep = f"tcp/{rig_ip}:{7447 + os.getpid() % 1000}"
     cfg = write_config(tmp_path, ep)
     out = tmp_path / "run.mcap"
+    # long enough never to end by itself, stopped (Ctrl-C) once the laptop has seen it: a
+    # 15 s hold, batched, was over in a few seconds, before the laptop's second monitor had
+    # started ("Unable to connect ... Timeout": the router had gone with the run)
     run = subprocess.Popen(["ip", "netns", "exec", rig_ns, POSITIONER, "run", "hold",
-                            "--duration", "15", "--listen", ep, "--router-config", str(cfg),
+                            "--duration", "300", "--listen", ep, "--router-config", str(cfg),
                             "--out", str(out)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            stdin=subprocess.DEVNULL, cwd=tmp_path)
@@ -257,15 +261,22 @@ def test_a_monitor_on_another_host_sees_the_run_and_strangers_are_kept_out(
         put = subprocess.run(["ip", "netns", "exec", lap_ns, sys.executable, "-c", script],
                              capture_output=True, text=True, timeout=60, check=False)
         assert put.returncode == 0, put.stderr
-        _, err = run.communicate(timeout=150)
-        assert run.returncode == 0, err
+        assert run.poll() is None, "the run ended before the checks did"
+        run.send_signal(signal.SIGINT)
+        _, err = run.communicate(timeout=60)
+        assert [ln for ln in err.splitlines() if ln.strip()][-1].startswith(
+            "positioner: error: interrupted"), err
     finally:
         if run.poll() is None:
             run.terminate()
             run.wait(20)
     with Recording(out) as rec:
+        assert not rec.truncated  # the logger, stopped last, closed the file
         assert not [t for t, _, d in rec.messages() if MARK in d]
-        assert rec.counts()["positioner/sim0/command/currents"] == 15_000
+        counts = rec.counts()
+        # every sample answered, none commanded by the laptop
+        assert counts["positioner/sim0/command/currents"] == counts["positioner/sim0/sensors/hall"]
+        assert counts["positioner/sim0/sensors/hall"] > 1000
 
 
 def test_launcher_refuses_an_open_listener_in_one_line(tmp_path: Path) -> None:

@@ -126,6 +126,18 @@ def test_the_tilt_gain_defaults_by_mode() -> None:
     assert real.updated({"controller": {"tilt_gain": 1.2}}).tilt_gain == 1.2
 
 
+def test_the_publish_batch_defaults_by_mode_and_a_given_one_wins() -> None:
+    """Lockstep batches its puts (a simulation run for speed); realtime keeps a message per
+    sample on each channel's own key for whoever watches the rig live (DESIGN.md section 3)."""
+    lock = RunConfig.from_mapping({"run": {"mode": "lockstep"}})
+    real = RunConfig.from_mapping({"run": {"mode": "realtime"}})
+    assert (lock.publish_batch, real.publish_batch) == (20, 1)
+    assert real.updated({"network": {"publish_batch": 5}}).publish_batch == 5
+    assert lock.updated({"network": {"publish_batch": 1}}).publish_batch == 1
+    with pytest.raises(ConfigError, match="network.publish_batch"):
+        lock.updated({"network": {"publish_batch": 0}})
+
+
 # ----------------------------------------------------------------------------- refusals
 
 
