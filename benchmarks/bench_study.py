@@ -109,18 +109,41 @@ def main() -> None:
           f"workers / on 1: {two.task_s / one.task_s:.2f}")
     same = _frame(one.rows).equals(_frame(loop)) and _frame(two.rows).equals(_frame(loop))
     print(f"rows of the loop and of both clusters equal: {same}")
-    here, there = _alternating(spec, run_study_task)
-    ratio = np.median(np.asarray(there) / np.asarray(here))
-    print(f"alternating, run by run: here {np.median(here):.2f} s, in a worker (submit to "
-          f"result) {np.median(there):.2f} s: median ratio {ratio:.2f} ({100 * (ratio - 1):+.0f} "
-          f"% a run); load {os.getloadavg()[0]:.1f} at the end")
+    here, there = _alternating(spec)
+    wall = [t.wall_s / h.wall_s for h, t in zip(here, there)]
+    cpu = [t.cpu_s / h.cpu_s for h, t in zip(here, there)]
+    print(f"alternating, run by run: here {np.median([h.wall_s for h in here]):.2f} s, in a "
+          f"worker (submit to result) {np.median([t.wall_s for t in there]):.2f} s: median "
+          f"ratio {np.median(wall):.2f} ({100 * (np.median(wall) - 1):+.0f} % a run); the run's "
+          f"own CPU (its thread's, which the load does not inflate as much) "
+          f"{np.median([h.cpu_s for h in here]):.2f} s here, "
+          f"{np.median([t.cpu_s for t in there]):.2f} s there: median ratio "
+          f"{np.median(cpu):.2f}; minor page faults a run {np.median([h.faults for h in here]):.0f}"
+          f" here, {np.median([t.faults for t in there]):.0f} there; load "
+          f"{os.getloadavg()[0]:.1f} at the end")
 
 
-def _alternating(spec: StudySpec, here_task: object) -> tuple[list[float], list[float]]:
+@dataclass
+class Cost:
+    wall_s: float
+    cpu_s: float  # the run's thread
+    faults: int  # minor page faults of the process during the run
+
+
+def _costed(inputs: object) -> Cost:
+    """``driver.run_task`` (what a worker runs), with what it cost where it ran."""
+    import resource
+
+    f0, c0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.thread_time()
+    run_task(inputs)  # type: ignore[arg-type]
+    return Cost(0.0, time.thread_time() - c0,
+                resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+
+
+def _alternating(spec: StudySpec) -> tuple[list[Cost], list[Cost]]:
     """Each run here, then on a one-worker local cluster (submit to result)."""
     from dask.distributed import Client, LocalCluster
 
-    assert callable(here_task)
     here, there = [], []
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None, silence_logs=40, env=_env()) as c, \
@@ -129,11 +152,13 @@ def _alternating(spec: StudySpec, here_task: object) -> tuple[list[float], list[
         client.submit(run_task, spec.runs[0], pure=False).result()  # the worker's first
         for r in spec.runs:
             t0 = time.perf_counter()
-            here_task(r)
-            here.append(time.perf_counter() - t0)
+            h = _costed(r)
+            h.wall_s = time.perf_counter() - t0
+            here.append(h)
             t0 = time.perf_counter()
-            client.submit(run_task, r, pure=False).result()
-            there.append(time.perf_counter() - t0)
+            t = client.submit(_costed, r, pure=False).result()
+            t.wall_s = time.perf_counter() - t0
+            there.append(t)
     return here, there
 
 

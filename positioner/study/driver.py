@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .columns import Row
+from .heap import glibc_heap_as_usual
 from .results import ResultsTable
 from .spec import RunInputs, StudySpec
 
@@ -51,7 +52,9 @@ def run_task(inputs: RunInputs) -> Row:
     compiled kernels) are loaded there, never in the client."""
     from .task import run_study_task
 
+    glibc_heap_as_usual()
     return run_study_task(inputs)
+
 
 
 def load_task_modules() -> None:
