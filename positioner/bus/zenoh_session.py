@@ -78,6 +78,9 @@ log = logging.getLogger(__name__)
 _POLL_FINE_S = 50e-6  # poll step while a wait is young (a 1 kHz loop waits < 1 ms)
 _POLL_FINE_FOR_S = 5e-3
 _POLL_COARSE_S = 1e-3
+# connected() looks at the session's routers at most this often (each look costs 3-16 us
+# of a 1 kHz loop, 2026-12-20; a router lost is seen by zenoh itself no sooner)
+CONNECTED_FRESH_NS = 1_000_000
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -274,6 +277,8 @@ class ZenohBus(SessionBase[_Handle]):
         self._lock = threading.Lock()
         self._closed = False
         self._client = mode == "client"
+        self._connected_at = 0  # monotonic ns of the last look at the session's routers
+        self._connected = True
 
     # -- pub/sub
     def publisher(self, channel: Channel, *, block: bool = True) -> ZenohPublisher:
@@ -413,10 +418,15 @@ class ZenohBus(SessionBase[_Handle]):
             return False
         if not self._client:
             return True
+        now = time.monotonic_ns()
+        if now - self._connected_at < CONNECTED_FRESH_NS:  # a lockstep source asks per sample
+            return self._connected
         try:
-            return bool(self._session.info.routers_zid())
+            self._connected = bool(self._session.info.routers_zid())
         except zenoh.ZError:
-            return False
+            self._connected = False
+        self._connected_at = now
+        return self._connected
 
     # -- lifetime
     def close(self) -> None:

@@ -23,6 +23,7 @@ after ``ROUTER_WAIT_S`` the run stops.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -30,7 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -164,11 +165,6 @@ def _plan(cfg: RunConfig, status: Callable[[str], None] | None) -> _Plan:
         datasheet_record(spec.rig, NOMINAL)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if cfg.launch.pin and spec.mode == "realtime" and hasattr(os, "sched_setaffinity"):
-        try:  # before the router starts: its threads inherit the CPU, and so do the nodes
-            os.sched_setaffinity(0, {rt.OTHER_CPU})
-        except OSError:
-            pass
     net = cfg.network
     endpoint = net.connect or net.listen or (
         rcfg.listen[0] if rcfg is not None and rcfg.source else f"tcp/127.0.0.1:{free_port()}")
@@ -285,9 +281,39 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
     a process of its own reading the one config this writes into the run's scratch directory.
     The node logs go to ``log_dir`` (default: the scratch directory, kept beside the recording
     after a failure)."""
+    plan = _plan(cfg, status)
+    with _other_cpu(cfg.launch.pin):
+        return _launch(plan, log_dir, on_event, progress)
+
+
+@contextlib.contextmanager
+def _other_cpu(pin: bool) -> Iterator[None]:
+    """This process on the CPU the loop does not use, while the run lasts (its router's
+    threads inherit it, and so do the nodes: the source and the controller then take the
+    loop's CPU), and back to what it had after (a caller's other work keeps its CPUs)."""
+    had: set[int] | None = None
+    if pin and (os.cpu_count() or 1) > 1 and hasattr(os, "sched_setaffinity"):
+        try:
+            had = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {rt.OTHER_CPU})
+        except OSError:
+            had = None
+    try:
+        yield
+    finally:
+        if had is not None:
+            try:
+                os.sched_setaffinity(0, had)
+            except OSError:
+                pass
+
+
+def _launch(plan: _Plan, log_dir: Path | None,
+            on_event: Callable[[events.Json], None] | None,
+            progress: Callable[[float, float], None] | None) -> LaunchResult:
     from positioner.bus.zenoh_session import ZenohBus
 
-    plan = _plan(cfg, status)
+    cfg = plan.cfg
     workdir = Path(tempfile.mkdtemp(prefix="positioner-run-"))
     log_dir = log_dir or workdir
     try:

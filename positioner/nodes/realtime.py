@@ -5,7 +5,7 @@ processes on one CPU costs a third of one across two: no cross-CPU wake-up), run
 SCHED_FIFO where that is permitted (a lab PC's other work cannot preempt them), lock their
 memory (no page fault in the loop), and keep the garbage collector out of the loop: frozen
 after the warm-up, collected between experiments. The router, the logger and the calibrator
-take the other CPU.
+take the other CPU. A lockstep run pins the same way (``share_loop_cpu``), and nothing more.
 """
 
 from __future__ import annotations
@@ -21,6 +21,19 @@ OTHER_CPU = 1  # router, logger, calibrator
 # CPU at once (an equal priority would wait for the controller to finish its log puts)
 SOURCE_PRIORITY, CONTROLLER_PRIORITY = 60, 50
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+def share_loop_cpu() -> str:
+    """Lockstep: only the pinning of ``setup`` (the source and the controller take turns on
+    one CPU, so each hand-over is a wake-up on the CPU just given up, not a cross-CPU one
+    behind the logger's work); no SCHED_FIFO, no locked memory. One line of what it got."""
+    if (os.cpu_count() or 1) < 2:
+        return "not pinned (one CPU)"
+    try:
+        os.sched_setaffinity(0, {LOOP_CPU})
+        return f"pinned to CPU {LOOP_CPU}"
+    except (OSError, AttributeError) as e:
+        return f"not pinned ({getattr(e, 'strerror', e)})"
 
 
 def setup(priority: int, cpu: int = LOOP_CPU, fifo: bool = True) -> str:

@@ -52,7 +52,7 @@ The file (every key optional; a missing key takes its default)::
     [launch]
     parent = "launcher"          # nodes exit when this liveliness token goes away
     direct = true                # the launcher puts the loop on a unix socket of the run
-    pin = true                   # realtime: the launcher's process on the other CPU
+    pin = true                   # the loop on one CPU, the launcher and the rest on the other
 """
 
 from __future__ import annotations

@@ -279,5 +279,6 @@ class LaunchSettings(Section):
     # the launcher puts the loop's link in the run's directory (network.loop_socket, or with
     # the zenoh link network.loop on a unix socket there)
     direct: bool = field(default=True, metadata=checked(checks.flag))
-    # realtime: the launcher (and the router in it) on the CPU the loop does not use
+    # the launcher (and the router in it, the logger, the calibrator) on the CPU the loop's
+    # source and controller do not use (in lockstep too: the nodes pin, nothing more)
     pin: bool = field(default=True, metadata=checked(checks.flag))
