@@ -28,6 +28,8 @@ class LiveView:
     ``RerunServer.url``) its samples are streamed there for the viewer."""
 
     mode = "live"
+    rerun_close_s = 3.0
+    """On close, how long the Rerun child may take to send the few seconds of plots queued."""
 
     def __init__(self, bus: Bus, *, rerun_url: str | None = None, rate_hz: float = 20.0,
                  batch_s: float = 0.1) -> None:
@@ -71,4 +73,4 @@ class LiveView:
             self._thread.join(2.0)
         self.monitor.close()
         if self.sink is not None:
-            self.sink.close()
+            self.sink.close(self.rerun_close_s)

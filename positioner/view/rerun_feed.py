@@ -3,17 +3,22 @@
 
 Why a process: the numbers are served by a process that holds the bus and nothing of Rerun
 (its SDK's threads, batching and encoding run in the child), so a viewer that falls behind or a
-child that dies costs the plots, never the numbers. (It did not cure the stall that
-benchmarks/bench_view.py shows with a software-rendered viewer following live data on this
-2-core machine, 2026-12-19, whatever process the relay and the SDK were in: README, Watching
-in a browser.)
+child that dies costs the plots, never the numbers. Why a bounded queue in front of the pipe:
+``samples`` and ``event`` never wait. A thread of the feed's own writes to the pipe; when the
+child does not read (busy, stopped, gone) the pipe fills, that thread waits, the queue fills
+and what comes next is dropped and counted (``dropped``), so nothing Rerun does can hold up the
+thread that calls the feed, nor through it the monitor (tests/unit/view/test_live.py stops
+the child and watches the view's numbers keep up).
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
+import queue
 import threading
+import time
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -56,27 +61,50 @@ def _send_recording(sink: Any, path: str, rig: str) -> None:
         send_recording(sink, read_poses(chans), chans.events())
 
 
+QUEUE = 64
+"""Messages waiting for the pipe: at the view's 10 batches a second, 6 s of plots."""
+STUCK_S = 1.0
+"""On close, a child that took nothing from the pipe for this long is not waited for."""
+
+
 class RerunFeed:
     """The parent's end: ``samples`` and ``event`` as a ``RerunSink`` takes them (so
-    ``nodes.monitor.stream_to_rerun`` feeds either), ``recording`` sends a whole file."""
+    ``nodes.monitor.stream_to_rerun`` feeds either), ``recording`` sends a whole file. Neither
+    waits for the child: past ``queue`` messages waiting they are dropped (``dropped``)."""
 
-    def __init__(self, url: str, recording_id: str, *, name: str = "", batch_s: float = 0.1
-                 ) -> None:
+    def __init__(self, url: str, recording_id: str, *, name: str = "", batch_s: float = 0.1,
+                 queue_size: int | None = None) -> None:
         ctx = mp.get_context("spawn")  # sessions and runtimes do not survive a fork
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child, args=(child, url, recording_id, name, batch_s),
                                  name="positioner-view-rerun", daemon=True)
         self._proc.start()
         child.close()
-        self._lock = threading.Lock()
+        self._queue: queue.Queue[tuple[object, ...] | None] = queue.Queue(
+            QUEUE if queue_size is None else queue_size)
         self.dropped = 0
+        self.sent = 0
+        self._writer = threading.Thread(target=self._write, name="view-rerun-pipe",
+                                        daemon=True)
+        self._writer.start()
 
-    def _send(self, *msg: object) -> None:
-        with self._lock:
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def _write(self) -> None:  # the only thread that may wait for the child
+        while (msg := self._queue.get()) is not None:
             try:
                 self._conn.send(msg)
+                self.sent += 1
             except (BrokenPipeError, OSError):  # the child is gone: only the plots stop
                 self.dropped += 1
+
+    def _send(self, *msg: object) -> None:
+        try:
+            self._queue.put_nowait(msg)
+        except queue.Full:  # the child is behind: these plots are lost, the numbers are not
+            self.dropped += 1
 
     def scene(self) -> None:
         self._send("scene")
@@ -92,10 +120,30 @@ class RerunFeed:
     def recording(self, path: str | os.PathLike[str], rig: str) -> None:
         self._send("recording", os.fspath(path), rig)
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 15.0) -> None:
+        """Lets the child send what is queued while it reads (within ``timeout_s``), then ends
+        it: a child that reads nothing for ``STUCK_S`` is not waited for."""
+        end = time.monotonic() + timeout_s
         self._send("close")
-        self._conn.close()
-        self._proc.join(15)
+        last = -1
+        while time.monotonic() < end and last != self.sent:  # stops when the child does
+            last = self.sent
+            try:
+                self._queue.put(None, timeout=STUCK_S)
+                break
+            except queue.Full:
+                continue
+        last = -1
+        while self._writer.is_alive() and time.monotonic() < end and last != self.sent:
+            last = self.sent
+            self._writer.join(STUCK_S)
+        if not self._writer.is_alive():
+            self._proc.join(max(0.1, end - time.monotonic()))
         if self._proc.is_alive():
-            self._proc.terminate()
+            self._proc.kill()  # a stopped child takes no SIGTERM until continued
             self._proc.join(5)
+        if self._writer.is_alive():  # it waited on the child's pipe, which is broken now
+            with contextlib.suppress(queue.Full):
+                self._queue.put(None, timeout=5)
+            self._writer.join(5)
+        self._conn.close()
