@@ -3,6 +3,7 @@ authentication and access control from a config file (``bus/security.py``)."""
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -32,7 +33,12 @@ def router(
     from positioner.bus.zenoh_config import lossless_egress, tune_process
     from positioner.datasets.channels import DEFAULT_RIG
 
-    tune_process()
+    # not the app-runtime handover of a node: with it this router's zenoh work has one thread,
+    # and a push waiting for room in a slow peer's queue holds it, so nothing is read from
+    # any link (seen: source and controller 1-1.4 MB unsent to a router reading nothing, issue
+    # 18's "stall"); see tune_process. The launcher's router (bus/router.py) does the same.
+    os.environ.pop("ZENOH_RUNTIME", None)
+    tune_process(runtime=False)
     with user_errors(BusError, ValueError):
         cfg = RouterConfig.load(config) if config is not None else RouterConfig()
         if listen:
