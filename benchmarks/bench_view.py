@@ -4,14 +4,20 @@ panel above Rerun's web viewer) beside the Foxglove SDK's WebSocket server, in o
 The bus carries truth, estimate and setpoint poses at 1 kHz through a real router, from a
 publisher process whose ``stamp_ns`` is the wall clock less the start (``--stamps run``, as a
 run's stamps start at 0) or the wall clock itself (``--stamps wall``), so the lag of anything a
-browser shows is the browser's clock minus the stamp it shows (one host, one clock). The Rerun
-case runs last: on this machine it stalled the bus (README, Watching in a browser).
+browser shows is the browser's clock minus the stamp it shows (one host, one clock). With
+``--run ARGS`` a real ``positioner run ARGS`` feeds the bus instead, one per view case, started
+once the page (and Rerun's viewer) is up; its stamps are its source's clock, so where they start
+on the wall clock is estimated (``Stamps``). The router is ``positioner router``.
 
 - ``view``: the real ``positioner view --connect`` process; headless Debian chromium opens its
   page for ``--seconds`` (default 60); the page notes each update's wall time and the stamp it
   shows (``window.viewStats.shown``). Printed: updates per second, the lag's p50/p99/max, the
-  view process's CPU, and the Rerun viewer's own time cursor behind the wall clock (its
-  ``viewer_state()``, the Viewer Control API's GetStateResponse, read from the page).
+  view process's CPU, how old the newest sample the view holds is (its status read once a
+  second, not through the browser: the bus's side), and the Rerun viewer's own time cursor
+  behind the wall clock (its ``viewer_state()``, the Viewer Control API's GetStateResponse,
+  read from the page). ``BENCH_VIEW_TRACE=1`` prints the view's age each second;
+  ``BENCH_VIEW_ON_STALL=CMD`` runs CMD once (``$VIEW_PID`` set) when it passes 3 s, e.g.
+  ``py-spy dump``, ``ss -tnpio`` and ``gdb -batch -ex 'thread apply all bt'`` of the router.
 - ``foxglove``: the same monitor (``nodes.monitor``) in this process feeding the Foxglove SDK's
   WebSocket server at the view's rate (20 snapshots/s, JSON); a minimal page here speaks its
   protocol (``foxglove.sdk.v1``: subscribe, binary message frames) and notes the same. The SDK
@@ -19,6 +25,7 @@ case runs last: on this machine it stalled the bus (README, Watching in a browse
   network cannot reach, so only its transport is measured, not a Foxglove panel.
 
     .venv/bin/python benchmarks/bench_view.py [--seconds 60] [--stamps run|wall]
+        [--cases view,foxglove,rerun] [--run 'hold --duration 60 --mode realtime']
 """
 
 from __future__ import annotations
@@ -27,10 +34,14 @@ import argparse
 import datetime as dt
 import json
 import os
+import shlex
+import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -44,6 +55,9 @@ from positioner.datasets.codec import codec
 from positioner.view import CHROMIUM, CHROMIUM_ARGS
 
 POSITIONER = str(Path(sys.executable).parent / "positioner")
+NO_RERUN = "view --no-rerun (status panel only)"
+FOXGLOVE = "foxglove-sdk WebSocket server"
+RERUN = "view --rerun (status panel + Rerun web viewer)"
 
 
 def publish(ep: str, stop: threading.Event, counts: list[int], t0_ns: int = 0) -> None:
@@ -71,6 +85,28 @@ def publish(ep: str, stop: threading.Event, counts: list[int], t0_ns: int = 0) -
     finally:
         counts.append(k)
         bus.close()
+
+
+class Stamps:
+    """Where the bus's stamps start on the wall clock: known (the publisher's ``t0``) or, for a
+    real run (``--run``), whose stamps are its source's own clock from its start, estimated as
+    the smallest receive-minus-stamp the view reports while measured (``restart`` at the
+    window's start: a run's clock starts anew after its warm-up), so that run's lags leave out
+    the fastest sample's transport, ~1 ms on loopback."""
+
+    def __init__(self, t0_ns: int | None) -> None:
+        self.estimated = t0_ns is None
+        self.t0_ns = 0 if t0_ns is None else t0_ns
+        self._offsets: list[int] = []
+
+    def restart(self) -> None:
+        self._offsets = []
+
+    def observe(self, status: dict[str, Any]) -> None:
+        got, stamp = status.get("received_unix_ns"), status.get("stamp_ns")
+        if self.estimated and got is not None and stamp is not None:
+            self._offsets.append(int(got) - int(stamp))
+            self.t0_ns = min(self._offsets)
 
 
 def lags(shown: list[list[float]], t0_ns: int) -> dict[str, float]:
@@ -157,6 +193,37 @@ def rerun_cursor_lag(page: Any, t0_ns: int) -> float | None:
     return (now_ns - max(near)) / 1e6 if near else None
 
 
+def view_held(url: str, stamps: Stamps) -> tuple[int, int | None]:
+    """The wall clock now and the stamp of the newest sample the view holds (its status read
+    straight, not through the page): the bus's side of the lag, whatever the browser does."""
+    with urllib.request.urlopen(url + "status.json", timeout=10) as r:
+        status = json.load(r)
+    stamps.observe(status)
+    return time.time_ns(), status.get("stamp_ns")
+
+
+def watch_view(url: str, stamps: Stamps, held: list[tuple[int, int | None]],
+               done: threading.Event) -> None:
+    """Every second until ``done``: how old the view's newest sample is (``held``);
+    ``BENCH_VIEW_TRACE=1`` prints it, ``BENCH_VIEW_ON_STALL=CMD`` runs CMD once when it passes
+    3 s (``$VIEW_PID``: the view's pid, from the environment of this call's caller)."""
+    on_stall = os.environ.get("BENCH_VIEW_ON_STALL")
+    t0 = time.monotonic()
+    while not done.wait(1.0):
+        held.append(view_held(url, stamps))
+        age_ms = age(*held[-1], stamps.t0_ns)
+        if os.environ.get("BENCH_VIEW_TRACE"):
+            print(f"  {time.monotonic() - t0:5.1f} s: the view's newest sample "
+                  f"{age_ms:.0f} ms old", file=sys.stderr, flush=True)
+        if on_stall and age_ms > 3000:  # once: e.g. py-spy dump of "$VIEW_PID"
+            subprocess.run(on_stall, shell=True, check=False)
+            on_stall = None
+
+
+def age(wall_ns: int, stamp: int | None, t0_ns: int) -> float:
+    return float("nan") if stamp is None else (wall_ns - t0_ns - stamp) / 1e6
+
+
 def browser() -> tuple[Any, Any]:
     from playwright.sync_api import sync_playwright
 
@@ -165,14 +232,33 @@ def browser() -> tuple[Any, Any]:
     return pw, pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
 
 
-def bench_view(ep: str, seconds: float, t0_ns: int, rerun: bool = True) -> dict[str, Any]:
+def viewer_started(page: Any) -> bool:
+    frame = next((f for f in page.frames if "/rerun/" in f.url), None)
+    return frame is not None and bool(frame.evaluate("() => window._handle !== undefined"))
+
+
+def shown_while_fed(shown: list[list[float]]) -> list[list[float]]:
+    """The page's updates up to the last that showed a new stamp (after a run ends the page
+    shows its last sample, older and older: that is no lag)."""
+    last = max((i for i in range(1, len(shown)) if shown[i][1] != shown[i - 1][1]), default=0)
+    return shown[:last + 1]
+
+
+def bench_view(ep: str, seconds: float, stamps: Stamps, rerun: bool = True,
+               run: list[str] | None = None) -> dict[str, Any]:
+    """The page of a ``positioner view`` process (with Rerun's viewer or without) for
+    ``seconds``. With ``run`` (``positioner run`` arguments) a run of its own feeds the bus,
+    started once the page (and the viewer) is up, as a person opens the page and starts a
+    run; it is measured from its first sample to its end or ``seconds``."""
     import psutil
 
     p = subprocess.Popen([POSITIONER, "view", "--connect", ep, "--listen", "127.0.0.1:0",
                           "--rerun" if rerun else "--no-rerun"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          stdin=subprocess.DEVNULL)
-    pw = b = None
+    os.environ["VIEW_PID"] = str(p.pid)  # for BENCH_VIEW_ON_STALL
+    pw = b = source = None
+    tmp = tempfile.TemporaryDirectory(prefix="bench-view-")
     try:
         assert p.stdout is not None
         url = p.stdout.readline().split()[2]
@@ -180,23 +266,48 @@ def bench_view(ep: str, seconds: float, t0_ns: int, rerun: bool = True) -> dict[
         page = b.new_page(viewport={"width": 1400, "height": 900})
         page.goto(url)
         page.wait_for_function("() => window.viewStats.updates > 3", timeout=60_000)
-        if rerun:  # measured once the viewer runs (its 49 MB of wasm compiled) with data
-            deadline = time.monotonic() + 120
-            while rerun_cursor_lag(page, t0_ns) is None and time.monotonic() < deadline:
+        deadline = time.monotonic() + 120
+        if run is not None:
+            while rerun and not viewer_started(page) and time.monotonic() < deadline:
+                time.sleep(1.0)
+            source = subprocess.Popen(
+                [POSITIONER, "run", *run, "--connect", ep, "--out", f"{tmp.name}/run.mcap"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        page.wait_for_function("() => window.viewStats.last.stamp_ns !== null",
+                               timeout=180_000)  # a run's first start compiles its kernels
+        view_held(url, stamps)
+        if rerun and run is None:  # measured once the viewer runs (its wasm compiled) with data
+            while rerun_cursor_lag(page, stamps.t0_ns) is None and \
+                    time.monotonic() < deadline:
+                view_held(url, stamps)
                 time.sleep(1.0)
         page.evaluate("() => { window.viewStats.shown = []; }")
+        stamps.restart()
         proc = psutil.Process(p.pid)
         cpu0, t0 = proc.cpu_times(), time.monotonic()
         cursor: list[float] = []
-        while time.monotonic() - t0 < seconds:
+        held: list[tuple[int, int | None]] = []  # (wall, the view's newest stamp), 1/s
+        done = threading.Event()
+        probe = threading.Thread(target=watch_view, args=(url, stamps, held, done), daemon=True)
+        probe.start()  # apart: a read of the viewer's state can wait for its busy page
+        while time.monotonic() - t0 < seconds and (source is None or source.poll() is None):
             time.sleep(1.0)
-            lag = rerun_cursor_lag(page, t0_ns)
-            if lag is not None:
-                cursor.append(lag)
+            if rerun:
+                lag = rerun_cursor_lag(page, stamps.t0_ns)
+                if lag is not None:
+                    cursor.append(lag)
+        done.set()
+        probe.join(15)
         cpu1, t1 = proc.cpu_times(), time.monotonic()
-        out = lags(page.evaluate("() => window.viewStats.shown"), t0_ns)
+        shown = page.evaluate("() => window.viewStats.shown")
+        out = lags(shown_while_fed(shown) if source is not None else shown, stamps.t0_ns)
         out["view_cpu_pct"] = 100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (
             t1 - t0)
+        out["measured_s"] = t1 - t0
+        ages = [a for w, st in held if not np.isnan(a := age(w, st, stamps.t0_ns))]
+        if ages:
+            out["view_held_lag_p50_ms"] = float(np.percentile(ages, 50))
+            out["view_held_lag_max_ms"] = float(np.max(ages))
         if cursor:
             out["rerun_cursor_lag_p50_ms"] = float(np.percentile(cursor, 50))
             out["rerun_cursor_lag_max_ms"] = float(np.max(cursor))
@@ -209,6 +320,14 @@ def bench_view(ep: str, seconds: float, t0_ns: int, rerun: bool = True) -> dict[
             pw.stop()
         p.terminate()
         p.communicate(timeout=20)
+        if source is not None:
+            source.send_signal(signal.SIGINT)  # the run stops its nodes, closes its file
+            try:
+                source.wait(60)
+            except subprocess.TimeoutExpired:
+                source.kill()
+                source.wait(10)
+        tmp.cleanup()
 
 
 FOXGLOVE_PAGE = """<!doctype html><meta charset="utf-8"><title>foxglove ws</title><script>
@@ -291,12 +410,24 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--stamps", choices=("run", "wall"), default="run",
                     help="run: stamps from 0 at the start, as a run's; wall: the wall clock")
+    ap.add_argument("--cases", default="view,foxglove,rerun",
+                    help="which to run, in this order: view (no Rerun), foxglove, rerun")
+    ap.add_argument("--run", metavar="ARGS",
+                    help="feed the bus with a real run, `positioner run ARGS` (one per case; "
+                         "give it longer than --seconds: the viewer takes up to a minute to "
+                         "start), e.g. 'hold --duration 240 --mode realtime'; default: 3 "
+                         "synthetic pose channels at 1 kHz")
     ap.add_argument("--publish", help=argparse.SUPPRESS)  # the publisher process's endpoint
     ap.add_argument("--t0", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.publish:
-        stop, counts = threading.Event(), []
-        threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+        stop, counts = threading.Event(), list[int]()
+
+        def until_stdin_ends() -> None:
+            sys.stdin.read()
+            stop.set()
+
+        threading.Thread(target=until_stdin_ends, daemon=True).start()
         publish(args.publish, stop, counts, args.t0)
         print(counts[0], flush=True)
         return
@@ -307,20 +438,32 @@ def main() -> None:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               stdin=subprocess.DEVNULL)
     pub = None
+    results: dict[str, dict[str, Any]] = {}
+    cases = args.cases.split(",")
+    if bad := [c for c in cases if c not in ("view", "foxglove", "rerun")]:
+        sys.exit(f"--cases: {bad[0]!r} is not one of view, foxglove, rerun")
+    if args.run is not None and "foxglove" in cases:
+        sys.exit("--cases: foxglove is measured on the synthetic channels only, not with --run")
+    run = None if args.run is None else shlex.split(args.run)
     try:
         time.sleep(3.0)
         t0 = time.time_ns() if args.stamps == "run" else 0
-        pub = subprocess.Popen([sys.executable, __file__, "--publish", ep, "--t0", str(t0)],
-                               text=True,
-                               stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        print(f"bench_view {dt.date.today()} ({os.cpu_count()} cores, load "
-              f"{os.getloadavg()[0]:.1f}): {args.seconds:g} s each, 3 pose channels at "
-              "1 kHz on the bus", flush=True)
-        results = {"view --no-rerun (status panel only)": bench_view(ep, args.seconds, t0,
-                                                                      rerun=False),
-                   "foxglove-sdk WebSocket server": bench_foxglove(ep, args.seconds, t0),
-                   "view --rerun (status panel + Rerun web viewer)": bench_view(
-                       ep, args.seconds, t0)}
+        if run is None:
+            pub = subprocess.Popen([sys.executable, __file__, "--publish", ep, "--t0", str(t0)],
+                                   text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        what = ("3 pose channels at 1 kHz on the bus" if run is None
+                else f"`positioner run {args.run}` on the bus")
+        print(f"bench_view {dt.datetime.now():%Y-%m-%d %H:%M} ({os.cpu_count()} cores, load "
+              f"{os.getloadavg()[0]:.1f}): {args.seconds:g} s each, {what}", flush=True)
+        stamps = Stamps(t0 if run is None else None)
+        for case in cases:
+            if case == "foxglove":
+                results[FOXGLOVE] = bench_foxglove(ep, args.seconds, t0)
+            else:
+                results[RERUN if case == "rerun" else NO_RERUN] = bench_view(
+                    ep, args.seconds, stamps if run is None else Stamps(None),
+                    rerun=case == "rerun", run=run)
+        print(f"load at the end {os.getloadavg()[0]:.1f}", flush=True)
     finally:
         if pub is not None:
             sent = pub.communicate("", timeout=20)[0].strip()
@@ -331,7 +474,7 @@ def main() -> None:
         print(f"{name}:")
         for k, v in r.items():
             print(f"  {k:26s} {v:10.1f}")
-    f = results["foxglove-sdk WebSocket server"]
+    f = results.get(FOXGLOVE, {})
     for name, r in results.items():
         if r is not f and "lag_p99_ms" in r and "lag_p99_ms" in f:
             print(f"{name} / foxglove: lag p99 {r['lag_p99_ms'] / f['lag_p99_ms']:.2f}x, "

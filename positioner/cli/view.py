@@ -31,9 +31,9 @@ def view(
     rerun: Annotated[bool | None, typer.Option(
         "--rerun/--no-rerun", help="Rerun's web viewer under the numbers (plots of every "
                                    "axis, the platen over the magnet matrix); default: on for "
-                                   "a recording, off live (see the README: with a "
-                                   "software-rendered viewer following a live run the bus "
-                                   "stalled here)")] = None,
+                                   "a recording, off live (see the README: a software-rendered "
+                                   "viewer fell a minute behind a live run and halved the "
+                                   "page's updates)")] = None,
     seconds: opts.Seconds = None,
 ) -> None:
     """Serve a web page of a run: x, y, z, theta, phi, psi (setpoint, estimate and, on the
