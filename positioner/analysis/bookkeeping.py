@@ -21,7 +21,7 @@ from positioner.datasets import channels as ch
 from positioner.datasets.events import FAULTS, Kind, detail_of
 from positioner.datasets.segments import Segment
 
-from .reading import Channels, Columns, Doc, stamp_of
+from .reading import ChannelCount, Channels, Columns, Doc, count_channel, stamp_of
 
 
 @dataclass(frozen=True)
@@ -39,14 +39,6 @@ class Latency:
     p99_s: float
     p999_s: float
     max_s: float
-
-
-@dataclass(frozen=True)
-class ChannelCount:
-    messages: int
-    seq_gaps: int  # sequence numbers missing between the first and the last
-    first_ns: int | None = None
-    last_ns: int | None = None
 
 
 # The calibration an experiment was decoded with (the report's ``calibration``, in this key
@@ -111,21 +103,6 @@ def _quantile(a: np.ndarray, q: float) -> float:
 
 
 # -- channels -----------------------------------------------------------------------------
-def count_channel(data: Columns | None) -> ChannelCount:
-    if data is None or data["stamp_ns"].size == 0:
-        return ChannelCount(0, 0)
-    gaps = 0
-    if "seq" in data and data["seq"].size:
-        seq = np.asarray(data["seq"], dtype=np.int64)
-        d = np.diff(seq)
-        if not (d > 0).all():  # out of order or repeated: count the distinct ones
-            seq = np.unique(seq)
-            d = np.diff(seq)
-        gaps = int(np.sum(d - 1))
-    return ChannelCount(int(data["stamp_ns"].size), gaps, int(data["stamp_ns"][0]),
-                        int(data["stamp_ns"][-1]))
-
-
 @dataclass(frozen=True)
 class Account:
     """One channel's messages along the way (DESIGN.md section 8: a loss anywhere is

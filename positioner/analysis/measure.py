@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 from positioner.datasets import channels as ch
 from positioner.datasets.events import Kind
 from positioner.datasets.reader import Recording
-from positioner.datasets.segments import Segment, find_rig, segments
+from positioner.datasets.segments import Segment, find_rig, segments, stamp_span
 
 from . import noise as nz
+from . import windowed
 from .bookkeeping import (
     Account,
     CalibrationInUse,
@@ -29,14 +30,13 @@ from .bookkeeping import (
     Latency,
     accounting,
     calibration_in_use,
-    count_channel,
     faults_in,
     loop_before,
     measure_latency,
     realtime_of,
 )
 from .noise_stats import AxisNoise
-from .reading import Channels, Doc
+from .reading import Channels, Columns, Doc
 from .responses import (
     Motion,
     Staircase,
@@ -77,17 +77,24 @@ class MeasuredExperiment:
         return bool(self.noise)
 
 
-def experiments_of(rec: Recording, rig: str, chans: Channels) -> list[Segment]:
-    """The experiments from the events, else the whole recording as one."""
+def experiments_of(rec: Recording, rig: str, chans: Channels | None) -> list[Segment]:
+    """The experiments from the events, else the whole recording as one (its span from
+    ``chans``, else read a few chunks at a time)."""
     segs = segments(rec, rig)
     if segs:
         return segs
-    stamps = [d["stamp_ns"] for c in (ch.SETPOINT, ch.ESTIMATE)
-              if (d := chans.read(c)) is not None]
-    if not stamps:
-        return []
-    t0 = min(int(s[0]) for s in stamps)
-    t1 = max(int(s[-1]) for s in stamps) + 1
+    if chans is None:
+        span = stamp_span(rec, rig, (ch.SETPOINT, ch.ESTIMATE))
+        if span is None:
+            return []
+        t0, t1 = span[0], span[1] + 1
+    else:
+        stamps = [d["stamp_ns"] for c in (ch.SETPOINT, ch.ESTIMATE)
+                  if (d := chans.read(c)) is not None]
+        if not stamps:
+            return []
+        t0 = min(int(s[0]) for s in stamps)
+        t1 = max(int(s[-1]) for s in stamps) + 1
     name = rec.metadata().get("run", {}).get("experiment") or rec.path.name
     return [Segment(name=str(name), index=0, t0_ns=t0, t1_ns=t1,
                     detail={"found_from": "setpoints (no experiment events)"}, complete=True)]
@@ -101,6 +108,14 @@ def measure_experiment(seg: Segment, chans: Channels, events: list[Doc], records
     sp = chans.seg(ch.SETPOINT, seg)
     truth = chans.seg(ch.TRUTH, seg)
     exp = MeasuredExperiment(seg, int(est["stamp_ns"].size))
+    measure_responses(exp, est, sp, truth)
+    return bookkeep(exp, chans, events, records, initial, decoder)
+
+
+def measure_responses(exp: MeasuredExperiment, est: Columns, sp: Columns | None,
+                      truth: Columns | None) -> None:
+    """What the platen did in an experiment: its steps, staircases, hold noise and moves."""
+    seg = exp.segment
     if sp is not None and sp["stamp_ns"].size >= 2:
         moved = [a for a in AXES if changes(sp[a]).size]
         if not moved:
@@ -114,11 +129,18 @@ def measure_experiment(seg: Segment, chans: Channels, events: list[Doc], records
                 exp.motions.append(measure_motion(seg, est, sp, truth, axis))
     elif sp is None:
         exp.noise = measure_hold(seg, est, truth)
+
+
+def bookkeep(exp: MeasuredExperiment, chans: Channels, events: list[Doc], records: list[Doc],
+             initial: Doc | None, decoder: str) -> MeasuredExperiment:
+    """What the run's own records say of an experiment: loop latency, each channel's
+    messages and gaps, the calibration in use, the faults."""
+    seg = exp.segment
     exp.latency = measure_latency(chans.seg(ch.LOOP, seg), loop_before(chans, seg))
     for c in ch.CHANNELS:
         if c.message.startswith("json:") or ch.key(chans.rig, c) not in chans.topics:
             continue
-        exp.channels[c.suffix] = count_channel(chans.stamps(c, seg))
+        exp.channels[c.suffix] = chans.count(c, seg)
     exp.calibration = calibration_in_use(seg, events, records, initial, decoder)
     exp.faults = faults_in(seg, events)
     return exp
@@ -161,10 +183,29 @@ def measure(rec: Recording, rig: str | None = None) -> Measured:
     records = chans.calibrations()
     raw = meta.get("calibration", {}).get("record")
     initial = _json_object(raw) if raw else None
-    segs = experiments_of(rec, rig, chans)
-    exps = [e for s in segs
-            if (e := measure_experiment(s, chans, events, records, initial, decoder))
-            is not None]
+    exps: list[MeasuredExperiment] | None = None
+    if windowed.is_long(rec, rig):  # a long recording: read a few chunks at a time
+        segs = experiments_of(rec, rig, None)
+        try:
+            plan = windowed.read(rec, rig, segs)
+        except windowed.Unordered:  # a channel the windows cannot follow: held whole
+            pass
+        else:
+            exps = []
+            for s in segs:
+                hold = plan.holds.get(id(s))
+                if hold is None:
+                    e = measure_experiment(s, plan.chans, events, records, initial, decoder)
+                else:
+                    e = MeasuredExperiment(s, plan.samples[id(s)], noise=hold.noise())
+                    e = bookkeep(e, plan.chans, events, records, initial, decoder)
+                if e is not None:
+                    exps.append(e)
+    if exps is None:
+        segs = experiments_of(rec, rig, chans)
+        exps = [e for s in segs
+                if (e := measure_experiment(s, chans, events, records, initial, decoder))
+                is not None]
     stats = {topic: got for topic, text in meta.get("logger_stats", {}).items()
              if (got := _json_object(text)) is not None}
     ends = [e for e in events if e.get("type") == Kind.RUN_END]

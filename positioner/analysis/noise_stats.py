@@ -92,12 +92,30 @@ def psd(y: np.ndarray, fs: float, nperseg: int | None = None
     step = seg - seg // 2
     count = (y.size - seg) // step + 1
     frames = np.lib.stride_tricks.sliding_window_view(y, seg)[::step][:count]
+    return welch_density(periodograms(frames).mean(axis=0), seg, fs)
+
+
+def _hann(seg: int) -> np.ndarray:
+    return 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(seg) / seg)
+
+
+def periodograms(frames: np.ndarray) -> np.ndarray:
+    """|rfft|**2 of each row of ``frames`` (Welch segments), each less its least-squares
+    line, times the periodic Hann window; their mean over the rows is ``welch_density``'s
+    input (``psd`` takes them all at once, the windowed ``NoiseStream`` a few at a time)."""
+    seg = frames.shape[1]
     x = np.arange(seg, dtype=float) - (seg - 1) / 2.0  # centred: the line's slope and mean
     slope = (frames * x).sum(axis=1) / float(np.sum(x * x))
     frames = frames - frames.mean(axis=1, keepdims=True) - slope[:, None] * x
-    win = 0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(seg) / seg)
-    spec = np.abs(np.fft.rfft(frames * win, axis=1)) ** 2
-    p = spec.mean(axis=0) / (fs * float(win @ win))
+    return np.asarray(np.abs(np.fft.rfft(frames * _hann(seg), axis=1)) ** 2)
+
+
+def welch_density(mean_spec: np.ndarray, seg: int, fs: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(f in Hz, one-sided PSD) from the mean of a record's ``periodograms`` of ``seg``-long
+    segments."""
+    win = _hann(seg)
+    p = mean_spec / (fs * float(win @ win))
     p[1:seg // 2 + (seg % 2)] *= 2.0  # one-sided: all but DC and (even seg) Nyquist
     return np.fft.rfftfreq(seg, 1.0 / fs), p
 
@@ -238,13 +256,22 @@ def axis_noise(y: np.ndarray, fs: float, t: np.ndarray | None = None, trend: str
     rms, pp = float(np.sqrt(np.mean(r * r))), float(np.ptp(r))
     f, p = psd(r, fs, nperseg)
     tau, adev = allan_deviation(y, fs)
+    return noise_of(rms, pp, float(y.mean()), slope, f, p, tau, adev, int(y.size), bands)
+
+
+def noise_of(rms: float, pp: float, mean: float, slope: float, f: np.ndarray, p: np.ndarray,
+             tau: np.ndarray, adev: np.ndarray, samples: int,
+             bands: Sequence[tuple[float, float]] = BANDS_HZ) -> AxisNoise:
+    """The figures of one signal from its rms, pp, mean, trend, PSD and Allan deviation (the
+    rest follow from the PSD); ``axis_noise`` and the windowed ``NoiseStream`` end here."""
     return AxisNoise(
-        rms=rms, pp=pp, mean=float(y.mean()), slope_per_s=slope, f=f, psd=p,
+        rms=rms, pp=pp, mean=mean, slope_per_s=slope, f=f, psd=p,
         cum_rms=cumulative_rms(f, p), f50_hz=variance_frequency(f, p, 0.5),
         f90_hz=variance_frequency(f, p, 0.9), bands_hz=tuple(bands),
         band_rms=tuple(band_rms(f, p, bands)), tau_s=tau, adev=adev,
-        adev_slope=log_slope(tau, adev), samples=int(y.size))
+        adev_slope=log_slope(tau, adev), samples=samples)
 
 __all__ = ["BANDS_HZ", "NPERSEG", "AxisNoise", "allan_deviation", "allan_taus", "axis_noise",
-           "band_rms", "cumulative_rms", "detrend", "line_slope", "log_slope", "psd", "rms_pp",
-           "variance_frequency", "welch_segment"]
+           "band_rms", "cumulative_rms", "detrend", "line_slope", "log_slope", "noise_of",
+           "periodograms", "psd", "rms_pp", "variance_frequency", "welch_density",
+           "welch_segment"]

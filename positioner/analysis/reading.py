@@ -4,6 +4,7 @@ stamps, sliced per experiment; its events and calibration records as parsed JSON
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,6 +32,29 @@ def stamp_of(doc: Mapping[str, object]) -> int:
     """A JSON message's ``stamp_ns`` (0 where it has none, or not a number)."""
     s = doc.get("stamp_ns", 0)
     return int(s) if isinstance(s, int | float) else 0
+
+
+@dataclass(frozen=True)
+class ChannelCount:
+    messages: int
+    seq_gaps: int  # sequence numbers missing between the first and the last
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+
+def count_channel(data: Columns | None) -> ChannelCount:
+    if data is None or data["stamp_ns"].size == 0:
+        return ChannelCount(0, 0)
+    gaps = 0
+    if "seq" in data and data["seq"].size:
+        seq = np.asarray(data["seq"], dtype=np.int64)
+        d = np.diff(seq)
+        if not (d > 0).all():  # out of order or repeated: count the distinct ones
+            seq = np.unique(seq)
+            d = np.diff(seq)
+        gaps = int(np.sum(d - 1))
+    return ChannelCount(int(data["stamp_ns"].size), gaps, int(data["stamp_ns"][0]),
+                        int(data["stamp_ns"][-1]))
 
 
 class Channels:
@@ -75,6 +99,10 @@ class Channels:
         out = slice_channel({f: data[f] for f in ("stamp_ns", "seq")}, s)
         return out if out["stamp_ns"].size else None
 
+    def count(self, c: ch.Channel, s: Segment) -> ChannelCount:
+        """A channel's messages and ``seq`` gaps in an experiment."""
+        return count_channel(self.stamps(c, s))
+
     def _json(self, c: ch.Channel) -> list[Doc]:
         k = ch.key(self.rig, c)
         return self.rec.json(k) if k in self.topics else []
@@ -86,4 +114,4 @@ class Channels:
         return self._json(ch.CALIBRATION)
 
 
-__all__ = ["Channels", "Columns", "Doc", "by_stamp", "stamp_of"]
+__all__ = ["ChannelCount", "Channels", "Columns", "Doc", "by_stamp", "count_channel", "stamp_of"]

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import heapq
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from types import TracebackType
 
 import numpy as np
@@ -53,6 +53,8 @@ CACHE_BYTES = 1 << 30
 # from this many chunks still to decompress on, a read decompresses every other one in a helper
 # thread (more than one core); 0 turns that off
 PREFETCH_CHUNKS = 3 if (os.cpu_count() or 1) > 1 else 0
+# what ``batches`` decompresses at a time (chunks of ~1-4 MB: a few dozen of them)
+BATCH_BYTES = 16 << 20
 
 
 class Recording:
@@ -145,22 +147,78 @@ class Recording:
                             f"layout samples; use json() or messages()")
         return codec(name)
 
-    def _columns(self, topic: str, cdc: Codec, names: tuple[str, ...]
+    def batches(self, fields: Mapping[str, tuple[str, ...] | None],
+                batch_bytes: int | None = None) -> Iterator[dict[str, dict[str, np.ndarray]]]:
+        """The messages of several sample topics a few chunks at a time, in file order, for
+        work whose memory must not grow with the recording (``analysis.windowed``): per
+        batch of consecutive chunks (about ``batch_bytes`` decompressed), per topic the
+        columns ``read`` gives (only ``fields`` of them, None: all) of that batch's messages
+        (``batch_bytes`` default ``BATCH_BYTES``).
+        Concatenated over the batches, a topic's columns are ``read``'s (the same records
+        skipped). Each chunk is decompressed once and not kept (unless a read kept it)."""
+        want = {t: (self._ids(t), self._sample_codec(t)) for t in fields}
+        ids = set().union(*(i for i, _ in want.values()))
+        batch: list[Block] = []
+        size = 0
+        limit = BATCH_BYTES if batch_bytes is None else batch_bytes
+
+        chunks = [b for b in self._blocks if isinstance(b, Chunk) and b.offset not in
+                  self._file.cache and (not b.indexed or ids & b.index.keys())]
+        # every other chunk decompressed in a helper thread (two at most waiting), as read()
+        ahead = (Prefetch(self._file, chunks[1::2])
+                 if PREFETCH_CHUNKS and len(chunks) >= PREFETCH_CHUNKS else None)
+
+        def flush() -> dict[str, dict[str, np.ndarray]]:
+            raws = {b.offset: self._file.raw(b, ahead=ahead) for b in batch
+                    if isinstance(b, Chunk)}
+            out = {}
+            for t, (_, cdc) in want.items():
+                names = fields[t] or cdc.dtype.names or ()
+                got = self._columns(t, cdc, tuple(n for n in names if n != "log_time_ns"),
+                                    blocks=batch, raws=raws)
+                out[t] = got if fields[t] is None or "log_time_ns" in (fields[t] or ()) \
+                    else {k: v for k, v in got.items() if k != "log_time_ns"}
+            return out
+
+        try:
+            for block in self._blocks:
+                if isinstance(block, Chunk):
+                    if block.indexed and not ids & block.index.keys():
+                        continue
+                    batch.append(block)
+                    size += block.uncompressed_size
+                elif self._file.message_channel(block) in ids:
+                    batch.append(block)
+                if size >= limit:
+                    yield flush()
+                    batch, size = [], 0
+            if batch:
+                yield flush()
+        finally:
+            if ahead is not None:
+                ahead.close()
+
+    def _columns(self, topic: str, cdc: Codec, names: tuple[str, ...],
+                 blocks: list[Block] | None = None, raws: dict[int, bytes] | None = None
                  ) -> dict[str, np.ndarray]:
-        """The fields ``names`` and ``log_time_ns`` of every message of a topic, file order.
+        """The fields ``names`` and ``log_time_ns`` of every message of a topic, file order
+        (of ``blocks`` only, when given, their chunks decompressed already in ``raws``).
 
         Two passes: the record offsets of every block first (from the message indexes, without
         decompressing; a chunk without one is walked), so each column is allocated once at
         its full length; then each block's records are gathered straight into their rows."""
         ids = self._ids(topic)
+        raws = raws or {}
         plan: list[tuple[Block, np.ndarray]] = []
-        for block in self._blocks:
+        for block in self._blocks if blocks is None else blocks:
             if isinstance(block, Chunk):
                 if block.indexed:
                     if ids & block.index.keys():
                         plan.append((block, self._indexed_offsets(block, ids)))
                 else:
-                    found = self._file.walk(block, ids, self._file.raw(block, keep=True))
+                    have = raws.get(block.offset)
+                    found = self._file.walk(block, ids, have if have is not None
+                                            else self._file.raw(block, keep=True))
                     plan.append((block, np.array(sorted(p for ps in found.values() for p in ps),
                                                  dtype=np.int64)))
             elif self._file.message_channel(block) in ids:
@@ -175,7 +233,7 @@ class Recording:
         at = 0
         # chunks still to decompress: every other one in a helper thread
         todo = [b for b, offsets in plan if isinstance(b, Chunk) and len(offsets)
-                and b.offset not in self._file.cache]
+                and b.offset not in self._file.cache and b.offset not in raws]
         ahead = (Prefetch(self._file, todo[1::2])
                  if PREFETCH_CHUNKS and len(todo) >= PREFETCH_CHUNKS else None)
         try:
@@ -183,7 +241,10 @@ class Recording:
                 if not len(offsets):
                     continue
                 if isinstance(block, Chunk):
-                    raw, where = self._file.raw(block, keep=True, ahead=ahead), block.offset
+                    have = raws.get(block.offset)
+                    raw = have if have is not None else self._file.raw(block, keep=True,
+                                                                       ahead=ahead)
+                    where = block.offset
                 else:
                     raw, where = self._file.pread(HEAD + block[1], block[0]), block[0]
                 k = len(offsets)
@@ -399,4 +460,4 @@ def _merge_before(heap: list[tuple[int, int, int, list[MessageRecord]]],
             heapq.heappop(heap)
 
 
-__all__ = ["CACHE_BYTES", "PREFETCH_CHUNKS", "Recording"]
+__all__ = ["BATCH_BYTES", "CACHE_BYTES", "PREFETCH_CHUNKS", "Recording"]

@@ -66,16 +66,26 @@ def find_rig(rec: Recording) -> str:
     raise ValueError(f"{rec.path}: several rigs ({', '.join(sorted(rigs))}); pass rig=")
 
 
-def _last_stamp(rec: Recording, rig: str) -> int | None:
+def stamp_span(rec: Recording, rig: str, channels: tuple[ch.Channel, ...]
+               ) -> tuple[int, int] | None:
+    """The first and the last ``stamp_ns`` of the given channels' messages (None: none), read
+    a few chunks at a time (``Recording.batches``: a long recording is not held whole)."""
     topics = rec.topics()
-    last = None
-    for c in (ch.ESTIMATE, ch.SETPOINT, ch.TRUTH):
-        k = ch.key(rig, c)
-        if k in topics:
-            s = rec.read(k)["stamp_ns"]
+    want = {k: ("stamp_ns",) for c in channels if (k := ch.key(rig, c)) in topics}
+    lo: int | None = None
+    hi: int | None = None
+    for batch in rec.batches(want) if want else ():
+        for cols in batch.values():
+            s = cols["stamp_ns"]
             if s.size:
-                last = int(s.max()) if last is None else max(last, int(s.max()))
-    return last
+                lo = int(s.min()) if lo is None else min(lo, int(s.min()))
+                hi = int(s.max()) if hi is None else max(hi, int(s.max()))
+    return None if lo is None or hi is None else (lo, hi)
+
+
+def _last_stamp(rec: Recording, rig: str) -> int | None:
+    span = stamp_span(rec, rig, (ch.ESTIMATE, ch.SETPOINT, ch.TRUTH))
+    return None if span is None else span[1]
 
 
 def segments(rec: Recording, rig: str | None = None) -> list[Segment]:
@@ -130,4 +140,5 @@ def slice_channel(data: dict[str, np.ndarray], seg: Segment) -> dict[str, np.nda
     return {k: np.asarray(v)[sel] for k, v in data.items()}
 
 
-__all__ = ["CALIBRATION_FIGURE", "Segment", "find_rig", "segments", "slice_channel"]
+__all__ = ["CALIBRATION_FIGURE", "Segment", "find_rig", "segments", "slice_channel",
+           "stamp_span"]
