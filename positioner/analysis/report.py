@@ -12,13 +12,14 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from positioner.atomic import write_text
+from positioner.atomic import write_bytes, write_text
 
 from .measure import Measured, MeasuredExperiment
 from .responses import Motion, Staircase, StepSet
@@ -265,5 +266,23 @@ def write_json(report: Report, path: str | os.PathLike[str] | None = None) -> Pa
 
 
 
+def save_report(rep: Report, path: Path) -> None:
+    """Leave a report for the process that started this one (a launched run's logger for
+    its launcher, in the launcher's own scratch directory, mode 0700): pickled, written
+    atomically."""
+    write_bytes(path, pickle.dumps(rep, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def load_report(path: Path, recording: Path) -> Report | None:
+    """The report ``save_report`` left in ``path`` (a file of this run's own scratch
+    directory) if it is of ``recording``; None when there is none, or it is of another."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    rep = pickle.loads(data)  # written by this run's own logger, in a mode 0700 directory
+    return rep if isinstance(rep, Report) and Path(rep.path) == recording else None
+
+
 __all__ = ["SCHEMA", "Json", "Report", "Row", "experiment_json", "fmt", "json_path",
-           "jsonable", "write_json"]
+           "jsonable", "load_report", "save_report", "write_json"]

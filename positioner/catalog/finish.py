@@ -14,29 +14,42 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from positioner.analysis.report import Report, save_report
 from positioner.datasets.mcap_io import RunWriter
 
 from . import record as rc
 
 
-def finish(writer: RunWriter) -> Path:
-    """Measure, finalise and catalogue ``writer``'s recording; returns its path. A write
-    error (a full disk) is raised as ``writer.close()`` raises it."""
+def finish(writer: RunWriter, report_to: Path | None = None) -> tuple[Path, Report | None]:
+    """Measure, finalise and catalogue ``writer``'s recording; returns its path and its
+    report (None when it could not be measured), which the run's summary shows rather than
+    measure the file again; with ``report_to``, the report is also left in that file
+    (``save_report``: a launched run's logger, for its launcher). A write error (a full
+    disk) is raised as ``writer.close()`` raises it."""
     writer.flush()  # every chunk in the .part, readable
+    rep: Report | None = None
     try:
-        figures: dict[str, str] | None = measured(writer.part_path)
+        from positioner.analysis.paper import report
+
+        rep = report(writer.part_path)
+        figures: dict[str, str] | None = rc.run_metrics(rep).to_record()
     except Exception as e:  # noqa: BLE001 - the recording matters more than its figures
         text = str(e).strip().splitlines()
         print(f"positioner: warning: {writer.path.name}: no metrics record "
               f"({text[0] if text else type(e).__name__})", file=sys.stderr)
-        figures = None
+        figures = rep = None
     if figures is not None:
         writer.metadata(rc.NAME, figures)
     path = writer.close()
+    if rep is not None:
+        # the same messages, now in the finalised file: the report of it
+        rep.path, rep.truncated = path, False
+        if report_to is not None:
+            save_report(rep, report_to)
     from .store import record_run
 
     record_run(path)
-    return path
+    return path, rep
 
 
 def measured(path: str | Path) -> dict[str, str]:

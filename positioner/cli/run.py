@@ -17,6 +17,7 @@ from .errors import fail, user_errors
 from .run_config import build, on_off
 
 if TYPE_CHECKING:  # the event's vocabulary loads numpy: imported when an event comes
+    from positioner.analysis.report import Report
     from positioner.datasets import events
     from positioner.datasets.seq_stats import SeqCounts
 
@@ -119,13 +120,13 @@ def run(
                           f"{result.wall_s:.1f} s: {result.speed:.1f}x real time)")
             for f in result.fitted:
                 console.print(f"calibration record written to {f}")
-            path, stats = result.path, result.stats
+            path, stats, measured = result.path, result.stats, result.report
         else:
             from positioner.launch.launcher import LaunchError, launch
             with user_errors(LaunchError):
                 res = launch(cfg, progress=progress, on_event=_progress_events(status),
                              status=status)
-            path, stats = res.path, {}
+            path, stats, measured = res.path, {}, res.report
             if not res.ok:
                 bar.stop()
                 # one line (plain print: rich would wrap it at the console width), naming the
@@ -153,7 +154,7 @@ def run(
         console.print(f"calibration: {choice.how}")
         if choice.warning:
             console.print(f"[yellow]warning: {choice.warning}[/yellow]")
-    report(path, stats, console)
+    report(path, stats, console, measured)
 
 
 def _progress_events(status: Callable[[str], None]) -> Callable[[events.Json], None]:
@@ -219,7 +220,10 @@ def _alarms(path: Path) -> list[str]:
     return out
 
 
-def report(path: Path, stats: Mapping[str, SeqCounts], console: Console) -> None:
+def report(path: Path, stats: Mapping[str, SeqCounts], console: Console,
+           measured: Report | None = None) -> None:
+    """What the run left: its seq gaps and alarms, then its table (``measured``: the
+    logger's report of the file, so it is not measured twice)."""
     from .summary import print_summary
 
     gaps = {t: s["gaps"] for t, s in stats.items() if s.get("gaps")}
@@ -227,7 +231,7 @@ def report(path: Path, stats: Mapping[str, SeqCounts], console: Console) -> None
         console.print(f"[yellow]seq gaps in the recording: {gaps}[/yellow]")
     for line in _alarms(path):
         console.print(f"[yellow]{line}[/yellow]")
-    print_summary(path)
+    print_summary(path, table=measured)
 
 
 def experiments() -> None:

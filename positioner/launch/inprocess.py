@@ -243,4 +243,5 @@ def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
             stats = logger.close()
     wall = time.perf_counter() - wall0
     return RunResult(path, name, [e.name for e in exps], total, wall, stats,
-                     fitted=[p for _, p in calibrator.fitted if p is not None])
+                     fitted=[p for _, p in calibrator.fitted if p is not None],
+                     report=logger.report)

@@ -33,6 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from positioner.bus.liveliness import Liveliness
 from positioner.bus.protocol import Bus, BusError, Subscription
@@ -65,6 +66,9 @@ from positioner.run.experiments import Experiment
 from positioner.run.schedule import Schedule
 from positioner.stage.params import NOMINAL
 
+if TYPE_CHECKING:
+    from positioner.analysis.report import Report
+
 
 @dataclass
 class LaunchResult:
@@ -78,6 +82,8 @@ class LaunchResult:
     stats: dict[str, SeqCounts] = field(default_factory=dict)  # RunWriter.stats()
     # calibration_fitted / calibration_failed events of the run (the calibrator's fits)
     calibrations: list[events.Json] = field(default_factory=list)
+    # the logger's report of the recording (what its metrics record holds), for the summary
+    report: Report | None = None
 
     @property
     def speed(self) -> float:
@@ -126,13 +132,15 @@ def node_config(cfg: RunConfig, *, endpoint: str, recording: Path, workdir: Path
         "source": {"wait_for": ["calibrator", "logger", "controller"]},
         "controller": {"tilt_gain": cfg.tilt_gain, "wait_for": ["logger"]},
         "calibration": {"wait_for": ["logger"]},
-        "logger": {"epoch_ns": start_ns, "metadata": metadata, "rescue_dir": workdir},
+        "logger": {"epoch_ns": start_ns, "metadata": metadata, "rescue_dir": workdir,
+                   "report_to": workdir / REPORT_FILE},
         "network": network,
         "launch": {"parent": "launcher"},
     })
 
 
 NODES = ("calibrator", "logger", "controller", "source")  # in the order they start
+REPORT_FILE = "report.pickle"  # the logger's report of the recording, in the scratch dir
 
 
 @dataclass
@@ -342,12 +350,16 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
             f.unlink(missing_ok=True)
     final = path if path.exists() else Path(f"{path}.part")
     ok = not problems and path.exists()
+    from positioner.analysis.report import load_report
+
+    report = load_report(workdir / REPORT_FILE, path) if ok else None
+    (workdir / REPORT_FILE).unlink(missing_ok=True)
     if log_dir == workdir:
         problems = keep_logs(workdir, path, problems, keep=not ok)
     else:  # the logs are where the caller asked; the scratch holds the metadata and socket
         shutil.rmtree(workdir, ignore_errors=True)
     return LaunchResult(final, ok, plan.schedule.simulated_s, wall, problems, hearing.warnings,
-                        hearing.loop, calibrations=hearing.calibrations)
+                        hearing.loop, calibrations=hearing.calibrations, report=report)
 
 
 def _stopped(line: str) -> str | None:

@@ -8,12 +8,16 @@ import platform
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from positioner import __version__
 from positioner.calibration.record import CalibrationRecord
 from positioner.datasets.seq_stats import SeqCounts
 from positioner.run.config import RunSpec
 from positioner.run.experiments import Experiment
+
+if TYPE_CHECKING:
+    from positioner.analysis.report import Report
 
 
 @dataclass
@@ -26,6 +30,8 @@ class RunResult:
     # per topic: count, gaps, missing, first and last seq (RunWriter.stats)
     stats: dict[str, SeqCounts] = field(default_factory=dict)
     fitted: list[Path] = field(default_factory=list)  # records written by the run's fits
+    # the logger's report of the recording (what its metrics record holds), for the summary
+    report: Report | None = None
 
     @property
     def speed(self) -> float:

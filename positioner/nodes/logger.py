@@ -35,6 +35,7 @@ def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
     sub = bus.subscribe("**", capacity=1 << 16)
     logic = LoggerLogic(cfg.run.out, cfg.logger.epoch_ns or time.time_ns(),
                         metadata_from_file(cfg.logger.metadata), FLUSH_INTERVAL_S)
+    logic.report_to = cfg.logger.report_to
     token = bus.token("logger")
     sup = Supervision(bus, cfg.launch.parent)
     outage = RouterOutage(bus)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from positioner.datasets import channels as ch
 from positioner.datasets.codec import stamp_seq
 from positioner.datasets.mcap_io import RunWriter
 from positioner.datasets.seq_stats import SeqCounts
+
+if TYPE_CHECKING:
+    from positioner.analysis.report import Report
 
 _I64 = 1 << 63
 
@@ -36,6 +40,8 @@ class LoggerLogic:
         self.received = 0
         self.skipped = 0
         self.last_stamp_ns = 0  # the newest source stamp written
+        self.report_to: Path | None = None  # where close() leaves the report, if anywhere
+        self.report: Report | None = None  # the finalised recording's, once closed
 
     def on_message(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
         entry = self._ids.get(key)
@@ -84,7 +90,9 @@ class LoggerLogic:
         self.writer.metadata(name, data)
 
     def close(self) -> dict[str, SeqCounts]:
+        """Finalise the recording (``catalog.finish``: measured into its metadata,
+        catalogued); its report is then ``report`` (and in ``report_to``, if set)."""
         stats = self.writer.stats()
         self.writer.metadata("logger_stats", {t: json.dumps(s) for t, s in stats.items()})
-        finish(self.writer)  # measured into its metadata, finalised, catalogued
+        _, self.report = finish(self.writer, self.report_to)
         return stats

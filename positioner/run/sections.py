@@ -207,6 +207,10 @@ class LoggerSettings(Section):
     # where the chunk a full disk refused goes, as a recording of its own (default: the
     # system's temporary directory; a launched run: its scratch directory, kept on failure)
     rescue_dir: Path | None = field(default=None, metadata=checked(checks.optional(checks.path())))
+    # where the logger leaves the report of the recording it finalised (a launched run: a
+    # file of its scratch directory), so that the launcher's summary does not measure the
+    # file again
+    report_to: Path | None = field(default=None, metadata=checked(checks.optional(checks.path())))
 
 
 # a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19); 20 samples a
