@@ -262,7 +262,7 @@ def _parquet(rec: Recording, rig: str, out_dir: Path, progress: ProgressFn) -> d
     (``sensors/hall`` -> ``sensors-hall.parquet``); each written to a temporary name and
     renamed, so a file there is always whole. Returns file -> rows."""
     from positioner.datasets import channels as ch
-    from positioner.datasets.frames import to_dataframe
+    from positioner.datasets.frames import write_parquet
     from positioner.datasets.schema import SPECS
 
     topics = []
@@ -275,9 +275,7 @@ def _parquet(rec: Recording, rig: str, out_dir: Path, progress: ProgressFn) -> d
     for i, (topic, suffix) in enumerate(topics):
         out = out_dir / f"{suffix.replace('/', '-')}.parquet"
         with user_errors(ImportError), _temporary(out) as tmp:
-            frame = to_dataframe(rec, topic)
-            frame.to_parquet(tmp)
-        written[out] = len(frame)
+            written[out] = write_parquet(rec, topic, tmp)  # a row group per few chunks
         progress(i + 1, len(topics))
     return written
 

@@ -44,11 +44,15 @@ def to_dataframe(recording: Recording | str | os.PathLike[str], topic: str) -> p
     finally:
         if rec is not recording:
             rec.close()
+    stamp = data["stamp_ns"]
+    return _frame(message, data, int(stamp[0]) if len(stamp) else 0)
+
+
+def _frame(message: str, data: dict[str, np.ndarray], first_ns: int) -> pd.DataFrame:
     cols: dict[str, np.ndarray] = {}
     for name, values in data.items():
         cols.update(_columns(message, name, values))
-    stamp = data["stamp_ns"]
-    time_s = (stamp - stamp[0]) * 1e-9 if len(stamp) else np.zeros(0)
+    time_s = (data["stamp_ns"] - first_ns) * 1e-9
     return pd.DataFrame(cols, index=pd.Index(time_s, name="time_s"))
 
 
@@ -57,6 +61,40 @@ def to_parquet(path: Recording | str | os.PathLike[str], topic: str,
     """Write one topic to Parquet (needs pyarrow); written to a temp name, then renamed."""
     out = Path(out)
     tmp = out.with_name(out.name + ".part")
-    to_dataframe(path, topic).to_parquet(tmp)
+    write_parquet(path, topic, tmp)
     os.replace(tmp, out)
     return out
+
+
+def write_parquet(recording: Recording | str | os.PathLike[str], topic: str,
+                  out: str | os.PathLike[str]) -> int:
+    """Write one topic to the Parquet file ``out`` a few chunks at a time, a row group per
+    batch (``Recording.batches``: a long recording is not held whole); what pandas reads
+    back is ``to_dataframe``'s frame. Returns the rows written."""
+    import pyarrow as pa  # type: ignore[import-untyped]
+    import pyarrow.parquet as pq  # type: ignore[import-untyped]
+
+    rec = recording if isinstance(recording, Recording) else Recording(recording)
+    writer = None
+    rows = 0
+    try:
+        message = rec.topics().get(topic, "")
+        first: int | None = None
+        for batch in rec.batches({topic: None}):
+            data = batch[topic]
+            if not len(data["stamp_ns"]):
+                continue
+            first = int(data["stamp_ns"][0]) if first is None else first
+            table = pa.Table.from_pandas(_frame(message, data, first), preserve_index=True)
+            if writer is None:
+                writer = pq.ParquetWriter(str(out), table.schema)
+            writer.write_table(table)
+            rows += table.num_rows
+        if writer is None:  # no rows: the empty frame's file
+            _frame(message, rec.read(topic), 0).to_parquet(out)
+    finally:
+        if writer is not None:
+            writer.close()
+        if rec is not recording:
+            rec.close()
+    return rows

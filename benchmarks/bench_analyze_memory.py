@@ -1,0 +1,103 @@
+"""Peak memory of ``positioner analyze`` against the length of a hold (issue 17 item 6: a
+30-minute hold, 1.8 M samples per channel, analysed in bounded memory).
+
+Writes in-process ``hold`` recordings of the given lengths (``run_in_process``, as
+``positioner run hold --in-process --duration S`` does: the lockstep loop in this process)
+into a temporary folder removed at the end, or uses ``--dir`` (its ``hold-<M>min.mcap``
+files, written if missing and kept). Then, per recording, in a fresh interpreter each (so
+the peak RSS is that run's own; VmHWM, as bench_catalog): ``positioner analyze FILE --json``
+(the table's figures, stdout discarded), its wall time and peak RSS beside the file size;
+and the ratio of the longest one's peak RSS to the shortest's and to the 5-minute one's.
+``--code DIR`` runs another checkout's code (e.g. main's, for the figures before).
+
+    .venv/bin/python benchmarks/bench_analyze_memory.py [--minutes 1 5 30] [--dir DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+_STEP = """
+import json, sys, time
+from positioner.cli.main import main
+sys.argv = ["positioner", "analyze", sys.argv[1], "--json"]
+t0 = time.perf_counter()
+try:
+    main()
+except SystemExit as e:
+    if e.code:
+        raise
+wall = time.perf_counter() - t0
+# VmHWM, not ru_maxrss: Linux carries the parent's peak across fork and exec into ru_maxrss
+hwm = next(int(ln.split()[1]) for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
+print(json.dumps({"seconds": wall, "rss_mb": hwm / 1024}), file=sys.stderr)
+"""
+
+
+def _analyze(path: Path, code: Path | None) -> dict[str, float]:
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
+    out = subprocess.run([sys.executable, "-c", _STEP, str(path)], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True, check=True, env=env)
+    got: dict[str, float] = json.loads(out.stderr.strip().splitlines()[-1])
+    return got
+
+
+def _write(path: Path, minutes: float) -> float:
+    from positioner.launch.inprocess import run_in_process
+    from positioner.run.config import RunSpec
+
+    t0 = time.perf_counter()
+    run_in_process(RunSpec("hold", duration_s=minutes * 60, out=path))
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, nargs="+", default=[1.0, 5.0, 30.0])
+    ap.add_argument("--dir", type=Path, help="keep (and reuse) the recordings in this folder")
+    ap.add_argument("--code", type=Path, help="analyse with this checkout's code (PYTHONPATH)")
+    args = ap.parse_args()
+    tmp = None
+    if args.dir is None:
+        tmp = folder = Path(tempfile.mkdtemp(prefix="bench-analyze-memory-"))
+    else:
+        folder = args.dir
+        folder.mkdir(parents=True, exist_ok=True)
+    load = os.getloadavg()
+    print(f"bench_analyze_memory {dt.date.today()}: in-process (lockstep) holds in {folder}; "
+          f"load {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}"
+          + (f"; code {args.code}" if args.code else ""))
+    rows: dict[float, dict[str, float]] = {}
+    try:
+        for m in sorted(args.minutes):
+            path = folder / f"hold-{m:g}min.mcap"
+            made = ""
+            if not path.exists():
+                made = f", written in {_write(path, m):.0f} s"
+            got = _analyze(path, args.code)
+            rows[m] = got
+            print(f"  {m:>4g} min hold: {path.stat().st_size / 1e6:7.0f} MB{made}; analyze "
+                  f"{got['seconds']:6.1f} s, peak RSS {got['rss_mb']:6.0f} MB", flush=True)
+        lo, hi = min(rows), max(rows)
+        ratios = [f"{hi:g} min / {lo:g} min {rows[hi]['rss_mb'] / rows[lo]['rss_mb']:.2f}x"]
+        if 5.0 in rows and hi != 5.0:
+            ratios.append(f"{hi:g} min / 5 min {rows[hi]['rss_mb'] / rows[5.0]['rss_mb']:.2f}x")
+        print("  peak RSS ratio: " + ", ".join(ratios))
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
