@@ -7,7 +7,8 @@ samples per axis), in memory that does not grow with it but for the Allan deviat
 1. ``add`` (first pass): count, means, the line against time (Chan, Golub & LeVeque's
    pairwise update of the mean and co-moment, per window) and the sample period (the median
    of the stamp steps, exact, from a count of each step);
-2. ``add_again`` (second pass): the residual about that line (rms, peak-to-peak), the Welch
+2. ``add_again`` (second pass; or ``replay``, from the samples the first pass spilled to a
+   temporary file): the residual about that line (rms, peak-to-peak), the Welch
    segments as they fill (``noise_stats.periodograms``, summed), and the overlapping Allan
    deviation from the running sum, keeping the last ``2 * max(m)`` sums (``allan_taus``: m up
    to a tenth of the record, so 2.9 MB per axis of a 30-minute hold at 1 kHz).
@@ -19,6 +20,7 @@ are summed in another order): tests/unit/analysis/test_windowed.py holds them eq
 from __future__ import annotations
 
 import math
+import tempfile
 from collections.abc import Sequence
 
 import numpy as np
@@ -89,9 +91,14 @@ class NoiseStream:
     of windows: every window to ``add``, then the same windows, in the same order, to
     ``add_again``; then ``result``. Stamps in ns; t is taken from the first one."""
 
-    def __init__(self, axes: Sequence[str]) -> None:
+    def __init__(self, axes: Sequence[str], spill: bool = False) -> None:
         self.axes = tuple(axes)
         k = len(self.axes)
+        # with ``spill``, the first pass's samples also go to a temporary file (unnamed: gone
+        # when closed) for ``replay``'s second pass: read back, not decoded again
+        self._row = np.dtype([("stamp", "<i8"), ("y", "<f8", (k,))])
+        self._spill = (tempfile.TemporaryFile(prefix="positioner-noise-")  # noqa: SIM115
+                       if spill else None)  # (closed by replay, else with the stream)
         self.n = 0
         self._t0: int | None = None
         self._last: int | None = None
@@ -115,6 +122,10 @@ class NoiseStream:
         t = (stamp - self._t0) * 1e-9
         y = np.asarray(y, dtype=float).reshape(stamp.size, -1)
         nb = stamp.size
+        if self._spill is not None:
+            rows = np.empty(nb, self._row)
+            rows["stamp"], rows["y"] = stamp, y
+            self._spill.write(rows.tobytes())
         mt, my = float(t.mean()), y.mean(axis=0)
         tc = t - mt
         m2t, cty = float(np.sum(tc * tc)), (tc[:, None] * (y - my)).sum(axis=0)
@@ -127,6 +138,20 @@ class NoiseStream:
         self.n = n
 
     # -- pass 2 ------------------------------------------------------------------------
+    def replay(self, window: int = 1 << 16) -> None:
+        """The second pass from the spilled samples (``spill``), ``window`` rows at a time;
+        the file is closed after."""
+        if self._spill is None:
+            raise ValueError("replay needs a NoiseStream made with spill=True")
+        f, self._spill = self._spill, None
+        with f:
+            f.seek(0)
+            while chunk := f.read(window * self._row.itemsize):
+                rows = np.frombuffer(chunk, self._row)
+                self.add_again(rows["stamp"], rows["y"])
+        if not self._second:
+            self._start_again()
+
     def _start_again(self) -> None:
         n, k = self.n, len(self.axes)
         if n < 4:

@@ -13,7 +13,9 @@ never a whole channel:
    estimates, or one whose setpoint moves, is gathered and measured as ``measure`` measures
    any (``measure_responses``: identical figures, only its own rows held); a long hold
    feeds the first pass of its ``NoiseStream`` (estimate, platen, decoder error);
-3. the estimate and the truth again: the long holds' second pass.
+3. the long holds' second pass, a signal at a time, from the samples the first spilled
+   to temporary files (unnamed, removed when read: 56 bytes a sample and signal, 300 MB of
+   disk for a 30-minute hold with truth), not decoded from the recording again.
 
 Each experiment's bookkeeping (latency, channels, calibration, faults) is ``measure``'s.
 A channel whose stamps go back in the file, or whose ``seq`` does not rise, is not read so
@@ -38,7 +40,7 @@ from .units import AXES
 # an experiment with more estimates than this (2 minutes at 1 kHz) is not held whole when it
 # is a hold; a recording with more is read in batches
 LONG_SAMPLES = 120_000
-AXIS_FIELDS = ("stamp_ns", "seq", *AXES)  # what a hold's second pass reads
+AXIS_FIELDS = ("stamp_ns", "seq", *AXES)  # what a hold's noise reads
 MOVE_TOLERANCE = 1e-9  # steps.changes: a change larger than this times the largest |value|
 
 
@@ -150,57 +152,46 @@ def _axes(d: Columns) -> np.ndarray:
 
 class _Hold:
     """A long hold's ``NoiseStream`` per signal (``noise.part_signals``'s), fed window by
-    window: the estimate; with truth, the platen and the decoder's error."""
+    window: the estimate; with truth, the platen and the decoder's error. Their first pass
+    spills the samples to temporary files; the second pass reads them back, a signal at a
+    time (each holds its Allan lags alone)."""
 
     def __init__(self, seg: Segment, truth: bool) -> None:
         self.part = Segment("", 0, seg.t0_ns + int(nz.HOLD_SKIP_S * 1e9), seg.t1_ns)
-        self.streams = {"estimate": NoiseStream(AXES)}
+        self.streams = {"estimate": NoiseStream(AXES, spill=True)}
         if truth:
-            self.streams["platen"] = NoiseStream(AXES)
-            self.streams["decoder_error"] = NoiseStream(AXES)
+            self.streams["platen"] = NoiseStream(AXES, spill=True)
+            self.streams["decoder_error"] = NoiseStream(AXES, spill=True)
         self._join = _Join()
-        self.done: dict[str, dict[str, nz.AxisNoise]] = {}
+        self._noise: dict[str, dict[str, nz.AxisNoise]] = {}
 
-    def feed(self, est: Columns, tru: Columns | None, again: str | None) -> None:
-        """A window of the first pass (``again`` None: every signal), or of the second pass
-        of the signal ``again`` (one at a time: each holds its Allan lags alone)."""
+    def feed(self, est: Columns, tru: Columns | None) -> None:
+        """A window of the first pass."""
         e = slice_channel(est, self.part)
-        if again in (None, "estimate"):
-            self._put("estimate", e["stamp_ns"], _axes(e), again)
-        if "platen" in self.streams and again != "estimate":
+        self.streams["estimate"].add(e["stamp_ns"], _axes(e))
+        if "platen" in self.streams:
             t = slice_channel(tru, self.part) if tru is not None else _take(e, slice(0, 0))
-            self._pair(*self._join.add(e, t), again)
+            self._pair(*self._join.add(e, t))
 
-    def end(self, again: str | None) -> None:
+    def end(self) -> None:
+        """The first pass is over: the second, from the spilled samples."""
         if "platen" in self.streams and (got := self._join.end()) is not None:
-            self._pair(*got, again)
-        self._join = _Join()
+            self._pair(*got)
+        if self.streams["estimate"].n < 10:  # measure_hold: no noise figures
+            self.streams = {}
+        elif "platen" in self.streams and self.streams["platen"].n < 4:
+            del self.streams["platen"], self.streams["decoder_error"]
+        for name, s in self.streams.items():
+            s.replay()
+            self._noise[name] = s.result()
 
-    def _pair(self, e: Columns, t: Columns, again: str | None) -> None:
-        if again in (None, "platen"):
-            self._put("platen", t["stamp_ns"], _axes(t), again)
-        if again in (None, "decoder_error"):
-            self._put("decoder_error", e["stamp_ns"], _axes(e) - _axes(t), again)
-
-    def _put(self, name: str, stamp: np.ndarray, y: np.ndarray, again: str | None) -> None:
-        s = self.streams[name]
-        (s.add if again is None else s.add_again)(stamp, y)
-        if again is not None and s.n == s.seen:  # its second pass is over: the figures
-            self.done[name] = s.result()
+    def _pair(self, e: Columns, t: Columns) -> None:
+        self.streams["platen"].add(t["stamp_ns"], _axes(t))
+        self.streams["decoder_error"].add(e["stamp_ns"], _axes(e) - _axes(t))
 
     def noise(self) -> dict[str, dict[str, nz.AxisNoise]]:
-        """The figures (``noise.signals_noise``'s) once every second pass is over."""
-        if self.streams["estimate"].n < 10:
-            return {}
-        return {name: self.done[name] for name in self.streams}
-
-    def second(self) -> list[str]:
-        """The signals of the second passes, in order (those ``signals_noise`` keeps)."""
-        if self.streams["estimate"].n < 10:
-            return []
-        if "platen" in self.streams and self.streams["platen"].n < 4:
-            del self.streams["platen"], self.streams["decoder_error"]
-        return list(self.streams)
+        """The figures (``noise.signals_noise``'s), once ``end`` has run."""
+        return self._noise
 
 
 class WindowedChannels(Channels):
@@ -291,12 +282,12 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
              and (moves[id(s)].n == 0 or (moves[id(s)].n >= 2 and not moves[id(s)].moved()))}
     gather = [s for s in segs if id(s) not in holds and est_n[id(s)] >= 10]
 
-    # 2: the gathered experiments' rows, the holds' first pass; 3: their second passes, a
-    # signal at a time
+    # 2: the gathered experiments' rows, the holds' first pass (their second reads back
+    # what it spilled)
     signals = [c for c in (ch.ESTIMATE, ch.SETPOINT, ch.TRUTH) if c in sample]
     parts: dict[tuple[int, str], list[Columns]] = {}
     use = signals if gather else [c for c in signals if c != ch.SETPOINT]
-    for batch in rec.batches({ch.key(rig, c): None for c in use}):
+    for batch in rec.batches({ch.key(rig, c): None if gather else AXIS_FIELDS for c in use}):
         by = {c.suffix: batch[ch.key(rig, c)] for c in use}
         for s in gather:
             for suffix, d in by.items():
@@ -304,23 +295,11 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
                 if got["stamp_ns"].size:
                     parts.setdefault((id(s), suffix), []).append(got)
         for h in holds.values():
-            h.feed(by[ch.ESTIMATE.suffix], by.get(ch.TRUTH.suffix), None)
-    for h in holds.values():
-        h.end(None)
+            h.feed(by[ch.ESTIMATE.suffix], by.get(ch.TRUTH.suffix))
     chans.rows = {key: _cat(p) for key, p in parts.items()}
     del parts
-    seconds = sorted({name for h in holds.values() for name in h.second()},
-                     key=["estimate", "platen", "decoder_error"].index)
-    for name in seconds:
-        use = [ch.ESTIMATE] if name == "estimate" else [ch.ESTIMATE, ch.TRUTH]
-        for batch in rec.batches({ch.key(rig, c): AXIS_FIELDS for c in use}):
-            for h in holds.values():
-                if name in h.streams:
-                    h.feed(batch[ch.key(rig, ch.ESTIMATE)],
-                           batch.get(ch.key(rig, ch.TRUTH)), name)
-        for h in holds.values():
-            if name in h.streams:
-                h.end(name)
+    for h in holds.values():
+        h.end()
     return Plan(chans, holds, est_n)
 
 

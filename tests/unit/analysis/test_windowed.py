@@ -66,16 +66,20 @@ def _same(a: object, b: object, what: str, scale: float) -> None:
         assert a == b, what
 
 
+@pytest.mark.parametrize("spill", [False, True])  # the second pass fed, or from its file
 @pytest.mark.parametrize("n", [40_000, 5_000])  # a segment of 4096, and of NPERSEG
-def test_the_windowed_noise_is_axis_noise_of_the_whole_arrays(n: int) -> None:
+def test_the_windowed_noise_is_axis_noise_of_the_whole_arrays(n: int, spill: bool) -> None:
     stamp, y = _signal(n, seed=n)
     rng = np.random.default_rng(1)
     cuts = list(_windows(n, rng))
-    s = NoiseStream(("a", "b", "c"))
+    s = NoiseStream(("a", "b", "c"), spill=spill)
     for w in cuts:
         s.add(stamp[w], y[w])
-    for w in cuts:
-        s.add_again(stamp[w], y[w])
+    if spill:
+        s.replay(window=777)
+    else:
+        for w in cuts:
+            s.add_again(stamp[w], y[w])
     got = s.result()
     fs = 1.0 / (float(np.median(np.diff(stamp))) * 1e-9)
     t = (stamp - stamp[0]) * 1e-9
