@@ -16,6 +16,7 @@ from positioner.analysis import windowed
 from positioner.analysis.noise_stats import axis_noise
 from positioner.analysis.noise_stream import NoiseStream
 from positioner.analysis.paper import report
+from positioner.analysis.reading import count_channel
 from positioner.datasets import reader as rd
 from positioner.datasets.reader import Recording
 from positioner.launch.inprocess import run_in_process
@@ -166,6 +167,31 @@ def test_the_report_in_windows_is_the_report_of_the_whole_channels(
     monkeypatch.setattr(windowed, "read", spy)
     parts = report(suite).to_json()
     assert seen == [1]  # read in windows, the hold's noise streamed
-    names = [e["name"] for e in parts["experiments"]]  # type: ignore[index, union-attr]
+    exps = parts["experiments"]
+    assert isinstance(exps, list)
+    names = [e["name"] for e in exps]
     assert names == ["hold", "step-x", "stair-x"]
     _close(parts, whole, "report")
+
+
+def test_a_channel_the_windows_cannot_follow_is_held_whole(
+        suite: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    whole = report(suite).to_json()
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
+
+    def unordered(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
+        raise windowed.Unordered("estimate/pose: stamps go back in file order")
+
+    monkeypatch.setattr(windowed, "read", unordered)
+    assert report(suite).to_json() == whole  # the whole-array path: the same figures exactly
+
+
+def test_channel_counts_in_windows_are_count_channel_of_the_whole() -> None:
+    stamp = np.arange(10, dtype=np.int64) * 1_000_000
+    seq = np.array([3, 4, 5, 8, 9, 10, 11, 15, 16, 17], dtype=np.uint64)  # 2 + 3 missing
+    c = windowed._Count()
+    for w in (slice(0, 2), slice(2, 2), slice(2, 7), slice(7, 10)):
+        c.add(stamp[w], seq[w], "t")
+    assert c.result() == count_channel({"stamp_ns": stamp, "seq": seq})
+    with pytest.raises(windowed.Unordered, match="t: seq does not rise"):
+        c.add(stamp[:1] + 10**9, np.array([17], dtype=np.uint64), "t")
