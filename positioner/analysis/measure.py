@@ -7,6 +7,9 @@ platen's response to its steps, staircases, holds and moves (``responses``), and
 run's own records say of it: loop latency, messages and ``seq`` gaps, the calibration in
 use, faults (``bookkeeping``).
 
+A long recording (more than ``windowed.LONG_SAMPLES`` estimates) is read a few chunks at a
+time (``windowed``): the same figures, within rounding, in memory that does not grow with it.
+
 Everything is in SI units here (m, rad, s); the report (``analysis.report``) chooses the units
 it shows. Nothing here reads anything but the recording.
 """
@@ -214,4 +217,5 @@ def measure(rec: Recording, rig: str | None = None) -> Measured:
                     events, accounting(rig, counts, stats, events), realtime_of(events))
 
 
-__all__ = ["Measured", "MeasuredExperiment", "experiments_of", "measure", "measure_experiment"]
+__all__ = ["Measured", "MeasuredExperiment", "bookkeep", "experiments_of", "measure",
+           "measure_experiment", "measure_responses"]
