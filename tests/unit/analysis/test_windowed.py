@@ -195,3 +195,39 @@ def test_channel_counts_in_windows_are_count_channel_of_the_whole() -> None:
     assert c.result() == count_channel({"stamp_ns": stamp, "seq": seq})
     with pytest.raises(windowed.Unordered, match="t: seq does not rise"):
         c.add(stamp[:1] + 10**9, np.array([17], dtype=np.uint64), "t")
+
+
+def test_a_recording_without_experiment_events_is_one_experiment_in_windows(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Its span then comes from the stamps, read in batches (``segments.stamp_span``)."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.codec import codec
+    from positioner.datasets.mcap_io import RunWriter
+
+    stamp, y = _signal(3000, seed=5)
+    e_c, s_c = codec("EstimatePose"), codec("SetpointPose")
+    path = tmp_path / "bare.mcap"
+    with RunWriter(path, fsync=False, chunk_size=20_000) as w:
+        est = w.channel(ch.key("sim0", ch.ESTIMATE), ch.ESTIMATE.message)
+        sp = w.channel(ch.key("sim0", ch.SETPOINT), ch.SETPOINT.message)
+        for k in range(len(stamp)):
+            s = int(stamp[k])
+            w.write(sp, s_c.pack(s, k, *[0.0] * 6), s, sequence=k)
+            w.write(est, e_c.pack(s, k, *y[k], 0.0, 0.0, 0.0, 0, 0, 0, 0, 0.0), s, sequence=k)
+    whole = report(path).to_json()
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
+    monkeypatch.setattr(rd, "BATCH_BYTES", 50_000)
+    seen: list[int] = []
+    real = windowed.read
+
+    def spy(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
+        plan = real(rec, rig, segs)
+        seen.append(len(plan.holds))
+        return plan
+
+    monkeypatch.setattr(windowed, "read", spy)
+    parts = report(path).to_json()
+    assert seen == [1]
+    exps = parts["experiments"]
+    assert isinstance(exps, list) and len(exps) == 1 and exps[0]["noise"] is not None
+    _close(parts, whole, "report")
