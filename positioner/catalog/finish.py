@@ -45,7 +45,11 @@ def finish(writer: RunWriter, report_to: Path | None = None) -> tuple[Path, Repo
         # the same messages, now in the finalised file: the report of it
         rep.path, rep.truncated = path, False
         if report_to is not None:
-            save_report(rep, report_to)
+            try:
+                save_report(rep, report_to)
+            except Exception as e:  # noqa: BLE001 - the summary then measures the file itself
+                print(f"positioner: warning: {path.name}: report not handed over ({e})",
+                      file=sys.stderr)
     from .store import record_run
 
     record_run(path)
