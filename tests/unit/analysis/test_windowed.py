@@ -151,11 +151,8 @@ def _close(a: object, b: object, where: str) -> None:
         assert a == b, where
 
 
-def test_the_report_in_windows_is_the_report_of_the_whole_channels(
-        suite: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    whole = report(suite).to_json()
-    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)  # every experiment is "long"
-    monkeypatch.setattr(rd, "BATCH_BYTES", 200_000)  # and read in many batches
+def _spied(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The long holds of each windowed read (none: the windows were not used)."""
     seen: list[int] = []
     real = windowed.read
 
@@ -165,6 +162,15 @@ def test_the_report_in_windows_is_the_report_of_the_whole_channels(
         return plan
 
     monkeypatch.setattr(windowed, "read", spy)
+    return seen
+
+
+def test_the_report_in_windows_is_the_report_of_the_whole_channels(
+        suite: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    whole = report(suite).to_json()
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)  # every experiment is "long"
+    monkeypatch.setattr(rd, "BATCH_BYTES", 200_000)  # and read in many batches
+    seen = _spied(monkeypatch)
     parts = report(suite).to_json()
     assert seen == [1]  # read in windows, the hold's noise streamed
     exps = parts["experiments"]
@@ -217,15 +223,7 @@ def test_a_recording_without_experiment_events_is_one_experiment_in_windows(
     whole = report(path).to_json()
     monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
     monkeypatch.setattr(rd, "BATCH_BYTES", 50_000)
-    seen: list[int] = []
-    real = windowed.read
-
-    def spy(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
-        plan = real(rec, rig, segs)
-        seen.append(len(plan.holds))
-        return plan
-
-    monkeypatch.setattr(windowed, "read", spy)
+    seen = _spied(monkeypatch)
     parts = report(path).to_json()
     assert seen == [1]
     exps = parts["experiments"]
