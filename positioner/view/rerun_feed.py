@@ -20,9 +20,12 @@ import queue
 import threading
 import time
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from positioner.analysis.rerun_view import RerunSink
 
 
 def _child(conn: Connection, url: str, recording_id: str, name: str, batch_s: float) -> None:
@@ -51,7 +54,7 @@ def _child(conn: Connection, url: str, recording_id: str, name: str, batch_s: fl
         sink.close()
 
 
-def _send_recording(sink: Any, path: str, rig: str) -> None:
+def _send_recording(sink: RerunSink, path: str, rig: str) -> None:
     from positioner.analysis.reading import Channels
     from positioner.analysis.rerun_view import read_poses, send_recording
     from positioner.datasets.reader import Recording
