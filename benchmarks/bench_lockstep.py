@@ -7,7 +7,7 @@ figures each: the loop (``experiment_start`` to ``run_end`` as the launcher hear
 sample logged) and end to end (launch to the finalised MCAP, start-up included), with the
 start-up (the call to ``experiment_start``) and what follows ``run_end`` (the logger's last
 samples, the file finalised, the nodes stopped) in seconds beside them. ``--pin on,off``
-compares the loop's two processes on one CPU (the default) against wherever the OS puts them.
+compares the loop's two processes on one CPU against wherever the OS puts them (the default).
 
     .venv/bin/python benchmarks/bench_lockstep.py [--seconds 10] [--links unix,zenoh]
                                                   [--batches 1,20] [--pin on,off] [--repeat N]
@@ -43,7 +43,7 @@ def one(experiment: str, seconds: float, link: str, batch: int, pin: bool
         net = NetworkSettings(listen=f"tcp/127.0.0.1:{free_port()}", loop_link=link,
                               publish_batch=batch)
         t_call = time.monotonic()
-        res = launch(RunConfig(spec, network=net, launch=LaunchSettings(pin=pin)),
+        res = launch(RunConfig(spec, network=net, launch=LaunchSettings(pin=pin or None)),
                      on_event=on_event)
         t_back = time.monotonic()
         cost = {"source": res.loop.get("publish_us_per_sample", float("nan"))}
@@ -72,8 +72,9 @@ def main() -> None:
     ap.add_argument("--experiment", default="hold")
     ap.add_argument("--links", default="unix,zenoh", help="comma-separated: unix, zenoh")
     ap.add_argument("--batches", default="1,20", help="comma-separated samples per put")
-    ap.add_argument("--pin", default="on", help="comma-separated on/off: the loop's two "
-                    "processes on one CPU, the rest on the other (launch.pin)")
+    ap.add_argument("--pin", default="off", help="comma-separated on/off: the loop's two "
+                    "processes on one CPU, the rest on the other (launch.pin; lockstep's "
+                    "default: off)")
     ap.add_argument("--repeat", type=int, default=1, help="rounds of every combination")
     args = ap.parse_args()
     print(f"bench_lockstep  {dt.datetime.now().isoformat(timespec='seconds')}  "

@@ -290,7 +290,7 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
     The node logs go to ``log_dir`` (default: the scratch directory, kept beside the recording
     after a failure)."""
     plan = _plan(cfg, status)
-    with _other_cpu(cfg.launch.pin):
+    with _other_cpu(cfg.pinned):
         return _launch(plan, log_dir, on_event, progress)
 
 

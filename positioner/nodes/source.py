@@ -55,7 +55,7 @@ def run_source(bus: Bus, cfg: RunConfig,
         realtime = spec.mode == "realtime"
         if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
             granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
-        elif cfg.launch.pin:
+        elif cfg.pinned:
             rt.share_loop_cpu()
         spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
         evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(

@@ -52,7 +52,7 @@ The file (every key optional; a missing key takes its default)::
     [launch]
     parent = "launcher"          # nodes exit when this liveliness token goes away
     direct = true                # the launcher puts the loop on a unix socket of the run
-    pin = true                   # the loop on one CPU, the launcher and the rest on the other
+    pin = true                   # the loop on one CPU, the rest on the other (default: realtime)
 """
 
 from __future__ import annotations
@@ -177,6 +177,11 @@ class RunConfig:
         if self.controller.tilt_gain is not None:
             return self.controller.tilt_gain
         return REALTIME_TILT_GAIN if self.run.mode == "realtime" else 1.0
+
+    @property
+    def pinned(self) -> bool:
+        """Whether the run's processes take their CPUs (launch.pin; default: in realtime)."""
+        return self.launch.pin if self.launch.pin is not None else self.run.mode == "realtime"
 
     @property
     def publish_batch(self) -> int:

@@ -284,5 +284,7 @@ class LaunchSettings(Section):
     # the zenoh link network.loop on a unix socket there)
     direct: bool = field(default=True, metadata=checked(checks.flag))
     # the launcher (and the router in it, the logger, the calibrator) on the CPU the loop's
-    # source and controller do not use (in lockstep too: the nodes pin, nothing more)
-    pin: bool = field(default=True, metadata=checked(checks.flag))
+    # source and controller take; None: in realtime only (RunConfig.pinned). Lockstep pinned
+    # (true; the nodes pin, nothing more) was 1.17x faster at load 5 and 0.84x at load 7,
+    # with lockstep misses once (2026-12-20): a pinned pair cannot leave a busy CPU
+    pin: bool | None = field(default=None, metadata=checked(checks.optional(checks.flag)))

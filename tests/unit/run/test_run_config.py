@@ -138,6 +138,14 @@ def test_the_publish_batch_defaults_by_mode_and_a_given_one_wins() -> None:
         lock.updated({"network": {"publish_batch": 0}})
 
 
+def test_realtime_runs_pinned_by_default_lockstep_when_asked() -> None:
+    lock = RunConfig.from_mapping({"run": {"mode": "lockstep"}})
+    real = RunConfig.from_mapping({"run": {"mode": "realtime"}})
+    assert (lock.pinned, real.pinned) == (False, True)
+    assert lock.updated({"launch": {"pin": True}}).pinned
+    assert not real.updated({"launch": {"pin": False}}).pinned
+
+
 # ----------------------------------------------------------------------------- refusals
 
 
