@@ -9,8 +9,8 @@ kills what is left (by pid) and fails the test.
 
 On a checkout whose kernels are not compiled yet (a fresh clone, as in CI: about 40-90 s on this
 2-core VM), ``pytest_configure`` starts the warm-up as soon as these fixtures load, so it
-compiles while the rest of the suite is collected and the tests marked ``no_kernels`` run; every
-other system test waits for it.
+compiles while the rest of the suite is collected and the tests marked ``no_kernels`` run, then
+the unit tests that need no kernel (``KERNEL_FREE``); every other system test waits for it.
 """
 
 from __future__ import annotations
@@ -76,12 +76,34 @@ def pytest_configure(config: pytest.Config) -> None:
     _WARMING[0].start()
 
 
+# Unit tests that call no compiled kernel and start no process that does (checked 2026-12-20:
+# each folder run with an empty NUMBA_CACHE_DIR and a listener failing at numba's first compile;
+# tests/unit/datasets/test_reference.py runs the reference script, which simulates, so it is
+# not among them; nor is tests/unit/launch, whose cache test touches a compiled source's mtime,
+# which the warm-up's cache must not see). A whole run of a fresh checkout runs them while the warm-up compiles, after
+# the system tests marked ``no_kernels``, instead of waiting for it; a kernel one of them
+# called would only compile a second time, in this process.
+UNIT = REPO / "tests" / "unit"
+KERNEL_FREE = tuple(UNIT / p for p in ("bus", "cli", "run", "study", "datasets",
+                                       "test_layering.py"))
+NEEDS_KERNELS = (UNIT / "datasets" / "test_reference.py",)
+
+
+def _kernel_free_unit(item: pytest.Item) -> bool:
+    path = Path(str(item.path))
+    return path not in NEEDS_KERNELS and any(path == p or p in path.parents
+                                             for p in KERNEL_FREE)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """While the warm-up compiles, the tests marked ``no_kernels`` (no process of theirs loads
-    a kernel) run first, in their order; the others keep theirs."""
+    a kernel) run first, in their order, then the kernel-free unit tests; the others keep
+    their order."""
     if _WARMING:
         first = [it for it in items if it.get_closest_marker("no_kernels")]
-        items[:] = first + [it for it in items if not it.get_closest_marker("no_kernels")]
+        unit = [it for it in items if _kernel_free_unit(it)]
+        moved = {id(it) for it in first + unit}
+        items[:] = first + unit + [it for it in items if id(it) not in moved]
 
 
 @pytest.hookimpl(tryfirst=True)
