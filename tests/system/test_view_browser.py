@@ -24,22 +24,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
-from conftest import (
-    POSITIONER,
-    assert_one_line_error,
-    find_node,
-    run_cli,
-    start_run,
-    tagged,
-    wait_for_data,
-)
+from conftest import POSITIONER, assert_one_line_error, find_node, run_cli, start_run, wait_for_data
 
 from positioner.datasets import channels as ch
 from positioner.datasets.reader import Recording
 from positioner.view import CHROMIUM, CHROMIUM_ARGS
 
 if TYPE_CHECKING:
-    from playwright.sync_api import Browser, Page
+    from playwright.sync_api import Page
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
@@ -50,10 +42,9 @@ SCALE = 1e6  # the page shows um and urad
 ROUNDING = 0.0006  # the panel shows 3 decimals
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    """Headless Debian chromium, one for the module's tests (each gets a page of its own:
-    a browser's start-up costs seconds here); skips, naming what is missing, without one."""
+@contextmanager
+def browser_page() -> Iterator[Page]:
+    """A page of headless Debian chromium; skips, naming what is missing, without one."""
     if not Path(CHROMIUM).is_file():
         pytest.skip(f"{CHROMIUM} not found: apt-get install chromium")
     try:
@@ -63,22 +54,12 @@ def browser() -> Iterator[Browser]:
     import os
 
     args = [*CHROMIUM_ARGS, *(["--no-sandbox"] if os.geteuid() == 0 else [])]
-    with tagged("the browser"), sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
         try:
-            yield b
+            yield browser.new_page(viewport={"width": 1000, "height": 700})
         finally:
-            b.close()
-
-
-@contextmanager
-def browser_page(browser: Browser) -> Iterator[Page]:
-    """A fresh page (in a context of its own) of the module's browser, closed after."""
-    context = browser.new_context(viewport={"width": 1000, "height": 700})
-    try:
-        yield context.new_page()
-    finally:
-        context.close()
+            browser.close()
 
 
 @contextmanager
@@ -149,13 +130,13 @@ def recorded(rec: Recording, suffix: str) -> dict[str, np.ndarray]:
 
 
 def test_the_page_shows_a_live_run_as_it_goes_and_agrees_with_the_bus(
-        tmp_path: Path, no_leftovers: str, browser: Browser) -> None:
+        tmp_path: Path, no_leftovers: str) -> None:
     run, out = start_run(tmp_path, "viewed", duration=300)
     try:
         find_node(no_leftovers, "source")
         wait_for_data(out, run, 0.2)
         ep = next(a for a in run.args if str(a).startswith("tcp/"))  # type: ignore[union-attr]
-        with view("--connect", str(ep), "--rerun") as url, browser_page(browser) as page:
+        with view("--connect", str(ep), "--rerun") as url, browser_page() as page:
             page.goto(url)
             page.wait_for_function("() => window.viewStats.updates > 3 && "
                                    "window.viewStats.last.stamp_ns !== null", timeout=20_000)
@@ -199,13 +180,12 @@ def test_the_page_shows_a_live_run_as_it_goes_and_agrees_with_the_bus(
             assert np.min(np.abs(sp[a] * SCALE - snap[f"{a}-setpoint"])) < ROUNDING
 
 
-def test_a_recording_plays_and_seeks_to_the_recorded_values(tmp_path: Path,
-                                                           browser: Browser) -> None:
+def test_a_recording_plays_and_seeks_to_the_recorded_values(tmp_path: Path) -> None:
     with Recording(STEP_X) as rec:
         sp = recorded(rec, ch.SETPOINT.suffix)
         truth = recorded(rec, ch.TRUTH.suffix)
     t0 = int(min(sp["stamp_ns"][0], truth["stamp_ns"][0]))
-    with view(str(STEP_X)) as url, browser_page(browser) as page:
+    with view(str(STEP_X)) as url, browser_page() as page:
         page.goto(url)
         page.wait_for_function("() => window.viewStats.updates > 2", timeout=20_000)
         assert page.is_visible("#slider") and "recording" in page.inner_text("#mode")
