@@ -1,13 +1,11 @@
 """``positioner study`` on a real Dask cluster (issue 19): a ``dask scheduler`` and two
-``dask worker`` processes on loopback, a 4-run study through ``--scheduler``, one worker
+``dask worker`` processes on loopback, a 6-run study through ``--scheduler``, one worker
 killed (SIGKILL) mid-study. Its runs go to the other worker, the study completes, nothing is
 counted twice, and the rows are those of the same spec on a local cluster of one worker
 (``--workers 1``), which also resumes a table that holds some of the runs already.
 
 Each run is short (the quick scan of the calibration tests, 1 s of ``step-x``): most of a
-run is its calibration fit, ~5 s of one core. Four runs (two stage seeds, two gains) are
-the fewest that still leave the survivor runs of its own after the kill (the killed one's and
-two more) and give a resumed local study runs of both kinds: done before, and run again."""
+run is its calibration fit, ~5 s of one core."""
 
 from __future__ import annotations
 
@@ -32,7 +30,7 @@ DASK = str(VENV_BIN / "dask")
 SPEC = f"""
 name = "kill-one"
 experiments = ["step-x"]
-stage_seeds = [1, 2]
+stage_seeds = [1, 2, 3]
 scan = "{QUICK_SCAN}"
 
 [params]
@@ -112,26 +110,26 @@ def test_a_worker_killed_mid_study_loses_nothing_and_the_rows_are_the_local_clus
         log.close()
     assert done.returncode == 0, done.stderr
     cluster = pd.read_parquet(table)
-    assert len(cluster) == 4 and cluster["run_id"].is_unique  # nothing counted twice
+    assert len(cluster) == 6 and cluster["run_id"].is_unique  # nothing counted twice
     assert cluster["ok"].all(), cluster["error"].tolist()
     survivor = next(w for w in workers if w is not victim)
     # the killed worker's run was done again, by the one that was left
-    assert (cluster["worker"].str.endswith(f":{survivor.pid}")).sum() >= 3
-    assert "4 ran on the cluster at" in done.stderr
+    assert (cluster["worker"].str.endswith(f":{survivor.pid}")).sum() >= 4
+    assert "6 ran on the cluster at" in done.stderr
 
-    # the same spec on a local cluster of one worker, resuming a table that holds two of
-    # the cluster's rows (as a study stopped after two runs would)
+    # the same spec on a local cluster of one worker, resuming a table that holds three of
+    # the cluster's rows (as a study stopped after three runs would)
     local = tmp_path / "local"
     local.mkdir()
-    cluster.iloc[:2].to_parquet(local / "runs.parquet", index=False)
+    cluster.iloc[:3].to_parquet(local / "runs.parquet", index=False)
     again = finish_cli(start_cli(["study", "spec.toml", "--workers", "1", "--out", "local"],
                                  cwd=tmp_path, env=env), timeout=300)
     assert again.returncode == 0, again.stderr
-    assert "(2 done before, resumed); 2 ran on a local cluster of 1 worker process" in again.stderr
+    assert "(3 done before, resumed); 3 ran on a local cluster of 1 worker process" in again.stderr
     mine = pd.read_parquet(local / "runs.parquet")
-    assert mine["run_id"].is_unique and len(mine) == 4
-    fresh = mine[~mine["run_id"].isin(cluster["run_id"].iloc[:2])]
-    assert len(fresh) == 2 and not fresh["worker"].isin(cluster["worker"]).any()  # ran here
+    assert mine["run_id"].is_unique and len(mine) == 6
+    fresh = mine[~mine["run_id"].isin(cluster["run_id"].iloc[:3])]
+    assert len(fresh) == 3 and not fresh["worker"].isin(cluster["worker"]).any()  # ran here
     pd.testing.assert_frame_equal(_rows(local / "runs.parquet"), _rows(table),
                                   check_exact=True)
     # what a study leaves: the table, the percentiles, the figures
@@ -139,5 +137,5 @@ def test_a_worker_killed_mid_study_loses_nothing_and_the_rows_are_the_local_clus
         assert {p.name for p in d.iterdir()} == {
             "runs.parquet", "percentiles.csv", "cdf_cyclic.png", "overshoot_vs_gain_scale.png"}
     pct = pd.read_csv(local / "percentiles.csv")
-    assert set(pct["gain_scale"]) == {0.8, 1.25} and (pct["runs"] == 2).all()
+    assert set(pct["gain_scale"]) == {0.8, 1.25} and (pct["runs"] == 3).all()
     assert "overshoot_pct" in set(pct["metric"]) and "cyclic_x_um_truth" in set(pct["metric"])
