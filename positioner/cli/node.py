@@ -130,12 +130,18 @@ def node(
     except ConfigError as e:
         raise (refused(e, flags) if config is None
                else fail(str(e.at(f"run config {config}")))) from None
+    from positioner.nodes import realtime as rt
+
+    if cfg.pinned:  # the imports and the kernels' load on any CPU ...
+        rt.unpin()
     from positioner.bus.security import Credentials, client_overrides
     from positioner.nodes.calibrator import run_calibrator
     from positioner.nodes.controller import run_controller
     from positioner.nodes.logger import RecordingError, run_logger
     from positioner.nodes.source import run_source
 
+    if cfg.pinned and name in ("logger", "calibrator"):
+        rt.pin(rt.OTHER_CPU)  # ... then off the loop's CPU, zenoh's threads with them
     tune_process()
     net = cfg.network
     assert net.endpoint is not None

@@ -297,8 +297,9 @@ def launch(cfg: RunConfig, *, log_dir: Path | None = None,
 @contextlib.contextmanager
 def _other_cpu(pin: bool) -> Iterator[None]:
     """This process on the CPU the loop does not use, while the run lasts (its router's
-    threads inherit it, and so do the nodes: the source and the controller then take the
-    loop's CPU), and back to what it had after (a caller's other work keeps its CPUs)."""
+    threads inherit it; the nodes start on every CPU, then the source and the controller
+    take the loop's and the logger and the calibrator this one), and back to what it had
+    after (a caller's other work keeps its CPUs)."""
     had: set[int] | None = None
     if pin and (os.cpu_count() or 1) > 1 and hasattr(os, "sched_setaffinity"):
         try:

@@ -23,17 +23,32 @@ SOURCE_PRIORITY, CONTROLLER_PRIORITY = 60, 50
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
+def pin(cpu: int) -> str:
+    """This process (and the threads it starts from now on) on ``cpu`` alone, where the
+    machine has more than one; one line of what it got."""
+    if (os.cpu_count() or 1) < 2:
+        return "not pinned (one CPU)"
+    try:
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu}"
+    except (OSError, AttributeError) as e:
+        return f"not pinned ({getattr(e, 'strerror', e)})"
+
+
+def unpin() -> None:
+    """Every CPU again: a node starts (imports, loads its kernels) on whichever is free; the
+    launcher's process, which it inherits, holds the other CPU alone for the router."""
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except (OSError, AttributeError, ValueError):
+        pass
+
+
 def share_loop_cpu() -> str:
     """Lockstep: only the pinning of ``setup`` (the source and the controller take turns on
     one CPU, so each hand-over is a wake-up on the CPU just given up, not a cross-CPU one
     behind the logger's work); no SCHED_FIFO, no locked memory. One line of what it got."""
-    if (os.cpu_count() or 1) < 2:
-        return "not pinned (one CPU)"
-    try:
-        os.sched_setaffinity(0, {LOOP_CPU})
-        return f"pinned to CPU {LOOP_CPU}"
-    except (OSError, AttributeError) as e:
-        return f"not pinned ({getattr(e, 'strerror', e)})"
+    return pin(LOOP_CPU)
 
 
 def setup(priority: int, cpu: int = LOOP_CPU, fifo: bool = True) -> str:
