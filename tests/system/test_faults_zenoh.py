@@ -273,6 +273,7 @@ def _kill_mid_run(tmp: Path, tag: str, node: str, name: str, *args: str,
 
 
 PUBLISH_BATCH = _BATCHES["lockstep"]  # these runs are lockstep
+TAIL_MS = 200  # a killed node's unsent tail, by the run's clock: its batch and zenoh's queue
 LINKS = pytest.mark.parametrize("link", ["unix", "zenoh"])  # issue 16: the loop's links
 
 
@@ -305,8 +306,10 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftover
     else:
         assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
     assert contiguous(k.hall_seq) and k.stats[HALL]["gaps"] == 0
-    # the source's own count went with it: the controller's count of samples is the bound
-    assert 0 <= got - k.recorded(HALL) <= 50, (got, k.recorded(HALL))
+    # the source's own count went with it: the controller's count of samples is the bound.
+    # Only the tail is missing (contiguous, above): the source's batch in progress and what
+    # zenoh had not sent, less than TAIL_MS of the run (samples at 1 kHz), as for the controller
+    assert 0 <= got - k.recorded(HALL) < TAIL_MS, (got, k.recorded(HALL))
     assert k.nothing_lost("controller"), k.lost("controller")
     row(f"kill -9 source ({link} link)", event_types(k),
         f"controller: `sensor_timeout`, stopped commanding {delay_ms:.0f} ms (wall) after "
@@ -358,16 +361,23 @@ def test_kill_controller_watchdog_takes_the_stage_to_safe_state(tmp_path: Path,
     assert contiguous(k.hall_seq)
     got = k.received("source")[ch.CURRENTS.suffix]  # commands the source took
     extra = got - k.recorded(ch.CURRENTS.suffix)
-    # the killed controller's batch in progress died with it (fewer than PUBLISH_BATCH
-    # commands, DESIGN.md section 3), and a few were in flight
-    assert 0 <= extra < PUBLISH_BATCH + 5, (got, k.recorded(ch.CURRENTS.suffix))
+    # what the recording lacks died with the controller: its batch in progress (fewer than
+    # PUBLISH_BATCH commands, DESIGN.md section 3) and what zenoh had not sent yet (its
+    # transmit queue holds batches: 65 commands, 65 ms of the run, in a clean-clone run of
+    # 2026-12-20 at lockstep's speed). Only the tail: the recorded ones run on without a gap
+    # from the first, and end less than TAIL_MS of the run before the safe state
+    with Recording(k.path) as r:
+        cur = r.read(ch.key(RIG, ch.CURRENTS))
+    assert contiguous(cur["seq"].astype(np.int64))
+    tail_ms = (safe[0]["stamp_ns"] - int(cur["stamp_ns"][-1])) / 1e6
+    assert 0 <= extra and tail_ms < TAIL_MS, (got, k.recorded(ch.CURRENTS.suffix), tail_ms)
     row(f"kill -9 controller ({link} link)", event_types(k),
         f"source: `safe_state` ({safe[0]['detail']['reason']}) {delay_ms:.1f} ms (source "
         f"clock) after the last command, logged {wall_ms:.0f} ms (wall) after the kill",
         f"finalised MCAP, {k.recorded(HALL)} samples, seq contiguous",
-        f"source's channels 0; {extra} command(s) the source took that the logger did not "
-        f"(the controller's batch in progress, < {PUBLISH_BATCH}, and its own count died "
-        "with it)")
+        f"source's channels 0; {extra} command(s) the source took that the logger did not, "
+        f"the last {tail_ms:.0f} ms of the run (the controller's batch in progress, < "
+        f"{PUBLISH_BATCH}, and zenoh's queue died with it)")
 
 
 def test_kill_calibrator_mid_run_stops_the_run_safely(tmp_path: Path,
