@@ -5,7 +5,8 @@ processes on one CPU costs a third of one across two: no cross-CPU wake-up), run
 SCHED_FIFO where that is permitted (a lab PC's other work cannot preempt them), lock their
 memory (no page fault in the loop), and keep the garbage collector out of the loop: frozen
 after the warm-up, collected between experiments. The router, the logger and the calibrator
-take the other CPU. A lockstep run pins the same way (``share_loop_cpu``), and nothing more.
+take the other CPU. A lockstep run asked to (``[launch] pin = true``) pins the same way
+(``share_loop_cpu``), and nothing more.
 """
 
 from __future__ import annotations
@@ -54,12 +55,7 @@ def share_loop_cpu() -> str:
 def setup(priority: int, cpu: int = LOOP_CPU, fifo: bool = True) -> str:
     """Pin this process (and the threads it starts from now on) to ``cpu``, ask for
     SCHED_FIFO at ``priority`` and mlockall; one line of what was granted."""
-    got = []
-    try:
-        os.sched_setaffinity(0, {cpu})
-        got.append(f"pinned to CPU {cpu}")
-    except (OSError, AttributeError) as e:
-        got.append(f"not pinned ({getattr(e, 'strerror', e)})")
+    got = [pin(cpu)]
     if fifo:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

@@ -172,7 +172,10 @@ def test_the_page_shows_a_live_run_as_it_goes_and_agrees_with_the_bus(
     for snap in (first, second):
         i = np.flatnonzero(truth["stamp_ns"] == snap["stamp_ns"])
         assert i.size == 1, f"stamp {snap['stamp_ns']} shown is not one the bus carried"
-        near = np.abs(est["stamp_ns"] - truth["stamp_ns"][i[0]]) < 200_000_000
+        # the controller's estimates and the source's truth reach the view in batches of
+        # their own: at lockstep's speed 200 ms of the run is ~30 ms of wall, less than the
+        # two can be apart (a value 1 nm off every one in that window, a clean-clone run)
+        near = np.abs(est["stamp_ns"] - truth["stamp_ns"][i[0]]) < 1_000_000_000
         for a, _ in AXES:
             assert abs(snap[f"{a}-truth"] - truth[a][i[0]] * SCALE) < ROUNDING  # type: ignore[operator]
             # the estimate shown is the newest the view had: one of the bus's near that stamp
