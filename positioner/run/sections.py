@@ -283,8 +283,9 @@ class LaunchSettings(Section):
     # the launcher puts the loop's link in the run's directory (network.loop_socket, or with
     # the zenoh link network.loop on a unix socket there)
     direct: bool = field(default=True, metadata=checked(checks.flag))
-    # the launcher (and the router in it, the logger, the calibrator) on the CPU the loop's
-    # source and controller take; None: in realtime only (RunConfig.pinned). Lockstep pinned
-    # (true; the nodes pin, nothing more) was 1.17x faster at load 5 and 0.84x at load 7,
-    # with lockstep misses once (2026-12-20): a pinned pair cannot leave a busy CPU
+    # the loop's source and controller on one CPU, the launcher (and the router in it), the
+    # logger and the calibrator on the other; None: in realtime only (RunConfig.pinned).
+    # Lockstep pinned (true; the nodes pin, nothing more) was 0.84-1.17x as fast by the load,
+    # 0.95x at load 1-3, with lockstep misses once (2026-12-20): a pinned pair cannot leave a
+    # busy CPU
     pin: bool | None = field(default=None, metadata=checked(checks.optional(checks.flag)))
