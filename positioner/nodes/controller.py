@@ -59,7 +59,7 @@ def run_controller(bus: Bus, cfg: RunConfig,
     realtime = cfg.run.mode == "realtime"
     decoder = cfg.run.decoder
     granted = realtime_setup(rt.CONTROLLER_PRIORITY) if realtime else \
-        rt.share_loop_cpu() if cfg.pinned else ""
+        rt.pin(rt.LOOP_CPU) if cfg.pinned else ""
     _, exps = cfg.run.experiments()
     model = NOMINAL  # the controller's model of the rig: the design, never the simulated build
     schedule = Schedule(exps, int(round(model.sample_period_s * 1e9)))

@@ -6,7 +6,8 @@ SCHED_FIFO where that is permitted (a lab PC's other work cannot preempt them), 
 memory (no page fault in the loop), and keep the garbage collector out of the loop: frozen
 after the warm-up, collected between experiments. The router, the logger and the calibrator
 take the other CPU. A lockstep run asked to (``[launch] pin = true``) pins the same way
-(``share_loop_cpu``), and nothing more.
+(``pin``: the source and the controller take turns on one CPU, each hand-over a wake-up on
+the CPU just given up rather than a cross-CPU one), and nothing more.
 """
 
 from __future__ import annotations
@@ -43,13 +44,6 @@ def unpin() -> None:
         os.sched_setaffinity(0, range(os.cpu_count() or 1))
     except (OSError, AttributeError, ValueError):
         pass
-
-
-def share_loop_cpu() -> str:
-    """Lockstep: only the pinning of ``setup`` (the source and the controller take turns on
-    one CPU, so each hand-over is a wake-up on the CPU just given up, not a cross-CPU one
-    behind the logger's work); no SCHED_FIFO, no locked memory. One line of what it got."""
-    return pin(LOOP_CPU)
 
 
 def setup(priority: int, cpu: int = LOOP_CPU, fifo: bool = True) -> str:

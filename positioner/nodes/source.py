@@ -56,7 +56,7 @@ def run_source(bus: Bus, cfg: RunConfig,
         if realtime:  # said once the logger is there (below), with the CPU's wake-up latency
             granted = {"granted": realtime_setup(rt.SOURCE_PRIORITY), **rt.wakeup_overshoot()}
         elif cfg.pinned:
-            rt.share_loop_cpu()
+            rt.pin(rt.LOOP_CPU)  # lockstep: only the pinning of realtime's setup
         spin = not rt.fifo()  # under SCHED_FIFO a spinning wait would starve the controller
         evs = bus.subscribe(ch.EVENTS, capacity=1024) if any(
             is_scan(s.experiment) for s in schedule.slots) else None
