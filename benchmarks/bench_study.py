@@ -68,7 +68,13 @@ def _cluster(spec: StudySpec, workers: int) -> Timed:
                         status=status, progress=progress)
         total = time.perf_counter() - t0
     return Timed(total, marks["submit"] - t0, marks["last"] - marks["submit"],
-                 sum(float(r["wall_s"]) for r in res.rows), res.rows)  # type: ignore[arg-type]
+                 _task_s(res.rows), res.rows)
+
+
+def _task_s(rows: list[Row]) -> float:
+    """The runs' own times and their calibrations' (each rig a run of its own here: a
+    tolerance study shares no calibration between runs)."""
+    return sum(float(r["wall_s"]) + float(r["calibration_s"]) for r in rows)  # type: ignore[arg-type]
 
 
 def main() -> None:

@@ -128,11 +128,16 @@ def load_record(path: str | Path, rig: str | None = None) -> CalibrationRecord:
         text = path.read_text()
     except OSError as e:
         raise ValueError(f"{path}: cannot read calibration record ({e.strerror})") from None
+    return parse_record(text, str(path), rig)
+
+
+def parse_record(text: str, where: str, rig: str | None = None) -> CalibrationRecord:
+    """A record from its TOML text (``where`` names it in errors)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML ({e})") from None
-    return from_dict(data, rig, where=str(path))
+        raise ValueError(f"{where}: not valid TOML ({e})") from None
+    return from_dict(data, rig, where=where)
 
 
 # -- version 1 ------------------------------------------------------------------------------

@@ -29,4 +29,7 @@ METRICS: dict[str, str] = {
     "settling_ms_truth": "settling time of the platen, truth (simulation only) (ms)",
 }
 STATUS = ("ok", "error")  # whether the run completed; what stopped it ("" when it did)
-TIMINGS = ("wall_s", "worker")  # where and how long: not results (they differ run to run)
+# where and how long: not results (they differ run to run). wall_s: the run's own time, its
+# rig's calibration apart; calibration_s: that calibration's, made once for the runs that
+# share it (and counted in each of their rows)
+TIMINGS = ("wall_s", "calibration_s", "worker")

@@ -1,8 +1,10 @@
 """A study's runs on Dask distributed (DESIGN.md section 10): a ``LocalCluster`` of worker
 processes on this machine (one per core by default), or an existing cluster's scheduler.
 
-A task is a whole run (``run_task``): the scheduler hands each to a worker, and a
-worker that dies takes nothing with it, since the scheduler gives its runs to another one.
+A task is a whole run (``run_task``), or the calibration of a rig that the runs on it share
+(``calibration_task``: a gain sweep calibrates each rig once, not once per value): the
+scheduler hands each to a worker, and a worker that dies takes nothing with it, since the
+scheduler gives its tasks to another one (and makes again a calibration it held).
 The client writes each row as its run completes (``results.ResultsTable``), keyed by the run's
 identity, so a run done twice is counted once and a study that stopped resumes where it did.
 Runs are seeded: the same spec gives the same rows wherever they ran.
@@ -23,10 +25,12 @@ from typing import TYPE_CHECKING
 from .columns import Row
 from .heap import glibc_heap_as_usual
 from .results import ResultsTable
-from .spec import RunInputs, StudySpec
+from .spec import CalibrationInputs, RunInputs, StudySpec
 
 if TYPE_CHECKING:
     from dask.distributed import Client
+
+    from .task import Calibrated
 
 SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 
@@ -47,13 +51,22 @@ class StudyOutcome:
     where: str = ""  # the cluster
 
 
-def run_task(inputs: RunInputs) -> Row:
+def calibration_task(cal: CalibrationInputs, decoders: tuple[str, ...]) -> Calibrated:
+    """The task of one rig's calibration, shared by the runs on that rig (``run_task``)."""
+    from .task import calibrate_rig
+
+    glibc_heap_as_usual()
+    return calibrate_rig(cal, decoders)
+
+
+def run_task(inputs: RunInputs, calibrated: Calibrated | None = None) -> Row:
     """The task of one run, as a worker runs it: the run's modules (the simulator, the
-    compiled kernels) are loaded there, never in the client."""
+    compiled kernels) are loaded there, never in the client. ``calibrated``: the result of
+    its rig's ``calibration_task`` (made in the run when None)."""
     from .task import run_study_task
 
     glibc_heap_as_usual()
-    return run_study_task(inputs)
+    return run_study_task(inputs, calibrated)
 
 
 
@@ -92,8 +105,18 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
             client.run(load_task_modules)  # the workers there now; one that joins later does
             if status:  # it on its first run
                 status(f"{len(todo)} runs on {where}")
-            futures = [client.submit(run_task, r, key=f"positioner-study-{r.run_id}",
-                                     pure=False) for r in todo]
+            # a rig is calibrated once for the runs on it (a gain sweep's), a task of its
+            # own; Dask hands its result to those runs, and makes it again if its worker dies
+            rigs: dict[str, tuple[CalibrationInputs, list[str]]] = {}
+            for r in todo:
+                cal = r.calibration()
+                rigs.setdefault(cal.key, (cal, []))[1].append(r.params.decoder)
+            calibrations = {k: client.submit(calibration_task, cal, tuple(dict.fromkeys(decs)),
+                                             key=f"positioner-calibration-{k}", pure=False)
+                            for k, (cal, decs) in rigs.items()}
+            futures = [client.submit(run_task, r, calibrations[r.calibration().key],
+                                     key=f"positioner-study-{r.run_id}", pure=False)
+                       for r in todo]
             names = {f.key: r.run_id for f, r in zip(futures, todo)}
             for fut in as_completed(futures):
                 try:
@@ -108,6 +131,8 @@ def run_study(spec: StudySpec, table: ResultsTable, *, workers: int | None = Non
                     done += 1
                 if progress is not None:
                     progress(done, total, row)
+            for f in calibrations.values():
+                f.release()
     order = [r.run_id for r in spec.runs]
     rows = table.rows_of(order)
     table.write(order=order)

@@ -51,7 +51,7 @@ from positioner.run.sections import Section, checked
 from positioner.stage.build import TOLERANCES, Tolerances
 
 __all__ = ["GAIN_SCALE_RANGE", "NOISE_SCALE_RANGE", "PARAMS", "TOLERANCE_SCALE_RANGE",
-           "RunInputs", "StudyParams", "StudySpec", "load_spec", "tolerance_spec"]
+           "CalibrationInputs", "RunInputs", "StudyParams", "StudySpec", "load_spec", "tolerance_spec"]
 
 # assumed bounds: the paper's x/y loop (eq. 13) keeps a phase margin over this range of gain
 # on the design model; beyond it the study would be of another controller
@@ -85,12 +85,6 @@ class StudyParams(Section):
     tolerance_scale: float = field(default=1.0, metadata=checked(checks.number(
         *TOLERANCE_SCALE_RANGE)))
 
-    def tolerances(self, base: Tolerances = TOLERANCES) -> Tolerances:
-        """The build tolerances the run's rig is drawn with."""
-        k = self.tolerance_scale
-        return Tolerances(**{f.name: getattr(base, f.name) * k
-                             for f in dataclasses.fields(Tolerances)})
-
 
 PARAMS = tuple(f.name for f in dataclasses.fields(StudyParams))
 
@@ -106,6 +100,7 @@ class RunInputs:
     # sha256 of the experiment's and the scan's files where they are paths (an edited file
     # makes new runs); "" for shipped names
     files: str = ""
+    scan_files: str = ""  # the scan's part of ``files`` (what its calibration depends on)
 
     def inputs(self) -> dict[str, object]:
         """The inputs as a table row's columns."""
@@ -127,15 +122,54 @@ class RunInputs:
         """The run config's ``[run]`` of this run's ``target`` (the scan, or the experiment),
         in process, recorded to ``out``."""
         p = self.params
-        experiment = target == self.experiment
-        duration = p.duration_s if experiment else None
-        # the scan is driven as `positioner calibrate` drives it by default; the decoder under
-        # study decodes the experiment, on the fit's model for it
-        decoder = p.decoder if experiment else SCAN_DECODER
-        return RunConfig.from_mapping({"run": {
-            "target": target, "seed": p.seed, "decoder": decoder, "stage_seed": self.stage_seed,
-            "mode": "in-process", "out": str(out),
-            **({} if duration is None else {"duration_s": duration})}}).run
+        if target != self.experiment:
+            return self.calibration().run_spec(out)
+        return _in_process(target, p.seed, p.decoder, self.stage_seed, out, p.duration_s)
+
+    def calibration(self) -> CalibrationInputs:
+        """What this run's calibration depends on: runs that differ only in the rest (a gain
+        sweep's on one rig) share one calibration."""
+        p = self.params
+        return CalibrationInputs(self.stage_seed, self.scan, self.scan_files, p.seed,
+                                 p.noise_scale, p.tolerance_scale)
+
+
+@dataclass(frozen=True)
+class CalibrationInputs:
+    """Everything a run's calibration depends on: the rig (its stage seed, with its build
+    tolerances and sensor noise scaled), the scan and the noise seed."""
+
+    stage_seed: int
+    scan: str
+    scan_files: str
+    seed: int
+    noise_scale: float
+    tolerance_scale: float
+
+    @property
+    def key(self) -> str:
+        text = json.dumps(dataclasses.asdict(self), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def tolerances(self, base: Tolerances = TOLERANCES) -> Tolerances:
+        """The build tolerances the rig is drawn with."""
+        k = self.tolerance_scale
+        return Tolerances(**{f.name: getattr(base, f.name) * k
+                             for f in dataclasses.fields(Tolerances)})
+
+    def run_spec(self, out: Path) -> RunSpec:
+        """The scan's ``[run]``, in process, recorded to ``out``: driven as ``positioner
+        calibrate`` drives it by default (the decoder under study decodes the experiment, on
+        the fit's model for it)."""
+        return _in_process(self.scan, self.seed, SCAN_DECODER, self.stage_seed, out, None)
+
+
+def _in_process(target: str, seed: int, decoder: str, stage_seed: int, out: Path,
+                duration_s: float | None) -> RunSpec:
+    return RunConfig.from_mapping({"run": {
+        "target": target, "seed": seed, "decoder": decoder, "stage_seed": stage_seed,
+        "mode": "in-process", "out": str(out),
+        **({} if duration_s is None else {"duration_s": duration_s})}}).run
 
 
 @dataclass(frozen=True)
@@ -284,7 +318,7 @@ def build_spec(doc: object, where: str, base: Path = Path("."), name: str = "stu
                     raise _error("stage_seeds", "stage seed 0 is the fixed build (no "
                                  "tolerances drawn): a tolerance_scale needs seeds >= 1",
                                  list(seeds), where)
-                runs.append(RunInputs(target, s, params, scan, sha + scan_sha))
+                runs.append(RunInputs(target, s, params, scan, sha + scan_sha, scan_sha))
     _check_runs(runs, where)
     swept = tuple(k for k in PARAMS if k in sweep) + (("stage_seed",) if len(seeds) > 1 else ())
     return StudySpec(name, description, tuple(runs), swept)

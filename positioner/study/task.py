@@ -1,7 +1,10 @@
 """One run of a study, whole: draw the rig, calibrate it without a reference, run the
 experiment on the fit, analyse both recordings, and return the run's row.
 
-This is the task a Dask worker runs (``study.driver``); it imports no Dask. The rig is the
+These are the tasks a Dask worker runs (``study.driver``); they import no Dask. The rig's
+calibration is a task of its own (``calibrate_rig``), which the runs on that rig share (they
+differ in what does not touch the scan: a loop gain, the decoder, the experiment); a run
+given none makes its own. The rig is the
 simulator built for the run's stage seed with its tolerances and sensor noise scaled
 (``StudyParams``); the calibration is the one ``positioner calibrate --in-process`` makes
 (the calibrator's live fit of the scan, on the datasheet record), and the experiment runs on
@@ -21,7 +24,9 @@ import os
 import socket
 import tempfile
 import time
-from dataclasses import replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from dataclasses import field as dc_field
 from functools import partial
 from pathlib import Path
 
@@ -32,7 +37,7 @@ from positioner.analysis.cyclic import decoding_errors
 from positioner.analysis.measure import MeasuredExperiment, measure
 from positioner.analysis.responses import StepSet
 from positioner.analysis.units import unit
-from positioner.calibration.record import CalibrationRecord, datasheet_record, load_record
+from positioner.calibration.record import CalibrationRecord, datasheet_record, parse_record
 from positioner.control.designs import PAPER_DESIGNS
 from positioner.control.settings import ControllerConfig
 from positioner.datasets.events import Kind
@@ -44,15 +49,15 @@ from positioner.stage.build import built_rig
 from positioner.stage.params import NOMINAL, RigParams
 
 from .columns import METRICS, Row
-from .spec import RunInputs, StudyParams
+from .spec import CalibrationInputs, RunInputs, StudyParams
 
 
-def built(inputs: RunInputs, design: RigParams = NOMINAL) -> RigParams:
+def built(inputs: RunInputs | CalibrationInputs, design: RigParams = NOMINAL) -> RigParams:
     """The simulated rig of a run: its stage seed's build, tolerances and sensor noise scaled
     (the simulator's truth: only the simulator is given it)."""
-    p = inputs.params
-    rig = built_rig(inputs.stage_seed, design, p.tolerances())
-    k = p.noise_scale
+    cal = inputs.calibration() if isinstance(inputs, RunInputs) else inputs
+    rig = built_rig(cal.stage_seed, design, cal.tolerances())
+    k = cal.noise_scale
     return rig.with_(hall=replace(rig.hall, resolution_t=rig.hall.resolution_t * k,
                                   electronics_noise_v=rig.hall.electronics_noise_v * k),
                      laser=replace(rig.laser, noise_m=rig.laser.noise_m * k))
@@ -66,53 +71,112 @@ def controller_config(p: StudyParams) -> ControllerConfig:
     return ControllerConfig(decoder=p.decoder, designs=designs, tilt_gain=p.tilt_gain)
 
 
+@dataclass(frozen=True)
+class Calibrated:
+    """A rig's calibration, as the runs that share it take it (small: it travels between
+    Dask workers): the fitted record as its TOML text, the fit's figures, and per decoder the
+    cyclic error over the scan after the fit (truth (simulation only)). ``error`` says why
+    there is no record ("" when there is one)."""
+
+    key: str
+    record_toml: str = ""
+    error: str = ""
+    figures: Row = dc_field(default_factory=dict)
+    cyclic: dict[str, Row] = dc_field(default_factory=dict)
+    wall_s: float = math.nan
+
+    def record(self) -> CalibrationRecord:
+        return parse_record(self.record_toml, f"the calibration of {self.key}")
+
+
+def calibrate_rig(cal: CalibrationInputs, decoders: Sequence[str]) -> Calibrated:
+    """The rig of ``cal`` drawn and calibrated without a reference, as ``positioner calibrate
+    --in-process`` does (the calibrator's live fit of the scan, on the datasheet record); the
+    cyclic error after the fit scored for each of ``decoders``."""
+    t0 = time.perf_counter()
+    try:
+        warm.ensure()  # a no-op once this machine's cache holds this version's kernels
+        with _one_blas_thread(), tempfile.TemporaryDirectory(prefix="positioner-study-") as tmp:
+            out = _calibrate(cal, decoders, Path(tmp))
+    except Exception as e:  # noqa: BLE001 - a fit that fails is rows that say why
+        out = Calibrated(cal.key, error=_error_text(e))
+    return replace(out, wall_s=time.perf_counter() - t0)
+
+
+def _one_blas_thread() -> threadpool_limits:
+    # one BLAS thread: the fit's least squares gives other last bits on another count of BLAS
+    # threads (the default is one per core), and the closed loop carries them into every
+    # figure; a Dask nanny sets one, a plain process or a --no-nanny worker does not
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _calibrate(cal: CalibrationInputs, decoders: Sequence[str], tmp: Path) -> Calibrated:
+    sheet = datasheet_record("sim0", NOMINAL)
+    scan = run_in_process(cal.run_spec(tmp / "scan.mcap"), calibration=sheet,
+                          record_out=tmp / "fit.toml", rig_factory=partial(SimRig,
+                                                                           built=built(cal)))
+    if not scan.fitted:
+        return Calibrated(cal.key, error="RuntimeError: the calibration fit failed: "
+                                         f"{_fit_failure(scan.path)}")
+    text = Path(scan.fitted[-1]).read_text()
+    record = parse_record(text, str(scan.fitted[-1]))
+    cyclic: dict[str, Row] = {}
+    for decoder in dict.fromkeys(decoders):
+        for err in decoding_errors(scan.path, {"fit": record.params(decoder)},
+                                   decoders=(decoder,)):
+            cyclic[decoder] = {"cyclic_x_um_truth": err.x_um, "cyclic_y_um_truth": err.y_um,
+                               "cyclic_psi_urad_truth": err.psi_urad}
+    return Calibrated(cal.key, text, figures=_fit_figures(record), cyclic=cyclic)
+
+
 def empty_row(inputs: RunInputs) -> Row:
     row: Row = {"run_id": inputs.run_id, **inputs.inputs()}
     row.update({k: (math.nan if k != "step_axis" else "") for k in METRICS})
     row["steps"] = 0
     row["faults"] = 0
-    row.update({"ok": False, "error": "", "wall_s": math.nan,
+    row.update({"ok": False, "error": "", "wall_s": math.nan, "calibration_s": math.nan,
                 "worker": f"{socket.gethostname()}:{os.getpid()}"})
     return row
 
 
-def run_study_task(inputs: RunInputs) -> Row:
+def run_study_task(inputs: RunInputs, calibrated: Calibrated | None = None) -> Row:
     """The run of ``inputs``, whole: its row (``ok`` False and ``error`` saying why when it
-    could not be completed: a fit that failed, a run refused)."""
+    could not be completed: a fit that failed, a run refused). ``calibrated``: its rig's
+    calibration, made for it here when not given (``calibrate_rig``)."""
+    if calibrated is None:
+        calibrated = calibrate_rig(inputs.calibration(), (inputs.params.decoder,))
     t0 = time.perf_counter()
     row = empty_row(inputs)
+    row["calibration_s"] = calibrated.wall_s
     try:
-        warm.ensure()  # a no-op once this machine's cache holds this version's kernels
-        # one BLAS thread: the fit's least squares gives other last bits on another count of
-        # BLAS threads (the default is one per core), and the closed loop carries them into
-        # every figure; a Dask nanny sets one, a plain process or a --no-nanny worker does not
-        with threadpool_limits(limits=1, user_api="blas"), \
-                tempfile.TemporaryDirectory(prefix="positioner-study-") as tmp:
-            _run(inputs, Path(tmp), row)
-        row["ok"] = True
+        if calibrated.key != inputs.calibration().key:
+            raise ValueError(f"the calibration {calibrated.key} is not this run's rig's "
+                             f"({inputs.calibration().key})")
+        if calibrated.error:
+            row["error"] = calibrated.error
+        else:
+            row.update(calibrated.figures)
+            row.update(calibrated.cyclic.get(inputs.params.decoder, {}))
+            warm.ensure()
+            with _one_blas_thread(), \
+                    tempfile.TemporaryDirectory(prefix="positioner-study-") as tmp:
+                _run(inputs, calibrated.record(), Path(tmp), row)
+            row["ok"] = True
     except Exception as e:  # noqa: BLE001 - a run that fails is a row that says why
-        text = " ".join(str(e).split()) or type(e).__name__
-        row["error"] = f"{type(e).__name__}: {text}"[:500]
+        row["error"] = _error_text(e)
     row["wall_s"] = time.perf_counter() - t0
     return row
 
 
-def _run(inputs: RunInputs, tmp: Path, row: Row) -> None:
-    p = inputs.params
-    rig = partial(SimRig, built=built(inputs))
-    sheet = datasheet_record("sim0", NOMINAL)
-    scan = run_in_process(inputs.run_spec(inputs.scan, tmp / "scan.mcap"), calibration=sheet,
-                          record_out=tmp / "fit.toml", rig_factory=rig)
-    if not scan.fitted:
-        raise RuntimeError(f"the calibration fit failed: {_fit_failure(scan.path)}")
-    record = load_record(scan.fitted[-1])
-    _fit_figures(record, row)
-    for err in decoding_errors(scan.path, {"fit": record.params(p.decoder)},
-                               decoders=(p.decoder,)):
-        row.update(cyclic_x_um_truth=err.x_um, cyclic_y_um_truth=err.y_um,
-                   cyclic_psi_urad_truth=err.psi_urad)
+def _error_text(e: Exception) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    return f"{type(e).__name__}: {text}"[:500]
+
+
+def _run(inputs: RunInputs, record: CalibrationRecord, tmp: Path, row: Row) -> None:
     res = run_in_process(inputs.run_spec(inputs.experiment, tmp / "experiment.mcap"),
-                         calibration=record, controller=controller_config(p), rig_factory=rig)
+                         calibration=record, controller=controller_config(inputs.params),
+                         rig_factory=partial(SimRig, built=built(inputs)))
     with Recording(res.path) as rec:
         measured = measure(rec)
     if not measured.experiments:
@@ -129,13 +193,15 @@ def _fit_failure(path: Path) -> str:
     return why[-1] if why else "no record"
 
 
-def _fit_figures(record: CalibrationRecord, row: Row) -> None:
+def _fit_figures(record: CalibrationRecord) -> Row:
+    row: Row = {}
     rich = record.fit.get("rich", {})
     residual = np.asarray(rich.get("residual_rms_v", []), dtype=float)
     if residual.size:
         row["fit_residual_uv"] = float(np.sqrt(np.mean(residual ** 2))) * 1e6
     if "noise_v" in rich:
         row["fit_noise_uv"] = float(rich["noise_v"]) * 1e6
+    return row
 
 
 def _main_steps(steps: list[StepSet], source: str) -> StepSet | None:

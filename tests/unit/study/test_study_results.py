@@ -58,7 +58,7 @@ def test_columns_are_the_identity_the_inputs_the_metrics_then_status_and_timings
         table.add(r)
     cols = list(pd.read_parquet(tmp_path / "runs.parquet").columns)
     assert cols[0] == "run_id" and cols[1:4] == ["experiment", "stage_seed", "scan"]
-    assert cols[-4:] == ["ok", "error", "wall_s", "worker"]
+    assert cols[-5:] == ["ok", "error", "wall_s", "calibration_s", "worker"]
     metrics = [c for c in cols if c in METRICS]
     assert metrics == list(METRICS)
     assert [c for c in cols if c.endswith("_truth")] == [m for m in METRICS

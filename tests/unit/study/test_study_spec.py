@@ -165,3 +165,33 @@ def test_a_runs_config_is_the_validated_in_process_run_config(tmp_path: Path) ->
     paper = tolerance_spec(1, ["step-x"], params={"decoder": "paper"}).runs[0]
     assert paper.run_spec("step-x", tmp_path / "x.mcap").decoder == "paper"
     assert paper.run_spec(paper.scan, tmp_path / "s.mcap").decoder == "quadrature"
+
+
+def test_runs_on_one_rig_share_its_calibration_and_only_they_do(tmp_path: Path) -> None:
+    spec = load_spec(_write(tmp_path, SPEC))  # 2 experiments x 2 gains x 2 tolerances x 3
+    keys = {r.calibration().key for r in spec.runs}
+    # the experiment and the gain leave the scan alone: 2 tolerance scales x 3 rigs
+    assert len(spec.runs) == 24 and len(keys) == 6
+    base = tolerance_spec(1, ["step-x"], params={"duration_s": 2.0}).runs[0].calibration()
+
+    def key(**params: object) -> str:
+        run = tolerance_spec(1, ["step-x"], params={"duration_s": 2.0, **params}).runs[0]
+        return run.calibration().key
+
+    for same in ({"gain_scale": 1.1}, {"tilt_gain": 0.5}, {"decoder": "paper"},
+                 {"duration_s": 1.0}):
+        assert key(**same) == base.key, same
+    for other in ({"seed": 1}, {"noise_scale": 1.5}, {"tolerance_scale": 1.5}):
+        assert key(**other) != base.key, other
+    assert tolerance_spec(1, ["step-x"], first_seed=2).runs[0].calibration().key != base.key
+
+
+def test_an_edited_scan_file_makes_a_new_calibration(tmp_path: Path) -> None:
+    scan = tmp_path / "scan.toml"
+    quick = Path(__file__).parents[2] / "data" / "quick-scan.toml"
+    scan.write_text(quick.read_text())
+    text = 'experiments = ["step-x"]\nstage_seeds = [1]\nscan = "scan.toml"\n'
+    first = load_spec(_write(tmp_path, text)).runs[0].calibration()
+    scan.write_text(quick.read_text().replace("speed_mm_s = 100.0", "speed_mm_s = 90.0", 1))
+    again = load_spec(_write(tmp_path, text)).runs[0].calibration()
+    assert again.scan == first.scan and again.key != first.key
