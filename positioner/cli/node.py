@@ -135,10 +135,19 @@ def node(
     if cfg.pinned:  # the imports and the kernels' load on any CPU ...
         rt.unpin()
     from positioner.bus.security import Credentials, client_overrides
-    from positioner.nodes.calibrator import run_calibrator
-    from positioner.nodes.controller import run_controller
-    from positioner.nodes.logger import RecordingError, run_logger
-    from positioner.nodes.source import run_source
+
+    # this node's module only: the logger never loads numba, nor the calibrator the loop's
+    # controller (a launched run starts four of these on two CPUs)
+    errors: tuple[type[Exception], ...] = (BusError,)
+    if name == "source":
+        from positioner.nodes.source import run_source
+    elif name == "controller":
+        from positioner.nodes.controller import run_controller
+    elif name == "logger":
+        from positioner.nodes.logger import RecordingError, run_logger
+        errors += (RecordingError,)
+    else:
+        from positioner.nodes.calibrator import run_calibrator
 
     if cfg.pinned and name in ("logger", "calibrator"):
         rt.pin(rt.OTHER_CPU)  # ... then off the loop's CPU, zenoh's threads with them
@@ -161,7 +170,7 @@ def node(
             raise BusError(f"{e}; or a {name} of rig {cfg.run.rig!r} is on that router "
                            "already (one per rig and router)") from None
     try:
-        with user_errors(BusError, RecordingError):
+        with user_errors(*errors):
             if name == "source":
                 result = run_source(bus, cfg, creds)
                 print(json.dumps({"loop": result}), flush=True)

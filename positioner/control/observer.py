@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
-from scipy.linalg import solve_discrete_are
 
 from positioner.stage.dynamics import zoh
 
@@ -58,6 +57,9 @@ def axis_terms(inertia: float, damping: float, period: float, delay: float,
     c = np.array([[1.0, 0.0, 0.0]])
     q = np.diag([0.0, 0.0, tuning.force_walk ** 2])
     r = np.array([[tuning.meas_sigma ** 2]])
+    from scipy.linalg import solve_discrete_are  # here: a source node imports this module,
+    # never solves, and would pay scipy.linalg's import at its start-up
+
     p = solve_discrete_are(a.T, c.T, q, r)
     gain = (p @ c.T / (c @ p @ c.T + r)).ravel()  # current-estimator (a posteriori)
     return np.concatenate([a.ravel(), g0, g1, gain])
