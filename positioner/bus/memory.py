@@ -36,6 +36,7 @@ class MemorySubscription:
     expr: str
     capacity: int
     lossy: bool = False
+    batches: bool = False  # a batch delivered whole (``Bus.subscribe``)
     dropped: int = 0  # messages lost to a full queue (block=False puts, or lossy overflow)
     closed: bool = False
     _queue: deque[Message] = field(default_factory=deque)
@@ -100,8 +101,13 @@ class MemoryHub:
                     f"put on {full_key}: subscription queue {full[0]!r} is full "
                     f"(capacity reached; the in-memory bus cannot wait, so drain it faster)"
                 )
-        msgs = unbatch(full_key, payload, encoding)
+        msgs: list[Message] | None = None
         for s in targets:
+            if s.batches:
+                s._push(Message(full_key, payload, encoding))
+                continue
+            if msgs is None:
+                msgs = unbatch(full_key, payload, encoding)
             for msg in msgs:
                 s._push(msg)
 
@@ -154,13 +160,14 @@ class MemoryBus(SessionBase["_MemoryHandle"]):
         self.publisher(channel).put(payload)
 
     def subscribe(
-        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False
+        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False,
+        batches: bool = False
     ) -> MemorySubscription:
         self._check_open()
         if capacity < 1:
             raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
         sub = MemorySubscription(subscription_expr(key_expr(self.rig, expr)), capacity, lossy,
-                                 _owner=self)
+                                 batches, _owner=self)
         matches(sub.expr, sub.expr)  # refuse unsupported syntax now, not at the first put
         self.hub.subscriptions.append(sub)
         self.hub.changed()

@@ -153,8 +153,13 @@ class Bus(Protocol):
     def put(self, channel: Channel, payload: bytes) -> None: ...
 
     def subscribe(
-        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False
-    ) -> Subscription: ...
+        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False,
+        batches: bool = False
+    ) -> Subscription:
+        """The messages under ``expr``. A batch (``<channel key>/batch``) comes as the
+        messages in it, or, with ``batches``, whole, on its own key (a reader that takes a
+        block at once: the logger)."""
+        ...
 
     def token(self, node: str) -> Handle: ...
 

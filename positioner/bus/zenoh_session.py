@@ -136,12 +136,13 @@ class ZenohSubscription:
     """A zenoh subscriber with a FIFO (or ring) handler, read in the caller's thread."""
 
     def __init__(self, sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]], *,
-                 liveliness: bool = False):
+                 liveliness: bool = False, batches: bool = False):
         self._sub: zenoh.Subscriber[zenoh.handlers.Handler[zenoh.Sample]] | None = sub
         # Read through the handler, not the Subscriber: a thread blocked in Subscriber.recv
         # holds a pyo3 borrow and a concurrent undeclare() fails with "Already borrowed".
         self._handler: zenoh.handlers.Handler[zenoh.Sample] | None = sub.handler
         self._liveliness = liveliness
+        self._batches = batches  # a batch delivered whole (``Bus.subscribe``)
         self._closed = False
         self._unpacked: deque[Message] = deque()  # the rest of a batch, for the next recv
 
@@ -151,7 +152,7 @@ class ZenohSubscription:
             kind = LIVELINESS_PUT if s.kind == zenoh.SampleKind.PUT else LIVELINESS_DELETE
             return Message(str(s.key_expr), b"", kind)
         full_key = str(s.key_expr)
-        if batched(full_key) is None:
+        if self._batches or batched(full_key) is None:
             return Message(full_key, s.payload.to_bytes(), str(s.encoding))
         msgs = unbatch(full_key, s.payload.to_bytes(), str(s.encoding))
         self._unpacked.extend(msgs[1:])
@@ -309,10 +310,12 @@ class ZenohBus(SessionBase[_Handle]):
             raise BusError(f"put on {key(self.rig, channel)}: {clean_error(e)}") from None
 
     def subscribe(
-        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False
+        self, expr: Channel | str, *, capacity: int = 4096, lossy: bool = False,
+        batches: bool = False
     ) -> ZenohSubscription:
         """FIFO subscription: when full it back-pressures the network (lossless, the logger);
-        ``lossy=True`` keeps only the newest ``capacity`` samples (monitors)."""
+        ``lossy=True`` keeps only the newest ``capacity`` samples (monitors); ``batches``: a
+        batch comes whole (``Bus.subscribe``)."""
         self._check_open()
         if capacity < 1:
             raise ValueError(f"subscription capacity must be >= 1, got {capacity}")
@@ -325,7 +328,7 @@ class ZenohBus(SessionBase[_Handle]):
             sub = self._session.declare_subscriber(expr_s, handler)
         except zenoh.ZError as e:
             raise ValueError(f"key expression {expr_s!r}: {clean_error(e)}") from None
-        s = ZenohSubscription(sub)
+        s = ZenohSubscription(sub, batches=batches)
         self._subs.append(s)
         return s
 

@@ -295,8 +295,9 @@ def stamp_seq(payload: bytes) -> tuple[int, int]:
 # a put per sample costs more than the sample). Its wire form is that of the protobuf message
 # ``message Batch { repeated bytes messages = 1; }``: per message the tag 0x0A, its length as a
 # varint, its bytes, so any protobuf decoder reads it; the messages are the channel's own
-# payloads, unchanged. Receivers unpack it into those messages (the logger records them one by
-# one, as they would have come), so no recording ever holds a batch.
+# payloads, unchanged. Receivers unpack it into those messages, or (the logger) take a block of
+# one fixed layout as rows (``batch_rows``) and record them as they would have come one by
+# one, so no recording ever holds a batch.
 _BATCH_TAG = 0x0A
 
 
@@ -312,6 +313,31 @@ def pack_batch(payloads: Sequence[bytes]) -> bytes:
             out += _varint(n)
         out += p
     return bytes(out)
+
+
+def batch_rows(payload: bytes, size: int) -> np.ndarray | None:
+    """The messages of a batch as the rows of one (N, ``size``) uint8 array, a view of
+    ``payload`` (a block of one fixed layout, unpacked without a loop); None where any is
+    of another size or the payload is not a batch (``unpack_batch`` then says how)."""
+    step = size + 2  # the tag, a one-byte length, the message
+    if not 0 < size < 0x80 or not payload or len(payload) % step:
+        return None
+    a = np.frombuffer(payload, dtype=np.uint8).reshape(-1, step)
+    if (a[:, 0] != _BATCH_TAG).any() or (a[:, 1] != size).any():
+        return None
+    return a[:, 2:]
+
+
+def stamp_seq_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``stamp_seq`` of every row of a block of fixed-layout sample messages: (stamps, seqs)
+    as int64 arrays; None if any row is not of that layout."""
+    if rows.ndim != 2 or rows.shape[1] < _STAMP_SEQ.size or not len(rows) or \
+            (rows[:, 0] != _STAMP_TAG).any() or (rows[:, 9] != _SEQ_TAG).any():
+        return None
+    head = np.ascontiguousarray(rows[:, :_STAMP_SEQ.size])
+    stamps = head[:, 1:9].copy().view("<i8").ravel()
+    seqs = head[:, 10:18].copy().view("<u8").ravel().astype(np.int64)
+    return stamps, seqs
 
 
 def unpack_batch(payload: bytes) -> list[bytes]:

@@ -11,7 +11,7 @@ from positioner.calibration.record import (
 from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.nodes.calibrator_logic import CalibratorLogic
-from positioner.nodes.shell import Outbox, Stop, put_counts
+from positioner.nodes.shell import Outbox, Stop, put_counts, take_all
 from positioner.run.config import RunConfig
 from positioner.run.schedule import is_scan
 from positioner.stage.params import NOMINAL
@@ -61,8 +61,7 @@ def run_calibrator(bus: Bus, cfg: RunConfig) -> dict[str, object]:
                 # the end: a scan of the run was fitted before it (the source waits for it)
                 ended = ended or kind == events.Kind.RUN_END
             if inbox is not None:
-                m = inbox.recv(timeout=0.05)
-                for x in ([m] if m is not None else []) + inbox.drain():
+                for x in take_all(inbox):
                     received.add(ch.HALL.suffix if x.key.endswith("/hall") else ch.LASER.suffix)
                     box.put(logic.on_message(x.key, x.payload))
             box.put(logic.tick())

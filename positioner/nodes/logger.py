@@ -13,7 +13,7 @@ from positioner.datasets import channels as ch
 from positioner.datasets import events
 from positioner.datasets.seq_stats import SeqCounts
 from positioner.nodes.logger_logic import LoggerLogic
-from positioner.nodes.shell import Stop, metadata_from_file
+from positioner.nodes.shell import Stop, metadata_from_file, take_all
 from positioner.run.config import RunConfig
 
 FLUSH_INTERVAL_S = 1.0  # the logger's chunks reach the file at least this often
@@ -32,7 +32,8 @@ def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
     cfg.require_node("logger")
     assert cfg.run.out is not None
     stop = Stop()
-    sub = bus.subscribe("**", capacity=1 << 16)
+    # batches whole: a block of samples goes into the file in one go, not message by message
+    sub = bus.subscribe("**", capacity=1 << 16, batches=True)
     logic = LoggerLogic(cfg.run.out, cfg.logger.epoch_ns or time.time_ns(),
                         metadata_from_file(cfg.logger.metadata), FLUSH_INTERVAL_S)
     logic.report_to = cfg.logger.report_to
@@ -46,11 +47,14 @@ def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
     counted: set[str] = set()
     try:
         while True:
-            m = sub.recv(timeout=0.05)
+            got = take_all(sub)  # what is queued, in one go
             now = time.monotonic()
-            if m is not None:
+            if got:
                 last_rx = now
-                for x in (m, *sub.drain()):  # take what is queued in one go
+                for x in got:
+                    if ch.batched(x.key) is not None:
+                        logic.on_batch(x.key, x.payload)
+                        continue
                     logic.on_message(x.key, x.payload)
                     if x.key.endswith("/events"):
                         kind, node, _ = events.kind_of(x.payload)
@@ -71,7 +75,7 @@ def run_logger(bus: Bus, cfg: RunConfig) -> dict[str, SeqCounts]:
             if stopping_at is not None and (now - last_rx > QUIET_S
                                             or now - stopping_at > STOP_DRAIN_S):
                 break
-            if m is None and ended_at is not None and now - ended_at > QUIET_S and (
+            if not got and ended_at is not None and now - ended_at > QUIET_S and (
                     now - ended_at > COUNTS_WAIT_S or not (sup.alive & set(COUNTED)) - counted):
                 break
         token.close()

@@ -17,7 +17,7 @@ import numpy as np
 
 from positioner.catalog.finish import finish
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import stamp_seq
+from positioner.datasets.codec import batch_rows, codec, stamp_seq, stamp_seq_rows, unpack_batch
 from positioner.datasets.mcap_io import RunWriter
 from positioner.datasets.seq_stats import SeqCounts
 
@@ -69,9 +69,35 @@ class LoggerLogic:
         recv = time.time_ns() if recv_ns is None else recv_ns
         self.writer.write(cid, payload, self.epoch_ns + stamp, recv, seq)
 
+    def on_batch(self, batch_key: str, payload: bytes, recv_ns: int | None = None) -> None:
+        """A batch from the bus (``<channel key>/batch``), recorded as the messages in it, as
+        they would have come one by one (no recording holds a batch): a block of the
+        channel's fixed layout in one go (``on_rows``), anything else message by message; a
+        payload that is not a batch is skipped, as a subscriber that unpacks drops it."""
+        key = ch.batched(batch_key)
+        channel = ch.channel_of(key) if key is not None else None
+        if key is None or channel is None:
+            self.skipped += 1
+            return
+        if not channel.message.startswith("json:"):
+            rows = batch_rows(payload, codec(channel.message).size)
+            heads = stamp_seq_rows(rows) if rows is not None else None
+            if rows is not None and heads is not None:
+                self.on_rows(key, rows, *heads, recv_ns)
+                return
+        try:
+            parts = unpack_batch(payload)
+        except ValueError:
+            self.skipped += 1
+            return
+        recv = time.time_ns() if recv_ns is None else recv_ns
+        for part in parts:
+            self.on_message(key, part, recv)
+
     def on_rows(self, key: str, rows: np.ndarray, stamps: np.ndarray, seqs: np.ndarray,
                 recv_ns: int | None = None) -> None:
-        """Many messages of one sample channel at once (the in-process runner's blocks)."""
+        """Many messages of one sample channel at once (the in-process runner's blocks, the
+        bus's batches)."""
         entry = self._ids.get(key)
         if entry is None:
             channel = ch.channel_of(key)
@@ -80,6 +106,8 @@ class LoggerLogic:
                 return
             entry = self._ids[key] = (self.writer.channel(key, channel.message), False)
         self.received += len(rows)
+        if len(stamps):
+            self.last_stamp_ns = max(self.last_stamp_ns, int(np.max(stamps)))
         recv = time.time_ns() if recv_ns is None else recv_ns
         self.writer.write_rows(entry[0], rows, self.epoch_ns + np.asarray(stamps), recv, seqs)
 

@@ -17,7 +17,7 @@ from positioner.bus.loop_link import (
     default_socket,
     unix_connect,
 )
-from positioner.bus.protocol import Bus, BusError, Publisher
+from positioner.bus.protocol import Bus, BusError, Message, Publisher, Subscription
 from positioner.bus.security import Credentials
 from positioner.datasets import channels as ch
 from positioner.datasets import events
@@ -110,6 +110,21 @@ class Outbox:
         if link is not None:
             out["loop_link"] = {"kind": link.kind, **link.stats()}
         return out
+
+
+# a reader of blocks (the logger, the calibrator) waits in steps this long when nothing is
+# queued: a timed ``recv`` polls every 50 us for its first 5 ms, tens of thousands of wake-ups
+# a second while samples come in bursts (a batch), CPU taken from the loop on a shared machine
+IDLE_S = 1e-3
+
+
+def take_all(sub: Subscription, idle_s: float = IDLE_S) -> list[Message]:
+    """What ``sub`` holds, after one wait of ``idle_s`` if it held nothing (maybe nothing)."""
+    got = sub.drain()
+    if not got:
+        time.sleep(idle_s)
+        got = sub.drain()
+    return got
 
 
 def realtime_setup(priority: int) -> str:
