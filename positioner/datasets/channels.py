@@ -24,6 +24,11 @@ class Channel:
     message: str  # short message name in schema.SPECS, or "json:<schema>" for JSON channels
     rate_hz: float  # nominal rate, 0 for sparse / on-change channels
 
+    def __hash__(self) -> int:
+        # the suffix's (a str caches its hash): the generated hash of the three fields is
+        # computed afresh each time, and the nodes look channels up per message
+        return hash(self.suffix)
+
 
 HALL = Channel("sensors/hall", "HallSample", 1000.0)
 LASER = Channel("sensors/laser", "LaserSample", 1000.0)

@@ -20,6 +20,7 @@ Data goes to ``<path>.part``; ``close()`` writes the summary and renames it to `
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import struct
@@ -72,6 +73,16 @@ def schema_for(message_name: str) -> tuple[str, str, bytes, str]:
         known = ", ".join([*SPECS, *JSON_SCHEMAS])
         raise ValueError(f"unknown message type {message_name!r}; known: {known}")
     return SPECS[short].full_name, "protobuf", file_descriptor_set(), "protobuf"
+
+
+@functools.cache
+def _record_dtype(size: int) -> np.dtype[np.void]:
+    """A message record of a ``size``-byte payload, as ``_MSG`` packs its head (numpy)."""
+    return np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"),
+                     ("log", "<u8"), ("pub", "<u8"), ("data", "u1", (size,))])
+
+
+_ENTRY_DTYPE = np.dtype([("log", "<u8"), ("off", "<u8")])  # a message index entry
 
 
 def _part(v: np.ndarray | int, n: int, start: int) -> np.ndarray | int:
@@ -207,10 +218,13 @@ class RunWriter:
         seq = np.asarray(sequence, dtype=np.int64)
         room = max(1, (self.chunk_size - len(self._buf)) // (_MSG.size + size))
         start = self._chunk_start if self._chunk_msgs else int(log[0])
-        in_span = int(np.searchsorted(log, start + self._span_ns, side="left"))
-        if in_span == 0:  # the chunk in progress holds its span already
-            self._end_chunk()
-            in_span = int(np.searchsorted(log, int(log[0]) + self._span_ns, side="left"))
+        if n <= room and int(log[-1]) < start + self._span_ns:
+            in_span = n  # the common case (a bus batch): the block fits, in size and span
+        else:
+            in_span = int(np.searchsorted(log, start + self._span_ns, side="left"))
+            if in_span == 0:  # the chunk in progress holds its span already
+                self._end_chunk()
+                in_span = int(np.searchsorted(log, int(log[0]) + self._span_ns, side="left"))
         room = min(room, max(1, in_span))
         if n > room:  # keep chunks bounded in size and span: fill this one, then the rest
             self.write_rows(channel_id, rows[:room], log[:room], _part(publish_time_ns, room, 0),
@@ -220,15 +234,13 @@ class RunWriter:
             self.write_rows(channel_id, rows[room:], log[room:],
                             _part(publish_time_ns, n - room, room), seq[room:])
             return
-        rec = np.empty(n, dtype=np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"),
-                                          ("seq", "<u4"), ("log", "<u8"), ("pub", "<u8"),
-                                          ("data", "u1", (size,))]))
+        rec = np.empty(n, dtype=_record_dtype(size))
         rec["op"], rec["len"], rec["ch"] = _MESSAGE, MESSAGE_FIXED + size, channel_id
         rec["seq"] = (seq & 0xFFFFFFFF).astype(np.uint32)
         rec["log"], rec["pub"], rec["data"] = log, publish_time_ns, rows
         base = len(self._buf)
         self._buf += rec.tobytes()
-        entries = np.empty(n, dtype=np.dtype([("log", "<u8"), ("off", "<u8")]))
+        entries = np.empty(n, dtype=_ENTRY_DTYPE)
         entries["log"] = log
         entries["off"] = base + np.arange(n, dtype=np.int64) * rec.dtype.itemsize
         index = self._index.get(channel_id)
