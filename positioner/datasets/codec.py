@@ -295,10 +295,12 @@ def stamp_seq(payload: bytes) -> tuple[int, int]:
 # a put per sample costs more than the sample). Its wire form is that of the protobuf message
 # ``message Batch { repeated bytes messages = 1; }``: per message the tag 0x0A, its length as a
 # varint, its bytes, so any protobuf decoder reads it; the messages are the channel's own
-# payloads, unchanged. Receivers unpack it into those messages, or (the logger) take a block of
-# one fixed layout as rows (``batch_rows``) and record them as they would have come one by
-# one, so no recording ever holds a batch.
+# payloads, unchanged. Receivers unpack it into those messages (the logger takes a batch of one
+# fixed layout whole, ``fixed_batch``, and records its messages as they would have come one
+# by one), so no recording ever holds a batch.
 _BATCH_TAG = 0x0A
+_BATCH_TAG_B, _STAMP_TAG_B, _SEQ_TAG_B = bytes((_BATCH_TAG,)), bytes((_STAMP_TAG,)), \
+    bytes((_SEQ_TAG,))
 
 
 def pack_batch(payloads: Sequence[bytes]) -> bytes:
@@ -315,29 +317,26 @@ def pack_batch(payloads: Sequence[bytes]) -> bytes:
     return bytes(out)
 
 
-def batch_rows(payload: bytes, size: int) -> np.ndarray | None:
-    """The messages of a batch as the rows of one (N, ``size``) uint8 array, a view of
-    ``payload`` (a block of one fixed layout, unpacked without a loop); None where any is
-    of another size or the payload is not a batch (``unpack_batch`` then says how)."""
+def fixed_batch(payload: bytes) -> list[tuple[int, int, bytes]] | None:
+    """(stamp_ns, seq, message) of each message of a batch of fixed-layout sample messages of
+    one size (``stamp_seq`` of each), its framing checked in a few byte comparisons rather
+    than a loop; None for any other payload (``unpack_batch`` then says what it holds)."""
+    if len(payload) < 2:
+        return None
+    size = payload[1]
     step = size + 2  # the tag, a one-byte length, the message
-    if not 0 < size < 0x80 or not payload or len(payload) % step:
+    if not _STAMP_SEQ.size <= size < 0x80 or len(payload) % step:
         return None
-    a = np.frombuffer(payload, dtype=np.uint8).reshape(-1, step)
-    if (a[:, 0] != _BATCH_TAG).any() or (a[:, 1] != size).any():
+    n = len(payload) // step
+    if payload[0::step] != _BATCH_TAG_B * n or payload[1::step] != bytes((size,)) * n or \
+            payload[2::step] != _STAMP_TAG_B * n or payload[11::step] != _SEQ_TAG_B * n:
         return None
-    return a[:, 2:]
-
-
-def stamp_seq_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """``stamp_seq`` of every row of a block of fixed-layout sample messages: (stamps, seqs)
-    as int64 arrays; None if any row is not of that layout."""
-    if rows.ndim != 2 or rows.shape[1] < _STAMP_SEQ.size or not len(rows) or \
-            (rows[:, 0] != _STAMP_TAG).any() or (rows[:, 9] != _SEQ_TAG).any():
-        return None
-    head = np.ascontiguousarray(rows[:, :_STAMP_SEQ.size])
-    stamps = head[:, 1:9].copy().view("<i8").ravel()
-    seqs = head[:, 10:18].copy().view("<u8").ravel().astype(np.int64)
-    return stamps, seqs
+    out: list[tuple[int, int, bytes]] = []
+    unpack = _STAMP_SEQ.unpack_from
+    for at in range(0, len(payload), step):
+        stamp, seq = unpack(payload, at + 2)
+        out.append((stamp, seq, payload[at + 2:at + step]))
+    return out
 
 
 def unpack_batch(payload: bytes) -> list[bytes]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -15,14 +14,7 @@ from positioner.bus.memory import MemoryBus, MemoryHub
 from positioner.bus.protocol import encoding_of, subscription_expr, unbatch
 from positioner.datasets import channels as ch
 from positioner.datasets import events
-from positioner.datasets.codec import (
-    batch_rows,
-    codec,
-    pack_batch,
-    stamp_seq,
-    stamp_seq_rows,
-    unpack_batch,
-)
+from positioner.datasets.codec import codec, fixed_batch, pack_batch, stamp_seq, unpack_batch
 from positioner.nodes import shell
 from positioner.nodes.shell import Outbox
 
@@ -131,19 +123,18 @@ def test_a_batch_goes_out_when_its_first_sample_is_old(monkeypatch: pytest.Monke
         assert wire[-1] == hall_key and len(sub.drain()) == 1
 
 
-def test_a_block_of_one_layout_is_read_as_rows_without_a_loop() -> None:
+def test_a_batch_of_one_fixed_layout_is_read_without_unpacking_it() -> None:
     msgs = [_hall(i) for i in range(7)]
-    rows = batch_rows(pack_batch(msgs), len(msgs[0]))
-    assert rows is not None and [bytes(r) for r in rows] == msgs
-    heads = stamp_seq_rows(rows)
-    assert heads is not None
-    assert list(zip(heads[0].tolist(), heads[1].tolist())) == [stamp_seq(m) for m in msgs]
-    # another size among them, another layout, or not a batch: not rows (unpacked instead)
-    assert batch_rows(pack_batch(msgs + [_laser(7)]), len(msgs[0])) is None
-    assert batch_rows(pack_batch(msgs)[:-1], len(msgs[0])) is None
-    assert batch_rows(b"\x0b" + pack_batch(msgs)[1:], len(msgs[0])) is None
-    other = np.frombuffer(bytes(len(msgs[0])) * 2, dtype=np.uint8).reshape(2, -1)
-    assert stamp_seq_rows(other) is None
+    assert fixed_batch(pack_batch(msgs)) == [(*stamp_seq(m), m) for m in msgs]
+    # another size among them, a torn or retagged batch, messages of another layout: not
+    # one (unpacked instead, message by message)
+    assert fixed_batch(pack_batch(msgs + [_laser(7)])) is None
+    assert fixed_batch(pack_batch(msgs)[:-1]) is None
+    assert fixed_batch(b"\x0b" + pack_batch(msgs)[1:]) is None
+    no_stamp = bytes(len(msgs[0]))
+    assert fixed_batch(pack_batch([no_stamp, no_stamp])) is None
+    assert fixed_batch(pack_batch([b"short", b"short"])) is None
+    assert fixed_batch(b"") is None and fixed_batch(pack_batch([bytes(200)])) is None
 
 
 def test_a_subscriber_may_take_batches_whole_and_the_others_still_one_by_one() -> None:
