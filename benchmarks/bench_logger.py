@@ -32,7 +32,7 @@ from positioner.bus.router import start_router
 from positioner.bus.zenoh_config import free_port, tune_process
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import codec
+from positioner.datasets.codec import codec, pack_batch
 from positioner.datasets.reader import Recording
 from positioner.nodes.logger_logic import LoggerLogic
 
@@ -42,7 +42,7 @@ import json, sys, time
 from positioner.bus.zenoh_config import tune_process
 tune_process()
 from positioner.datasets import channels as ch
-from positioner.datasets.codec import codec
+from positioner.datasets.codec import codec, pack_batch
 from positioner.datasets import events
 from positioner.bus.zenoh_session import ZenohBus
 endpoint, rate, seconds = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
@@ -167,21 +167,29 @@ def main() -> None:
     n, rate_own = write_path(200_000)
     print(f"the logger's own write path (LoggerLogic.on_message -> MCAP, no bus, {n:,} "
           f"HallSample): {rate_own:,.0f} messages/s = {rate_own / NOMINAL:.0f}x nominal")
+    _, rate_batch = write_path(200_000, batch=20)
+    print(f"the same taken as batches of 20 (on_batch, lockstep's default): {rate_batch:,.0f} "
+          f"messages/s = {rate_batch / rate_own:.2f}x on_message")
 
 
-def write_path(n: int) -> tuple[int, float]:
+def write_path(n: int, batch: int = 0) -> tuple[int, float]:
     """Messages per second the logger's recording code takes, fed from memory: the ceiling
-    under the bus's."""
+    under the bus's; with ``batch``, as batches of that many (``LoggerLogic.on_batch``)."""
     pack = codec("HallSample").pack
     volts = [0.07, -0.02, 0.05, 0.01, -0.06, 0.03]
     payloads = [pack(k * 1000, k, volts) for k in range(n)]
     key = ch.key("bench", ch.HALL)
+    batches = [pack_batch(payloads[i:i + batch]) for i in range(0, n, batch)] if batch else []
     with tempfile.TemporaryDirectory() as tmp:
         logic = LoggerLogic(Path(tmp) / "w.mcap", 0, {})
-        on = logic.on_message
+        on, on_batch = logic.on_message, logic.on_batch
         t0 = time.perf_counter()
-        for p in payloads:
-            on(key, p)
+        if batch:
+            for b in batches:
+                on_batch(key + "/batch", b)
+        else:
+            for p in payloads:
+                on(key, p)
         logic.close()
         wall = time.perf_counter() - t0
     return n, n / wall
