@@ -43,15 +43,22 @@ class LoggerLogic:
         self.report_to: Path | None = None  # where close() leaves the report, if anywhere
         self.report: Report | None = None  # the finalised recording's, once closed
 
-    def on_message(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
+    def _entry(self, key: str) -> tuple[int, bool] | None:
+        """The file's channel id of ``key`` and whether it is JSON (None: not a channel)."""
         entry = self._ids.get(key)
         if entry is None:
             channel = ch.channel_of(key)
             if channel is None:
-                self.skipped += 1
-                return
-            is_json = channel.message.startswith("json:")
-            entry = self._ids[key] = (self.writer.channel(key, channel.message), is_json)
+                return None
+            entry = self._ids[key] = (self.writer.channel(key, channel.message),
+                                      channel.message.startswith("json:"))
+        return entry
+
+    def on_message(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
+        entry = self._entry(key)
+        if entry is None:
+            self.skipped += 1
+            return
         cid, is_json = entry
         if is_json:
             try:
@@ -76,17 +83,10 @@ class LoggerLogic:
         than ``on_message`` of each), anything else through ``on_message``; a payload that
         is not a batch is skipped, as a subscriber that unpacks drops it."""
         key = ch.batched(batch_key)
-        if key is None:
+        entry = self._entry(key) if key is not None else None
+        if key is None or entry is None:
             self.skipped += 1
             return
-        entry = self._ids.get(key)
-        if entry is None:
-            channel = ch.channel_of(key)
-            if channel is None:
-                self.skipped += 1
-                return
-            entry = self._ids[key] = (self.writer.channel(key, channel.message),
-                                      channel.message.startswith("json:"))
         recv = time.time_ns() if recv_ns is None else recv_ns
         cid, is_json = entry
         messages = None if is_json else fixed_batch(payload)
@@ -107,15 +107,11 @@ class LoggerLogic:
 
     def on_rows(self, key: str, rows: np.ndarray, stamps: np.ndarray, seqs: np.ndarray,
                 recv_ns: int | None = None) -> None:
-        """Many messages of one sample channel at once (the in-process runner's blocks, the
-        bus's batches)."""
-        entry = self._ids.get(key)
+        """Many messages of one sample channel at once (the in-process runner's blocks)."""
+        entry = self._entry(key)
         if entry is None:
-            channel = ch.channel_of(key)
-            if channel is None:
-                self.skipped += len(rows)
-                return
-            entry = self._ids[key] = (self.writer.channel(key, channel.message), False)
+            self.skipped += len(rows)
+            return
         self.received += len(rows)
         if len(stamps):
             self.last_stamp_ns = max(self.last_stamp_ns, int(np.max(stamps)))
