@@ -112,7 +112,7 @@ class Stamps:
 def lags(shown: list[list[float]], t0_ns: int) -> dict[str, float]:
     """From [wall ms, stamp ns] pairs: the rate of updates and how old what they showed was
     (the stamps are the wall clock less ``t0_ns``)."""
-    arr = np.array([(w, s + t0_ns) for w, s in shown if s is not None], dtype=float)
+    arr = np.array([(w, s + t0_ns) for w, s, *_ in shown if s is not None], dtype=float)
     if len(arr) < 2:
         return {"updates": float(len(arr))}
     lag = arr[:, 0] - arr[:, 1] / 1e6

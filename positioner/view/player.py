@@ -118,9 +118,9 @@ class RecordingView:
 
     # -- what the page shows ----------------------------------------------------------------
     def status(self) -> Json:
-        with self._lock:
+        with self._lock:  # one read of the clock: the time shown and the numbers at it
             t_ns = self._now_locked()
-            playing = self._since is not None
+            playing, speed = self._since is not None, self.speed
         st = MonitorState(self.rig, history=1)
         for suffix, d in self.poses.items():
             i = _at(d["stamp_ns"], t_ns)
@@ -144,7 +144,7 @@ class RecordingView:
                         "file": self.path.name}
         snap["player"] = {"t_s": (t_ns - self.start_ns) * 1e-9,
                           "duration_s": (self.end_ns - self.start_ns) * 1e-9,
-                          "start_ns": self.start_ns, "playing": playing, "speed": self.speed}
+                          "start_ns": self.start_ns, "playing": playing, "speed": speed}
         return snap
 
     def close(self) -> None:

@@ -2,13 +2,20 @@
 
 Routes:
 
-- ``/`` the page (``page.html``), ``/status.json`` the status it polls (``LiveView`` or
-  ``RecordingView``), ``POST /seek?t=S`` and ``POST /play?on=0|1&speed=X`` (recordings);
+- ``/`` the page (``page.html``); ``/stream`` the status (``LiveView`` or ``RecordingView``)
+  pushed to it ``rate_hz`` times a second (server-sent events, one JSON snapshot each);
+  ``/status.json`` one snapshot; ``POST /seek?t=S`` and ``POST /play?on=0|1&speed=X``
+  (recordings), answered with the snapshot after the change;
 - ``/rerun/...`` Rerun's web viewer, which ``rerun_server`` serves on a loopback port; its
   ``index.html`` asks Google for a font, so that link is cut here and the page loads nothing
   from the internet (the viewer falls back to its built-in font);
 - every ``/rerun.*`` path (the viewer's gRPC-web calls) goes to the Rerun relay, also on
   loopback, streamed through as it comes.
+
+Every snapshot carries ``view.seq``, numbered in the order they were made (one lock around
+the source's read and the number): a seek's answer and a pushed snapshot made just before the
+seek can reach the page in either order, and the page shows only a snapshot newer than the one
+it shows (the older one had the clock and the numbers of before the seek).
 
 Only this server listens beyond loopback, when told to; it then asks every request for the
 user and password the view logged in to the router with (HTTP basic authentication), so the
@@ -25,6 +32,8 @@ import ipaddress
 import json
 import re
 import threading
+import time
+from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib.resources import files
 from typing import Protocol
@@ -73,9 +82,16 @@ class ViewServer:
     """The page and its data on ``host:port``; ``login`` = (user, password) asks for it."""
 
     def __init__(self, source: Source, host: str, port: int, *,
-                 login: tuple[str, str] | None = None, web_viewer_port: int | None = None
-                 ) -> None:
+                 login: tuple[str, str] | None = None, web_viewer_port: int | None = None,
+                 rate_hz: float = 20.0) -> None:
+        if not 0 < rate_hz <= 100:
+            raise ValueError(f"rate {rate_hz:g} Hz: allowed above 0, up to 100")
         self.source = source
+        self.period_s = 1.0 / rate_hz
+        self._seq = 0  # the number of the newest snapshot made
+        self.boot_ns = time.time_ns()  # which server numbered them (a page outlives one)
+        self._status_lock = threading.Lock()
+        self._closing = threading.Event()
         self.web_viewer_port = web_viewer_port
         relay = urlsplit(source.rerun_url.removeprefix("rerun+")) if source.rerun_url else None
         self.relay_port = relay.port if relay is not None else None
@@ -102,6 +118,7 @@ class ViewServer:
         return self
 
     def close(self) -> None:
+        self._closing.set()  # ends the pages' streams
         self.httpd.shutdown()
         self.httpd.server_close()
 
@@ -110,9 +127,27 @@ class ViewServer:
             header.encode(), self._auth.encode()))
 
     def status(self) -> bytes:
-        s = self.source.status()
+        """The source's snapshot now, as JSON, numbered (``view.seq``) in the order made."""
+        with self._status_lock:
+            s = self.source.status()
+            self._seq += 1
+            s["view"]["seq"], s["view"]["boot_ns"] = self._seq, self.boot_ns
         s["rerun"] = self.source.rerun_url is not None and self.web_viewer_port is not None
         return json.dumps(s, allow_nan=False, default=str).encode()
+
+    def stream(self, write: Callable[[bytes], object]) -> None:
+        """Snapshots to ``write`` (server-sent events) every ``period_s`` on a fixed schedule
+        until the server closes or ``write`` raises (the page went). Pushed, not polled: a
+        page's rate no longer depends on how long a request takes on a loaded machine."""
+        t_next = time.monotonic()
+        while not self._closing.is_set():
+            write(b"data: " + self.status() + b"\n\n")
+            t_next += self.period_s
+            delay = t_next - time.monotonic()
+            if delay < 0:  # late (a busy machine): the next one now, the schedule anew
+                t_next, delay = time.monotonic(), 0.0
+            if self._closing.wait(delay):
+                return
 
     def viewer_index(self, raw: bytes) -> bytes:
         with self._lock:
@@ -157,6 +192,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(200, self.view.page, "text/html; charset=utf-8")
         elif url.path == "/status.json":
             self._send(200, self.view.status())
+        elif url.path == "/stream":
+            self._stream()
         elif url.path.startswith("/rerun/") and self.view.web_viewer_port is not None:
             rest = self.path[len("/rerun"):]
             self._proxy(self.view.web_viewer_port, rest,
@@ -200,6 +237,23 @@ class _Handler(BaseHTTPRequestHandler):
             self._proxy(self.view.relay_port, self.path)
         else:
             self._error(404, "nothing to ask about here")
+
+    def _stream(self) -> None:
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("Connection", "close")  # the body lasts until one side closes
+        self.end_headers()
+        self.close_connection = True
+
+        def write(chunk: bytes) -> None:
+            self.wfile.write(chunk)
+            self.wfile.flush()
+
+        try:
+            self.view.stream(write)
+        except (ConnectionError, TimeoutError):
+            pass  # the page went
 
     def _drain(self) -> bytes:
         n = int(self.headers.get("Content-Length") or 0)
