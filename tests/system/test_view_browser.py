@@ -125,6 +125,30 @@ def wait_for_viewer(page: Page, timeout_s: float = 30.0) -> None:
     raise AssertionError(f"the Rerun viewer did not start within {timeout_s:g} s")
 
 
+# The seek race, made certain: the next snapshot the page receives after ``__holdNext`` is
+# set (pushed on the stream, or the answer to a poll) is handed to the page 1 s late, so it
+# arrives after the answer to a seek made meanwhile; it holds the clock and numbers of before.
+HOLD_NEXT = """
+window.__holdNext = false; window.__held = 0;
+const __hold = (deliver) => {
+  if (!window.__holdNext) return deliver();
+  window.__holdNext = false; window.__held += 1; setTimeout(deliver, 1000);
+};
+const __NativeSource = window.EventSource;
+window.EventSource = class extends __NativeSource {
+  get onmessage() { return super.onmessage; }
+  set onmessage(h) { super.onmessage = (m) => __hold(() => h.call(this, m)); }
+};
+const __fetch = window.fetch.bind(window);
+window.fetch = async (input, init) => {
+  const r = await __fetch(input, init);
+  if (String(input).includes("status.json") && window.__holdNext)
+    await new Promise((done) => __hold(done));
+  return r;
+};
+"""
+
+
 def recorded(rec: Recording, suffix: str) -> dict[str, np.ndarray]:
     return rec.read(ch.key("sim0", suffix))
 
@@ -189,16 +213,30 @@ def test_a_recording_plays_and_seeks_to_the_recorded_values(tmp_path: Path) -> N
         truth = recorded(rec, ch.TRUTH.suffix)
     t0 = int(min(sp["stamp_ns"][0], truth["stamp_ns"][0]))
     with view(str(STEP_X)) as url, browser_page() as page:
+        page.add_init_script(HOLD_NEXT)
         page.goto(url)
         page.wait_for_function("() => window.viewStats.updates > 2", timeout=20_000)
         assert page.is_visible("#slider") and "recording" in page.inner_text("#mode")
+        before = shown(page)["stamp_ns"]
         seen = []
         for t_s in (0.65, 0.25):  # a plateau 100 um up, then back at home (step-x)
+            if t_s == 0.65:  # a snapshot of before the seek, held back, arrives after it
+                page.evaluate("() => { window.viewStats.shown = []; window.__holdNext = true; }")
+                page.wait_for_function("() => window.__held === 1", timeout=5_000)
             page.eval_on_selector("#slider", f"(e) => {{ e.value = {t_s}; "
                                   "e.dispatchEvent(new Event('change')); }")
             page.wait_for_function(f"() => document.getElementById('clock').textContent"
                                    f".startsWith('{t_s:.3f}')", timeout=5_000)
             now = shown(page)
+            if t_s == 0.65:
+                time.sleep(1.5)  # the held snapshot has come meanwhile
+                stamps = page.evaluate("() => window.viewStats.shown.map((e) => e[1])")
+                first = stamps.index(now["stamp_ns"])
+                assert before != now["stamp_ns"] and \
+                    all(st == now["stamp_ns"] for st in stamps[first:]), (
+                        f"after the seek had shown {now['stamp_ns']} the page went back to "
+                        f"{[st for st in stamps[first:] if st != now['stamp_ns']][:1]}")
+                assert page.evaluate("() => window.viewStats.stale") >= 1  # dropped
             i = int(np.searchsorted(sp["stamp_ns"], t0 + round(t_s * 1e9), side="right")) - 1
             j = int(np.searchsorted(truth["stamp_ns"], t0 + round(t_s * 1e9), side="right")) - 1
             for a, _ in AXES:
