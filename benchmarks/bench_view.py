@@ -17,7 +17,8 @@ on the wall clock is estimated (``Stamps``). The router is ``positioner router``
   behind the wall clock (its ``viewer_state()``, the Viewer Control API's GetStateResponse,
   read from the page). ``BENCH_VIEW_TRACE=1`` prints the view's age each second;
   ``BENCH_VIEW_ON_STALL=CMD`` runs CMD once (``$VIEW_PID`` set) when it passes 3 s, e.g.
-  ``py-spy dump``, ``ss -tnpio`` and ``gdb -batch -ex 'thread apply all bt'`` of the router.
+  ``py-spy dump``, ``ss -tnpio`` and ``gdb -batch -ex 'thread apply all bt'`` of the router;
+  ``BENCH_VIEW_SHOWN=FILE`` writes every update the page noted (JSON) to FILE.
 - ``foxglove``: the same monitor (``nodes.monitor``) in this process feeding the Foxglove SDK's
   WebSocket server at the view's rate (20 snapshots/s, JSON); a minimal page here speaks its
   protocol (``foxglove.sdk.v1``: subscribe, binary message frames) and notes the same. The SDK
@@ -110,16 +111,27 @@ class Stamps:
 
 
 def lags(shown: list[list[float]], t0_ns: int) -> dict[str, float]:
-    """From [wall ms, stamp ns] pairs: the rate of updates and how old what they showed was
-    (the stamps are the wall clock less ``t0_ns``)."""
+    """From [wall ms, stamp ns, ...] per update: the rate of updates and how old what they
+    showed was (the stamps are the wall clock less ``t0_ns``)."""
     arr = np.array([(w, s + t0_ns) for w, s, *_ in shown if s is not None], dtype=float)
     if len(arr) < 2:
         return {"updates": float(len(arr))}
     lag = arr[:, 0] - arr[:, 1] / 1e6
     span = (arr[-1, 0] - arr[0, 0]) / 1e3
-    return {"updates": float(len(arr)), "rate_hz": (len(arr) - 1) / span,
-            "lag_p50_ms": float(np.percentile(lag, 50)),
-            "lag_p99_ms": float(np.percentile(lag, 99)), "lag_max_ms": float(lag.max())}
+    out = {"updates": float(len(arr)), "rate_hz": (len(arr) - 1) / span,
+           "lag_p50_ms": float(np.percentile(lag, 50)),
+           "lag_p99_ms": float(np.percentile(lag, 99)), "lag_max_ms": float(lag.max())}
+    # the view's page notes when its snapshot's newest sample came and when it was served:
+    # the lag in three parts, the bus (stamp to the view), the view (held until served) and
+    # the way to the page (served to shown: the stream, the browser's processes, its script)
+    parts = np.array([(s + t0_ns, r, v, w * 1e6) for w, s, _, r, v in
+                      (e for e in shown if len(e) == 5) if None not in (s, r, v)], dtype=float)
+    if len(parts):
+        for name, d in (("bus", parts[:, 1] - parts[:, 0]), ("view", parts[:, 2] - parts[:, 1]),
+                        ("to_page", parts[:, 3] - parts[:, 2])):
+            out[f"{name}_p50_ms"] = float(np.percentile(d, 50)) / 1e6
+            out[f"{name}_p99_ms"] = float(np.percentile(d, 99)) / 1e6
+    return out
 
 
 def _varints(buf: bytes) -> list[int]:
@@ -300,6 +312,9 @@ def bench_view(ep: str, seconds: float, stamps: Stamps, rerun: bool = True,
         probe.join(15)
         cpu1, t1 = proc.cpu_times(), time.monotonic()
         shown = page.evaluate("() => window.viewStats.shown")
+        if dump := os.environ.get("BENCH_VIEW_SHOWN"):  # every update, to look at
+            Path(dump).write_text(json.dumps({"t0_ns": stamps.t0_ns, "shown": shown,
+                                              "held": held}))
         out = lags(shown_while_fed(shown) if source is not None else shown, stamps.t0_ns)
         out["view_cpu_pct"] = 100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (
             t1 - t0)

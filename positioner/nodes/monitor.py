@@ -16,6 +16,7 @@ against 39 ms of noise without it; ``benchmarks/bench_monitor.py`` measures the 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -46,7 +47,10 @@ HISTORY = 2000  # samples of each pose channel kept for plots (2 s at 1 kHz)
 
 
 def _pose(values: dict[str, np.ndarray]) -> np.ndarray:
-    return np.array([float(values[a]) for a in AXES])
+    p = [float(values[a]) for a in AXES]
+    if not all(map(math.isfinite, p)):  # (np.isfinite of 6 values: a tenth of a view's CPU)
+        raise ValueError("non-finite pose")
+    return np.array(p)
 
 
 @dataclass
@@ -89,8 +93,6 @@ class MonitorState:
             if suffix in self.history:
                 v = self._codecs[suffix].decode(payload)
                 pose = _pose(v)
-                if not np.all(np.isfinite(pose)):
-                    raise ValueError("non-finite pose")
                 self.set_latest(suffix, int(v["stamp_ns"]), int(v["seq"]), pose)
                 if suffix == ch.ESTIMATE.suffix:
                     self.hall = {k: float(v[k]) if k == "residual" else int(v[k])
@@ -225,10 +227,15 @@ class MonitorState:
 
 
 class Monitor:
-    """``MonitorState`` on a bus: reads in its own thread, so rendering never holds a reader."""
+    """``MonitorState`` on a bus: reads in its own thread, so rendering never holds a reader.
 
-    def __init__(self, bus: Bus, ring: int = 256) -> None:
+    ``history=False`` (nothing streams the samples on, e.g. a view without Rerun): of each
+    pose channel's messages read at once only the newest is decoded, the others counted (a
+    monitor starved of CPU for a while catches up in one decode, not in thousands)."""
+
+    def __init__(self, bus: Bus, ring: int = 256, *, history: bool = True) -> None:
         self.bus = bus
+        self.keep_history = history
         self.state = MonitorState(bus.rig)
         self._lock = threading.Lock()
         self._subs = [(c.suffix, bus.subscribe(c, capacity=ring, lossy=True))
@@ -261,9 +268,13 @@ class Monitor:
                 msgs = sub.drain()
                 if msgs:
                     got = True
+                    skip = 0 if self.keep_history or suffix not in self.state.history \
+                        else len(msgs) - 1
                     with self._lock:
-                        for m in msgs:
+                        for m in msgs[skip:]:
                             self.state.feed(suffix, m.payload)
+                        if skip:
+                            self.state.received[suffix] += skip
             before = set(self._nodes.alive)
             self._nodes.poll()
             if self._nodes.alive != before:

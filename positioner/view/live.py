@@ -33,7 +33,8 @@ class LiveView:
 
     def __init__(self, bus: Bus, *, rerun_url: str | None = None, rate_hz: float = 20.0,
                  batch_s: float = 0.1) -> None:
-        self.monitor = Monitor(bus)
+        # without Rerun nothing needs every sample: the newest of each read is decoded
+        self.monitor = Monitor(bus, history=rerun_url is not None)
         self.sink: RerunFeed | None = None
         if rerun_url is not None:
             self.sink = RerunFeed(rerun_url, f"view-{bus.rig}-{time.strftime('%Y%m%dT%H%M%S')}",

@@ -80,3 +80,28 @@ def test_a_stopped_rerun_child_costs_the_plots_not_the_numbers(
             if view.sink._proc.is_alive():  # never leave a stopped process behind
                 view.sink._proc.kill()
         assert not closer.is_alive(), "close() waited on the stopped child"
+
+
+@pytest.mark.parametrize("rerun", [False, True])
+def test_without_rerun_the_view_decodes_only_the_newest_of_what_it_reads(rerun: bool) -> None:
+    """50 truth samples wait in the monitor's ring before it starts reading: without Rerun
+    (nothing streams the samples on) one read decodes the newest only and counts the others;
+    a monitor that feeds Rerun (history) decodes every one. Both show the newest."""
+    from positioner.nodes.monitor import Monitor
+
+    hub = MemoryHub()
+    with MemoryBus("sim0", hub) as node, MemoryBus("sim0", hub) as watcher:
+        mon = Monitor(watcher, history=rerun) if rerun else LiveView(watcher).monitor
+        pub = node.publisher(ch.TRUTH)
+        for k in range(1, 51):
+            pub.put(_truth(k * 1_000_000, k, k * 1e-6))
+        mon.start()
+        try:
+            assert mon.wait_for(lambda s: s["received"].get(ch.TRUTH.suffix) == 50, 5.0)
+            snap = mon.snapshot()
+            assert snap["pose"]["x_um"] == 50.0 and snap["stamp_ns"] == 50_000_000
+            decoded = mon.with_state(lambda st: len(st.history[ch.TRUTH.suffix]))
+            assert decoded == (50 if rerun else 1)
+            assert snap["undecodable"] == 0
+        finally:
+            mon.close()
