@@ -293,7 +293,7 @@ def bench_view(ep: str, seconds: float, stamps: Stamps, rerun: bool = True,
                     time.monotonic() < deadline:
                 view_held(url, stamps)
                 time.sleep(1.0)
-        page.evaluate("() => { window.viewStats.shown = []; }")
+        page.evaluate("() => { window.viewStats.shown = []; window.viewStats.skipped = 0; }")
         stamps.restart()
         proc = psutil.Process(p.pid)
         cpu0, t0 = proc.cpu_times(), time.monotonic()
@@ -316,6 +316,8 @@ def bench_view(ep: str, seconds: float, stamps: Stamps, rerun: bool = True,
             Path(dump).write_text(json.dumps({"t0_ns": stamps.t0_ns, "shown": shown,
                                               "held": held}))
         out = lags(shown_while_fed(shown) if source is not None else shown, stamps.t0_ns)
+        # snapshots come while the page was held up and left for a newer one before a frame
+        out["skipped"] = float(page.evaluate("() => window.viewStats.skipped"))
         out["view_cpu_pct"] = 100 * ((cpu1.user + cpu1.system) - (cpu0.user + cpu0.system)) / (
             t1 - t0)
         out["measured_s"] = t1 - t0

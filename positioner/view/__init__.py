@@ -16,9 +16,13 @@ their error per axis, the platen over the magnet matrix).
 
 # Debian's chromium, headless, as the tests and the benchmark drive it (playwright's
 # ``executable_path``): WebGL through the software rasterizer (WebGPU under swiftshader crashes
-# the viewer: a 32 MiB buffer is refused), and none of Chromium's background connections,
-# which a closed network refuses anyway. As root add --no-sandbox.
+# the viewer: a 32 MiB buffer is refused), the page composited in software, not through that
+# rasterizer (which drew every frame whole: 47 % of a core for the status page at 20 updates/s,
+# in chromium's GPU process at nice -8, ahead of the view, the router and the logger; 4 %
+# without, measured 2026-12-20), and none of Chromium's background connections, which a closed
+# network refuses anyway. As root add --no-sandbox.
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ("--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-gpu-compositing",
                  "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run")
