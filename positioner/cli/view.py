@@ -32,7 +32,7 @@ def view(
         "--rerun/--no-rerun", help="Rerun's web viewer under the numbers (plots of every "
                                    "axis, the platen over the magnet matrix); default: on for "
                                    "a recording, off live (see the README: a software-rendered "
-                                   "viewer fell a minute behind a live run and halved the "
+                                   "viewer fell a minute behind a live run and slowed the "
                                    "page's updates)")] = None,
     seconds: opts.Seconds = None,
 ) -> None:
