@@ -11,8 +11,10 @@ on the wall clock is estimated (``Stamps``). The router is ``positioner router``
 
 - ``view``: the real ``positioner view --connect`` process; headless Debian chromium opens its
   page for ``--seconds`` (default 60); the page notes each update's wall time and the stamp it
-  shows (``window.viewStats.shown``). Printed: updates per second, the lag's p50/p99/max, the
-  view process's CPU, how old the newest sample the view holds is (its status read once a
+  shows (``window.viewStats.shown``). Printed: updates per second, the lag's p50/p99/max and
+  its three parts (``bus``: a sample's stamp to the view's receipt of it; ``view``: held until
+  served; ``to_page``: served to drawn, the stream and the browser), the snapshots the page
+  left for a newer one before its next frame (``skipped``), the view process's CPU, how old the newest sample the view holds is (its status read once a
   second, not through the browser: the bus's side), and the Rerun viewer's own time cursor
   behind the wall clock (its ``viewer_state()``, the Viewer Control API's GetStateResponse,
   read from the page). ``BENCH_VIEW_TRACE=1`` prints the view's age each second;
