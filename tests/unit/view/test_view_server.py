@@ -117,3 +117,24 @@ def test_a_bad_rate_is_refused_with_what_was_wrong(
         served: tuple[ViewServer, RecordingView]) -> None:
     with pytest.raises(ValueError, match="rate 0 Hz"):
         ViewServer(served[1], "127.0.0.1", 0, rate_hz=0)
+
+
+def test_the_stream_asks_for_the_login_as_every_route_does(
+        served: tuple[ViewServer, RecordingView]) -> None:
+    import base64
+
+    server = ViewServer(served[1], "127.0.0.1", 0, login=("watcher", "s3cret")).start()
+    try:
+        for auth, code in ((None, 401), ("watcher:wrong", 401), ("watcher:s3cret", 200)):
+            conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+            headers = {} if auth is None else {
+                "Authorization": "Basic " + base64.b64encode(auth.encode()).decode()}
+            conn.request("GET", "/stream", headers=headers)
+            resp = conn.getresponse()
+            assert resp.status == code, auth
+            if code == 200:
+                first = resp.readline()
+                assert first.startswith(b"data: ") and json.loads(first[6:])["view"]["seq"] >= 1
+            conn.close()
+    finally:
+        server.close()
