@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -23,10 +24,12 @@ from positioner.datasets.segments import Segment, find_rig, segments, slice_chan
 from positioner.figure_io import pyplot, save_png
 
 from . import noise as nz
-from .figures_noise import NOISE_AXES, NOISE_PLOTS
+from . import windowed
+from .figures_noise import NOISE_AXES, NOISE_PLOTS, Figures
 from .figures_paper import PLOTS
 from .figures_style import STYLE
-from .reading import Channels, Columns
+from .measure import experiments_of
+from .reading import Channels, Columns, by_stamp
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -34,14 +37,19 @@ if TYPE_CHECKING:
 Progress = Callable[[str], None]
 
 
+@dataclass
 class _Data:
-    """The estimate, the setpoint and the truth of a recording, each read once."""
+    """The estimate, the setpoint and the truth of a recording (None: absent)."""
 
-    def __init__(self, rec: Recording, rig: str) -> None:
+    est: Columns | None
+    sp: Columns | None
+    truth: Columns | None
+
+    @classmethod
+    def whole(cls, rec: Recording, rig: str) -> _Data:
+        """Each channel read whole, once."""
         chans = Channels(rec, rig)
-        self.est = chans.read(ch.ESTIMATE)
-        self.sp = chans.read(ch.SETPOINT)
-        self.truth = chans.read(ch.TRUTH)
+        return cls(chans.read(ch.ESTIMATE), chans.read(ch.SETPOINT), chans.read(ch.TRUTH))
 
     @staticmethod
     def cut(d: Columns | None, seg: Segment) -> Columns | None:
@@ -51,14 +59,80 @@ class _Data:
         return out if out["stamp_ns"].size >= 2 else None
 
 
-def _noise_parts(rec: Recording, rig: str, data: _Data) -> list[nz.Part]:
+@dataclass
+class Sources:
+    """What the figures of a recording are drawn from: each experiment with a paper figure
+    (its estimate, setpoint and truth) and each noise part's figures (signal -> axis)."""
+
+    experiments: list[tuple[Segment, Columns, Columns, Columns | None]] = field(
+        default_factory=list)
+    noise: list[tuple[nz.Part, Figures]] = field(default_factory=list)
+
+
+def _noise_parts(rec: Recording, rig: str, sp: Columns | None) -> list[nz.Part]:
     """The holds; without one, the longest flat part of the setpoint (named ``flat``)."""
-    parts = nz.find_parts(rec, rig, data.sp, "auto")
+    parts = nz.find_parts(rec, rig, sp, "auto")
     holds = [p for p in parts if p.kind == "hold"]
     if holds or not parts:
         return holds
     p = max(parts, key=lambda q: q.t1_ns - q.t0_ns)
     return [nz.Part("flat", p.kind, p.experiment, p.t0_ns, p.t1_ns)]
+
+
+def _gathered(rec: Recording, rig: str, data: _Data, segs: list[Segment],
+              long_holds: dict[tuple[str, int], Figures]) -> Sources:
+    """The sources from the channels in ``data`` (whole, or what the windows gathered) and
+    the noise of the long holds streamed in windows (by experiment name and start)."""
+    out = Sources()
+    if data.est is None:
+        return out
+    for seg in segs:
+        est, sp = data.cut(data.est, seg), data.cut(data.sp, seg)
+        if est is None or sp is None or seg.is_calibration_scan:
+            continue
+        if any(key in PLOTS for key in seg.figures):
+            out.experiments.append((seg, est, sp, data.cut(data.truth, seg)))
+    skip_ns = int(nz.HOLD_SKIP_S * 1e9)
+    for part in _noise_parts(rec, rig, data.sp):
+        streamed = long_holds.get((part.experiment, part.t0_ns - skip_ns))
+        if streamed is not None:
+            if streamed:
+                out.noise.append((part, streamed))
+            continue
+        sig = nz.part_signals(data.est, data.truth, part)
+        if not sig or sig["estimate"]["stamp_ns"].size < 16:
+            continue
+        out.noise.append((part, nz.signals_noise(sig, NOISE_AXES)))
+    return out
+
+
+def _windowed(rec: Recording, rig: str) -> Sources:
+    """A long recording's sources read a few chunks at a time (``windowed.read``, as the
+    report reads it): the experiments it gathers (a short one, or one whose setpoint moves)
+    and the long holds' streamed noise; never a whole channel of a long hold."""
+    segs = experiments_of(rec, rig, None)
+    plan = windowed.read(rec, rig, segs)
+
+    def rows(c: ch.Channel) -> Columns | None:
+        got = [d for s in segs if (d := plan.chans.rows.get((id(s), c.suffix))) is not None]
+        return by_stamp(windowed.concat(got)) if got else None
+
+    data = _Data(rows(ch.ESTIMATE), rows(ch.SETPOINT), rows(ch.TRUTH))
+    long_holds = {(s.name, s.t0_ns): {sig: {a: per[a] for a in NOISE_AXES if a in per}
+                                      for sig, per in h.noise().items()}
+                  for s in segs if (h := plan.holds.get(id(s))) is not None}
+    return _gathered(rec, rig, data, segments(rec, rig), long_holds)
+
+
+def sources(rec: Recording, rig: str) -> Sources:
+    """What ``write_all`` draws. A long recording (``windowed.is_long``) is read in windows,
+    unless a channel's order forbids it (``windowed.Unordered``)."""
+    if windowed.is_long(rec, rig):
+        try:
+            return _windowed(rec, rig)
+        except windowed.Unordered:
+            pass
+    return _gathered(rec, rig, _Data.whole(rec, rig), segments(rec, rig), {})
 
 
 def _unique(name: str, taken: set[str]) -> str:
@@ -95,26 +169,16 @@ def write_all(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str]
             rig = find_rig(rec)
         except ValueError:
             return written
-        data = _Data(rec, rig)
-        if data.est is None:
-            return written
-        for seg in segments(rec, rig):
-            est, sp = data.cut(data.est, seg), data.cut(data.sp, seg)
-            if est is None or sp is None or seg.is_calibration_scan:
-                continue
-            truth = data.cut(data.truth, seg)
+        src = sources(rec, rig)
+        for seg, est, sp, truth in src.experiments:
             for key in seg.figures:
                 if key in PLOTS:
                     prefix, plot = PLOTS[key]
                     emit(plot(seg, est, sp, truth), f"{prefix}-{seg.name}")
-        for part in _noise_parts(rec, rig, data):
-            sig = nz.part_signals(data.est, data.truth, part)
-            if not sig or sig["estimate"]["stamp_ns"].size < 16:
-                continue
-            figs = nz.signals_noise(sig, NOISE_AXES)
+        for part, figs in src.noise:
             for prefix, noise_plot in NOISE_PLOTS:
                 emit(noise_plot(part, figs), f"{prefix}-{part.name}")
     return written
 
 
-__all__ = ["write_all"]
+__all__ = ["Sources", "sources", "write_all"]

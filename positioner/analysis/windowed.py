@@ -117,8 +117,8 @@ class _Join:
         self._t: Columns | None = None
 
     def add(self, est: Columns, tru: Columns) -> tuple[Columns, Columns]:
-        e = est if self._e is None else _cat([self._e, est])
-        t = tru if self._t is None else _cat([self._t, tru])
+        e = est if self._e is None else concat([self._e, est])
+        t = tru if self._t is None else concat([self._t, tru])
         if not e["seq"].size or not t["seq"].size:
             self._e, self._t = e, t
             return _take(e, slice(0, 0)), _take(t, slice(0, 0))
@@ -138,7 +138,8 @@ class _Join:
         return _take(self._e, ie), _take(self._t, it)
 
 
-def _cat(parts: list[Columns]) -> Columns:
+def concat(parts: list[Columns]) -> Columns:
+    """The rows of several windows of one channel, in order, as one set of columns."""
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -270,7 +271,7 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
                     moves[id(s)].add(got)
             if c == ch.LOOP:
                 loop.append(cols)
-    chans = WindowedChannels(rec, rig, by_stamp(_cat(loop)) if loop and
+    chans = WindowedChannels(rec, rig, by_stamp(concat(loop)) if loop and
                              sum(len(p["stamp_ns"]) for p in loop) else None)
     chans.counts = {key: n.result() for key, n in counts.items()}
     est_n = {id(s): chans.counts.get((id(s), ch.ESTIMATE.suffix), ChannelCount(0, 0)).messages
@@ -296,11 +297,11 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
                     parts.setdefault((id(s), suffix), []).append(got)
         for h in holds.values():
             h.feed(by[ch.ESTIMATE.suffix], by.get(ch.TRUTH.suffix))
-    chans.rows = {key: _cat(p) for key, p in parts.items()}
+    chans.rows = {key: concat(p) for key, p in parts.items()}
     del parts
     for h in holds.values():
         h.end()
     return Plan(chans, holds, est_n)
 
 
-__all__ = ["LONG_SAMPLES", "Plan", "Unordered", "WindowedChannels", "is_long", "read"]
+__all__ = ["LONG_SAMPLES", "Plan", "Unordered", "WindowedChannels", "concat", "is_long", "read"]

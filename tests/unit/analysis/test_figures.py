@@ -1,18 +1,29 @@
 """The figure writer on small synthetic recordings: which PNGs appear, that they are whole,
-and that recordings without experiments (or without anything) behave."""
+and that recordings without experiments (or without anything) behave; and that a long
+recording's figures, read a few chunks at a time (issue 17 item 6; here a small file with the
+windows forced on: ``windowed.LONG_SAMPLES`` lowered, ``Recording.batches`` cut small), are
+drawn from what the whole channels give: the experiments' rows equal, the noise figures equal
+within rounding."""
 
 from __future__ import annotations
 
 import math
 import struct
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+from positioner.analysis import figures as fg
+from positioner.analysis import windowed
 from positioner.analysis.figures import write_all
+from positioner.analysis.noise_stats import AxisNoise
 from positioner.datasets import channels as ch
+from positioner.datasets import reader as rd
 from positioner.datasets.codec import codec, encode_json
 from positioner.datasets.mcap_io import RunWriter
+from positioner.datasets.reader import Recording
 
 RIG = "sim0"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -106,3 +117,119 @@ def test_an_empty_recording_writes_nothing(tmp_path: Path) -> None:
     out = tmp_path / "figs"
     assert write_all(tmp_path / "empty.mcap", out) == []
     assert list(out.iterdir()) == []
+
+
+# -- a long recording, read in windows ------------------------------------------------------
+RTOL = 1e-9  # the streamed noise sums in another order: rounding, no more
+
+
+def _spied(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The long holds of each windowed read (an empty list: the windows were not used)."""
+    seen: list[int] = []
+    real = windowed.read
+
+    def spy(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
+        plan = real(rec, rig, segs)
+        seen.append(len(plan.holds))
+        return plan
+
+    monkeypatch.setattr(windowed, "read", spy)
+    return seen
+
+
+def _windows_on(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)  # every experiment is "long"
+    monkeypatch.setattr(rd, "BATCH_BYTES", 60_000)  # and read in many batches
+    return _spied(monkeypatch)
+
+
+def _sources(path: Path) -> fg.Sources:
+    with Recording(path) as rec:
+        return fg.sources(rec, "sim0")
+
+
+def _same_noise(a: AxisNoise, b: AxisNoise, where: str) -> None:
+    for f in fields(AxisNoise):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, tuple):
+            np.testing.assert_allclose(np.asarray(x, dtype=float), np.asarray(y, dtype=float),
+                                       rtol=RTOL, err_msg=f"{where}.{f.name}")
+        elif isinstance(x, np.ndarray):
+            top = float(np.nanmax(np.abs(y))) if y.size else 0.0
+            np.testing.assert_allclose(x, y, rtol=RTOL, atol=RTOL * top,
+                                       err_msg=f"{where}.{f.name}")
+        elif isinstance(x, float):
+            # a slope or mean of ~0 carries the rounding of the sums: against the rms
+            scale = max(abs(b.rms), abs(b.mean))
+            assert x == pytest.approx(y, rel=1e-7, abs=1e-7 * scale) or (
+                math.isnan(x) and math.isnan(y)), f"{where}.{f.name}"
+        else:
+            assert x == y, f"{where}.{f.name}"
+
+
+def _same_sources(got: fg.Sources, want: fg.Sources) -> None:
+    assert [s.name for s, *_ in got.experiments] == [s.name for s, *_ in want.experiments]
+    for (s, *cols), (s2, *cols2) in zip(got.experiments, want.experiments, strict=True):
+        assert (s.t0_ns, s.t1_ns) == (s2.t0_ns, s2.t1_ns)
+        for c, c2 in zip(cols, cols2, strict=True):
+            assert (c is None) == (c2 is None)
+            if c is not None and c2 is not None:
+                assert c.keys() == c2.keys()
+                for k in c:
+                    np.testing.assert_array_equal(c[k], c2[k], err_msg=f"{s.name} {k}")
+    assert [p for p, _ in got.noise] == [p for p, _ in want.noise]
+    for (part, figs), (_, figs2) in zip(got.noise, want.noise, strict=True):
+        assert figs.keys() == figs2.keys()
+        for sig, per in figs.items():
+            assert per.keys() == figs2[sig].keys()
+            for axis, n in per.items():
+                _same_noise(n, figs2[sig][axis], f"{part.name}/{sig}/{axis}")
+
+
+def test_the_figures_in_windows_are_drawn_from_what_the_whole_channels_give(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_run(tmp_path / "run.mcap")
+    whole = _sources(path)
+    assert [s.name for s, *_ in whole.experiments] == ["step-x"]
+    assert [p.name for p, _ in whole.noise] == ["hold"]
+    assert set(whole.noise[0][1]) == {"estimate", "platen", "decoder_error"}
+    seen = _windows_on(monkeypatch)
+    parts = _sources(path)
+    assert seen == [1]  # read in windows, the hold's noise streamed
+    _same_sources(parts, whole)
+
+
+def test_a_recording_without_experiments_in_windows_gets_its_flat_part(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_run(tmp_path / "bare.mcap", experiments=False, truth=False)
+    whole = _sources(path)
+    seen = _windows_on(monkeypatch)
+    parts = _sources(path)
+    assert seen == [0]  # its setpoint moves: gathered, no long hold
+    assert [p.name for p, _ in parts.noise] == ["flat"]
+    _same_sources(parts, whole)
+
+
+def test_write_all_in_windows_writes_the_same_files(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_run(tmp_path / "run.mcap")
+    whole = [p.name for p in fg.write_all(path, tmp_path / "whole")]
+    seen = _windows_on(monkeypatch)
+    out = tmp_path / "windows"
+    paths = fg.write_all(path, out)
+    assert seen == [1]
+    assert [p.name for p in paths] == whole
+    assert_whole_pngs(paths, out)
+
+
+def test_an_unordered_channel_draws_from_the_whole_channels(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = write_run(tmp_path / "run.mcap")
+    whole = _sources(path)
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
+
+    def unordered(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
+        raise windowed.Unordered("estimate/pose: stamps go back in file order")
+
+    monkeypatch.setattr(windowed, "read", unordered)
+    _same_sources(_sources(path), whole)
