@@ -367,12 +367,14 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
                      progress: Callable[[float, float], None] | None = None, *,
                      rig: str | None = None, params: RigParams = NOMINAL) -> dict[str, int]:
     """Write a recording's truth, estimate and setpoint poses, their error and its events to
-    an ``.rrd`` (absent channels are skipped). ``progress(done, total)`` counts steps.
+    an ``.rrd`` (absent channels are skipped); a long one (``windowed.is_long``) a few chunks
+    at a time, each series an envelope (``rerun_windowed``; ``decimation`` in the counts). ``progress(done, total)`` counts steps.
     Returns the counts: samples per group, platen frames, events. On an error the partial
     file is removed and the error raised."""
     from positioner.datasets.reader import Recording  # here: the live view needs no reader
     from positioner.datasets.segments import find_rig
 
+    from . import windowed
     from .reading import Channels
 
     mcap_path, rrd_path = Path(mcap_path), Path(rrd_path)
@@ -387,13 +389,22 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
     with Recording(mcap_path) as rec:
         rig = find_rig(rec) if rig is None else ch.check_rig(rig)
         chans = Channels(rec, rig)
-        data = read_poses(chans)
+        long = windowed.is_long(rec, rig)  # read a few chunks at a time (rerun_windowed)
+        data = {} if long else read_poses(chans)
         events = chans.events()
         step()
         stem = mcap_path.name.removesuffix(".part").removesuffix(".mcap")
         sink = RerunSink(stem, save=rrd_path, name=stem)
         try:
-            send_recording(sink, data, events, params, step)
+            if long:
+                from .rerun_windowed import send_windowed
+
+                sink.scene(params)
+                every = send_windowed(sink, rec, rig, events, progress=lambda d, t: (
+                    progress(1.0 + 3.0 * d / t, steps) if progress and t else None))
+                done = 4.0
+            else:
+                send_recording(sink, data, events, params, step)
             sink.close()
         except BaseException:
             part = sink.abort()
@@ -401,7 +412,10 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
                 part.unlink(missing_ok=True)
             raise
         step()
-        return dict(sink.counts)
+        counts = dict(sink.counts)
+        if long:
+            counts["decimation"] = every  # each series: min and max of every N samples
+        return counts
 
 
 def read_poses(chans: Channels) -> dict[str, Columns]:

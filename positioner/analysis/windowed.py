@@ -108,32 +108,35 @@ class _Moves:
         return [a for i, a in enumerate(AXES) if self.step[i] > MOVE_TOLERANCE * scale[i]]
 
 
-class _Join:
-    """The estimate and truth rows of a hold with the same ``seq`` (``noise.align``: both
-    rise), window by window: rows past the lower of the two last ``seq`` wait for the next."""
+class Join:
+    """The rows of two channels with the same ``key`` (``seq`` for a hold's estimate and
+    truth, as ``noise.align``; ``stamp_ns`` for the Rerun export's error), both rising,
+    window by window: rows past the lower of the two last keys wait for the next window."""
 
-    def __init__(self) -> None:
+    def __init__(self, key: str = "seq") -> None:
+        self.key = key
         self._e: Columns | None = None
         self._t: Columns | None = None
 
     def add(self, est: Columns, tru: Columns) -> tuple[Columns, Columns]:
         e = est if self._e is None else concat([self._e, est])
         t = tru if self._t is None else concat([self._t, tru])
-        if not e["seq"].size or not t["seq"].size:
+        k = self.key
+        if not e[k].size or not t[k].size:
             self._e, self._t = e, t
             return _take(e, slice(0, 0)), _take(t, slice(0, 0))
-        bound = min(int(e["seq"][-1]), int(t["seq"][-1]))
-        ke = int(np.searchsorted(e["seq"], bound, side="right"))
-        kt = int(np.searchsorted(t["seq"], bound, side="right"))
+        bound = min(int(e[k][-1]), int(t[k][-1]))
+        ke = int(np.searchsorted(e[k], bound, side="right"))
+        kt = int(np.searchsorted(t[k], bound, side="right"))
         self._e, self._t = _take(e, slice(ke, None)), _take(t, slice(kt, None))
-        _, ie, it = np.intersect1d(e["seq"][:ke], t["seq"][:kt], assume_unique=True,
+        _, ie, it = np.intersect1d(e[k][:ke], t[k][:kt], assume_unique=True,
                                    return_indices=True)
         return _take(e, ie), _take(t, it)
 
     def end(self) -> tuple[Columns, Columns] | None:
         if self._e is None or self._t is None:
             return None
-        _, ie, it = np.intersect1d(self._e["seq"], self._t["seq"], assume_unique=True,
+        _, ie, it = np.intersect1d(self._e[self.key], self._t[self.key], assume_unique=True,
                                    return_indices=True)
         return _take(self._e, ie), _take(self._t, it)
 
@@ -163,7 +166,7 @@ class _Hold:
         if truth:
             self.streams["platen"] = NoiseStream(AXES, spill=True)
             self.streams["decoder_error"] = NoiseStream(AXES, spill=True)
-        self._join = _Join()
+        self._join = Join()
         self._noise: dict[str, dict[str, nz.AxisNoise]] = {}
 
     def feed(self, est: Columns, tru: Columns | None) -> None:
@@ -304,4 +307,5 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
     return Plan(chans, holds, est_n)
 
 
-__all__ = ["LONG_SAMPLES", "Plan", "Unordered", "WindowedChannels", "concat", "is_long", "read"]
+__all__ = ["AXIS_FIELDS", "LONG_SAMPLES", "Join", "Plan", "Unordered", "WindowedChannels", "concat",
+           "is_long", "read"]

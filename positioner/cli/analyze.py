@@ -189,8 +189,11 @@ def analyze(
         if rerun is not None:
             counts = _rerun(log, rerun, stages.stage("Rerun export"))
             outputs["rerun"] = {"file": str(rerun), "counts": counts}
+            every = counts.get("decimation", 1)
             lines.append(f"rerun: {rerun} written ("
-                         + ", ".join(f"{v} {k}" for k, v in counts.items()) + ")")
+                         + ", ".join(f"{v} {k}" for k, v in counts.items() if k != "decimation")
+                         + (f"; a long recording: each series the min and max of every {every}"
+                            " samples" if every > 1 else "") + ")")
         if parquet is not None:
             written = _parquet(rec, table.rig, parquet, stages.stage("Parquet"))
             outputs["parquet"] = {str(p): n for p, n in written.items()}

@@ -251,7 +251,8 @@ def test_platen_rotation_agrees_with_stage_geometry_to_first_order() -> None:
 
 
 # -- a whole recording ---------------------------------------------------------------------
-def _write_mcap(path: Path, n: int, *, truth: bool = True) -> dict[str, np.ndarray]:
+def _write_mcap(path: Path, n: int, *, truth: bool = True,
+                chunk_size: int = 4 * 1024 * 1024) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(5)
     stamps = 1_000_000 * np.arange(n, dtype=np.int64)
     true_pose, est = poses(rng, n), poses(rng, n)
@@ -259,7 +260,7 @@ def _write_mcap(path: Path, n: int, *, truth: bool = True) -> dict[str, np.ndarr
     sp[n // 2:, 0] = 100e-6  # Section V: a 100 µm x step
     key = {c: channels.key("sim0", c) for c in (channels.TRUTH, channels.ESTIMATE,
                                                  channels.SETPOINT, channels.EVENTS)}
-    with RunWriter(path, fsync=False) as w:
+    with RunWriter(path, fsync=False, chunk_size=chunk_size) as w:
         ids = {c: w.channel(k, c.message) for c, k in key.items()
                if truth or c is not channels.TRUTH}
         w.write(ids[channels.EVENTS], encode_json({
@@ -355,3 +356,101 @@ def test_export_of_a_real_in_process_run_matches_the_recording(tmp_path: Path) -
     np.testing.assert_allclose(scalars(rrd["/truth/y"]), truth["y"] * 1e6, rtol=1e-12)
     np.testing.assert_allclose(scalars(rrd["/error/psi"]), (sp["psi"] - truth["psi"]) * 1e3,
                                rtol=1e-9, atol=1e-12)
+
+
+# -- a long recording, a few chunks at a time (issue 17 item 6) -----------------------------
+def test_the_envelope_keeps_each_groups_extremes_in_order_and_the_series_when_every_is_2(
+) -> None:
+    from positioner.analysis.rerun_windowed import _Series, envelope
+
+    rng = np.random.default_rng(8)
+    n = 1003
+    t = 1_000_000 * np.arange(n, dtype=np.int64)
+    v = rng.normal(0, 1, (n, 6))
+    for every in (1, 2):  # nothing to drop: the series itself
+        tt, vv = envelope(t, v, every)
+        np.testing.assert_array_equal(tt, t)
+        np.testing.assert_array_equal(vv, v)
+    every = 10
+    tt, vv = envelope(t, v, every)
+    groups = math.ceil(n / every)
+    assert tt.size == 2 * groups  # the last group (3 rows) a pair too
+    assert envelope(t[:-2], v[:-2], every)[0].size == 2 * groups - 1  # a last of 1 row: itself
+    for g in range(groups - 1):
+        rows = v[g * every:(g + 1) * every]
+        np.testing.assert_array_equal(tt[2 * g:2 * g + 2], [t[g * every], t[g * every + every - 1]])
+        pair = vv[2 * g:2 * g + 2]
+        np.testing.assert_array_equal(pair.min(axis=0), rows.min(axis=0))
+        np.testing.assert_array_equal(pair.max(axis=0), rows.max(axis=0))
+        first_is_min = rows.argmin(axis=0) <= rows.argmax(axis=0)  # the order they came in
+        np.testing.assert_array_equal(pair[0], np.where(first_is_min, rows.min(axis=0),
+                                                        rows.max(axis=0)))
+    # fed in uneven batches, the same envelope
+    s, parts = _Series(every), []
+    at = 0
+    for size in (1, 17, 300, 5, 680):
+        parts.append(s.add(t[at:at + size], v[at:at + size]))
+        at += size
+    parts.append(s.end())
+    np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), tt)
+    np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), vv)
+
+
+def _long(monkeypatch: pytest.MonkeyPatch, pairs: int) -> None:
+    from positioner.analysis import rerun_windowed, windowed
+    from positioner.datasets import reader as rd
+
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)  # the file is "long"
+    monkeypatch.setattr(rd, "BATCH_BYTES", 40_000)  # read in many batches
+    monkeypatch.setattr(rerun_windowed, "ENVELOPE_PAIRS", pairs)
+
+
+def test_a_long_recording_in_windows_exports_the_whole_series_when_it_keeps_every_sample(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    n = 2000
+    _write_mcap(tmp_path / "run.mcap", n, chunk_size=30_000)
+    whole_counts = rv.export_recording(tmp_path / "run.mcap", tmp_path / "whole.rrd")
+    whole = read_rrd(tmp_path / "whole.rrd")
+    _long(monkeypatch, pairs=10 * n)  # every = 1
+    calls: list[tuple[float, float]] = []
+    counts = rv.export_recording(tmp_path / "run.mcap", tmp_path / "windows.rrd",
+                                 progress=lambda d, t: calls.append((d, t)))
+    assert counts == {**whole_counts, "decimation": 1}
+    assert calls[-1][0] == calls[-1][1] and len(calls) > 4  # a step per batch
+    got = read_rrd(tmp_path / "windows.rrd")
+    assert got.keys() == whole.keys()
+    for name, ent in whole.items():
+        if ent["static"]:
+            continue
+        np.testing.assert_array_equal(got[name]["time_ns"], ent["time_ns"], err_msg=name)
+        for k, v in ent.items():
+            if k.startswith(("Scalars", "Transform3D")):
+                np.testing.assert_allclose(np.array(got[name][k], dtype=float),
+                                           np.array(v, dtype=float), rtol=1e-12, err_msg=name)
+            elif k.startswith("TextLog"):
+                assert got[name][k] == v
+
+
+def test_a_long_recording_in_windows_is_decimated_to_its_envelope_and_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    n = 2000
+    src = _write_mcap(tmp_path / "run.mcap", n, chunk_size=30_000)
+    _long(monkeypatch, pairs=100)  # every = 20
+    counts = rv.export_recording(tmp_path / "run.mcap", tmp_path / "env.rrd")
+    assert counts["decimation"] == 20
+    assert counts["truth"] == counts["estimate"] == 2 * n // 20
+    assert counts["platen_frames"] == 100  # 2 s at 50 Hz, from every sample as before
+    assert counts["events"] == 3  # the two of the recording and the note
+    rrd = read_rrd(tmp_path / "env.rrd")
+    note = rrd["/events"]["TextLog:text"][0][0]
+    assert "min and max of every 20 samples" in note
+    for k, axis in enumerate(AXES):
+        got = scalars(rrd[f"/truth/{axis}"]).reshape(-1, 2)
+        want = src["truth"][:, k].reshape(-1, 20) * DISPLAY[k]
+        np.testing.assert_allclose(got.min(axis=1), want.min(axis=1), rtol=1e-12)
+        np.testing.assert_allclose(got.max(axis=1), want.max(axis=1), rtol=1e-12)
+    err = scalars(rrd["/error/x"])  # setpoint - truth of the 1997 joined samples
+    want = (src["setpoint"] - src["truth"])[3:, 0] * 1e6
+    assert err.max() == pytest.approx(want.max(), rel=1e-9)
+    assert err.min() == pytest.approx(want.min(), rel=1e-9)
+    assert counts["error"] == 2 * (1997 // 20) + 2  # 99 whole groups and a last of 17
