@@ -6,11 +6,15 @@ Writes in-process ``hold`` recordings of the given lengths (``run_in_process``, 
 into a temporary folder removed at the end, or uses ``--dir`` (its ``hold-<M>min.mcap``
 files, written if missing and kept). Then, per recording, in a fresh interpreter each (so
 the peak RSS is that run's own; VmHWM, as bench_catalog): ``positioner analyze FILE --json``
-(the table's figures, stdout discarded), its wall time and peak RSS beside the file size;
-and the ratio of the longest one's peak RSS to the shortest's and to the 5-minute one's.
-``--code DIR`` runs another checkout's code (e.g. main's, for the figures before).
+(the table's figures, stdout discarded), its wall time and peak RSS beside the file size,
+then the same with ``--plot DIR`` (the PNGs) and with ``--rerun FILE.rrd`` (the size of the
+``.rrd``), written into a temporary folder removed after each; and per output, the ratio of
+the longest one's peak RSS to the shortest's and to the 5-minute one's. ``--outputs``
+chooses among json, plot, rerun. ``--code DIR`` runs another checkout's code (e.g. main's,
+for the figures before).
 
     .venv/bin/python benchmarks/bench_analyze_memory.py [--minutes 1 5 30] [--dir DIR]
+        [--outputs json plot rerun]
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from pathlib import Path
 _STEP = """
 import json, sys, time
 from positioner.cli.main import main
-sys.argv = ["positioner", "analyze", sys.argv[1], "--json"]
+sys.argv = ["positioner", "analyze", sys.argv[1], "--json", *sys.argv[2:]]
 t0 = time.perf_counter()
 try:
     main()
@@ -43,13 +47,24 @@ print(json.dumps({"seconds": wall, "rss_mb": hwm / 1024}), file=sys.stderr)
 """
 
 
-def _analyze(path: Path, code: Path | None) -> dict[str, float]:
+def _analyze(path: Path, code: Path | None, output: str) -> dict[str, float]:
+    """``analyze PATH --json`` (with ``--plot``/``--rerun`` into a temporary folder, for
+    ``output`` plot/rerun) in a fresh interpreter: seconds, peak RSS (MB), what it wrote (MB)."""
     env = dict(os.environ)
     if code is not None:
         env["PYTHONPATH"] = str(code)
-    out = subprocess.run([sys.executable, "-c", _STEP, str(path)], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, text=True, check=True, env=env)
-    got: dict[str, float] = json.loads(out.stderr.strip().splitlines()[-1])
+    with tempfile.TemporaryDirectory(prefix="bench-analyze-out-") as out_dir:
+        target = Path(out_dir) / ("figures" if output == "plot" else "run.rrd")
+        extra = {"json": [], "plot": ["--plot", str(target)],
+                 "rerun": ["--rerun", str(target)]}[output]
+        out = subprocess.run([sys.executable, "-c", _STEP, str(path), *extra],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             check=True, env=env)
+        got: dict[str, float] = json.loads(out.stderr.strip().splitlines()[-1])
+        files = [target] if target.is_file() else list(target.glob("*")) if target.exists() \
+            else []
+        got["wrote_mb"] = sum(f.stat().st_size for f in files) / 1e6
+        got["files"] = len(files)
     return got
 
 
@@ -67,6 +82,8 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, nargs="+", default=[1.0, 5.0, 30.0])
     ap.add_argument("--dir", type=Path, help="keep (and reuse) the recordings in this folder")
     ap.add_argument("--code", type=Path, help="analyse with this checkout's code (PYTHONPATH)")
+    ap.add_argument("--outputs", nargs="+", choices=("json", "plot", "rerun"),
+                    default=["json", "plot", "rerun"])
     args = ap.parse_args()
     tmp = None
     if args.dir is None:
@@ -78,22 +95,28 @@ def main() -> None:
     print(f"bench_analyze_memory {dt.date.today()}: in-process (lockstep) holds in {folder}; "
           f"load {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}"
           + (f"; code {args.code}" if args.code else ""))
-    rows: dict[float, dict[str, float]] = {}
+    rows: dict[str, dict[float, dict[str, float]]] = {o: {} for o in args.outputs}
+    what = {"json": "analyze --json", "plot": "  with --plot", "rerun": " with --rerun"}
     try:
         for m in sorted(args.minutes):
             path = folder / f"hold-{m:g}min.mcap"
             made = ""
             if not path.exists():
                 made = f", written in {_write(path, m):.0f} s"
-            got = _analyze(path, args.code)
-            rows[m] = got
-            print(f"  {m:>4g} min hold: {path.stat().st_size / 1e6:7.0f} MB{made}; analyze "
-                  f"{got['seconds']:6.1f} s, peak RSS {got['rss_mb']:6.0f} MB", flush=True)
-        lo, hi = min(rows), max(rows)
-        ratios = [f"{hi:g} min / {lo:g} min {rows[hi]['rss_mb'] / rows[lo]['rss_mb']:.2f}x"]
-        if 5.0 in rows and hi != 5.0:
-            ratios.append(f"{hi:g} min / 5 min {rows[hi]['rss_mb'] / rows[5.0]['rss_mb']:.2f}x")
-        print("  peak RSS ratio: " + ", ".join(ratios))
+            print(f"  {m:>4g} min hold: {path.stat().st_size / 1e6:7.0f} MB{made}", flush=True)
+            for o in args.outputs:
+                got = _analyze(path, args.code, o)
+                rows[o][m] = got
+                wrote = (f"; wrote {got['files']:.0f} PNGs, {got['wrote_mb']:.1f} MB" if o == "plot"
+                         else f"; wrote {got['wrote_mb']:.0f} MB" if o == "rerun" else "")
+                print(f"      {what[o]}: {got['seconds']:6.1f} s, peak RSS "
+                      f"{got['rss_mb']:6.0f} MB{wrote}", flush=True)
+        for o, by in rows.items():
+            lo, hi = min(by), max(by)
+            ratios = [f"{hi:g} min / {lo:g} min {by[hi]['rss_mb'] / by[lo]['rss_mb']:.2f}x"]
+            if 5.0 in by and hi != 5.0:
+                ratios.append(f"{hi:g} min / 5 min {by[hi]['rss_mb'] / by[5.0]['rss_mb']:.2f}x")
+            print(f"  peak RSS ratio, {what[o].strip()}: " + ", ".join(ratios))
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -84,9 +84,7 @@ def _gathered(rec: Recording, rig: str, data: _Data, segs: list[Segment],
     """The sources from the channels in ``data`` (whole, or what the windows gathered) and
     the noise of the long holds streamed in windows (by experiment name and start)."""
     out = Sources()
-    if data.est is None:
-        return out
-    for seg in segs:
+    for seg in segs if data.est is not None else []:
         est, sp = data.cut(data.est, seg), data.cut(data.sp, seg)
         if est is None or sp is None or seg.is_calibration_scan:
             continue
@@ -99,7 +97,7 @@ def _gathered(rec: Recording, rig: str, data: _Data, segs: list[Segment],
             if streamed:
                 out.noise.append((part, streamed))
             continue
-        sig = nz.part_signals(data.est, data.truth, part)
+        sig = nz.part_signals(data.est, data.truth, part) if data.est is not None else {}
         if not sig or sig["estimate"]["stamp_ns"].size < 16:
             continue
         out.noise.append((part, nz.signals_noise(sig, NOISE_AXES)))

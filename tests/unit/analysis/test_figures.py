@@ -39,15 +39,17 @@ def response(t: np.ndarray) -> np.ndarray:
     return np.where(t >= 0, r, 0.0)
 
 
-def write_run(path: Path, experiments: bool = True, truth: bool = True) -> Path:
-    """A 1 s hold then step-x (four 100 um steps up and down), at 1 kHz, with noise."""
+def write_run(path: Path, experiments: bool = True, truth: bool = True,
+              step_n: int = 3400) -> Path:
+    """A 1 s hold then step-x (four 100 um steps up and down), at 1 kHz, with noise
+    (``step_n=0``: the hold alone)."""
     rng = np.random.default_rng(2)
-    hold_n, step_n = 1000, 3400
+    hold_n = 1000
     n = hold_n + step_n
     t = np.arange(n) * 1e-3
     sp = np.zeros(n)
     platen = np.zeros(n)
-    ts = t[hold_n:] - t[hold_n]
+    ts = t[hold_n:] - hold_n * 1e-3
     for k in range(4):
         up, down = 0.2 + 0.8 * k, 0.6 + 0.8 * k
         sp[hold_n:] += 100e-6 * ((ts >= up).astype(float) - (ts >= down))
@@ -70,7 +72,8 @@ def write_run(path: Path, experiments: bool = True, truth: bool = True) -> Path:
                                                 [0.0] * 6), s, sequence=i)
         if experiments:
             for index, (name, figures, a, b) in enumerate(
-                    [("hold", ["noise"], 0, hold_n), ("step-x", ["step"], hold_n, n)]):
+                    [("hold", ["noise"], 0, hold_n), ("step-x", ["step"], hold_n, n)][
+                        :2 if step_n else 1]):
                 detail = {"name": name, "index": index, "figures": figures}
                 for kind, k in (("experiment_start", a), ("experiment_end", b)):
                     s = int(stamps[k]) if k < n else int(stamps[-1]) + 1_000_000
@@ -233,3 +236,20 @@ def test_an_unordered_channel_draws_from_the_whole_channels(
 
     monkeypatch.setattr(windowed, "read", unordered)
     _same_sources(_sources(path), whole)
+
+
+def test_a_recording_that_is_one_long_hold_gets_its_streamed_noise_plots(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Nothing of it is gathered (no experiment to draw whole): the noise alone, streamed."""
+    path = write_run(tmp_path / "hold.mcap", step_n=0)
+    whole = _sources(path)
+    seen = _windows_on(monkeypatch)
+    parts = _sources(path)
+    assert seen == [1] and parts.experiments == []
+    assert [p.name for p, _ in parts.noise] == ["hold"]
+    _same_sources(parts, whole)
+    out = tmp_path / "figs"
+    paths = fg.write_all(path, out)
+    assert [p.name for p in paths] == ["noise-psd-hold.png", "noise-cumrms-hold.png",
+                                       "noise-allan-hold.png"]
+    assert_whole_pngs(paths, out)
