@@ -126,24 +126,15 @@ def test_an_empty_recording_writes_nothing(tmp_path: Path) -> None:
 RTOL = 1e-9  # the streamed noise sums in another order: rounding, no more
 
 
-def _spied(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    """The long holds of each windowed read (an empty list: the windows were not used)."""
-    seen: list[int] = []
-    real = windowed.read
+def _windows_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every experiment "long", read in many batches, and no channel read whole."""
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
+    monkeypatch.setattr(rd, "BATCH_BYTES", 60_000)
 
-    def spy(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
-        plan = real(rec, rig, segs)
-        seen.append(len(plan.holds))
-        return plan
+    def whole(self: Recording, topic: str, *args: object, **kw: object) -> None:
+        raise AssertionError(f"{topic} read whole")
 
-    monkeypatch.setattr(windowed, "read", spy)
-    return seen
-
-
-def _windows_on(monkeypatch: pytest.MonkeyPatch) -> list[int]:
-    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)  # every experiment is "long"
-    monkeypatch.setattr(rd, "BATCH_BYTES", 60_000)  # and read in many batches
-    return _spied(monkeypatch)
+    monkeypatch.setattr(Recording, "read", whole)
 
 
 def _sources(path: Path) -> fg.Sources:
@@ -196,9 +187,8 @@ def test_the_figures_in_windows_are_drawn_from_what_the_whole_channels_give(
     assert [s.name for s, *_ in whole.experiments] == ["step-x"]
     assert [p.name for p, _ in whole.noise] == ["hold"]
     assert set(whole.noise[0][1]) == {"estimate", "platen", "decoder_error"}
-    seen = _windows_on(monkeypatch)
+    _windows_on(monkeypatch)
     parts = _sources(path)
-    assert seen == [1]  # read in windows, the hold's noise streamed
     _same_sources(parts, whole)
 
 
@@ -206,9 +196,8 @@ def test_a_recording_without_experiments_in_windows_gets_its_flat_part(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = write_run(tmp_path / "bare.mcap", experiments=False, truth=False)
     whole = _sources(path)
-    seen = _windows_on(monkeypatch)
+    _windows_on(monkeypatch)
     parts = _sources(path)
-    assert seen == [0]  # its setpoint moves: gathered, no long hold
     assert [p.name for p, _ in parts.noise] == ["flat"]
     _same_sources(parts, whole)
 
@@ -217,10 +206,9 @@ def test_write_all_in_windows_writes_the_same_files(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = write_run(tmp_path / "run.mcap")
     whole = [p.name for p in fg.write_all(path, tmp_path / "whole")]
-    seen = _windows_on(monkeypatch)
+    _windows_on(monkeypatch)
     out = tmp_path / "windows"
     paths = fg.write_all(path, out)
-    assert seen == [1]
     assert [p.name for p in paths] == whole
     assert_whole_pngs(paths, out)
 
@@ -243,9 +231,9 @@ def test_a_recording_that_is_one_long_hold_gets_its_streamed_noise_plots(
     """Nothing of it is gathered (no experiment to draw whole): the noise alone, streamed."""
     path = write_run(tmp_path / "hold.mcap", step_n=0)
     whole = _sources(path)
-    seen = _windows_on(monkeypatch)
+    _windows_on(monkeypatch)
     parts = _sources(path)
-    assert seen == [1] and parts.experiments == []
+    assert parts.experiments == []
     assert [p.name for p, _ in parts.noise] == ["hold"]
     _same_sources(parts, whole)
     out = tmp_path / "figs"
