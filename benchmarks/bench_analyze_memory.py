@@ -10,11 +10,13 @@ the peak RSS is that run's own; VmHWM, as bench_catalog): ``positioner analyze F
 then the same with ``--plot DIR`` (the PNGs) and with ``--rerun FILE.rrd`` (the size of the
 ``.rrd``), written into a temporary folder removed after each; and per output, the ratio of
 the longest one's peak RSS to the shortest's and to the 5-minute one's. ``--outputs``
-chooses among json, plot, rerun. ``--code DIR`` runs another checkout's code (e.g. main's,
+chooses among json, plot, rerun. ``--experiment step-x`` measures a long experiment whose
+setpoint moves instead (its eight steps, then home held to the end: read in windows, but
+held whole, issue 17 item 6 b). ``--code DIR`` runs another checkout's code (e.g. main's,
 for the figures before).
 
     .venv/bin/python benchmarks/bench_analyze_memory.py [--minutes 1 5 30] [--dir DIR]
-        [--outputs json plot rerun]
+        [--outputs json plot rerun] [--experiment hold]
 """
 
 from __future__ import annotations
@@ -57,9 +59,11 @@ def _analyze(path: Path, code: Path | None, output: str) -> dict[str, float]:
         target = Path(out_dir) / ("figures" if output == "plot" else "run.rrd")
         extra = {"json": [], "plot": ["--plot", str(target)],
                  "rerun": ["--rerun", str(target)]}[output]
-        out = subprocess.run([sys.executable, "-c", _STEP, str(path), *extra],
+        # run from the scratch folder: ``python -c`` puts the working directory first on
+        # sys.path, and a checkout's own ``positioner/`` there would shadow ``--code``
+        out = subprocess.run([sys.executable, "-c", _STEP, str(path.resolve()), *extra],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                             check=True, env=env)
+                             check=True, env=env, cwd=out_dir)
         got: dict[str, float] = json.loads(out.stderr.strip().splitlines()[-1])
         files = [target] if target.is_file() else list(target.glob("*")) if target.exists() \
             else []
@@ -68,12 +72,12 @@ def _analyze(path: Path, code: Path | None, output: str) -> dict[str, float]:
     return got
 
 
-def _write(path: Path, minutes: float) -> float:
+def _write(path: Path, minutes: float, experiment: str) -> float:
     from positioner.launch.inprocess import run_in_process
     from positioner.run.config import RunSpec
 
     t0 = time.perf_counter()
-    run_in_process(RunSpec("hold", duration_s=minutes * 60, out=path))
+    run_in_process(RunSpec(experiment, duration_s=minutes * 60, out=path))
     return time.perf_counter() - t0
 
 
@@ -82,6 +86,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, nargs="+", default=[1.0, 5.0, 30.0])
     ap.add_argument("--dir", type=Path, help="keep (and reuse) the recordings in this folder")
     ap.add_argument("--code", type=Path, help="analyse with this checkout's code (PYTHONPATH)")
+    ap.add_argument("--experiment", default="hold", help="the shipped experiment to record")
     ap.add_argument("--outputs", nargs="+", choices=("json", "plot", "rerun"),
                     default=["json", "plot", "rerun"])
     args = ap.parse_args()
@@ -92,18 +97,19 @@ def main() -> None:
         folder = args.dir
         folder.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()
-    print(f"bench_analyze_memory {dt.date.today()}: in-process (lockstep) holds in {folder}; "
+    print(f"bench_analyze_memory {dt.date.today()}: in-process (lockstep) {args.experiment} "
+          f"runs in {folder}; "
           f"load {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}"
           + (f"; code {args.code}" if args.code else ""))
     rows: dict[str, dict[float, dict[str, float]]] = {o: {} for o in args.outputs}
     what = {"json": "analyze --json", "plot": "  with --plot", "rerun": " with --rerun"}
     try:
         for m in sorted(args.minutes):
-            path = folder / f"hold-{m:g}min.mcap"
+            path = folder / f"{args.experiment}-{m:g}min.mcap"
             made = ""
             if not path.exists():
-                made = f", written in {_write(path, m):.0f} s"
-            print(f"  {m:>4g} min hold: {path.stat().st_size / 1e6:7.0f} MB{made}", flush=True)
+                made = f", written in {_write(path, m, args.experiment):.0f} s"
+            print(f"  {m:>4g} min {args.experiment}: {path.stat().st_size / 1e6:7.0f} MB{made}", flush=True)
             for o in args.outputs:
                 got = _analyze(path, args.code, o)
                 rows[o][m] = got
@@ -114,7 +120,7 @@ def main() -> None:
         for o, by in rows.items():
             lo, hi = min(by), max(by)
             ratios = [f"{hi:g} min / {lo:g} min {by[hi]['rss_mb'] / by[lo]['rss_mb']:.2f}x"]
-            if 5.0 in by and hi != 5.0:
+            if 5.0 in by and 5.0 not in (lo, hi):
                 ratios.append(f"{hi:g} min / 5 min {by[hi]['rss_mb'] / by[5.0]['rss_mb']:.2f}x")
             print(f"  peak RSS ratio, {what[o].strip()}: " + ", ".join(ratios))
     finally:

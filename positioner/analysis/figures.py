@@ -28,7 +28,7 @@ from . import windowed
 from .figures_noise import NOISE_AXES, NOISE_PLOTS, Figures
 from .figures_paper import PLOTS
 from .figures_style import STYLE
-from .measure import experiments_of
+from .measure import Measured, experiments_of
 from .reading import Channels, Columns, by_stamp
 
 if TYPE_CHECKING:
@@ -104,30 +104,37 @@ def _gathered(rec: Recording, rig: str, data: _Data, segs: list[Segment],
     return out
 
 
-def _windowed(rec: Recording, rig: str) -> Sources:
+def _windowed(rec: Recording, rig: str, measured: Measured | None) -> Sources:
     """A long recording's sources read a few chunks at a time (``windowed.read``, as the
     report reads it): the experiments it gathers (a short one, or one whose setpoint moves)
-    and the long holds' streamed noise; never a whole channel of a long hold."""
+    and the long holds' noise, streamed, or taken from ``measured`` (the report's, which
+    streamed the same figures); never a whole channel of a long hold."""
     segs = experiments_of(rec, rig, None)
-    plan = windowed.read(rec, rig, segs)
+    plan = windowed.read(rec, rig, segs, noise=measured is None)
 
     def rows(c: ch.Channel) -> Columns | None:
         got = [d for s in segs if (d := plan.chans.rows.get((id(s), c.suffix))) is not None]
         return by_stamp(windowed.concat(got)) if got else None
 
     data = _Data(rows(ch.ESTIMATE), rows(ch.SETPOINT), rows(ch.TRUTH))
+    if measured is None:
+        noise = {id(s): h.noise() for s in segs if (h := plan.holds.get(id(s))) is not None}
+    else:
+        got = {(e.segment.name, e.segment.t0_ns): e.noise for e in measured.experiments}
+        noise = {id(s): got.get((s.name, s.t0_ns), {}) for s in segs if id(s) in plan.long_holds}
     long_holds = {(s.name, s.t0_ns): {sig: {a: per[a] for a in NOISE_AXES if a in per}
-                                      for sig, per in h.noise().items()}
-                  for s in segs if (h := plan.holds.get(id(s))) is not None}
+                                      for sig, per in noise[id(s)].items()}
+                  for s in segs if id(s) in noise}
     return _gathered(rec, rig, data, segments(rec, rig), long_holds)
 
 
-def sources(rec: Recording, rig: str) -> Sources:
+def sources(rec: Recording, rig: str, measured: Measured | None = None) -> Sources:
     """What ``write_all`` draws. A long recording (``windowed.is_long``) is read in windows,
-    unless a channel's order forbids it (``windowed.Unordered``)."""
+    unless a channel's order forbids it (``windowed.Unordered``); ``measured``, the report
+    of the same recording (``measure``), spares the long holds' noise a second pass."""
     if windowed.is_long(rec, rig):
         try:
-            return _windowed(rec, rig)
+            return _windowed(rec, rig, measured)
         except windowed.Unordered:
             pass
     return _gathered(rec, rig, _Data.whole(rec, rig), segments(rec, rig), {})
@@ -142,9 +149,10 @@ def _unique(name: str, taken: set[str]) -> str:
 
 
 def write_all(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-              progress: Progress | None = None) -> list[Path]:
+              progress: Progress | None = None, measured: Measured | None = None) -> list[Path]:
     """Write every figure the recording holds into ``out_dir`` (created if missing); returns
-    the paths written, in order. ``progress`` is called with each file's name."""
+    the paths written, in order. ``progress`` is called with each file's name; ``measured``:
+    the recording's report already made (``sources``)."""
     plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -167,7 +175,8 @@ def write_all(recording: str | os.PathLike[str], out_dir: str | os.PathLike[str]
             rig = find_rig(rec)
         except ValueError:
             return written
-        src = sources(rec, rig)
+        src = sources(rec, rig, measured if measured is not None and measured.rig == rig
+                      else None)
         for seg, est, sp, truth in src.experiments:
             for key in seg.figures:
                 if key in PLOTS:

@@ -231,6 +231,7 @@ class Plan:
     chans: WindowedChannels
     holds: dict[int, _Hold]  # id(segment) -> its streams
     samples: dict[int, int]  # id(segment) -> estimates in it
+    long_holds: set[int] = field(default_factory=set)  # id(segment): streamed, not gathered
 
 
 def _rows(data: Columns, s: Segment) -> Columns:
@@ -239,8 +240,10 @@ def _rows(data: Columns, s: Segment) -> Columns:
     return {k: v[a:b] for k, v in data.items()}
 
 
-def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
-    """Read the recording in windows for ``segs`` (``Unordered``: it cannot be)."""
+def read(rec: Recording, rig: str, segs: list[Segment], noise: bool = True) -> Plan:
+    """Read the recording in windows for ``segs`` (``Unordered``: it cannot be). Without
+    ``noise``, the long holds are found (``Plan.long_holds``) but their noise not streamed
+    (the figures take it from the report's measurement)."""
     topics = rec.topics()
     sample = [c for c in ch.CHANNELS if not c.message.startswith("json:")
               and ch.key(rig, c) in topics]
@@ -281,10 +284,13 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
              for s in segs}
     has_truth = ch.TRUTH in sample
     # a hold as ``measure_experiment`` finds one: no setpoint, or one that does not move
-    holds = {id(s): _Hold(s, has_truth) for s in segs
-             if est_n[id(s)] > LONG_SAMPLES
-             and (moves[id(s)].n == 0 or (moves[id(s)].n >= 2 and not moves[id(s)].moved()))}
-    gather = [s for s in segs if id(s) not in holds and est_n[id(s)] >= 10]
+    long = {id(s) for s in segs
+            if est_n[id(s)] > LONG_SAMPLES
+            and (moves[id(s)].n == 0 or (moves[id(s)].n >= 2 and not moves[id(s)].moved()))}
+    holds = {id(s): _Hold(s, has_truth) for s in segs if id(s) in long} if noise else {}
+    gather = [s for s in segs if id(s) not in long and est_n[id(s)] >= 10]
+    if not gather and not holds:
+        return Plan(chans, holds, est_n, long)
 
     # 2: the gathered experiments' rows, the holds' first pass (their second reads back
     # what it spilled)
@@ -304,7 +310,7 @@ def read(rec: Recording, rig: str, segs: list[Segment]) -> Plan:
     del parts
     for h in holds.values():
         h.end()
-    return Plan(chans, holds, est_n)
+    return Plan(chans, holds, est_n, long)
 
 
 __all__ = ["AXIS_FIELDS", "LONG_SAMPLES", "Join", "Plan", "Unordered", "WindowedChannels", "concat",

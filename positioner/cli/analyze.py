@@ -25,6 +25,7 @@ from .errors import user_errors
 if TYPE_CHECKING:
     from rich.progress import Progress
 
+    from positioner.analysis.measure import Measured
     from positioner.datasets.codec import Json
     from positioner.datasets.reader import Recording
 
@@ -182,7 +183,7 @@ def analyze(
                   file=sys.stderr)
         if plot is not None:
             stages.stage("figures")
-            files = _plots(log, plot, stages)
+            files = _plots(log, plot, stages, table.measured)
             outputs["plots"] = [str(f) for f in files]
             lines.append(f"figures: {len(files)} written to {plot}"
                          + (f" ({', '.join(f.name for f in files)})" if files else ""))
@@ -245,12 +246,14 @@ def damage_line(log: Path, damage: list[Json], start_ns: int) -> str:
             "finalised copy")
 
 
-def _plots(log: Path, out_dir: Path, stages: Stages) -> list[Path]:
-    """The figures (``analysis.figures.write_all``); the bar names each file as it lands."""
+def _plots(log: Path, out_dir: Path, stages: Stages, measured: Measured) -> list[Path]:
+    """The figures (``analysis.figures.write_all``, with the report's measurement: a long
+    hold's noise is not streamed twice); the bar names each file as it lands."""
     with user_errors(ImportError):
         from positioner.analysis.figures import write_all
 
-        return list(write_all(log, out_dir, progress=lambda name: stages.note(name)))
+        return list(write_all(log, out_dir, progress=lambda name: stages.note(name),
+                              measured=measured))
 
 
 def _rerun(log: Path, rrd: Path, progress: ProgressFn) -> dict[str, int]:

@@ -18,6 +18,7 @@ import pytest
 from positioner.analysis import figures as fg
 from positioner.analysis import windowed
 from positioner.analysis.figures import write_all
+from positioner.analysis.measure import measure
 from positioner.analysis.noise_stats import AxisNoise
 from positioner.datasets import channels as ch
 from positioner.datasets import reader as rd
@@ -137,9 +138,11 @@ def _windows_on(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(Recording, "read", whole)
 
 
-def _sources(path: Path) -> fg.Sources:
+def _sources(path: Path, measured: bool = False) -> fg.Sources:
+    """The figures' sources; with ``measured``, from the report's measurement as ``analyze
+    --plot`` draws them (a long hold's noise not streamed again)."""
     with Recording(path) as rec:
-        return fg.sources(rec, "sim0")
+        return fg.sources(rec, "sim0", measure(rec) if measured else None)
 
 
 def _same_noise(a: AxisNoise, b: AxisNoise, where: str) -> None:
@@ -190,6 +193,7 @@ def test_the_figures_in_windows_are_drawn_from_what_the_whole_channels_give(
     _windows_on(monkeypatch)
     parts = _sources(path)
     _same_sources(parts, whole)
+    _same_sources(_sources(path, measured=True), whole)
 
 
 def test_a_recording_without_experiments_in_windows_gets_its_flat_part(
@@ -219,7 +223,8 @@ def test_an_unordered_channel_draws_from_the_whole_channels(
     whole = _sources(path)
     monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
 
-    def unordered(rec: Recording, rig: str, segs: list[windowed.Segment]) -> windowed.Plan:
+    def unordered(rec: Recording, rig: str, segs: list[windowed.Segment],
+                  noise: bool = True) -> windowed.Plan:
         raise windowed.Unordered("estimate/pose: stamps go back in file order")
 
     monkeypatch.setattr(windowed, "read", unordered)
@@ -236,6 +241,7 @@ def test_a_recording_that_is_one_long_hold_gets_its_streamed_noise_plots(
     assert parts.experiments == []
     assert [p.name for p, _ in parts.noise] == ["hold"]
     _same_sources(parts, whole)
+    _same_sources(_sources(path, measured=True), whole)
     out = tmp_path / "figs"
     paths = fg.write_all(path, out)
     assert [p.name for p in paths] == ["noise-psd-hold.png", "noise-cumrms-hold.png",
