@@ -113,8 +113,10 @@ def _windowed(rec: Recording, rig: str, measured: Measured | None) -> Sources:
     plan = windowed.read(rec, rig, segs, noise=measured is None)
 
     def rows(c: ch.Channel) -> Columns | None:
-        got = [d for s in segs if (d := plan.chans.rows.get((id(s), c.suffix))) is not None]
-        return by_stamp(windowed.concat(got)) if got else None
+        # taken out of the plan, and one experiment's rows as they are: no second copy
+        got = [d for s in segs if (d := plan.chans.rows.pop((id(s), c.suffix), None))
+               is not None]
+        return by_stamp(got[0] if len(got) == 1 else windowed.concat(got)) if got else None
 
     data = _Data(rows(ch.ESTIMATE), rows(ch.SETPOINT), rows(ch.TRUTH))
     if measured is None:

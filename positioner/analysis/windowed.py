@@ -297,7 +297,7 @@ def read(rec: Recording, rig: str, segs: list[Segment], noise: bool = True) -> P
     signals = [c for c in (ch.ESTIMATE, ch.SETPOINT, ch.TRUTH) if c in sample]
     parts: dict[tuple[int, str], list[Columns]] = {}
     use = signals if gather else [c for c in signals if c != ch.SETPOINT]
-    for batch in rec.batches({ch.key(rig, c): None if gather else AXIS_FIELDS for c in use}):
+    for batch in rec.batches({ch.key(rig, c): AXIS_FIELDS for c in use}):
         by = {c.suffix: batch[ch.key(rig, c)] for c in use}
         for s in gather:
             for suffix, d in by.items():

@@ -171,7 +171,8 @@ def _same_sources(got: fg.Sources, want: fg.Sources) -> None:
         for c, c2 in zip(cols, cols2, strict=True):
             assert (c is None) == (c2 is None)
             if c is not None and c2 is not None:
-                assert c.keys() == c2.keys()
+                # the windows keep the pose and its stamps, all a figure draws
+                assert set(windowed.AXIS_FIELDS) <= c.keys() <= c2.keys()
                 for k in c:
                     np.testing.assert_array_equal(c[k], c2[k], err_msg=f"{s.name} {k}")
     assert [p for p, _ in got.noise] == [p for p, _ in want.noise]
