@@ -11,7 +11,8 @@ never a whole channel:
    kept whole);
 2. the estimate, the setpoint and the truth: an experiment of at most ``LONG_SAMPLES``
    estimates, or one whose setpoint moves, is gathered and measured as ``measure`` measures
-   any (``measure_responses``: identical figures, only its own rows held); a long hold
+   any (``measure_responses``: identical figures, only its own rows held, and of them
+   ``AXIS_FIELDS``); a long hold
    feeds the first pass of its ``NoiseStream`` (estimate, platen, decoder error);
 3. the long holds' second pass, a signal at a time, from the samples the first spilled
    to temporary files (unnamed, removed when read: 56 bytes a sample and signal, 300 MB of
@@ -40,7 +41,7 @@ from .units import AXES
 # an experiment with more estimates than this (2 minutes at 1 kHz) is not held whole when it
 # is a hold; a recording with more is read in batches
 LONG_SAMPLES = 120_000
-AXIS_FIELDS = ("stamp_ns", "seq", *AXES)  # what a hold's noise reads
+AXIS_FIELDS = ("stamp_ns", "seq", *AXES)  # what a hold's noise and the responses read
 MOVE_TOLERANCE = 1e-9  # steps.changes: a change larger than this times the largest |value|
 
 

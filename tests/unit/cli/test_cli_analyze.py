@@ -169,3 +169,31 @@ def test_the_progress_bar_fills_each_stage_in_its_share() -> None:
 def _write(path: Path, data: bytes) -> Path:
     path.write_bytes(data)
     return path
+
+
+def test_a_long_recording_is_plotted_and_exported_in_windows_and_says_its_decimation(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A real in-process hold with the windows forced on (issue 17 item 6): the noise PNGs,
+    and a Rerun file whose series are the envelope of every N samples, N in the output."""
+    import math
+
+    from positioner.analysis import rerun_windowed, windowed
+
+    hold = Path(__file__).parents[2] / "data" / "reference-hold.mcap"
+    monkeypatch.setattr(windowed, "LONG_SAMPLES", 300)
+    monkeypatch.setattr(rerun_windowed, "ENVELOPE_PAIRS", 100)
+    with Recording(hold) as rec:
+        n = max(v for k, v in rec.counts().items()
+                if k.endswith(("/truth/pose", "/estimate/pose", "/setpoint/pose")))
+    every = math.ceil(n / 100)
+    figs, rrd = tmp_path / "figs", tmp_path / "hold.rrd"
+    res = _analyze(str(hold), "--json", "--plot", str(figs), "--rerun", str(rrd))
+    assert res.exit_code == 0, res.stderr
+    out = json.loads(res.stdout)["outputs"]
+    assert sorted(p.name for p in figs.iterdir()) == [
+        "noise-allan-hold.png", "noise-cumrms-hold.png", "noise-psd-hold.png"]
+    counts = out["rerun"]["counts"]
+    assert every > 1 and counts["decimation"] == every
+    assert counts["estimate"] <= 2 * math.ceil(n / every)
+    assert (f"a long recording: each series the min and max of every {every} samples"
+            in res.stderr)
