@@ -228,7 +228,8 @@ JsonMonitor = Annotated[bool, _option("--json", "print JSON, not a table")]
 # --rerun: a file to write in analyze, a live viewer in monitor
 RerunAnalyze = Annotated[Path | None, _option(
     "--rerun", "write the poses, their error and the events to this .rrd file (open with "
-               "`rerun FILE.rrd`)")]
+               "`rerun FILE.rrd`); for a recording of more than 120 000 estimates, each "
+               "series is the min and max of every N samples (N said in its output)")]
 RerunMonitor = Annotated[bool, _option("--rerun", "stream to a spawned Rerun viewer as well")]
 
 # --seconds: how long a watching command runs
