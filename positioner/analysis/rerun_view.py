@@ -63,6 +63,8 @@ if TYPE_CHECKING:
     import rerun as rr
     from rerun.sinks import LogSinkLike
 
+    from positioner.datasets.reader import Recording
+
     from .reading import Channels, Columns
 
 APPLICATION_ID = "positioner"
@@ -367,55 +369,70 @@ def export_recording(mcap_path: str | os.PathLike[str], rrd_path: str | os.PathL
                      progress: Callable[[float, float], None] | None = None, *,
                      rig: str | None = None, params: RigParams = NOMINAL) -> dict[str, int]:
     """Write a recording's truth, estimate and setpoint poses, their error and its events to
-    an ``.rrd`` (absent channels are skipped); a long one (``windowed.is_long``) a few chunks
-    at a time, each series an envelope (``rerun_windowed``; ``decimation`` in the counts). ``progress(done, total)`` counts steps.
-    Returns the counts: samples per group, platen frames, events. On an error the partial
-    file is removed and the error raised."""
+    an ``.rrd`` (absent channels are skipped; ``send_file``: a long recording a few chunks at
+    a time, each series an envelope, ``decimation`` in the counts). ``progress(done,
+    total)`` counts steps. Returns the counts: samples per group, platen frames, events. On
+    an error the partial file is removed and the error raised."""
     from positioner.datasets.reader import Recording  # here: the live view needs no reader
     from positioner.datasets.segments import find_rig
 
-    from . import windowed
-    from .reading import Channels
-
     mcap_path, rrd_path = Path(mcap_path), Path(rrd_path)
-    steps, done = 5.0, 0.0
+    steps = 5.0
 
-    def step() -> None:
-        nonlocal done
-        done += 1
+    def step(frac: float) -> None:  # reading is the first step, closing the last
         if progress is not None:
-            progress(done, steps)
+            progress(1.0 + 3.0 * frac, steps)
 
     with Recording(mcap_path) as rec:
         rig = find_rig(rec) if rig is None else ch.check_rig(rig)
-        chans = Channels(rec, rig)
-        long = windowed.is_long(rec, rig)  # read a few chunks at a time (rerun_windowed)
-        data = {} if long else read_poses(chans)
-        events = chans.events()
-        step()
+        if progress is not None:
+            progress(1.0, steps)
         stem = mcap_path.name.removesuffix(".part").removesuffix(".mcap")
         sink = RerunSink(stem, save=rrd_path, name=stem)
         try:
-            if long:
-                from .rerun_windowed import send_windowed
-
-                sink.scene(params)
-                every = send_windowed(sink, rec, rig, events, progress=lambda d, t: (
-                    progress(1.0 + 3.0 * d / t, steps) if progress and t else None))
-                done = 4.0
-            else:
-                send_recording(sink, data, events, params, step)
+            every = send_file(sink, rec, rig, params, step)
             sink.close()
         except BaseException:
             part = sink.abort()
             if part is not None:
                 part.unlink(missing_ok=True)
             raise
-        step()
+        if progress is not None:
+            progress(steps, steps)
         counts = dict(sink.counts)
-        if long:
+        if every is not None:
             counts["decimation"] = every  # each series: min and max of every N samples
         return counts
+
+
+def send_file(sink: RerunSink, rec: Recording, rig: str, params: RigParams = NOMINAL,
+              progress: Callable[[float], None] | None = None) -> int | None:
+    """An open recording's poses, their error, the platen and the events into ``sink`` (the
+    scene first): ``send_recording`` of its channels read whole, or for a long recording
+    (``windowed.is_long``) ``rerun_windowed.send_windowed``, a few chunks at a time, each
+    series the envelope of every N samples; returns N (None: read whole). ``progress(f)``
+    with the share done, 0..1."""
+    from . import windowed
+    from .reading import Channels
+
+    chans = Channels(rec, rig)
+    events = chans.events()
+    if windowed.is_long(rec, rig):
+        from .rerun_windowed import send_windowed
+
+        sink.scene(params)
+        return send_windowed(sink, rec, rig, events, progress=lambda d, t: (
+            progress(d / t) if progress is not None and t else None))
+    done = 0
+
+    def step() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done / 3)
+
+    send_recording(sink, read_poses(chans), events, params, step)
+    return None
 
 
 def read_poses(chans: Channels) -> dict[str, Columns]:
@@ -465,6 +482,7 @@ __all__ = [
     "ViewerError",
     "export_recording",
     "read_poses",
+    "send_file",
     "send_recording",
     "viewer_executable",
 ]

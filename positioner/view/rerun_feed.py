@@ -55,13 +55,12 @@ def _child(conn: Connection, url: str, recording_id: str, name: str, batch_s: fl
 
 
 def _send_recording(sink: RerunSink, path: str, rig: str) -> None:
-    from positioner.analysis.reading import Channels
-    from positioner.analysis.rerun_view import read_poses, send_recording
+    """A recording's plots (``send_file``: a long one a few chunks at a time, enveloped)."""
+    from positioner.analysis.rerun_view import send_file
     from positioner.datasets.reader import Recording
 
     with Recording(path) as rec:
-        chans = Channels(rec, rig)
-        send_recording(sink, read_poses(chans), chans.events())
+        send_file(sink, rec, rig)
 
 
 QUEUE = 64
