@@ -38,6 +38,10 @@ from positioner.run.schedule import Schedule
 from positioner.stage.params import NOMINAL
 
 SENSOR_TIMEOUT_MS = 200.0  # the controller raises sensor_timeout after this long without one
+# ... in lockstep: there a source is held up by nothing but its machine (the logger's
+# back-pressure on a loaded one: 9 silences of 200 ms in a 30-minute hold at load 7-11,
+# 2026-12-20), while its death is seen at once (its end of the link, its token)
+LOCKSTEP_SENSOR_TIMEOUT_MS = 5000.0
 
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:
     """The record the controller starts with: the file it is given, else the calibrator's
@@ -91,7 +95,8 @@ def run_controller(bus: Bus, cfg: RunConfig,
     # on_sensor routes by key (the stalled-controller test patches it: the warm-up does not
     # go through it)
     keys = {c.suffix: ch.key(bus.rig, c) for c in (ch.HALL, ch.LASER)}
-    watch = _ControllerWatch(bus, evs, sup, stop, SENSOR_TIMEOUT_MS * 1e-3, record,
+    timeout_ms = SENSOR_TIMEOUT_MS if realtime else LOCKSTEP_SENSOR_TIMEOUT_MS
+    watch = _ControllerWatch(bus, evs, sup, stop, timeout_ms * 1e-3, record,
                              published=box.counts, received=received,
                              holds_without_router=not realtime)
     try:
@@ -178,6 +183,7 @@ def _accept(listening: UnixListening | LoopEnd, stop: Stop, sup: Supervision) ->
 
 
 GONE_GRACE_S = 0.1  # see _ControllerWatch.source_gone
+_TOKEN_GONE = "the source's liveliness token went away"
 
 
 class _ControllerWatch(threading.Thread):
@@ -201,6 +207,7 @@ class _ControllerWatch(threading.Thread):
         self.wake: Callable[[], None] = lambda: None  # ends the loop's blocking receive
         self._source_gone = False
         self._gone_at = 0.0
+        self._gone_why = ""
         self._events = bus.publisher(ch.EVENTS)
         self.records = bus.subscribe(ch.CALIBRATION, capacity=16)
         self.known = record.name
@@ -267,11 +274,19 @@ class _ControllerWatch(threading.Thread):
             quiet = time.monotonic() - max(self.last_rx, thawed) > self.timeout_s
             if self.paused_at is not None and self.last_rx > self.paused_at:
                 self.paused_at = None  # samples again
+            # the zenoh link has no end to close: the source's token says it went (a token
+            # back within the grace, a router's blip, takes that back)
+            token_gone = self.sup.gone("source")
+            if not self._source_gone and token_gone:
+                self.source_gone(_TOKEN_GONE)
+            elif self._source_gone and self._gone_why == _TOKEN_GONE and not token_gone \
+                    and not timed_out:
+                self._source_gone = False
             if self._source_gone and not timed_out and now - self._gone_at >= GONE_GRACE_S:
                 timed_out = True  # its end of the link closed: no waiting for the silence
                 self._put(events.event(self.last_stamp, "controller", events.Kind.SENSOR_TIMEOUT,
                                        {"after_ms": 0, "action": "stopped commanding",
-                                        "reason": "the source's end of the loop link closed"}))
+                                        "reason": self._gone_why}))
             elif quiet and not timed_out and self.last_stamp and self.paused_at is None:
                 timed_out = True
                 self._put(events.event(self.last_stamp, "controller", events.Kind.SENSOR_TIMEOUT,
@@ -280,11 +295,13 @@ class _ControllerWatch(threading.Thread):
             elif not quiet and not self._source_gone:
                 timed_out = False
 
-    def source_gone(self) -> None:
-        """The source's end of the link closed: said (``sensor_timeout``) unless the run's
-        end comes within GONE_GRACE_S (a source that finished closes its end right after its
-        ``run_end``, which comes the slower way, through the router)."""
+    def source_gone(self, why: str = "the source's end of the loop link closed") -> None:
+        """The source's end of the link closed (or its token went): said
+        (``sensor_timeout``) unless the run's end comes within GONE_GRACE_S (a source that
+        finished closes its end right after its ``run_end``, which comes the slower way,
+        through the router)."""
         self._gone_at = time.monotonic()
+        self._gone_why = why
         self._source_gone = True
 
 

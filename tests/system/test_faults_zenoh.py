@@ -35,6 +35,7 @@ import numpy as np
 import pytest
 from conftest import POSITIONER, find_node, wait_for_data
 
+from positioner.bus.liveliness import GONE_CONFIRM_S
 from positioner.bus.zenoh_config import free_port
 from positioner.bus.zenoh_session import ZenohBus
 from positioner.datasets import channels as ch
@@ -280,8 +281,9 @@ LINKS = pytest.mark.parametrize("link", ["unix", "zenoh"])  # issue 16: the loop
 @LINKS
 def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftovers: str,
                                                      link: str) -> None:
-    """The controller stops commanding: at once over the unix link (the source's end of it
-    closed), after SENSOR_TIMEOUT_MS of silence over the zenoh link."""
+    """The controller stops commanding at once: over the unix link the source's end of it
+    closed, over the zenoh link the source's liveliness token went away (not after a
+    silence: in lockstep a silence is the machine's, LOCKSTEP_SENSOR_TIMEOUT_MS)."""
     p, err, out, killed_ns = _kill_mid_run(tmp_path, no_leftovers, "source", f"killsrc-{link}",
                                            "hold", "--duration", "60", "--loop-link", link)
     assert p.returncode != 0
@@ -296,15 +298,16 @@ def test_kill_source_the_controller_stops_commanding(tmp_path: Path, no_leftover
     # the controller answered the samples it got and nothing after them
     got = k.received("controller")[HALL]
     assert k.recorded(ch.CURRENTS.suffix) <= got
+    # it stops at once (no samples come); the watch thread says so at its next look (every
+    # 20 ms) once GONE_GRACE_S passed without the run's end; over zenoh the token's leaving
+    # is confirmed first (GONE_CONFIRM_S) and reaches it through the router
+    assert timeout[0]["detail"]["after_ms"] == 0, timeout[0]
+    why = "loop link closed" if link == "unix" else "liveliness token went away"
+    assert why in timeout[0]["detail"]["reason"], timeout[0]
+    said_ms = (k.rx_ns(timeout[0]) - killed_ns) / 1e6  # from the kill, to the logger
     delay_ms = (k.rx_ns(timeout[0]) - int(k.hall_rx_ns.max())) / 1e6
-    if link == "unix":  # it stops at once (no samples come); the watch thread says so at its
-        # next look (every 20 ms) once GONE_GRACE_S passed without the run's end
-        assert timeout[0]["detail"]["after_ms"] == 0, timeout[0]
-        assert "loop link closed" in timeout[0]["detail"]["reason"], timeout[0]
-        said_ms = (k.rx_ns(timeout[0]) - killed_ns) / 1e6  # from the kill, to the logger
-        assert GONE_GRACE_S * 1e3 <= said_ms <= GONE_GRACE_S * 1e3 + 100, said_ms
-    else:
-        assert 150 <= delay_ms <= 1000, delay_ms  # SENSOR_TIMEOUT_MS is 200
+    slack = 100 if link == "unix" else 100 + GONE_CONFIRM_S * 1e3 + 100
+    assert GONE_GRACE_S * 1e3 <= said_ms <= GONE_GRACE_S * 1e3 + slack, said_ms
     assert contiguous(k.hall_seq) and k.stats[HALL]["gaps"] == 0
     # the source's own count went with it: the controller's count of samples is the bound.
     # Only the tail is missing (contiguous, above): the source's batch in progress and what
