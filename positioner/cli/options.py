@@ -102,7 +102,7 @@ LoopSpinUs = Annotated[float | None, _option(
 PublishBatch = Annotated[int | None, _option(
     "--publish-batch", "samples of each 1 kHz channel per put on the bus (one batch message on "
                        "<channel>/batch, unpacked for every subscriber; held at most 20 ms); 1: a "
-                       "message per sample on the channel's own key; default 20 in lockstep "
+                       "message per sample on the channel's own key; default 50 in lockstep "
                        "(~3x faster), 1 in realtime")]
 
 # --wait-for: nodes (liveliness names) to wait for

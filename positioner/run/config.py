@@ -48,7 +48,7 @@ The file (every key optional; a missing key takes its default)::
     password_file = "rig.pw"
     tls_ca = "ca.pem"               # tls/ endpoints, with tls_cert and tls_key for mTLS
     loop = "unixsock-stream//tmp/x/loop.sock"  # the direct source-controller link
-    publish_batch = 20              # samples per put; default: 20 lockstep, 1 realtime
+    publish_batch = 50              # samples per put; default: 50 lockstep, 1 realtime
     [launch]
     parent = "launcher"          # nodes exit when this liveliness token goes away
     direct = true                # the launcher puts the loop on a unix socket of the run

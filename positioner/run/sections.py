@@ -214,11 +214,13 @@ class LoggerSettings(Section):
 
 
 # a put per sample costs the nodes 40-120 us of a 1 kHz loop's CPU (2026-12-19); 20 samples a
-# put take lockstep over the unix link from 1.8x to 6.6x. The default by mode: lockstep, a
+# put take lockstep over the unix link from 1.8x to 6.6x, 50 from 7.7x to 8.5x on a quiet
+# machine (2026-12-20 05:21, 100: 8.9x; a killed node loses its batch in progress, 50 ms of
+# the run, which the fault tests bound at 200 ms). The default by mode: lockstep, a
 # simulation run for its speed, batches; realtime, the rig that people and their scripts watch
 # live, keeps a message per sample on each channel's own key (DESIGN.md section 3), at a cost
 # the 1 ms tick can carry. A batch waits at most 20 ms (nodes.shell.Outbox).
-PUBLISH_BATCH = {"lockstep": 20, "realtime": 1}
+PUBLISH_BATCH = {"lockstep": 50, "realtime": 1}
 
 
 @dataclass(frozen=True)

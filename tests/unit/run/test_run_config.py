@@ -25,6 +25,7 @@ from positioner.run.config import (
     RunSpec,
     SourceSettings,
 )
+from positioner.run.sections import PUBLISH_BATCH
 
 FIELDS = [(name, f.name) for name, kind in SECTIONS.items()
           for f in dataclasses.fields(kind)]  # type: ignore[arg-type]
@@ -131,7 +132,8 @@ def test_the_publish_batch_defaults_by_mode_and_a_given_one_wins() -> None:
     sample on each channel's own key for whoever watches the rig live (DESIGN.md section 3)."""
     lock = RunConfig.from_mapping({"run": {"mode": "lockstep"}})
     real = RunConfig.from_mapping({"run": {"mode": "realtime"}})
-    assert (lock.publish_batch, real.publish_batch) == (20, 1)
+    assert PUBLISH_BATCH["lockstep"] > 1
+    assert (lock.publish_batch, real.publish_batch) == (PUBLISH_BATCH["lockstep"], 1)
     assert real.updated({"network": {"publish_batch": 5}}).publish_batch == 5
     assert lock.updated({"network": {"publish_batch": 1}}).publish_batch == 1
     with pytest.raises(ConfigError, match="network.publish_batch"):
