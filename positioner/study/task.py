@@ -31,6 +31,10 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+
+# scipy's BLAS loaded now: threadpool_limits limits only the libraries loaded when it is
+# entered, and a fit that loaded it (the first in a process) ran on one thread per core
+import scipy.linalg  # noqa: F401
 from threadpoolctl import threadpool_limits
 
 from positioner.analysis.cyclic import decoding_errors
