@@ -98,6 +98,10 @@ def main() -> None:
     t_loop = time.perf_counter() - t0
     print(f"plain loop, one process: {t_loop:.1f} s, {t_loop / n:.2f} s per run, "
           f"{60 * n / t_loop:.1f} runs/min")
+    t_pair = _plain_pair(spec)
+    print(f"the machine's own scaling, no Dask: the same runs split between two plain "
+          f"processes at once {t_pair:.1f} s: efficiency {100 * t_loop / (2 * t_pair):.0f} % "
+          f"(the ceiling of any 2-worker figure below on this machine, now)")
     one = _cluster(spec, 1)
     two = _cluster(spec, 2)
     for k, t in ((1, one), (2, two)):
@@ -127,6 +131,29 @@ def main() -> None:
           f"{np.median(cpu):.2f}; minor page faults a run {np.median([h.faults for h in here]):.0f}"
           f" here, {np.median([t.faults for t in there]):.0f} there; load "
           f"{os.getloadavg()[0]:.1f} at the end")
+
+
+def _half(runs: list[object]) -> float:
+    """Runs one after another in this (fresh) process, after one off the clock."""
+    from positioner.study.task import run_study_task
+
+    run_study_task(runs[0])  # type: ignore[arg-type]
+    t0 = time.perf_counter()
+    for r in runs:
+        run_study_task(r)  # type: ignore[arg-type]
+    return time.perf_counter() - t0
+
+
+def _plain_pair(spec: StudySpec) -> float:
+    """The spec's runs split between two plain processes started together: the wall time
+    until both are done (each warmed first, as the loop here was)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    runs = list(spec.runs)
+    halves = [runs[0::2], runs[1::2]]
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        return max(pool.map(_half, halves))
 
 
 @dataclass
