@@ -38,9 +38,9 @@ from positioner.run.schedule import Schedule
 from positioner.stage.params import NOMINAL
 
 SENSOR_TIMEOUT_MS = 200.0  # the controller raises sensor_timeout after this long without one
-# ... in lockstep: there a source is held up by nothing but its machine (the logger's
-# back-pressure on a loaded one: 9 silences of 200 ms in a 30-minute hold at load 7-11,
-# 2026-12-20), while its death is seen at once (its end of the link, its token)
+# ... in lockstep: there a source is held up by nothing but its machine (9 silences of 200 ms
+# in a 30-minute hold at load 7-11, 2026-12-20, most likely the logger's back-pressure), while
+# its death is seen at once (its end of the link, its token)
 LOCKSTEP_SENSOR_TIMEOUT_MS = 5000.0
 
 def load_calibration(bus: Bus, rig: str, path: Path | None) -> tuple[CalibrationRecord, str]:

@@ -23,9 +23,9 @@ from positioner.stage.params import NOMINAL
 
 # lockstep waits this long for a command before counting a miss; it does not wait at all once
 # the controller's liveliness token has gone or its end of the link closed. Long: a living
-# controller is late only because its machine held it (its puts blocked by the logger's
-# back-pressure on a loaded machine: 3 misses of 500 ms in a 30-minute hold at load 7-11,
-# 2026-12-20), and a miss in lockstep changes the run (the stage in its safe state)
+# controller is late only because its machine held it (3 misses of 500 ms in a 30-minute hold
+# at load 7-11, 2026-12-20, most likely its puts held by the logger's back-pressure), and a
+# miss in lockstep changes the run (the stage in its safe state)
 LOCKSTEP_TIMEOUT_MS = 5000.0
 
 # after a calibration scan the source waits this long at most for the controller to have the
