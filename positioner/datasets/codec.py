@@ -280,12 +280,13 @@ class Codec:
 # tag 0x09, 8 bytes, tag 0x11, 8 bytes (schema.py: _STAMP, _SEQ first in every sample type)
 _STAMP_SEQ = struct.Struct("<xqxQ")
 _STAMP_TAG, _SEQ_TAG = 0x09, 0x11
+_SEQ_AT = 9  # the seq's tag: after the stamp's tag and its eight bytes
 
 
 def stamp_seq(payload: bytes) -> tuple[int, int]:
     """(stamp_ns, seq) of a sample message of any type, without decoding the rest; a payload
     of another layout is a ValueError."""
-    if len(payload) < _STAMP_SEQ.size or payload[0] != _STAMP_TAG or payload[9] != _SEQ_TAG:
+    if len(payload) < _STAMP_SEQ.size or payload[0] != _STAMP_TAG or payload[_SEQ_AT] != _SEQ_TAG:
         raise ValueError("not a fixed-layout sample message (stamp_ns, seq first)")
     stamp, seq = _STAMP_SEQ.unpack_from(payload)
     return stamp, seq
@@ -329,7 +330,7 @@ def fixed_batch(payload: bytes) -> list[tuple[int, int, bytes]] | None:
         return None
     n = len(payload) // step
     if payload[0::step] != _BATCH_TAG_B * n or payload[1::step] != bytes((size,)) * n or \
-            payload[2::step] != _STAMP_TAG_B * n or payload[11::step] != _SEQ_TAG_B * n:
+            payload[2::step] != _STAMP_TAG_B * n or payload[2 + _SEQ_AT::step] != _SEQ_TAG_B * n:
         return None
     out: list[tuple[int, int, bytes]] = []
     unpack = _STAMP_SEQ.unpack_from
