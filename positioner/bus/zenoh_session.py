@@ -81,6 +81,9 @@ _POLL_COARSE_S = 1e-3
 # connected() looks at the session's routers at most this often (each look costs 3-16 us
 # of a 1 kHz loop, 2026-12-20; a router lost is seen by zenoh itself no sooner)
 CONNECTED_FRESH_NS = 1_000_000
+# alive_nodes has the whole history once no answer came for this long (they came within
+# 3-7 ms of the subscriber's declaration here, 2026-12-20)
+_HISTORY_QUIET_S = 0.05
 
 __all__ = [
     "DEFAULT_ENDPOINT",
@@ -339,22 +342,35 @@ class ZenohBus(SessionBase[_Handle]):
         return self._remember(_Handle(tok.undeclare))
 
     def alive_nodes(self, timeout: float = 1.0) -> set[str]:
-        """Names of nodes whose liveliness token is alive (a liveliness query).
+        """Names of nodes whose liveliness token is alive.
 
-        Measured with 1.10.2: for up to ~25 ms after a remote session declares subscribers,
-        publishers or queryables next to its token, a liveliness get through the router now
-        and then comes back empty in 0.2 ms although the token is known. So this asks three
-        times over ~30 ms and merges; for join/leave that must not be missed use
-        :meth:`watch_nodes`.
+        Read from a liveliness subscriber's history, not a liveliness get. Measured with
+        1.10.2 on 2026-12-20 (a child session declaring subscribers, publishers, a
+        queryable and then its token, through the router): after a watcher had seen the
+        token, a liveliness get came back empty for up to 380 ms on a quiet machine and
+        720 ms under load (27 of 30 and 11 of 40 trials), while a subscriber declared
+        with history reported the token within 3-7 ms every time. The answers are
+        gathered until ``_HISTORY_QUIET_S`` passes without a new one; a rig with no
+        node alive costs the whole ``timeout``.
         """
         self._check_open()
+        sub = self._session.liveliness().declare_subscriber(
+            nodes_expr(self.rig), zenoh.handlers.FifoChannel(1024), history=True
+        )
+        watch = ZenohSubscription(sub, liveliness=True)
         names: set[str] = set()
-        for attempt in range(3):
-            if attempt:
-                time.sleep(0.015)
-            for reply in self._session.liveliness().get(nodes_expr(self.rig), timeout=timeout):
-                if reply.ok is not None:
-                    names.add(split_key(str(reply.ok.key_expr))[1].rsplit("/", 1)[1])
+        try:
+            give_up = time.monotonic() + timeout
+            m = watch.recv(timeout=timeout)
+            while m is not None:
+                name = split_key(m.key)[1].rsplit("/", 1)[1]
+                if m.encoding == LIVELINESS_PUT:
+                    names.add(name)
+                else:
+                    names.discard(name)
+                m = watch.recv(timeout=min(_HISTORY_QUIET_S, max(0.0, give_up - time.monotonic())))
+        finally:
+            watch.close()
         return names
 
     def watch_nodes(self) -> ZenohSubscription:
