@@ -140,11 +140,12 @@ def run_controller(bus: Bus, cfg: RunConfig,
                             {"name": record.name, "decoder": decoder, "from": "bus"}))])
                     logic = ControllerLogic.for_slot(model, calibration, s, config)
                 assert logic is not None
-                out = logic.on_sensor(keys[channel.suffix], payload)
+                out = logic.on_sensor(keys[channel.suffix], payload, log=False)
                 with contextlib.suppress(LinkClosed):  # the next recv says so
                     loop.send(out)  # the command to the source first ...
-                box.put(out if loop.direct else out[1:] if out and out[0][0] is ch.CURRENTS
-                        else out)  # ... then the log's
+                if out and out[0][0] is ch.CURRENTS and not loop.direct:
+                    out = out[1:]  # the loop went through the router: on the bus already
+                box.put(out + logic.log_out())  # ... then the log's, packed now
             watch.fed(logic.last_stamp_ns if logic else 0)
         return {"commands": logic.commands if logic else 0,
                 "faults": logic.faults if logic else 0,

@@ -52,6 +52,8 @@ class ControllerLogic:
                              for c in (ch.CURRENTS, ch.ESTIMATE, ch.SETPOINT, ch.WRENCH))
         # seq -> [hall values, laser values], each None until it arrives
         self._pending: dict[int, list[Fields | None]] = {}
+        # stamp, seq and controller output of a sample commanded with log=False, until log_out
+        self._logged: tuple[int, int, list[float]] | None = None
         self.faults = 0
         self.commands = 0
         self.last_stamp_ns = 0
@@ -68,11 +70,16 @@ class ControllerLogic:
         return cls(model, calibration, slot.experiment.trajectory(), config,
                    np.asarray(slot.experiment.start), t0_ns=slot.t0_ns)
 
-    def on_sensor(self, key: str, payload: bytes) -> ch.Out:
-        """A message of ``sensors/*``: route by the key's last chunk."""
+    def on_sensor(self, key: str, payload: bytes, *, log: bool = True) -> ch.Out:
+        """A message of ``sensors/*``: route by the key's last chunk.
+
+        With ``log`` False a commanded sample's answer is its currents alone, and
+        :meth:`log_out` packs its estimate, setpoint and wrench: the node sends the command
+        first and packs the log's messages after (~2-3 us a sample off the loop's path).
+        """
         if key.endswith("/hall"):
-            return self._on(0, self._hall, payload)
-        return self._on(1, self._laser, payload)
+            return self._on(0, self._hall, payload, log)
+        return self._on(1, self._laser, payload, log)
 
     def on_hall(self, payload: bytes) -> ch.Out:
         return self._on(0, self._hall, payload)
@@ -80,7 +87,16 @@ class ControllerLogic:
     def on_laser(self, payload: bytes) -> ch.Out:
         return self._on(1, self._laser, payload)
 
-    def _on(self, kind: int, values: Callable[[bytes], Fields], payload: bytes) -> ch.Out:
+    def log_out(self) -> ch.Out:
+        """The estimate, setpoint and wrench of the sample last commanded with ``log``
+        False (once; empty when there is none)."""
+        logged, self._logged = self._logged, None
+        if logged is None:
+            return []
+        return [(c, pack(*logged)) for c, pack in self._answer[1:]]
+
+    def _on(self, kind: int, values: Callable[[bytes], Fields], payload: bytes,
+            log: bool = True) -> ch.Out:
         """Pair the sample's Hall (kind 0) and laser (kind 1) messages by seq; step on the
         second to arrive."""
         try:
@@ -104,9 +120,9 @@ class ControllerLogic:
         if pending:
             for old in [s for s in pending if s < seq]:
                 del pending[old]
-        return self._step(hall, laser)
+        return self._step(hall, laser, log)
 
-    def _step(self, hall: Fields, laser: Fields) -> ch.Out:
+    def _step(self, hall: Fields, laser: Fields, log: bool = True) -> ch.Out:
         """One sample from the field values of its HallSample and LaserSample."""
         stamp, seq = int(hall[0]), int(hall[1])
         self.last_stamp_ns = stamp
@@ -120,6 +136,10 @@ class ControllerLogic:
             return [(ch.EVENTS, fault_event(status, stamp, seq, ctl.out[O_EST:O_EST + 6]))]
         self.commands += 1
         o = ctl.out.tolist()
+        if not log:
+            self._logged = (stamp, seq, o)
+            currents, pack = self._answer[0]
+            return [(currents, pack(stamp, seq, o))]
         return [(c, pack(stamp, seq, o)) for c, pack in self._answer]
 
 

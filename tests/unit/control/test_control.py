@@ -510,3 +510,33 @@ def test_controller_logic_pairs_by_seq_and_emits_the_controllers_values() -> Non
     for k in range(41, 60):
         logic.on_hall(hall.pack(stamp * k, k, v))
     assert sorted(logic._pending) == list(range(52, 60))
+
+
+def test_controller_logic_commands_first_then_packs_the_log_the_same() -> None:
+    """``on_sensor(..., log=False)`` answers the currents alone and ``log_out`` the estimate,
+    setpoint and wrench of that sample: together the same bytes, in the same order, as
+    ``on_sensor``'s whole answer (the node sends the command before it packs the log's)."""
+    from positioner.datasets import channels as ch
+    from positioner.datasets.codec import codec
+    from positioner.nodes.controller_logic import ControllerLogic
+
+    cal = exact_params(NOMINAL)
+    traj = Trajectory(start=np.zeros(6), profiles={"x": [Step(1e-4, t0=0.01)]})
+    whole, split = (ControllerLogic(NOMINAL, cal, traj, ControllerConfig(), np.zeros(6))
+                    for _ in range(2))
+    hall, laser = codec("HallSample"), codec("LaserSample")
+    sim = StageSimulator(NOMINAL, seed=3)
+    hk, lk = "positioner/sim0/sensors/hall", "positioner/sim0/sensors/laser"
+    for k in range(30):
+        s = sim.sample()
+        h, l_ = hall.pack(1_000_000 * k, k, s.hall_v), laser.pack(1_000_000 * k, k, s.laser_m)
+        sim.step(sim.t_ns + 1_000_000)
+        assert whole.on_sensor(hk, h) == [] and split.on_sensor(hk, h, log=False) == []
+        assert split.log_out() == []  # nothing commanded yet
+        want = whole.on_sensor(lk, l_)
+        got = split.on_sensor(lk, l_, log=False)
+        assert [c for c, _ in got] == [ch.CURRENTS]
+        assert got + split.log_out() == want
+        assert split.log_out() == []  # once
+    bad = split.on_sensor(hk, b"\x01junk", log=False)
+    assert [c for c, _ in bad] == [ch.EVENTS] and split.log_out() == []
