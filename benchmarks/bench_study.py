@@ -16,6 +16,7 @@ load moves a run's time by 2x from minute to minute, the same runs alternately i
 and on a one-worker cluster, one at a time: the median ratio of a run's time there to here.
 
     .venv/bin/python benchmarks/bench_study.py [--runs 6] [--duration 1] [--scan NAME]
+        [--pairs 3]
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ class Timed:
     runs_s: float  # the first submit to the last row
     task_s: float  # the runs' own times in the workers, summed
     rows: list[Row]
+    client_cpu_s: float  # this process's CPU in the runs' phase (scheduler, nannies, client)
 
 
 def _cluster(spec: StudySpec, workers: int) -> Timed:
@@ -56,11 +58,11 @@ def _cluster(spec: StudySpec, workers: int) -> Timed:
 
     def status(text: str) -> None:
         if " runs on " in text:
-            marks["submit"] = time.perf_counter()
+            marks["submit"], marks["cpu0"] = time.perf_counter(), time.process_time()
 
     def progress(done: int, total: int, row: Row | None) -> None:
         if row is not None:
-            marks["last"] = time.perf_counter()
+            marks["last"], marks["cpu1"] = time.perf_counter(), time.process_time()
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -68,7 +70,7 @@ def _cluster(spec: StudySpec, workers: int) -> Timed:
                         status=status, progress=progress)
         total = time.perf_counter() - t0
     return Timed(total, marks["submit"] - t0, marks["last"] - marks["submit"],
-                 _task_s(res.rows), res.rows)
+                 _task_s(res.rows), res.rows, marks["cpu1"] - marks["cpu0"])
 
 
 def _task_s(rows: list[Row]) -> float:
@@ -82,6 +84,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=6)
     ap.add_argument("--duration", type=float, default=1.0, help="step-x's length, s")
     ap.add_argument("--scan", default=DEFAULT_SCAN, help="the calibration scan (name or TOML)")
+    ap.add_argument("--pairs", type=int, default=3,
+                    help="1-worker and 2-worker studies, alternately, this many times each")
     args = ap.parse_args()
     from positioner.launch import warm
     from positioner.study.task import run_study_task
@@ -102,21 +106,26 @@ def main() -> None:
     print(f"the machine's own scaling, no Dask: the same runs split between two plain "
           f"processes at once {t_pair:.1f} s: efficiency {100 * t_loop / (2 * t_pair):.0f} % "
           f"(the ceiling of any 2-worker figure below on this machine, now)")
-    one = _cluster(spec, 1)
-    two = _cluster(spec, 2)
-    for k, t in ((1, one), (2, two)):
-        print(f"local cluster, {k} worker{'s' if k > 1 else ''}: {t.total_s:.1f} s in all, "
-              f"fixed {t.fixed_s:.1f} s (cluster start, modules loaded), runs {t.runs_s:.1f} s: "
-              f"{60 * n / t.runs_s:.1f} runs/min ({60 * n / t.total_s:.1f} with the fixed part); "
-              f"a run's own time in a worker {t.task_s / n:.2f} s")
+    effs = []
+    for _ in range(args.pairs):  # alternately: the load moves between minutes
+        pair = one, two = _cluster(spec, 1), _cluster(spec, 2)
+        for k, t in zip((1, 2), pair):
+            print(f"local cluster, {k} worker{'s' if k > 1 else ''}: {t.total_s:.1f} s in all, "
+                  f"fixed {t.fixed_s:.1f} s (cluster start, modules loaded), runs "
+                  f"{t.runs_s:.1f} s: {60 * n / t.runs_s:.1f} runs/min "
+                  f"({60 * n / t.total_s:.1f} with the fixed part); a run's own time in a "
+                  f"worker {t.task_s / n:.2f} s; this process's CPU meanwhile "
+                  f"{t.client_cpu_s:.2f} s ({100 * t.client_cpu_s / t.runs_s:.0f} % of a core)")
+        effs.append(one.runs_s / (2 * two.runs_s))
     dask_over = (one.runs_s - one.task_s) / n
     print(f"cluster path overhead per run: Dask and the table {dask_over * 1e3:+.0f} ms = "
           f"{100 * dask_over / (one.task_s / n):+.1f} % of a run (aim <= 5 %); the runs' phase "
           f"on 1 worker against the plain loop {100 * (one.runs_s - t_loop) / t_loop:+.1f} %, "
           f"with the fixed part {100 * (one.total_s - t_loop) / t_loop:+.1f} %")
-    print(f"parallel efficiency, 2 workers vs 1 (runs' phase): "
-          f"{100 * one.runs_s / (2 * two.runs_s):.0f} % (aim >= 85 %); a run's own time on 2 "
-          f"workers / on 1: {two.task_s / one.task_s:.2f}")
+    print(f"parallel efficiency, 2 workers vs 1 (runs' phase): median "
+          f"{100 * float(np.median(effs)):.0f} % of {len(effs)} pairs "
+          f"({', '.join(f'{100 * e:.0f}' for e in effs)}) (aim >= 85 %); in the last pair a "
+          f"run's own time on 2 workers / on 1: {two.task_s / one.task_s:.2f}")
     same = _frame(one.rows).equals(_frame(loop)) and _frame(two.rows).equals(_frame(loop))
     print(f"rows of the loop and of both clusters equal: {same}")
     here, there = _alternating(spec)

@@ -34,6 +34,23 @@ if TYPE_CHECKING:
 
 SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 
+# The local cluster's housekeeping cut down, for a batch of whole runs seconds long on the
+# cores the runs need (its nannies and scheduler live in this process, beside the client).
+# Measured by alternating 6-run studies, 2026-12-20 07:40: a run in a worker 7-15 % faster
+# and this process's CPU during the runs 1.5-2.0 s -> 0.5-1.4 s. The worker's statistical
+# profiler samples the running task's stack every 10 ms; work stealing, the active memory
+# manager, the 20 ms event-loop tick, the 500 ms system monitor and the 100 ms memory
+# monitors serve long-lived interactive clusters. Memory limits still hold (checked each
+# second).
+LOCAL_CLUSTER_CONFIG: dict[str, object] = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.scheduler.work-stealing": False,
+    "distributed.scheduler.active-memory-manager.start": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",  # the workers' and the nannies'
+}
+
 
 class StudyError(RuntimeError):
     """A study that could not start (no scheduler there, a cluster that would not start);
@@ -163,7 +180,11 @@ def _cluster(workers: int | None, scheduler: str | None,
     if status:
         status(f"starting {where}")
     logging.getLogger("distributed").setLevel(logging.ERROR)
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR, env=_env()) as cluster, \
+    import dask
+
+    with dask.config.set(LOCAL_CLUSTER_CONFIG), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None, silence_logs=logging.ERROR,
+                         env=_env()) as cluster, \
             Client(cluster) as client:
         yield client, where
