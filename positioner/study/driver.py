@@ -36,8 +36,9 @@ SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 
 # The local cluster's housekeeping cut down, for a batch of whole runs seconds long on the
 # cores the runs need (its nannies and scheduler live in this process, beside the client).
-# Measured by alternating 6-run studies, 2026-12-20 07:40: a run in a worker 7-15 % faster
-# and this process's CPU during the runs 1.5-2.0 s -> 0.5-1.4 s. The worker's statistical
+# Measured by alternating 6-run studies with and without it, 2026-12-20 07:50 (3 pairs
+# each, medians): a run in a worker 3.34 -> 3.04 s on 1 worker and 3.99 -> 3.49 s on 2, this
+# process's CPU during the runs 1.0-1.3 s -> 0.28 s. The worker's statistical
 # profiler samples the running task's stack every 10 ms; work stealing, the active memory
 # manager, the 20 ms event-loop tick, the 500 ms system monitor and the 100 ms memory
 # monitors serve long-lived interactive clusters. Memory limits still hold (checked each
