@@ -105,7 +105,10 @@ def run_source(bus: Bus, cfg: RunConfig,
                     if not realtime:  # while the controller computes, or in realtime
                         box.put(log_out)  # once the command is in (the CPU is shared then)
                     wait = wait_ns
-                    if first:  # the first exchange sets up the routes: wait for it, then pace
+                    # the first exchange sets up the routes: wait for its answer, on time or
+                    # not (in realtime it comes after the period: a miss), then pace
+                    routing = first
+                    if first:
                         wait, first = int(LOCKSTEP_TIMEOUT_MS * 1e6), False
                     gone = controller_gone or sup.gone("controller")
                     deadline = t_pub + (0 if gone else wait)
@@ -123,9 +126,11 @@ def run_source(bus: Bus, cfg: RunConfig,
                             if sup.gone("controller"):
                                 break  # a miss; with the controller gone, no waiting at all
                             continue
+                        replied = False
                         for channel, payload in got:
                             if channel is not ch.CURRENTS:
                                 continue
+                            replied = True
                             received.add(ch.CURRENTS.suffix)
                             lat = None
                             if realtime:  # measured from the sample the command answers
@@ -136,6 +141,8 @@ def run_source(bus: Bus, cfg: RunConfig,
                                 lat = time.monotonic_ns() - (t_pub if answered == src.k
                                                              else t_prev)
                             box.put(src.command(payload, lat))
+                        if routing and replied:
+                            break  # answered, if late: the routes are up
                     if src.k == 0:
                         wall0 = time.monotonic_ns() - src.t_ns  # the clock starts now
                     if realtime:

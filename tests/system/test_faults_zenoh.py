@@ -45,6 +45,7 @@ from positioner.datasets.reader import Recording
 from positioner.launch.launcher import LaunchResult
 from positioner.nodes.controller import GONE_GRACE_S
 from positioner.nodes.logger import FLUSH_INTERVAL_S
+from positioner.nodes.source import LOCKSTEP_TIMEOUT_MS
 from positioner.run.sections import PUBLISH_BATCH as _BATCHES
 
 pytestmark = pytest.mark.slow
@@ -491,6 +492,12 @@ def test_sigstop_controller_200_ms_realtime_safe_state_then_resumed(
             f"({f['detail'].get('reason')}; {end['misses']} of {end['samples']} deadlines "
             f"missed); its safe state {gap_ms:.1f} ms after the last command was checked, the "
             "SIGSTOP's could not be")
+    # The first exchange (the routes set up) ends on its answer, though in realtime it
+    # comes after the period: sample 0 goes to the log ~10 ms after experiment_start, not
+    # after the source's LOCKSTEP_TIMEOUT_MS (5 s each realtime run until 2026-12-20)
+    start_rx = k.rx_ns(k.of(events.Kind.EXPERIMENT_START)[0])
+    first_s = (int(k.hall_rx_ns[k.hall_seq == 0][0]) - start_rx) * 1e-9
+    assert first_s < LOCKSTEP_TIMEOUT_MS * 1e-3 / 5, first_s
     safe = [e for e in k.of(events.Kind.SAFE_STATE, "source") if k.rx_ns(e) > stop_ns]
     assert safe, f"no safe_state after the SIGSTOP: {event_types(k)}"
     s = safe[0]
