@@ -42,6 +42,7 @@ def warm_source() -> None:
     sim.sample()
     sim.command(np.zeros(9), 200_000)
     sim.step(1_000_000)
+    sim.safe_state()  # else compiled at a realtime run's first watchdog trip (0.6 s here)
     watchdog_due(0, True, 1_000_000, -1, 20_000_000)
 
 
@@ -77,8 +78,11 @@ def warm_kernels() -> float:
         ctl.step_status(0.0, s.hall_v, s.laser_m)
         src.begin(slot)
         src.run_block(ctl, 2)  # the in-process loop
-        if decoder == "paper":  # the paper fit's expected angles
-            PaperDecoder(params).tracked_angles(np.zeros((1, 3)))
+        if decoder == "paper":  # the paper fit's expected angles, channels and pairs
+            paper = PaperDecoder(params)
+            paper.tracked_angles(np.zeros((1, 3)))
+            n, _ = paper.norm.normalise(s.hall_v, paper.norm.vertical(s.laser_m, 0.0), 0.0)
+            paper.pair_inputs(n, 0.0)
     xyp, gaps = np.zeros((1, 3)), np.full((1, 3), 4e-3)
     pts, rot, one = np.zeros((3, 2)), np.zeros(3), np.ones(1)
     sensor_field_many(xyp, gaps, pts, rot, one, one, 123.0, 0.0, 0.0)
