@@ -154,18 +154,25 @@ def wait_exit(p: subprocess.Popen[bytes], timeout: float) -> int | None:
 
 
 def stop_all(procs: dict[str, NodeProcess]) -> None:
-    """SIGTERM everything still running (logger last, so it closes the file after the rest),
-    then SIGKILL what did not exit within the grace period."""
+    """SIGTERM everything still running: the source (the stage to its safe state) and the
+    calibrator together, then the controller, the logger last (it closes the file after the
+    rest); then SIGKILL what did not exit within the grace period. Each exit takes ~0.4-0.6 s
+    (the session's close): one after another they took 1.5 s after a kill (2026-12-20)."""
     order = [n for n in ("source", "controller", "calibrator", "logger") if n in procs]
-    for n in order:
-        p = procs[n].proc
-        if p.poll() is None:
-            try:
-                p.terminate()
-            except ProcessLookupError:
-                pass
-            if n != "logger":
-                wait_exit(p, 2.0)
+    for group in (("source", "calibrator"), ("controller",), ("logger",)):
+        signalled = []
+        for n in group:
+            p = procs[n].proc if n in procs else None
+            if p is not None and p.poll() is None:
+                try:
+                    p.terminate()
+                except ProcessLookupError:
+                    pass
+                signalled.append(p)
+        if group != ("logger",):
+            give_up = time.monotonic() + 2.0
+            for p in signalled:
+                wait_exit(p, max(0.0, give_up - time.monotonic()))
     deadline = time.monotonic() + GRACE_S
     for n in order:
         p = procs[n].proc
