@@ -33,7 +33,8 @@ import numpy as np
 import pandas as pd
 
 from positioner.study.columns import TIMINGS, Row
-from positioner.study.driver import _env, load_task_modules, run_study, run_task
+from positioner.study.driver import _cluster as _cluster_of
+from positioner.study.driver import load_task_modules, run_study, run_task
 from positioner.study.results import ResultsTable
 from positioner.study.spec import DEFAULT_SCAN, StudySpec, tolerance_spec
 
@@ -97,11 +98,15 @@ def main() -> None:
           f"+ {args.duration:g} s of step-x; {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.1f}")
     run_study_task(spec.runs[0])  # this process's imports and kernels, off the clock
-    t0 = time.perf_counter()
+    t0, p0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
     loop = [run_study_task(r) for r in spec.runs]
     t_loop = time.perf_counter() - t0
+    p_loop, m_loop = time.process_time() - p0, time.thread_time() - m0
     print(f"plain loop, one process: {t_loop:.1f} s, {t_loop / n:.2f} s per run, "
-          f"{60 * n / t_loop:.1f} runs/min")
+          f"{60 * n / t_loop:.1f} runs/min; the runs' CPU {p_loop:.1f} s, "
+          f"{p_loop / m_loop:.2f}x their main thread's (the rest, {p_loop - m_loop:.1f} s = "
+          f"{100 * (p_loop - m_loop) / t_loop:.0f} % of a core, a second worker on the "
+          f"second core cannot have)")
     t_pair = _plain_pair(spec)
     print(f"the machine's own scaling, no Dask: the same runs split between two plain "
           f"processes at once {t_pair:.1f} s: efficiency {100 * t_loop / (2 * t_pair):.0f} % "
@@ -184,12 +189,8 @@ def _costed(inputs: object) -> Cost:
 
 def _alternating(spec: StudySpec) -> tuple[list[Cost], list[Cost]]:
     """Each run here, then on a one-worker local cluster (submit to result)."""
-    from dask.distributed import Client, LocalCluster
-
     here, there = [], []
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=40, env=_env()) as c, \
-            Client(c) as client:
+    with _cluster_of(1, None, None) as (client, _where):  # the study's own local cluster
         client.run(load_task_modules)
         client.submit(run_task, spec.runs[0], pure=False).result()  # the worker's first
         for r in spec.runs:

@@ -20,12 +20,14 @@ from positioner.datasets.mcap_io import RunWriter
 from . import record as rc
 
 
-def finish(writer: RunWriter, report_to: Path | None = None) -> tuple[Path, Report | None]:
+def finish(writer: RunWriter, report_to: Path | None = None, *, catalog: bool = True
+           ) -> tuple[Path, Report | None]:
     """Measure, finalise and catalogue ``writer``'s recording; returns its path and its
     report (None when it could not be measured), which the run's summary shows rather than
     measure the file again; with ``report_to``, the report is also left in that file
-    (``save_report``: a launched run's logger, for its launcher). A write error (a full
-    disk) is raised as ``writer.close()`` raises it."""
+    (``save_report``: a launched run's logger, for its launcher). ``catalog`` False: not
+    entered in the catalog (a scratch recording, removed after, as a study's runs are). A
+    write error (a full disk) is raised as ``writer.close()`` raises it."""
     writer.flush()  # every chunk in the .part, readable
     rep: Report | None = None
     try:
@@ -50,9 +52,10 @@ def finish(writer: RunWriter, report_to: Path | None = None) -> tuple[Path, Repo
             except Exception as e:  # noqa: BLE001 - the summary then measures the file itself
                 print(f"positioner: warning: {path.name}: report not handed over ({e})",
                       file=sys.stderr)
-    from .store import record_run
+    if catalog:
+        from .store import record_run
 
-    record_run(path)
+        record_run(path)
     return path, rep
 
 

@@ -144,7 +144,7 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
                    progress: Callable[[float, float], None] | None = None,
                    status: Callable[[str], None] | None = None,
                    controller: ControllerConfig | None = None,
-                   rig_factory: RigFactory | None = None) -> RunResult:
+                   rig_factory: RigFactory | None = None, catalog: bool = True) -> RunResult:
     """Source, controller, calibrator and logger in this process, in lockstep: each
     experiment runs in blocks of samples through the compiled loop (``lockstep``) and is
     written to the recording in bulk.
@@ -157,7 +157,8 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
 
     ``controller`` sets the loops (gains, estimator; its decoder is ``spec.decoder``'s), by
     default the paper's; ``rig_factory`` opens the rig instead of ``spec.rig_driver``'s
-    driver (a study's simulator built with its own tolerances and noise).
+    driver (a study's simulator built with its own tolerances and noise); ``catalog`` False
+    leaves the recording out of the catalog beside it (a scratch recording).
 
     The recording's accounting is a Zenoh run's: the source's ``run_end`` says what it
     published and received per channel, then the controller's and the calibrator's
@@ -169,7 +170,8 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
     config = replace(controller or ControllerConfig(), decoder=spec.decoder)
     try:
         return _run(spec, name, exps, SourceLogic(rig, SourceConfig(truth=spec.truth), design),
-                    design, calibration, record_out, records_dir, progress, status, config)
+                    design, calibration, record_out, records_dir, progress, status, config,
+                    catalog)
     finally:
         close_rig(rig)
 
@@ -177,7 +179,8 @@ def run_in_process(spec: RunSpec, *, design: RigParams = NOMINAL,
 def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
          design: RigParams, calibration: CalibrationRecord | None, record_out: Path | None,
          records_dir: Path | None, progress: Callable[[float, float], None] | None,
-         status: Callable[[str], None] | None, config: ControllerConfig) -> RunResult:
+         status: Callable[[str], None] | None, config: ControllerConfig,
+         catalog: bool = True) -> RunResult:
     record = calibration or datasheet_record(spec.rig, design)
     path = spec.output_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -185,6 +188,7 @@ def _run(spec: RunSpec, name: str, exps: list[Experiment], source: SourceLogic,
     nodes = ["source", "controller", "calibrator", "logger"]
     logger = LoggerLogic(path, start_ns, run_metadata(spec, name, exps, record, nodes,
                                                       start_ns))
+    logger.catalog = catalog
     log = _Recorder(logger, spec.rig, source.truth)
     calibrator = CalibratorLogic(spec.rig, record, design, recording=str(path),
                                  stage_seed=spec.stage_seed, out=record_out,

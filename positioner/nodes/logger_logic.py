@@ -42,6 +42,7 @@ class LoggerLogic:
         self.last_stamp_ns = 0  # the newest source stamp written
         self.report_to: Path | None = None  # where close() leaves the report, if anywhere
         self.report: Report | None = None  # the finalised recording's, once closed
+        self.catalog = True  # close() enters the recording in the catalog beside it
 
     def _entry(self, key: str) -> tuple[int, bool] | None:
         """The file's channel id of ``key`` and whether it is JSON (None: not a channel)."""
@@ -129,5 +130,5 @@ class LoggerLogic:
         catalogued); its report is then ``report`` (and in ``report_to``, if set)."""
         stats = self.writer.stats()
         self.writer.metadata("logger_stats", {t: json.dumps(s) for t, s in stats.items()})
-        _, self.report = finish(self.writer, self.report_to)
+        _, self.report = finish(self.writer, self.report_to, catalog=self.catalog)
         return stats

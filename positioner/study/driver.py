@@ -37,15 +37,16 @@ SCHEDULER_TIMEOUT_S = 10.0  # connecting to an existing scheduler
 # The local cluster's housekeeping cut down, for a batch of whole runs seconds long on the
 # cores the runs need (its nannies and scheduler live in this process, beside the client).
 # Measured by alternating 6-run studies with and without it, 2026-12-20 07:50 (3 pairs
-# each, medians): a run in a worker 3.34 -> 3.04 s on 1 worker and 3.99 -> 3.49 s on 2, this
-# process's CPU during the runs 1.0-1.3 s -> 0.28 s. The worker's statistical
-# profiler samples the running task's stack every 10 ms; work stealing, the active memory
-# manager, the 20 ms event-loop tick, the 500 ms system monitor and the 100 ms memory
-# monitors serve long-lived interactive clusters. Memory limits still hold (checked each
-# second).
+# each, medians; work stealing was off too then): a run in a worker 3.34 -> 3.04 s on 1
+# worker and 3.99 -> 3.49 s on 2, this process's CPU during the runs 1.0-1.3 s -> 0.28 s.
+# The worker's statistical profiler samples the running task's stack every 10 ms; the
+# active memory manager, the 20 ms event-loop tick, the 500 ms system monitor and the 100 ms
+# memory monitors serve long-lived interactive clusters. Memory limits still hold (checked
+# each second). Work stealing stays on: the calibrations are placed on workers as they are
+# submitted, and without it one worker of two ran four of six while the other sat idle for
+# the last 4.3 s of a 9.7 s study (a timeline of the tasks, 08:50).
 LOCAL_CLUSTER_CONFIG: dict[str, object] = {
     "distributed.worker.profile.enabled": False,
-    "distributed.scheduler.work-stealing": False,
     "distributed.scheduler.active-memory-manager.start": False,
     "distributed.admin.tick.interval": "1s",
     "distributed.admin.system-monitor.interval": "5s",
@@ -89,9 +90,20 @@ def run_task(inputs: RunInputs, calibrated: Calibrated | None = None) -> Row:
 
 
 def load_task_modules() -> None:
-    """What a run needs, imported (the compiled kernels loaded from the cache), so a worker's
-    first run is timed like the others."""
+    """What a run needs, imported (scipy's optimize and signal too, which the fit and the
+    metrics import where they are used), and the compiled kernels loaded from the cache
+    (numba loads a kernel at its first call, not at import), so a worker's first run is
+    timed like the others. With the task module alone a fresh worker's first run took
+    1.1-1.7 s longer than its second, a cost each worker paid inside the study's runs; with
+    this, 0.1 s shorter to 0.4 s longer (2026-12-20, 3 fresh workers each)."""
+    import scipy.optimize  # the calibration fit's, imported where it fits
+    import scipy.signal  # noqa: F401 - the step metrics', imported where they measure
+
+    from positioner.nodes.warmup import warm_kernels
+
     from . import task  # noqa: F401
+
+    warm_kernels()
 
 
 def _env() -> dict[str, str]:

@@ -14,7 +14,8 @@ Every figure of the row comes from the recordings through the project's analysis
 the system measured (the estimate, the fit's own residuals), except the columns ending in
 ``_truth``: those score the run against the simulator's truth, which only a simulation has
 (truth (simulation only)). Recordings go to a temporary directory that is removed with the
-run: the row is the result.
+run, and stay out of the run catalog (entering them cost 5 % of a task): the row is the
+result.
 """
 
 from __future__ import annotations
@@ -117,8 +118,8 @@ def _one_blas_thread() -> threadpool_limits:
 def _calibrate(cal: CalibrationInputs, decoders: Sequence[str], tmp: Path) -> Calibrated:
     sheet = datasheet_record("sim0", NOMINAL)
     scan = run_in_process(cal.run_spec(tmp / "scan.mcap"), calibration=sheet,
-                          record_out=tmp / "fit.toml", rig_factory=partial(SimRig,
-                                                                           built=built(cal)))
+                          record_out=tmp / "fit.toml", catalog=False,
+                          rig_factory=partial(SimRig, built=built(cal)))
     if not scan.fitted:
         return Calibrated(cal.key, error="RuntimeError: the calibration fit failed: "
                                          f"{_fit_failure(scan.path)}")
@@ -180,7 +181,7 @@ def _error_text(e: Exception) -> str:
 def _run(inputs: RunInputs, record: CalibrationRecord, tmp: Path, row: Row) -> None:
     res = run_in_process(inputs.run_spec(inputs.experiment, tmp / "experiment.mcap"),
                          calibration=record, controller=controller_config(inputs.params),
-                         rig_factory=partial(SimRig, built=built(inputs)))
+                         rig_factory=partial(SimRig, built=built(inputs)), catalog=False)
     with Recording(res.path) as rec:
         measured = measure(rec)
     if not measured.experiments:

@@ -84,6 +84,16 @@ def test_the_run_entered_the_catalog_beside_it_as_it_ended(runs: dict[str, Path]
     assert ch.HALL.suffix in a["channels"]  # type: ignore[operator]
 
 
+def test_a_scratch_run_stays_out_of_the_catalog_and_keeps_its_metrics(tmp_path: Path) -> None:
+    """``run_in_process(..., catalog=False)`` (a study's runs, whose recordings are removed
+    with the run): no catalog beside the recording, the metrics record still in it."""
+    path = run_in_process(RunSpec("hold", seed=1, duration_s=0.3, out=tmp_path / "s.mcap"),
+                          catalog=False).path
+    assert path.exists() and not (tmp_path / DB_NAME).exists()
+    with Recording(path) as rec:
+        assert rc.NAME in rec.metadata()
+
+
 def test_index_makes_the_same_catalog_from_the_metadata_alone(
         runs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     folder = tmp_path / "copy"
