@@ -41,6 +41,7 @@ from functools import partial
 
 import zenoh
 
+from positioner.bus.liveliness import node_of
 from positioner.bus.protocol import (
     LIVELINESS_DELETE,
     LIVELINESS_PUT,
@@ -70,7 +71,6 @@ from positioner.datasets.channels import (
     key,
     node_token,
     nodes_expr,
-    split_key,
 )
 
 log = logging.getLogger(__name__)
@@ -354,16 +354,13 @@ class ZenohBus(SessionBase[_Handle]):
         node alive costs the whole ``timeout``.
         """
         self._check_open()
-        sub = self._session.liveliness().declare_subscriber(
-            nodes_expr(self.rig), zenoh.handlers.FifoChannel(1024), history=True
-        )
-        watch = ZenohSubscription(sub, liveliness=True)
+        watch = self._node_watch()
         names: set[str] = set()
         try:
             give_up = time.monotonic() + timeout
             m = watch.recv(timeout=timeout)
             while m is not None:
-                name = split_key(m.key)[1].rsplit("/", 1)[1]
+                name = node_of(m)
                 if m.encoding == LIVELINESS_PUT:
                     names.add(name)
                 else:
@@ -376,12 +373,16 @@ class ZenohBus(SessionBase[_Handle]):
     def watch_nodes(self) -> ZenohSubscription:
         """Join/leave of node tokens; tokens already alive are reported first (``history``)."""
         self._check_open()
+        s = self._node_watch()
+        self._subs.append(s)
+        return s
+
+    def _node_watch(self) -> ZenohSubscription:
+        """A liveliness subscriber of this rig's node tokens, the alive ones first."""
         sub = self._session.liveliness().declare_subscriber(
             nodes_expr(self.rig), zenoh.handlers.FifoChannel(1024), history=True
         )
-        s = ZenohSubscription(sub, liveliness=True)
-        self._subs.append(s)
-        return s
+        return ZenohSubscription(sub, liveliness=True)
 
     # -- queryable
     def serve(self, channel: Channel, handler: Callable[[], bytes | None]) -> _Handle:

@@ -158,8 +158,9 @@ def stop_all(procs: dict[str, NodeProcess]) -> None:
     calibrator together, then the controller, the logger last (it closes the file after the
     rest); then SIGKILL what did not exit within the grace period. Each exit takes ~0.4-0.6 s
     (the session's close): one after another they took 1.5 s after a kill (2026-12-20)."""
-    order = [n for n in ("source", "controller", "calibrator", "logger") if n in procs]
-    for group in (("source", "calibrator"), ("controller",), ("logger",)):
+    groups = (("source", "calibrator"), ("controller",), ("logger",))
+    order = [n for group in groups for n in group if n in procs]
+    for group in groups:
         signalled = []
         for n in group:
             p = procs[n].proc if n in procs else None
@@ -169,7 +170,7 @@ def stop_all(procs: dict[str, NodeProcess]) -> None:
                 except ProcessLookupError:
                     pass
                 signalled.append(p)
-        if group != ("logger",):
+        if group is not groups[-1]:  # the logger: the grace period below
             give_up = time.monotonic() + 2.0
             for p in signalled:
                 wait_exit(p, max(0.0, give_up - time.monotonic()))
